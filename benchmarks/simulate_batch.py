@@ -1,0 +1,103 @@
+"""Batched exact simulation against a per-design ``scipy.signal.lsim`` loop.
+
+Both paths compute every quarter-car metric (time RMS and peaks, H2 indices) for the same
+designs, timed in the same run so the ratio is meaningful on a noisy machine.
+
+Usage: ``python benchmarks/simulate_batch.py --json [--designs 1000]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+import pandas as pd
+from scipy import linalg, signal
+
+from simulators import QuarterCar
+
+
+def lsim_metrics(car: QuarterCar, row: dict, t: np.ndarray, u: np.ndarray) -> dict[str, float]:
+    """Every metric of one design the straightforward way: lsim + Lyapunov."""
+    A, B, C, D, names = car.state_space(row)
+    _, y, _ = signal.lsim((A, B, C, D), u, t)
+    out = {}
+    for metric, channel in car.rms_metrics.items():
+        out[metric] = math.sqrt(np.mean(y[:, names.index(channel)] ** 2))
+    for metric, channel in car.peak_metrics.items():
+        out[metric] = float(np.max(np.abs(y[:, names.index(channel)])))
+    Bw = np.linalg.solve(A, B)
+    P = linalg.solve_continuous_lyapunov(A, -Bw @ Bw.T)
+    scale = 2 * math.pi * math.sqrt(car.kappa * car.speed)
+    for metric, channel in car.h2_metrics.items():
+        c = C[names.index(channel)]
+        out[metric] = scale * math.sqrt(c @ P @ c)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--designs", type=int, default=1000)
+    parser.add_argument("--h2-designs", type=int, default=20000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    rng = np.random.default_rng(args.seed)
+    n = args.designs
+    # Table 6-1 bounds of the flagship study.
+    table = pd.DataFrame({
+        "k": rng.uniform(18000, 30000, n), "c": rng.uniform(600, 1800, n),
+        "b": rng.uniform(5, 35, n), "kt": rng.uniform(50000, 90000, n),
+    })
+    car = QuarterCar(layout="parallel", t_end=5.0, dt=0.001)
+    car.simulate_many(table.iloc[:8])  # warm caches (road samples, imports)
+
+    t = car.grid.times
+    u = car.road_profile()["road"]
+    start = time.perf_counter()
+    reference = pd.DataFrame([lsim_metrics(car, row, t, u) for row in table.to_dict("records")])
+    lsim_s = time.perf_counter() - start
+
+    batched_runs = []
+    for _ in range(5):
+        start = time.perf_counter()
+        batched = car.simulate_many(table)
+        batched_runs.append(time.perf_counter() - start)
+    batched_s = min(batched_runs)
+
+    columns = list(reference.columns)
+    rel = np.abs(batched[columns].to_numpy() - reference.to_numpy()) / np.abs(reference.to_numpy())
+    max_rel_error = float(np.max(rel))
+
+    big = pd.DataFrame({
+        "k": rng.uniform(18000, 30000, args.h2_designs), "c": rng.uniform(600, 1800, args.h2_designs),
+        "b": rng.uniform(5, 35, args.h2_designs), "kt": rng.uniform(50000, 90000, args.h2_designs),
+    })
+    h2_runs = []
+    for _ in range(3):
+        start = time.perf_counter()
+        car.simulate_many(big, metrics=list(car.h2_metrics))
+        h2_runs.append(time.perf_counter() - start)
+    h2_rate = args.h2_designs / min(h2_runs)
+
+    result = {
+        "designs": n,
+        "lsim_s": round(lsim_s, 4),
+        "batched_s": round(batched_s, 5),
+        "speedup_vs_lsim": round(lsim_s / batched_s, 1),
+        "max_rel_error": max_rel_error,
+        "h2_designs_per_s": round(h2_rate),
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key:>18}: {value}")
+
+
+if __name__ == "__main__":
+    main()

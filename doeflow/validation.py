@@ -1,0 +1,203 @@
+"""Validation helpers for frozen configuration dataclasses.
+
+Configuration objects are frozen dataclasses validated on construction.  Their
+``__post_init__`` raises :class:`FieldError` naming the field; :func:`from_mapping`
+builds one from a TOML table or CLI ``NAME=VALUE`` pairs, rejects unknown keys (with a
+"did you mean" hint), converts types from the annotations and prefixes the path, so a
+message reads ``simulator.road.height: must be finite``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import typing
+from typing import Any, Iterable, Mapping, TypeVar
+
+from doeflow.errors import ConfigError
+
+__all__ = [
+    "FieldError",
+    "join_path",
+    "check_keys",
+    "as_float",
+    "as_int",
+    "as_bool",
+    "as_str",
+    "as_choice",
+    "from_mapping",
+    "parse_assignment",
+    "parse_scalar",
+]
+
+T = TypeVar("T")
+
+
+class FieldError(ConfigError):
+    """A bad value for one field; :func:`from_mapping` adds the path in front."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.detail = message
+
+
+def join_path(path: str, key: str) -> str:
+    """``simulator.road`` + ``height`` -> ``simulator.road.height``; flags join with a space."""
+    if not path:
+        return key
+    if path.startswith("--"):
+        return f"{path} {key}"
+    return f"{path}.{key}"
+
+
+def check_keys(data: Mapping[str, Any], allowed: Iterable[str], path: str) -> None:
+    """Raise for the first key of ``data`` that is not in ``allowed``."""
+    allowed = list(allowed)
+    for key in data:
+        if key not in allowed:
+            close = difflib.get_close_matches(str(key), allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            valid = ", ".join(allowed) if allowed else "none"
+            raise ConfigError(f"{join_path(path, str(key))}: unknown key{hint}; valid keys: {valid}")
+
+
+def as_float(
+    value: Any,
+    path: str,
+    *,
+    minimum: float | None = None,
+    exclusive_minimum: float | None = None,
+    maximum: float | None = None,
+) -> float:
+    """A finite float within the given bounds."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{path}: expected a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise ConfigError(f"{path}: must be finite, got {value!r}")
+    if minimum is not None and number < minimum:
+        raise ConfigError(f"{path}: must be >= {minimum:g}, got {number:g}")
+    if exclusive_minimum is not None and number <= exclusive_minimum:
+        raise ConfigError(f"{path}: must be > {exclusive_minimum:g}, got {number:g}")
+    if maximum is not None and number > maximum:
+        raise ConfigError(f"{path}: must be <= {maximum:g}, got {number:g}")
+    return number
+
+
+def as_int(value: Any, path: str, *, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ConfigError(f"{path}: must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def as_bool(value: Any, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{path}: expected true or false, got {value!r}")
+    return value
+
+
+def as_str(value: Any, path: str) -> str:
+    if not isinstance(value, str):
+        raise ConfigError(f"{path}: expected a string, got {value!r}")
+    return value
+
+
+def as_choice(value: Any, path: str, choices: Iterable[str]) -> str:
+    choices = list(choices)
+    if value not in choices:
+        close = difflib.get_close_matches(str(value), choices, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError(f"{path}: unknown value {value!r}{hint}; valid: {', '.join(choices)}")
+    return value
+
+
+def _convert(annotation: Any, value: Any, path: str) -> Any:
+    origin = typing.get_origin(annotation)
+    if origin is typing.Union or origin is getattr(__import__("types"), "UnionType", None):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if value is None:
+            return None
+        if len(args) == 1:
+            return _convert(args[0], value, path)
+        for arg in args:  # first alternative that accepts the value
+            try:
+                return _convert(arg, value, path)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{path}: unsupported value {value!r}")
+    if origin is typing.Literal:
+        return as_choice(value, path, typing.get_args(annotation))
+    if annotation is float:
+        return as_float(value, path)
+    if annotation is int:
+        return as_int(value, path)
+    if annotation is bool:
+        return as_bool(value, path)
+    if annotation is str:
+        return as_str(value, path)
+    return value
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], path: str, **extra: Any) -> T:
+    """Build the frozen dataclass ``cls`` from ``data``, validating every key.
+
+    Parameters
+    ----------
+    cls : dataclass type
+    data : mapping
+        Keys must be fields of ``cls`` (other than those given in ``extra``).
+    path : str
+        Where ``data`` came from (``simulator.road`` or ``--road-set``).
+    extra
+        Fields set by the caller rather than the user.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: expected a table, got {data!r}")
+    # ``field_aliases`` maps a user-facing key to a field whose name is a Python keyword
+    # or would shadow one (``class`` -> ``road_class``).
+    aliases: dict[str, str] = dict(getattr(cls, "field_aliases", {}))
+    external = {internal: key for key, internal in aliases.items()}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in extra}
+    check_keys(data, [external.get(name, name) for name in fields if not name.startswith("_")], path)
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for key, value in data.items():
+        name = aliases.get(key, key)
+        kwargs[name] = _convert(hints.get(name, Any), value, join_path(path, key))
+    try:
+        return cls(**kwargs, **extra)
+    except FieldError as exc:
+        raise ConfigError(f"{join_path(path, exc.field)}: {exc.detail}") from None
+
+
+def parse_scalar(text: str) -> Any:
+    """A CLI value: int, float, true/false, or the string itself."""
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def parse_assignment(text: str, flag: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` from a CLI flag such as ``--set``."""
+    if "=" not in text:
+        raise ConfigError(f"{flag}: expected NAME=VALUE, got {text!r}")
+    name, _, value = text.partition("=")
+    name = name.strip()
+    if not name:
+        raise ConfigError(f"{flag}: expected NAME=VALUE, got {text!r}")
+    return name, parse_scalar(value)

@@ -1,0 +1,124 @@
+"""Any Python function as a simulator: ``model = "python:package.module:function"``.
+
+The function takes a dict of parameter values and returns a dict of metrics.  If the
+function (or its module) defines ``PARAMETERS`` (a mapping of name -> default), the names
+are checked and the defaults filled in; otherwise every name is accepted.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from doeflow.errors import ConfigError, SimulationError
+from simulators.base import ParameterSpec, SimResult, validate_parameter_table
+
+__all__ = ["PythonSimulator", "load_function"]
+
+
+def load_function(address: str, field: str = "simulator.model") -> Callable[[dict[str, float]], Mapping[str, float]]:
+    """Import ``package.module:function`` (the part after ``python:``)."""
+    module_name, sep, attribute = address.partition(":")
+    if not sep or not module_name or not attribute:
+        raise ConfigError(f"{field}: expected 'python:package.module:function', got 'python:{address}'")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(f"{field}: cannot import module {module_name!r} ({exc})") from None
+    target: Any = module
+    for part in attribute.split("."):
+        if not hasattr(target, part):
+            raise ConfigError(f"{field}: module {module_name!r} has no attribute {attribute!r}")
+        target = getattr(target, part)
+    if not callable(target):
+        raise ConfigError(f"{field}: {address!r} is not callable")
+    return target
+
+
+class PythonSimulator:
+    """Wrap ``function(params: dict) -> dict`` as a :class:`~simulators.base.Simulator`.
+
+    Parameters
+    ----------
+    address : str
+        ``package.module:function``.
+    """
+
+    def __init__(self, address: str) -> None:
+        self.address = address
+        self.model = f"python:{address}"
+        self.function = load_function(address)
+        module = importlib.import_module(address.partition(":")[0])
+        declared = getattr(self.function, "PARAMETERS", None) or getattr(module, "PARAMETERS", None)
+        self._parameters = (
+            {name: ParameterSpec(name, float(default)) for name, default in dict(declared).items()}
+            if declared
+            else {}
+        )
+
+    @property
+    def parameters(self) -> dict[str, ParameterSpec]:
+        return dict(self._parameters)
+
+    @property
+    def metric_names(self) -> tuple[str, ...]:
+        return tuple(getattr(self.function, "METRICS", ()))
+
+    @property
+    def layout(self) -> None:
+        return None
+
+    def defaults(self) -> dict[str, float]:
+        return {n: s.default for n, s in self._parameters.items() if s.default is not None}
+
+    def settings(self) -> dict[str, Any]:
+        return {"model": self.model}
+
+    def validate_params(self, params: Mapping[str, Any], path: str = "params") -> dict[str, np.ndarray]:
+        if self._parameters:
+            return validate_parameter_table(params, self._parameters, path)
+        out = {}
+        for name, value in params.items():
+            try:
+                arr = np.atleast_1d(np.asarray(value, dtype=float))
+            except (TypeError, ValueError):
+                raise ConfigError(f"{path}.{name}: expected a number, got {value!r}") from None
+            if not np.all(np.isfinite(arr)):
+                raise ConfigError(f"{path}.{name}: must be finite")
+            out[name] = arr
+        return out
+
+    def _call(self, params: dict[str, float]) -> dict[str, float]:
+        try:
+            result = self.function(dict(params))
+        except Exception as exc:  # the user's code: report, never crash the study
+            raise SimulationError(f"{self.model} failed at {params}: {type(exc).__name__}: {exc}") from exc
+        if not isinstance(result, Mapping):
+            raise SimulationError(f"{self.model} returned {type(result).__name__}, expected a dict of metrics")
+        metrics = {}
+        for key, value in result.items():
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                raise SimulationError(f"{self.model}: metric {key!r} is not a number ({value!r})") from None
+            if not math.isfinite(number):
+                raise SimulationError(f"{self.model}: metric {key!r} is {number} at {params}")
+            metrics[str(key)] = number
+        return metrics
+
+    def simulate(self, params: Mapping[str, float] | None = None, path: str = "params") -> SimResult:
+        full = {k: float(v[0]) for k, v in self.validate_params(dict(params or {}), path).items()}
+        return SimResult(params=full, metrics=self._call(full))
+
+    def simulate_many(self, table: pd.DataFrame, path: str = "params") -> pd.DataFrame:
+        frame = table if isinstance(table, pd.DataFrame) else pd.DataFrame(table)
+        rows = []
+        defaults = self.defaults()
+        for _, row in frame.iterrows():
+            params = {**defaults, **{k: float(v) for k, v in row.items()}}
+            rows.append(self._call(params))
+        return pd.DataFrame(rows, index=frame.index)

@@ -1,0 +1,488 @@
+"""Quarter-car and half-car roll models with any passive strut network.
+
+Both models assemble their mass, damping and stiffness matrices from the strut network
+(:mod:`simulators.networks`) through one general realisation, then share the batched
+kernel (:mod:`simulators.kernel`) for time metrics and H2 indices.
+
+Quarter-car (REFERENCE.md section 2)::
+
+    ms zs'' = F_strut,   mu zu'' = -F_strut + kt (zr - zu)
+
+Half-car roll (section 3; the body equations missing from the source)::
+
+    ms z2'' = F_L + F_R,   i_roll phi'' = a (F_R - F_L)
+
+with each strut between a wheel and the body point ``z2 -/+ a phi`` (Eq. 4-4 to 4-13).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+import pandas as pd
+
+from doeflow.errors import ConfigError
+from doeflow.validation import as_choice, as_float, join_path
+from simulators.base import ParameterSpec, Pole, SimResult, validate_parameter_table
+from simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
+from simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference
+from simulators.networks import Network, layout_name, resolve_layout
+from simulators.roads import HalfSine, Iso8608, Road, Step, make_road
+
+__all__ = ["LinearVehicle", "QuarterCar", "HalfCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
+
+#: Road roughness of ``Phi(n) = kappa |n|^-2`` (m^3/cycle) and speed (m/s) for the H2
+#: indices (Smith & Wang), unless the road is an ISO 8608 road, whose class sets them.
+DEFAULT_KAPPA = 5e-7
+DEFAULT_SPEED = 25.0
+
+_SETTING_NAMES = ("layout", "road", "road_left", "road_right", "t_end", "dt", "h2_kappa", "h2_speed")
+
+#: Designs simulated per kernel call; bounds memory, not a tuning knob.
+_BATCH = 2048
+
+_LEAF_SPECS = {
+    "spring": ("N/m", "stiffness"),
+    "damper": ("N s/m", "damping"),
+    "inerter": ("kg", "inertance"),
+}
+
+
+def _mass(name, default, description):
+    return ParameterSpec(name, default, "kg", description, exclusive_minimum=0.0)
+
+
+def _element(name, default, unit, description):
+    return ParameterSpec(name, default, unit, description, minimum=0.0)
+
+
+class LinearVehicle:
+    """Shared machinery of the LTI vehicle models.
+
+    Parameters
+    ----------
+    layout : str or Network
+        ``base``, ``parallel``, ``series`` or a network expression.
+    road, road_left, road_right : mapping or Road, optional
+        Road settings (``{"kind": "half-sine", "height": 0.05, ...}``).  The half-car
+        takes either ``road`` (with ``side = left | right | both``) or the two sides.
+    t_end, dt : float
+        Simulated window ``[0, t_end]`` sampled every ``dt`` (``t_end`` a multiple of ``dt``).
+    h2_kappa, h2_speed : float, optional
+        Random-road roughness and speed for the H2 indices.
+    names : mapping, optional
+        How to name each setting in error messages: ``{"layout": "--layout"}`` on the CLI,
+        ``{"layout": "simulator.layout"}`` for a study file.  Keys: ``layout``, ``road``,
+        ``road_left``, ``road_right``, ``t_end``, ``dt``, ``h2_kappa``, ``h2_speed``.
+    """
+
+    model: ClassVar[str] = ""
+    base_parameters: ClassVar[tuple[ParameterSpec, ...]] = ()
+    default_layout: ClassVar[str] = "parallel"
+    rms_metrics: ClassVar[dict[str, str]] = {}
+    peak_metrics: ClassVar[dict[str, str]] = {}
+    h2_metrics: ClassVar[dict[str, str]] = {}
+
+    def __init__(
+        self,
+        layout: str | Network | None = None,
+        road: Mapping[str, Any] | Road | None = None,
+        road_left: Mapping[str, Any] | Road | None = None,
+        road_right: Mapping[str, Any] | Road | None = None,
+        t_end: float = 5.0,
+        dt: float = 0.001,
+        h2_kappa: float | None = None,
+        h2_speed: float | None = None,
+        names: Mapping[str, str] | None = None,
+    ) -> None:
+        self.names = {key: key for key in _SETTING_NAMES} | dict(names or {})
+        name = self.names
+        self.network = resolve_layout(layout if layout is not None else self.default_layout, name["layout"])
+        self.t_end = as_float(t_end, name["t_end"], exclusive_minimum=0.0)
+        self.dt = as_float(dt, name["dt"], exclusive_minimum=0.0)
+        ratio = self.t_end / self.dt
+        if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
+            raise ConfigError(
+                f"{name['t_end']}: must be a whole number of dt steps (t_end = {self.t_end:g}, dt = {self.dt:g})"
+            )
+        if ratio > 2e7:
+            raise ConfigError(f"{name['dt']}: {round(ratio)} steps is too many (at most 2e7)")
+        self.grid = TimeGrid(self.t_end, self.dt)
+        self.roads = self._resolve_roads(road, road_left, road_right)
+        self.h2_kappa = None if h2_kappa is None else as_float(h2_kappa, name["h2_kappa"], exclusive_minimum=0.0)
+        self.h2_speed = None if h2_speed is None else as_float(h2_speed, name["h2_speed"], exclusive_minimum=0.0)
+        self._parameters = self._parameter_specs()
+        self.mechanical_model = self._build(self.network)
+
+    # ------------------------------------------------------------------ description
+
+    @property
+    def layout(self) -> str:
+        return layout_name(self.network)
+
+    @property
+    def parameters(self) -> dict[str, ParameterSpec]:
+        return dict(self._parameters)
+
+    def defaults(self) -> dict[str, float]:
+        return {n: s.default for n, s in self._parameters.items() if s.default is not None}
+
+    @property
+    def metric_names(self) -> tuple[str, ...]:
+        return tuple(self.rms_metrics) + tuple(self.peak_metrics) + tuple(self.h2_metrics)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return self.mechanical_model.output_names
+
+    def _parameter_specs(self) -> dict[str, ParameterSpec]:
+        specs = {p.name: p for p in self.base_parameters}
+        # Leaves of a user network join the parameter names; those without a default
+        # must then be given.
+        for leaf in self.network.leaves():
+            if isinstance(leaf.value, str) and leaf.value not in specs:
+                unit, what = _LEAF_SPECS[leaf.kind]
+                specs[leaf.value] = _element(leaf.value, None, unit, f"{what} of the layout")
+        return specs
+
+    def settings(self) -> dict[str, Any]:
+        data: dict[str, Any] = {"model": self.model, "layout": self.layout}
+        data.update(self._road_settings())
+        data.update(t_end=self.t_end, dt=self.dt, h2_kappa=self.kappa, h2_speed=self.speed)
+        return data
+
+    @property
+    def kappa(self) -> float:
+        if self.h2_kappa is not None:
+            return self.h2_kappa
+        iso = next((r for r in self.roads if isinstance(r, Iso8608)), None)
+        return iso.kappa if iso is not None else DEFAULT_KAPPA
+
+    @property
+    def speed(self) -> float:
+        if self.h2_speed is not None:
+            return self.h2_speed
+        iso = next((r for r in self.roads if isinstance(r, Iso8608)), None)
+        return iso.speed if iso is not None else DEFAULT_SPEED
+
+    # ------------------------------------------------------------------ to implement
+
+    def _build(self, network: Network) -> MechanicalModel:
+        raise NotImplementedError
+
+    def _resolve_roads(self, road, road_left, road_right) -> tuple[Road | None, ...]:
+        raise NotImplementedError
+
+    def _road_settings(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ evaluation
+
+    @cached_property
+    def _road_samples(self) -> tuple[np.ndarray, np.ndarray]:
+        t = self.grid.times
+        plus = np.zeros((t.size, len(self.roads)))
+        minus = np.zeros_like(plus)
+        for j, road in enumerate(self.roads):
+            if road is not None:
+                plus[:, j], minus[:, j] = road.sample(t)
+        return plus, minus
+
+    def road_profile(self) -> dict[str, np.ndarray]:
+        """The road height under each tyre on the simulation grid."""
+        plus, _ = self._road_samples
+        return {name: plus[:, j] for j, name in enumerate(self.mechanical_model.inputs)}
+
+    def validate_params(self, params: Mapping[str, Any], path: str = "params") -> dict[str, np.ndarray]:
+        return validate_parameter_table(params, self._parameters, path)
+
+    def _time_channels(self) -> list[str]:
+        names = list(dict.fromkeys(list(self.rms_metrics.values()) + list(self.peak_metrics.values())))
+        return names
+
+    def _metrics_for_group(self, ss, return_series=False, wanted=None) -> tuple[dict[str, np.ndarray], Any]:
+        wanted = set(self.metric_names if wanted is None else wanted)
+        rms_metrics = {m: c for m, c in self.rms_metrics.items() if m in wanted}
+        peak_metrics = {m: c for m, c in self.peak_metrics.items() if m in wanted}
+        h2_metrics = {m: c for m, c in self.h2_metrics.items() if m in wanted}
+        metrics: dict[str, np.ndarray] = {}
+        response, channels = None, []
+        if rms_metrics or peak_metrics or return_series:
+            if return_series:
+                channels = list(ss.output_names)
+            else:
+                channels = list(dict.fromkeys(list(rms_metrics.values()) + list(peak_metrics.values())))
+            C, D = ss.select(channels)
+            plus, minus = self._road_samples
+            peak_mask = np.array([c in peak_metrics.values() for c in channels])
+            response = simulate_batch(ss.A, ss.B, C, D, plus, minus, self.dt, peak_mask, return_series)
+            rms = response.rms
+            for metric, channel in rms_metrics.items():
+                metrics[metric] = rms[:, channels.index(channel)]
+            for metric, channel in peak_metrics.items():
+                metrics[metric] = response.peaks[:, channels.index(channel)]
+        if h2_metrics:
+            Ch, Dh = ss.select(list(h2_metrics.values()))
+            scale = 2 * math.pi * math.sqrt(self.kappa * self.speed)
+            norms = h2_norms(ss.A, ss.B, Ch, Dh) * scale
+            for i, metric in enumerate(h2_metrics):
+                metrics[metric] = norms[:, i]
+        return {m: metrics[m] for m in self.metric_names if m in metrics}, (response, channels)
+
+    def _state_space_groups(self, params: dict[str, np.ndarray]):
+        from simulators.mechanics import reduce_to_state_space
+
+        n = len(next(iter(params.values())))
+        return reduce_to_state_space(self.mechanical_model, params, n)
+
+    def simulate_many(
+        self,
+        table: pd.DataFrame | Mapping[str, Any],
+        path: str = "params",
+        metrics: list[str] | tuple[str, ...] | None = None,
+    ) -> pd.DataFrame:
+        """Metrics of every design (row) of ``table``; missing parameters take defaults.
+
+        Parameters
+        ----------
+        table : DataFrame or mapping of columns
+            One row per design, columns named after parameters.
+        path : str
+            Names the source of the values in error messages.
+        metrics : sequence of str, optional
+            Compute only these (e.g. only the H2 indices, which need no time simulation).
+        """
+        frame = table if isinstance(table, pd.DataFrame) else pd.DataFrame(table)
+        wanted = list(self.metric_names if metrics is None else metrics)
+        for name in wanted:
+            if name not in self.metric_names:
+                raise ConfigError(f"metrics: unknown metric {name!r}; valid: {', '.join(self.metric_names)}")
+        n = len(frame)
+        out = {m: np.empty(n) for m in self.metric_names if m in wanted}
+        for lo in range(0, n, _BATCH):
+            part = frame.iloc[lo:lo + _BATCH]
+            columns = {c: part[c].to_numpy(dtype=float) for c in part.columns}
+            params = self.validate_params(columns, path)
+            params = {k: np.broadcast_to(v, (len(part),)) for k, v in params.items()}
+            for idx, ss in self._state_space_groups(params):
+                values, _ = self._metrics_for_group(ss, wanted=wanted)
+                for name, column in values.items():
+                    out[name][lo + idx] = column
+        return pd.DataFrame(out, index=frame.index)
+
+    def simulate(self, params: Mapping[str, float] | None = None, path: str = "params") -> SimResult:
+        """One design, with every output as a time series, its poles and notes."""
+        full = self.validate_params(dict(params or {}), path)
+        ((_, ss),) = self._state_space_groups(full)
+        metrics, (response, channels) = self._metrics_for_group(ss, return_series=True)
+        outputs = {name: response.series[0, :, i] for i, name in enumerate(channels)}
+        pole_values = poles(ss.A)[0]
+        pole_list = tuple(Pole(float(p.real), float(p.imag)) for p in pole_values)
+        return SimResult(
+            params={k: float(v[0]) for k, v in full.items()},
+            metrics={k: float(v[0]) for k, v in metrics.items()},
+            time=self.grid.times,
+            outputs=outputs,
+            poles=pole_list,
+            notes=tuple(_pole_notes(pole_list)),
+        )
+
+    def state_space(self, params: Mapping[str, float] | None = None):
+        """``(A, B, C, D, output_names)`` of one design (road displacement inputs)."""
+        full = self.validate_params(dict(params or {}))
+        ((_, ss),) = self._state_space_groups(full)
+        return ss.A[0], ss.B[0], ss.C[0], ss.D[0], ss.output_names
+
+    def frequency_response(
+        self, params: Mapping[str, float] | None, frequencies_hz: np.ndarray, outputs: list[str] | None = None
+    ) -> dict[str, np.ndarray]:
+        """Complex response from each road input to the outputs: ``{output: (F, m)}``."""
+        full = self.validate_params(dict(params or {}))
+        ((_, ss),) = self._state_space_groups(full)
+        names = outputs or list(ss.output_names)
+        C, D = ss.select(names)
+        H = frequency_response(ss.A, ss.B, C, D, frequencies_hz)[0]
+        return {name: H[:, i, :] for i, name in enumerate(names)}
+
+
+def _pole_notes(pole_list: tuple[Pole, ...]) -> list[str]:
+    if not pole_list:
+        return []
+    scale = max(abs(complex(p.real, p.imag)) for p in pole_list)
+    if not all(p.real < -1e-9 * scale for p in pole_list):
+        return ["unstable: a pole has a non-negative real part"]
+    slowest = max(pole_list, key=lambda p: p.real)
+    least = min(pole_list, key=lambda p: p.damping_ratio)
+    notes = []
+    if least.damping_ratio < 0.1:
+        notes.append(
+            f"stable but lightly damped: damping ratio {least.damping_ratio:.3f} at "
+            f"{least.frequency_hz:.2f} Hz, slowest decay rate {-slowest.real:.3g} 1/s "
+            "(a passive strut cannot destabilise the car)"
+        )
+    else:
+        notes.append(
+            f"stable: least damping ratio {least.damping_ratio:.3f} at {least.frequency_hz:.2f} Hz"
+        )
+    return notes
+
+
+class QuarterCar(LinearVehicle):
+    """Quarter-car with a strut network between sprung and unsprung mass."""
+
+    model = "quarter-car"
+    base_parameters = (
+        _mass("ms", 63.0, "sprung mass"),
+        _mass("mu", 12.0, "unsprung mass"),
+        _element("k", 24000.0, "N/m", "suspension stiffness"),
+        _element("c", 1200.0, "N s/m", "suspension damping"),
+        _element("b", 20.0, "kg", "inertance"),
+        ParameterSpec("kt", 70000.0, "N/m", "tyre stiffness", exclusive_minimum=0.0),
+        _element("k1", 48000.0, "N/m", "series-layout stiffness beside the damper"),
+        _element("k2", 48000.0, "N/m", "series-layout stiffness beside the inerter"),
+    )
+    rms_metrics = {
+        "rms_zs": "zs",
+        "rms_zs_acc": "zs_acc",
+        "rms_tire_deflection": "tire_deflection",
+        "rms_suspension_deflection": "suspension_deflection",
+        "rms_inerter_force": "inerter_force",
+    }
+    peak_metrics = {"peak_zs": "zs", "peak_suspension_deflection": "suspension_deflection"}
+    h2_metrics = {
+        "h2_zs_acc": "zs_acc",
+        "h2_tire_load": "tire_load",
+        "h2_suspension_deflection": "suspension_deflection",
+    }
+
+    def _build(self, network):
+        b = ModelBuilder()
+        zs = b.add_coordinate("zs", "ms")
+        zu = b.add_coordinate("zu", "mu")
+        forces = network.realise(b, zs, zu)
+        road = b.add_input("road")
+        b.add_tyre(zu, "kt", road)
+        b.add_output("zs", OutputTerm("x", zs), unit="m")
+        b.add_output("zs_acc", OutputTerm("a", zs), unit="m/s^2")
+        b.add_output("zu", OutputTerm("x", zu), unit="m")
+        b.add_output("tire_deflection", OutputTerm("x", zu), OutputTerm("u", input=road, scale=-1.0), unit="m")
+        b.add_output("suspension_deflection", OutputTerm("x", difference(zs, zu)), unit="m")
+        inerters = [i for i, e in enumerate(b.elements) if e.kind == "inerter"]
+        for n, i in enumerate(inerters):
+            suffix = "" if n == 0 else f"_{n + 1}"
+            b.add_output(f"inerter_force{suffix}", *b.element_force_terms([i]), unit="N")
+        if not inerters:
+            b.add_output("inerter_force", unit="N")
+        b.add_output("strut_force", *b.element_force_terms(forces), unit="N")
+        b.add_output(
+            "tire_load",
+            OutputTerm("u", input=road, param="kt"),
+            OutputTerm("x", zu, scale=-1.0, param="kt"),
+            unit="N",
+        )
+        return b.build()
+
+    def _resolve_roads(self, road, road_left, road_right):
+        name = self.names
+        if road_left is not None or road_right is not None:
+            key = "road_left" if road_left is not None else "road_right"
+            raise ConfigError(f"{name[key]}: the quarter-car has one road; use {name['road']}")
+        if isinstance(road, Mapping) and "side" in road:
+            raise ConfigError(f"{join_path(name['road'], 'side')}: applies to the half-car only")
+        return (make_road(road, name["road"], HalfSine()),)
+
+    def _road_settings(self):
+        return {"road": self.roads[0].settings()}
+
+
+class HalfCar(LinearVehicle):
+    """Half-car roll model: body heave and roll, two wheels, one strut per side."""
+
+    model = "half-car"
+    base_parameters = (
+        _mass("ms", 126.0, "body mass"),
+        ParameterSpec("i_roll", 15.1, "kg m^2", "roll moment of inertia", exclusive_minimum=0.0),
+        _mass("mu", 12.0, "wheel mass (each side)"),
+        ParameterSpec("a", 0.6, "m", "half track", exclusive_minimum=0.0),
+        _element("k", 24000.0, "N/m", "suspension stiffness"),
+        _element("c", 1200.0, "N s/m", "suspension damping"),
+        _element("b", 20.0, "kg", "inertance"),
+        ParameterSpec("kt", 70000.0, "N/m", "tyre stiffness", exclusive_minimum=0.0),
+    )
+    rms_metrics = {
+        "rms_roll": "roll",
+        "rms_z2": "z2",
+        "rms_tire_deflection_left": "tire_deflection_left",
+        "rms_tire_deflection_right": "tire_deflection_right",
+        "rms_suspension_deflection_left": "suspension_deflection_left",
+        "rms_suspension_deflection_right": "suspension_deflection_right",
+    }
+    peak_metrics = {"peak_roll": "roll", "peak_z2": "z2"}
+    h2_metrics: ClassVar[dict[str, str]] = {}
+
+    def _build(self, network):
+        b = ModelBuilder()
+        z2 = b.add_coordinate("z2", "ms")
+        roll = b.add_coordinate("roll", "i_roll")
+        wheels = {"left": b.add_coordinate("z1_left", "mu"), "right": b.add_coordinate("z1_right", "mu")}
+        sign = {"left": -1.0, "right": 1.0}
+        b.add_output("z2", OutputTerm("x", z2), unit="m")
+        b.add_output("roll", OutputTerm("x", roll), unit="rad")
+        b.add_output("z2_acc", OutputTerm("a", z2), unit="m/s^2")
+        b.add_output("roll_acc", OutputTerm("a", roll), unit="rad/s^2")
+        for side in ("left", "right"):
+            body = (Term(z2[0].coordinate), Term(roll[0].coordinate, sign[side], "a"))
+            first_element = len(b.elements)
+            forces = network.realise(b, body, wheels[side], prefix=f"{side}_node")
+            road = b.add_input(side)
+            b.add_tyre(wheels[side], "kt", road)
+            wheel = wheels[side]
+            b.add_output(f"z1_{side}", OutputTerm("x", wheel), unit="m")
+            b.add_output(
+                f"tire_deflection_{side}", OutputTerm("x", wheel), OutputTerm("u", input=road, scale=-1.0), unit="m"
+            )
+            b.add_output(f"suspension_deflection_{side}", OutputTerm("x", difference(body, wheel)), unit="m")
+            inerters = [i for i in range(first_element, len(b.elements)) if b.elements[i].kind == "inerter"]
+            b.add_output(f"inerter_force_{side}", *b.element_force_terms(inerters[:1]), unit="N")
+            b.add_output(f"strut_force_{side}", *b.element_force_terms(forces), unit="N")
+        return b.build()
+
+    def _resolve_roads(self, road, road_left, road_right):
+        name = self.names
+        if road_left is not None or road_right is not None:
+            if road is not None:
+                raise ConfigError(
+                    f"{name['road']}: give either {name['road']} (with side) or "
+                    f"{name['road_left']}/{name['road_right']}, not both"
+                )
+            sides = []
+            for key, value in (("road_left", road_left), ("road_right", road_right)):
+                if value is None:
+                    sides.append(None)
+                    continue
+                if isinstance(value, Mapping) and "side" in value:
+                    raise ConfigError(f"{join_path(name[key], 'side')}: not used with {name[key]}")
+                sides.append(make_road(value, name[key], Step()))
+            return tuple(sides)
+        if road is None:
+            return (None, Step())  # REFERENCE.md section 3: right-side step, left flat
+        side = "right"
+        if isinstance(road, Mapping):
+            data = dict(road)
+            side = as_choice(data.pop("side", "right"), join_path(name["road"], "side"), ("left", "right", "both"))
+            road = make_road(data, name["road"], Step())
+        else:
+            road = make_road(road, name["road"], Step())
+        return (road if side in ("left", "both") else None, road if side in ("right", "both") else None)
+
+    def _road_settings(self):
+        flat = {"kind": "flat"}
+        left, right = self.roads
+        return {
+            "road_left": left.settings() if left is not None else flat,
+            "road_right": right.settings() if right is not None else flat,
+        }

@@ -1,0 +1,84 @@
+"""``doeflow simulate``: JSON contract, readable output and input errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipelines.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args, cwd=None):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run(
+        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, cwd=cwd or ROOT, env=env
+    )
+
+
+def test_json_contract(capsys):
+    assert main(["simulate", "quarter-car", "--layout", "series", "--set", "b=15", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert {"model", "layout", "params", "road", "metrics", "poles", "stable"} <= set(payload)
+    assert payload["model"] == "quarter-car" and payload["layout"] == "series"
+    assert payload["params"]["b"] == 15.0 and payload["params"]["k1"] == 48000.0
+    assert payload["road"] == {"kind": "half-sine", "height": 0.05, "duration": 0.09, "start": 1.0}
+    assert len(payload["poles"]) == 6
+    assert set(payload["poles"][0]) == {"real", "imag", "frequency_hz", "damping_ratio"}
+    assert payload["stable"] is True
+    for key in ("rms_zs", "rms_zs_acc", "rms_tire_deflection", "rms_suspension_deflection", "peak_zs",
+                "peak_suspension_deflection", "rms_inerter_force", "h2_zs_acc", "h2_tire_load",
+                "h2_suspension_deflection"):
+        assert isinstance(payload["metrics"][key], float)
+
+
+def test_half_car_road_side(capsys):
+    assert main(["simulate", "half-car", "--road", "half-sine", "--road-set", "side=left", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["road"]["left"]["kind"] == "half-sine" and payload["road"]["right"] == {"kind": "flat"}
+
+
+def test_readable_output_lists_metrics_and_poles(capsys):
+    assert main(["simulate", "quarter-car", "--layout", "series"]) == 0
+    out = capsys.readouterr().out
+    assert "rms_zs" in out and "damping" not in out.split("pole")[0]
+    assert "lightly damped" in out and "stable: yes" in out
+
+
+def test_user_network_on_the_command_line(capsys):
+    expression = "parallel(spring(k), damper(c2), inerter(b))"
+    assert main(["simulate", "quarter-car", "--layout", expression, "--set", "c2=1200", "--json"]) == 0
+    custom = json.loads(capsys.readouterr().out)["metrics"]
+    assert main(["simulate", "quarter-car", "--json"]) == 0
+    named = json.loads(capsys.readouterr().out)["metrics"]
+    assert custom["rms_zs"] == pytest.approx(named["rms_zs"], rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["simulate", "quarter-carr"], "MODEL: unknown value 'quarter-carr'"),
+        (["simulate", "quarter-car", "--set", "k=-1"], "--set k: must be >= 0"),
+        (["simulate", "quarter-car", "--set", "k"], "--set: expected NAME=VALUE"),
+        (["simulate", "quarter-car", "--set", "zeta=1"], "--set zeta: unknown parameter"),
+        (["simulate", "quarter-car", "--layout", "paralel"], "--layout: unknown value 'paralel'"),
+        (["simulate", "quarter-car", "--road", "pothole"], "--road: unknown value 'pothole'"),
+        (["simulate", "quarter-car", "--road-set", "height=inf"], "--road-set height: must be finite"),
+        (["simulate", "quarter-car", "--t-end", "0"], "--t-end: must be > 0"),
+        (["simulate", "quarter-car", "--dt", "abc"], "--dt"),
+        (["simulate", "half-car", "--road-set", "side=up"], "--road-set side: unknown value 'up'"),
+        (["simulate"], "give MODEL"),
+    ],
+)
+def test_input_errors_exit_2_with_one_line(args, fragment):
+    result = run_cli(*args)
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and fragment in lines[0], result.stderr

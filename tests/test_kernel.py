@@ -1,0 +1,96 @@
+"""The batched kernel's building blocks against brute force and SciPy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import linalg
+
+from simulators import kernel
+
+
+def random_stable(n_designs, n, rng):
+    """Random stable matrices with eigenvalues spread over decades (like a car)."""
+    out = []
+    for _ in range(n_designs):
+        Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        eig = -np.exp(rng.uniform(-1, 3, n)) + 1j * 0
+        T = rng.normal(size=(n, n)) + 3 * np.eye(n)
+        A = T @ np.diag(eig.real) @ np.linalg.inv(T) + 0.5 * (Q - Q.T) * rng.uniform(1, 50)
+        # Shift to make sure it is Hurwitz.
+        shift = max(0.0, np.max(np.linalg.eigvals(A).real) + 0.5)
+        out.append(A - shift * np.eye(n))
+    return np.stack(out)
+
+
+def test_expm_batch_matches_scipy():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(50, 6, 6)) * rng.uniform(0.01, 20, (50, 1, 1))
+    ours, reference = kernel.expm_batch(A), linalg.expm(A)
+    # Norm-wise relative error, the accuracy measure of expm algorithms (entries of a
+    # non-normal exponential carry the matrix's conditioning).
+    error = np.linalg.norm(ours - reference, axis=(1, 2)) / np.linalg.norm(reference, axis=(1, 2))
+    assert np.max(error) < 1e-11  # both are ~1e-12 methods; ours was 9e-15 from a 40-digit reference on the worst
+
+
+def test_power_sums_match_brute_force():
+    rng = np.random.default_rng(1)
+    A = random_stable(4, 4, rng)
+    Phi = kernel.expm_batch(A * 0.01)
+    Q = rng.normal(size=(4, 4, 4))
+    Q = Q @ np.swapaxes(Q, 1, 2)
+    for length in (1, 2, 7, 64, 300):
+        P_L, R, W = kernel._power_sums(Phi, length, Q)
+        _, _, X = kernel._power_sums(Phi, length, Q, transpose=True)
+        for i in range(4):
+            powers = [np.linalg.matrix_power(Phi[i], j) for j in range(length)]
+            np.testing.assert_allclose(P_L[i], np.linalg.matrix_power(Phi[i], length), rtol=1e-10, atol=1e-13)
+            np.testing.assert_allclose(R[i], sum(powers), rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(W[i], sum(p @ Q[i] @ p.T for p in powers), rtol=1e-9, atol=1e-11)
+            np.testing.assert_allclose(X[i], sum(p.T @ Q[i] @ p for p in powers), rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("use_modal", [True, False])
+def test_tail_peaks_equal_dense_search(use_modal):
+    rng = np.random.default_rng(2)
+    A = random_stable(30, 5, rng) * 0.2  # slow, lightly damped decays
+    dt = 0.01
+    Phi, _, _ = kernel.discretize_foh(A, np.zeros((30, 5, 1)), dt)
+    C = rng.normal(size=(30, 2, 5))
+    d = rng.normal(size=(30, 5))
+    y_end = rng.normal(size=(30, 2)) * 0.1
+    start_peak = np.abs(rng.normal(size=(30, 2))) * 0.01
+    tail = 2000
+    got = kernel._tail_peaks(Phi, C, d, y_end, start_peak, tail, A if use_modal else None, dt)
+    dense = y_end[:, None, :] + kernel._free_response(Phi, C, d, tail)
+    expected = np.maximum(start_peak, np.max(np.abs(dense), axis=1))
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+
+
+def test_h2_norm_matches_scipy_lyapunov_and_flags_road_following_outputs():
+    rng = np.random.default_rng(3)
+    A = random_stable(5, 4, rng)
+    B = rng.normal(size=(5, 4, 1))
+    C = rng.normal(size=(5, 2, 4))
+    # First output: zero static gain (D = C A^-1 B); second: D = 0 (generic static gain).
+    D = np.zeros((5, 2, 1))
+    D[:, 0] = (C[:, :1] @ np.linalg.solve(A, B))[:, 0]
+    norms = kernel.h2_norms(A, B, C, D)
+    for i in range(5):
+        Bw = np.linalg.solve(A[i], B[i])
+        P = linalg.solve_continuous_lyapunov(A[i], -Bw @ Bw.T)
+        assert norms[i, 0] == pytest.approx(np.sqrt(C[i, 0] @ P @ C[i, 0]), rel=1e-9)
+    assert np.all(np.isinf(norms[:, 1]))
+
+
+def test_constant_road_leaves_the_car_at_rest():
+    rng = np.random.default_rng(4)
+    A = random_stable(3, 4, rng)
+    B = rng.normal(size=(3, 4, 1))
+    C = rng.normal(size=(3, 2, 4))
+    D = np.zeros((3, 2, 1))
+    u = np.full((101, 1), 0.3)
+    response = kernel.simulate_batch(A, B, C, D, u, u, 0.01, np.array([True, True]), return_series=True)
+    y_eq = (C @ -np.linalg.solve(A, B) @ np.array([0.3]))
+    np.testing.assert_allclose(response.series, np.broadcast_to(y_eq[:, None, :], response.series.shape), rtol=1e-10)
+    np.testing.assert_allclose(response.peaks, np.abs(y_eq), rtol=1e-10)

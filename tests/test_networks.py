@@ -1,0 +1,184 @@
+"""Strut-network algebra, passivity and realisation.
+
+Oracles: admittances derived by hand from the element laws (REFERENCE.md section 1) and
+the source's Eq. 3-9, evaluated independently of the state-space realisation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from doeflow.errors import ConfigError
+from simulators import QuarterCar
+from simulators.networks import (
+    LAYOUTS,
+    Damper,
+    Inerter,
+    Parallel,
+    Series,
+    Spring,
+    parse_network,
+    resolve_layout,
+)
+
+VALUES = {"k": 24000.0, "c": 1200.0, "b": 20.0, "k1": 48000.0, "k2": 36000.0, "b2": 7.0, "c2": 800.0}
+FREQS = np.linspace(0.05, 30.0, 400)
+S = 2j * np.pi * FREQS
+
+
+def eq_3_9(Q, ms=63.0, mu=12.0, kt=70000.0, s=S):
+    """Road -> sprung-mass displacement, Eq. 3-9 of the source."""
+    return kt * Q / (ms * s * (mu * s**2 + kt) + ((mu + ms) * s**2 + kt) * Q)
+
+
+def test_named_layouts_match_reference_admittances():
+    k, c, b, k1, k2 = (VALUES[n] for n in ("k", "c", "b", "k1", "k2"))
+    expected = {
+        "base": k / S + c,
+        "parallel": k / S + c + b * S,
+        "series": 1.0 / (1.0 / (c + k1 / S) + 1.0 / (b * S + k2 / S)),
+    }
+    for name, Q in expected.items():
+        got = LAYOUTS[name].admittance(VALUES)(S)
+        np.testing.assert_allclose(got, Q, rtol=1e-10)
+
+
+def test_series_and_parallel_algebra():
+    k, c = 5000.0, 300.0
+    # Two springs in series: k1 k2 / (k1 + k2) / s; in parallel: (k1 + k2) / s.
+    ser = Series((Spring("a"), Spring("b"))).admittance({"a": k, "b": 2 * k})
+    par = Parallel((Spring("a"), Spring("b"))).admittance({"a": k, "b": 2 * k})
+    np.testing.assert_allclose(ser(S), (k * 2 * k / (3 * k)) / S, rtol=1e-12)
+    np.testing.assert_allclose(par(S), 3 * k / S, rtol=1e-12)
+    # A Maxwell element (spring in series with a damper): k c / (k + c s).
+    maxwell = Series((Spring("k"), Damper("c"))).admittance({"k": k, "c": c})
+    np.testing.assert_allclose(maxwell(S), k * c / (k + c * S), rtol=1e-12)
+    assert maxwell.relative_degree == 1
+    # Parallel of an element with itself cancels the common factor of s.
+    assert Parallel((Spring("k"), Spring("k"))).admittance({"k": k}).den.size == 2
+
+
+def test_zero_element_in_series_opens_the_branch():
+    net = Parallel((Spring("k"), Series((Inerter("b"), Spring("k2")))))
+    Q = net.admittance({"k": 1000.0, "b": 0.0, "k2": 5000.0})
+    np.testing.assert_allclose(Q(S), 1000.0 / S, rtol=1e-12)
+
+
+USER_NETWORKS = {
+    # Spring in parallel with a damper and a tuned inerter-spring branch.
+    "parallel(spring(k), damper(c), series(inerter(b), spring(k2)))":
+        lambda v, s: v["k"] / s + v["c"] + 1.0 / (1.0 / (v["b"] * s) + s / v["k2"]),
+    # Two inerters and a chain of two internal nodes.
+    "series(parallel(inerter(b), damper(c)), parallel(inerter(b2), spring(k1)), spring(k2))":
+        lambda v, s: 1.0 / (1.0 / (v["b"] * s + v["c"]) + 1.0 / (v["b2"] * s + v["k1"] / s) + s / v["k2"]),
+    # Spring in parallel with a damper-inerter series pair (a massless internal node).
+    "parallel(spring(k), series(damper(c), inerter(b)))":
+        lambda v, s: v["k"] / s + 1.0 / (1.0 / v["c"] + 1.0 / (v["b"] * s)),
+    # Three levels deep.
+    "series(spring(k1), parallel(damper(c2), series(inerter(b), spring(k2)), spring(k)))":
+        lambda v, s: 1.0 / (s / v["k1"] + 1.0 / (v["c2"] + 1.0 / (1.0 / (v["b"] * s) + s / v["k2"]) + v["k"] / s)),
+}
+
+
+@pytest.mark.parametrize("expression", list(USER_NETWORKS))
+def test_user_network_admittance_and_state_space_response(expression):
+    network = parse_network(expression)
+    hand = USER_NETWORKS[expression](VALUES, S)
+    np.testing.assert_allclose(network.admittance(VALUES)(S), hand, rtol=1e-9)
+    assert network.is_positive_real(VALUES)
+    # The state-space model built from the node realisation has the frequency response
+    # Eq. 3-9 gives for this Q(s).
+    car = QuarterCar(layout=expression)
+    params = {n: VALUES[n] for n in network.parameters()}
+    H = car.frequency_response(params, FREQS, ["zs"])["zs"][:, 0]
+    np.testing.assert_allclose(H, eq_3_9(hand), rtol=1e-8, atol=1e-12)
+
+
+def test_two_inerter_chain_has_internal_states():
+    expression = "series(parallel(inerter(b), damper(c)), parallel(inerter(b2), spring(k1)), spring(k2))"
+    car = QuarterCar(layout=expression)
+    A, *_ = car.state_space({n: VALUES[n] for n in parse_network(expression).parameters()})
+    # zs, zu and two internal nodes; the node between inerters is inertial (2 states), the
+    # node before the last spring is inertial through b2 as well: 2 * 4 = 8 states.
+    assert A.shape == (8, 8)
+    assert [c for c in car.mechanical_model.coordinates if c.startswith("node")] == ["node1", "node2"]
+
+
+def _networks(depth=3):
+    leaf = st.sampled_from([Spring, Damper, Inerter]).flatmap(
+        lambda cls: st.sampled_from(["p0", "p1", "p2", "p3", "p4"]).map(cls)
+    )
+    return st.recursive(
+        leaf,
+        lambda children: st.tuples(st.sampled_from([Series, Parallel]), st.lists(children, min_size=2, max_size=3)).map(
+            lambda t: t[0](tuple(t[1]))
+        ),
+        max_leaves=6,
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(_networks(), st.lists(st.floats(0.5, 5e4), min_size=5, max_size=5))
+def test_every_passive_network_is_positive_real(network, values):
+    params = {f"p{i}": v for i, v in enumerate(values)}
+    assert network.is_positive_real(params)
+    # Its expression parses back to the same network.
+    assert parse_network(network.expression()) == network
+
+
+@pytest.mark.parametrize(
+    "expression, negative",
+    [
+        ("parallel(spring(k), damper(c))", "c"),
+        ("parallel(spring(k), damper(c))", "k"),
+        ("parallel(spring(k), damper(c), inerter(b))", "b"),
+        ("series(spring(k), damper(c))", "c"),
+        ("series(parallel(damper(c), spring(k1)), parallel(inerter(b), spring(k2)))", "k2"),
+    ],
+)
+def test_a_negative_element_is_not_positive_real(expression, negative):
+    values = dict(VALUES)
+    values[negative] = -values[negative]
+    assert not parse_network(expression).is_positive_real(values)
+    assert parse_network(expression).is_positive_real(VALUES)
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("", "empty"),
+        ("parallel(spring(k), damper(c)", "expected"),
+        ("parallel(spring(k) damper(c))", "expected"),
+        ("magnet(k)", "unknown element 'magnet'"),
+        ("spring(k, c)", "expected"),
+        ("spring()", "parameter name or a number"),
+        ("parallel(spring(k)) extra", "unexpected"),
+        ("parallel(spring(k), damper($))", "parameter name or a number"),
+    ],
+)
+def test_parse_errors_name_the_problem(text, fragment):
+    with pytest.raises(ConfigError) as info:
+        parse_network(text, "--layout")
+    assert "--layout" in str(info.value)
+    assert fragment in str(info.value)
+
+
+def test_resolve_layout_unknown_name_lists_the_layouts():
+    with pytest.raises(ConfigError) as info:
+        resolve_layout("paralel", "simulator.layout")
+    message = str(info.value)
+    assert "simulator.layout" in message and "parallel" in message and "series" in message
+
+
+def test_numeric_leaves_and_leaf_parameters_join_the_model():
+    car = QuarterCar(layout="parallel(spring(k), damper(c2), inerter(3.5))")
+    assert "c2" in car.parameters and car.parameters["c2"].default is None
+    Q = car.network.admittance({"k": 1000.0, "c2": 10.0})
+    np.testing.assert_allclose(Q(S), 1000.0 / S + 10.0 + 3.5 * S, rtol=1e-12)
+    with pytest.raises(ConfigError, match="c2"):
+        car.simulate({})  # c2 has no default
+    with pytest.raises(ConfigError, match="unknown parameter"):
+        car.simulate({"c2": 100.0, "c3": 1.0})

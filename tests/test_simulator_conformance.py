@@ -1,0 +1,90 @@
+"""Shared behaviour of every simulator backend (one test body, every registry entry)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from doeflow.errors import ConfigError
+from simulators import MODELS, Simulator, make_simulator
+
+BACKENDS = {name: (name, {"x": "k"} if name == "quarter-car" else {}) for name in MODELS}
+BACKENDS["python"] = ("python:tests.toy_models:branin", {})
+
+DESIGNS = {
+    "quarter-car": pd.DataFrame({"k": [18000.0, 24000.0, 30000.0], "b": [5.0, 20.0, 35.0]}),
+    "half-car": pd.DataFrame({"k": [20000.0, 28000.0], "b": [10.0, 30.0], "kt": [60000.0, 80000.0]}),
+    "python": pd.DataFrame({"x1": [-5.0, 0.0, 10.0], "x2": [0.0, 7.5, 15.0]}),
+}
+
+
+@pytest.fixture(params=sorted(BACKENDS))
+def backend(request):
+    model, _ = BACKENDS[request.param]
+    return request.param, make_simulator(model)
+
+
+def test_implements_the_protocol(backend):
+    _, sim = backend
+    assert isinstance(sim, Simulator)
+    assert isinstance(sim.settings(), dict) and sim.settings()["model"] == sim.model
+
+
+def test_simulate_many_equals_simulate(backend):
+    name, sim = backend
+    designs = DESIGNS[name]
+    many = sim.simulate_many(designs)
+    assert list(many.index) == list(designs.index)
+    if sim.metric_names:
+        assert set(sim.metric_names) <= set(many.columns)
+    for i, row in designs.iterrows():
+        single = sim.simulate(row.to_dict()).metrics
+        for metric, value in single.items():
+            assert many.loc[i, metric] == pytest.approx(value, rel=1e-12)
+
+
+def test_deterministic(backend):
+    name, sim = backend
+    first = sim.simulate_many(DESIGNS[name])
+    second = make_simulator(sim.model).simulate_many(DESIGNS[name])
+    pd.testing.assert_frame_equal(first, second, rtol=0, atol=0)
+
+
+def test_unknown_parameter_is_an_input_error(backend):
+    _, sim = backend
+    if not sim.parameters:
+        pytest.fail("every shipped backend declares its parameters")
+    with pytest.raises(ConfigError, match="unknown parameter"):
+        sim.simulate({"no_such_parameter": 1.0}, path="--set")
+
+
+def test_unknown_model_lists_the_registry():
+    with pytest.raises(ConfigError) as info:
+        make_simulator("full-car")
+    assert "quarter-car" in str(info.value) and "half-car" in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "model, fragment",
+    [
+        ("python:tests.toy_models", "expected 'python:package.module:function'"),
+        ("python:no_such_module_xyz:f", "cannot import module"),
+        ("python:tests.toy_models:nope", "has no attribute 'nope'"),
+        ("python:tests.toy_models:PARAMETERS", "is not callable"),
+    ],
+)
+def test_python_backend_address_errors(model, fragment):
+    with pytest.raises(ConfigError, match=fragment):
+        make_simulator(model)
+
+
+def test_python_backend_reports_failures_as_simulation_errors():
+    from doeflow.errors import SimulationError
+
+    sim = make_simulator("python:tests.toy_models:flaky")
+    with pytest.raises(SimulationError, match="solver diverged"):
+        sim.simulate({"x1": 9.0, "x2": 1.0})
+    with pytest.raises(SimulationError, match="nan"):
+        sim.simulate({"x1": 1.0, "x2": 14.0})
+    assert np.isfinite(sim.simulate({"x1": 1.0, "x2": 1.0}).metrics["branin"])
