@@ -191,9 +191,131 @@ def _format_settings(settings: dict[str, Any]) -> str:
     return f"{kind} ({rest})" if rest else kind
 
 
+# ---------------------------------------------------------------------------- doe
+
+
+def _doe_parser(sub) -> None:
+    p = sub.add_parser(
+        "doe",
+        help="generate a design of experiments as CSV",
+        description="Generate a design. KIND: L27 (or another orthogonal array), lhs, full-factorial, ccd, box-behnken.",
+    )
+    p.add_argument("kind", metavar="KIND")
+    p.add_argument("--factor", action="append", default=[], metavar="NAME=LOW:HIGH", help="a design variable (repeat)")
+    p.add_argument("--n", type=int, help="number of points (sampling kinds: lhs)")
+    p.add_argument("--seed", type=int, help="random seed (lhs)")
+    p.add_argument("--criterion", help="lhs criterion: maximin, centermaximin, correlation, lhsmu, center, random")
+    p.add_argument("--iterations", type=int, help="lhs criterion iterations")
+    p.add_argument("--levels", help="full-factorial levels: one count or one per factor (3 or 3,2,4)")
+    p.add_argument("--variant", help="ccd variant: face (default) or inscribed")
+    p.add_argument("--center", type=int, help="centre points (ccd, box-behnken)")
+    p.add_argument("--model", choices=None, help="orthogonal arrays: the model the columns must estimate "
+                   "(quadratic, interaction, linear; default quadratic)")
+    p.add_argument("--interaction-features", help="with --model interaction: the interacting factors, a,b,c")
+    p.add_argument("--columns", help="orthogonal arrays: explicit 1-based columns, 1,2,5,9")
+    p.add_argument("--coded", action="store_true", help="write coded units in [-1, 1]")
+    p.add_argument("--out", help="write the CSV here instead of printing it")
+
+
+def _parse_factor(text: str):
+    from doe import Factor
+    from doeflow.validation import FieldError
+
+    name, sep, bounds = text.partition("=")
+    low, sep2, high = bounds.partition(":")
+    if not sep or not sep2 or not name.strip():
+        raise ConfigError(f"--factor: expected NAME=LOW:HIGH, got {text!r}")
+    name = name.strip()
+    try:
+        lo, hi = float(low), float(high)
+    except ValueError:
+        raise ConfigError(f"--factor {name}: LOW and HIGH must be numbers, got {bounds!r}") from None
+    try:
+        return Factor(name, lo, hi)
+    except FieldError as exc:
+        raise ConfigError(f"--factor {name}: {exc.detail}") from None
+
+
+def _int_list(text: str, flag: str) -> list[int] | int:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"{flag}: expected integers separated by commas, got {text!r}") from None
+    return values[0] if len(values) == 1 else values
+
+
+@command("doe")
+def cmd_doe(args: argparse.Namespace) -> int:
+    from doe import GENERATORS, DesignSpace, PolynomialModel, make_design
+    from doe.generators import OrthogonalArrayGenerator
+    from doe.models import FORMS
+    from doeflow.validation import FieldError
+
+    if not args.factor:
+        raise ConfigError("--factor: give at least one NAME=LOW:HIGH")
+    try:
+        space = DesignSpace(tuple(_parse_factor(f) for f in args.factor))
+    except FieldError as exc:
+        raise ConfigError(f"--factor: {exc.detail}") from None
+    cls = GENERATORS.lookup(args.kind, "KIND")
+    is_array = issubclass(cls, OrthogonalArrayGenerator)
+    options: dict[str, Any] = {}
+    for flag, key in (("--criterion", "criterion"), ("--variant", "variant"), ("--iterations", "iterations"),
+                      ("--center", "center")):
+        value = getattr(args, key)
+        if value is not None:
+            options[key] = value
+    if args.levels is not None:
+        options["levels"] = _int_list(args.levels, "--levels")
+    if args.columns is not None:
+        if not is_array:
+            raise ConfigError(f"--columns: does not apply to {args.kind} (orthogonal arrays only)")
+        options["columns"] = tuple(_int_list(args.columns, "--columns") if "," in args.columns else [int(args.columns)])
+    if args.model is not None or args.interaction_features is not None:
+        if not is_array:
+            flag = "--model" if args.model is not None else "--interaction-features"
+            raise ConfigError(f"{flag}: does not apply to {args.kind} (it picks orthogonal-array columns)")
+        form = args.model or "quadratic"
+        if form not in FORMS:
+            raise ConfigError(f"--model: unknown value {form!r}; valid: {', '.join(FORMS)}")
+        features = None
+        if args.interaction_features is not None:
+            if form != "interaction":
+                raise ConfigError("--interaction-features: applies only with --model interaction")
+            names = [n.strip() for n in args.interaction_features.split(",") if n.strip()]
+            for n in names:
+                if n not in space.names:
+                    raise ConfigError(f"--interaction-features: {n!r} is not a factor; factors: {', '.join(space.names)}")
+            features = tuple(space.names.index(n) for n in names)
+        options["model"] = PolynomialModel(form, space.dim, features)
+    design = make_design(space, args.kind, n=args.n, seed=args.seed, field="--", **options)
+    table = (
+        __import__("pandas").DataFrame(design.coded, columns=list(space.names)) if args.coded else design.points
+    )
+    summary = design.diagnostics(options.get("model"))
+    info = f"# {args.kind}: {design.n_runs} runs"
+    if design.columns:
+        info += f", columns {', '.join(map(str, design.columns))}"
+    if summary.d_efficiency is not None:
+        info += f", D-efficiency {summary.d_efficiency:.4f} for the {summary.model} model ({summary.n_terms} terms)"
+    info += f", max |correlation| {summary.max_abs_correlation:.3g}, min distance {summary.min_distance:.3g} (coded)"
+    if args.out:
+        from pathlib import Path
+
+        out = Path(args.out)
+        tmp = out.with_name(out.name + ".tmp")
+        table.to_csv(tmp, index=False)
+        tmp.replace(out)  # never a half-written file
+        print(info + f"; wrote {out}", file=sys.stderr)
+    else:
+        print(info, file=sys.stderr)
+        sys.stdout.write(table.to_csv(index=False))
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 
-_PARSER_BUILDERS: list[Callable[[Any], None]] = [_simulate_parser]
+_PARSER_BUILDERS: list[Callable[[Any], None]] = [_simulate_parser, _doe_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,131 @@
+"""Model-aware assignment of factors to orthogonal-array columns.
+
+Given the model to fit, every assignment of factors to columns is scored by the rank and
+D-efficiency of the model matrix; the best full-rank one wins, ties broken by the
+lexicographically smallest column tuple (in factor order, 1-based as in Taguchi's tables).
+
+Only assignments that differ for the model are enumerated: factors with the same role in
+the model (all of them for the linear and quadratic forms; the interacting and the
+non-interacting ones for the interaction form) are interchangeable, so within a role the
+columns are taken in ascending order.  For 4 factors on L27 that is 715 x 4 candidates.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from doe.arrays import OrthogonalArray
+from doe.models import PolynomialModel
+from doeflow.errors import DesignError
+
+__all__ = ["ColumnAssignment", "assign_columns", "score_columns"]
+
+
+@dataclass(frozen=True)
+class ColumnAssignment:
+    """The chosen columns (1-based, in factor order) and how well they estimate the model."""
+
+    columns: tuple[int, ...]
+    rank: int
+    n_terms: int
+    d_efficiency: float
+    candidates: int
+
+
+def score_columns(oa: OrthogonalArray, columns: tuple[int, ...], model: PolynomialModel) -> tuple[int, float]:
+    """Rank of the model matrix and its D-efficiency ``det(X'X / N)^(1/p)`` (0 if deficient)."""
+    X = model.matrix(oa.coded(columns))
+    sv = np.linalg.svd(X, compute_uv=False)
+    tol = sv[0] * max(X.shape) * np.finfo(float).eps if sv.size else 0.0
+    rank = int(np.sum(sv > tol))
+    if rank < model.n_terms:
+        return rank, 0.0
+    log_det = 2.0 * np.sum(np.log(sv)) - model.n_terms * np.log(X.shape[0])
+    return rank, float(np.exp(log_det / model.n_terms))
+
+
+def _role_groups(model: PolynomialModel) -> list[list[int]]:
+    """Factor indices grouped by interchangeable role in the model."""
+    d = model.n_features
+    if model.form == "interaction" and model.interaction_features is not None:
+        inside = list(model.interaction_features)
+        outside = [i for i in range(d) if i not in inside]
+        return [g for g in (inside, outside) if g]
+    return [list(range(d))]
+
+
+def _assignments(n_columns: int, groups: list[list[int]], d: int):
+    """Column tuples in factor order, one per model-distinct assignment."""
+    for combo in itertools.combinations(range(1, n_columns + 1), d):
+        remaining = list(combo)
+
+        def split(group_index: int, pool: list[int], chosen: dict[int, list[int]]):
+            if group_index == len(groups):
+                yield chosen
+                return
+            size = len(groups[group_index])
+            for cols in itertools.combinations(pool, size):
+                rest = [c for c in pool if c not in cols]
+                yield from split(group_index + 1, rest, {**chosen, group_index: list(cols)})
+
+        for chosen in split(0, remaining, {}):
+            tuple_by_factor = [0] * d
+            for g, factors in enumerate(groups):
+                for factor, col in zip(factors, chosen[g]):
+                    tuple_by_factor[factor] = col
+            yield tuple(tuple_by_factor)
+
+
+def _score_many(oa: OrthogonalArray, candidates: list[tuple[int, ...]], model: PolynomialModel):
+    """Ranks and D-efficiencies of many assignments in one batched computation."""
+    coded = oa.coded(tuple(range(1, oa.n_columns + 1)))  # (N, n_columns)
+    index = np.asarray(candidates) - 1  # (C, d)
+    U = coded[:, index]  # (N, C, d)
+    X = np.prod(U[:, :, None, :] ** model.powers[None, None, :, :], axis=3)  # (N, C, p)
+    X = np.moveaxis(X, 1, 0)  # (C, N, p)
+    sv = np.linalg.svd(X, compute_uv=False)  # (C, p)
+    tol = sv[:, :1] * max(X.shape[1:]) * np.finfo(float).eps
+    ranks = np.sum(sv > tol, axis=1)
+    with np.errstate(divide="ignore"):
+        log_det = 2.0 * np.sum(np.log(sv), axis=1) - model.n_terms * np.log(X.shape[1])
+    d_eff = np.where(ranks >= model.n_terms, np.exp(log_det / model.n_terms), 0.0)
+    return ranks, d_eff
+
+
+def assign_columns(oa: OrthogonalArray, model: PolynomialModel) -> ColumnAssignment:
+    """The best column assignment of ``model``'s factors on ``oa``.
+
+    Raises
+    ------
+    DesignError
+        When the array has fewer columns than factors, or no assignment gives the model
+        matrix full rank (the message names the best rank and the model's term count).
+    """
+    d = model.n_features
+    if d > oa.n_columns:
+        raise DesignError(f"{oa.label} has {oa.n_columns} columns, fewer than the {d} factors")
+    if model.n_terms > oa.n_runs:
+        raise DesignError(
+            f"{oa.label} cannot estimate the {model.form} model: {model.n_terms} terms but only {oa.n_runs} runs "
+            f"(rank at most {oa.n_runs} < {model.n_terms} terms)"
+        )
+    candidates = list(_assignments(oa.n_columns, _role_groups(model), d))
+    ranks = np.zeros(len(candidates), dtype=int)
+    d_eff = np.zeros(len(candidates))
+    for lo in range(0, len(candidates), 4096):  # bounded memory for wide arrays
+        ranks[lo:lo + 4096], d_eff[lo:lo + 4096] = _score_many(oa, candidates[lo:lo + 4096], model)
+    full = np.flatnonzero(ranks >= model.n_terms)
+    if full.size == 0:
+        raise DesignError(
+            f"{oa.label} cannot estimate the {model.form} model ({model.n_terms} terms): "
+            f"the best column assignment has rank {int(ranks.max())} < {model.n_terms} terms"
+        )
+    best_value = d_eff[full].max()
+    # Ties (equal D-efficiency to rounding) go to the lexicographically smallest tuple.
+    tied = [candidates[i] for i in full if d_eff[i] >= best_value * (1 - 1e-9)]
+    columns = min(tied)
+    i = candidates.index(columns)
+    return ColumnAssignment(columns, int(ranks[i]), model.n_terms, float(d_eff[i]), len(candidates))

@@ -1,0 +1,81 @@
+"""A design: points plus how they were made."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from doe.diagnostics import DesignDiagnostics, diagnose_design
+from doe.generators import GENERATORS
+from doe.models import PolynomialModel
+from doe.space import DesignSpace
+
+__all__ = ["Design", "make_design"]
+
+
+@dataclass(frozen=True)
+class Design:
+    """Points of a design in coded and natural units, with their provenance.
+
+    Attributes
+    ----------
+    space : DesignSpace
+    coded : ndarray, shape (n_runs, n_factors)
+    kind : str
+    settings : dict
+        What the generator reports (``n``, ``seed``, ``criterion``, ``columns``, ...).
+    """
+
+    space: DesignSpace
+    coded: np.ndarray
+    kind: str
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def points(self) -> pd.DataFrame:
+        """Natural units, one column per factor."""
+        return self.space.to_natural(self.coded)
+
+    @property
+    def n_runs(self) -> int:
+        return int(self.coded.shape[0])
+
+    @property
+    def columns(self) -> tuple[int, ...] | None:
+        cols = self.settings.get("columns")
+        return tuple(cols) if cols is not None else None
+
+    def diagnostics(self, model: PolynomialModel | None = None) -> DesignDiagnostics:
+        return diagnose_design(self.coded, model)
+
+
+def make_design(
+    space: DesignSpace,
+    kind: str,
+    *,
+    n: int | None = None,
+    seed: int | None = None,
+    field: str = "doe",
+    **options: Any,
+) -> Design:
+    """Generate a design of ``kind`` over ``space``.
+
+    Parameters
+    ----------
+    space : DesignSpace
+    kind : str
+        A :data:`~doe.generators.GENERATORS` name.
+    n, seed, options
+        Passed to the generator, which rejects what does not apply to it.
+    field : str
+        Prefix for error messages (``doe``, ``holdout``, ``--``).
+    """
+    cls = GENERATORS.lookup(kind, f"{field}.kind" if field != "--" else "KIND")
+    generator = cls(space.dim, n=n, seed=seed, field=field, **options)
+    coded = generator.generate()
+    # Factors with discrete levels take those values: snap, then recode.
+    coded = space.to_coded(space.to_natural(coded))
+    return Design(space, coded, kind, generator.describe())

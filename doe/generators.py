@@ -1,0 +1,314 @@
+"""DOE generators: small objects that produce points in coded units ``[-1, 1]``.
+
+Like SciPy's ``QMCEngine``, a generator knows nothing about natural units; the
+:class:`~doe.space.DesignSpace` scales its points.  One registry, :data:`GENERATORS`:
+
+* Taguchi orthogonal arrays from pyDOE3 that pass the strength-2 check, by true label
+  (``L27(3^13)``) and, where unambiguous, by short name (``L27``, ``L9``, ``L18``, ...),
+  with model-aware column assignment;
+* ``lhs``: Latin hypercube through pyDOE3 (criteria ``maximin``, ``centermaximin``,
+  ``correlation``, ``lhsmu``, ``center``, ``random``), seeded;
+* ``full-factorial``, ``ccd`` (face-centred, or inscribed rotatable so every point stays
+  within the bounds) and ``box-behnken`` through pyDOE3.
+
+Simulations are deterministic, so replicated centre points carry no information: the
+composite designs default to a single centre point.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any, ClassVar
+
+import numpy as np
+
+from doe.arrays import OrthogonalArray, orthogonal_arrays
+from doe.assign import ColumnAssignment, assign_columns, score_columns
+from doe.models import PolynomialModel
+from doeflow.errors import ConfigError, DesignError
+from doeflow.registry import Registry
+
+__all__ = [
+    "GENERATORS",
+    "Generator",
+    "OrthogonalArrayGenerator",
+    "LatinHypercube",
+    "FullFactorial",
+    "CentralComposite",
+    "BoxBehnken",
+    "LHS_CRITERIA",
+]
+
+GENERATORS = Registry("DOE kind")
+
+LHS_CRITERIA = ("maximin", "centermaximin", "correlation", "lhsmu", "center", "random")
+
+
+class Generator:
+    """Base class.
+
+    Parameters
+    ----------
+    n_factors : int
+    n : int, optional
+        Number of points, for sampling kinds only.
+    seed : int, optional
+        For seeded kinds only.
+    **options
+        Kind-specific options (see each class's ``options``).
+    """
+
+    name: ClassVar[str] = ""
+    sampling: ClassVar[bool] = False
+    seeded: ClassVar[bool] = False
+    options: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, n_factors: int, *, n: int | None = None, seed: int | None = None, field: str = "doe", **options: Any):
+        self.field = field
+        if n_factors < 1:
+            raise ConfigError(f"{field}: at least one factor is needed")
+        self.n_factors = int(n_factors)
+        if n is not None and not self.sampling:
+            raise ConfigError(f"{self.path('n')}: does not apply to {self.name} (a design of fixed size)")
+        if self.sampling and n is None:
+            raise ConfigError(f"{self.path('n')}: {self.name} needs the number of points")
+        if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2):
+            raise ConfigError(f"{self.path('n')}: must be an integer >= 2, got {n!r}")
+        if seed is not None and not self.seeded:
+            raise ConfigError(f"{self.path('seed')}: does not apply to {self.name} (it is deterministic)")
+        for key in options:
+            if key not in self.options:
+                valid = ", ".join(self.path(o) for o in self.options) or "none"
+                raise ConfigError(f"{self.path(key)}: does not apply to {self.name}; its options: {valid}")
+        self.n = None if n is None else int(n)
+        self.seed = seed
+        self.settings = dict(options)
+
+    def path(self, key: str) -> str:
+        """How to name an option in messages: ``doe.criterion`` in a study, ``--criterion`` on the CLI."""
+        if self.field == "--":
+            return "--" + key.replace("_", "-")
+        return f"{self.field}.{key}"
+
+    def generate(self) -> np.ndarray:
+        """Points in coded units, shape ``(n_runs, n_factors)``."""
+        raise NotImplementedError
+
+    def describe(self) -> dict[str, Any]:
+        """What was generated and how (for results and tracking)."""
+        out: dict[str, Any] = {"kind": self.name}
+        if self.n is not None:
+            out["n"] = self.n
+        if self.seeded:
+            out["seed"] = self.seed
+        for key, value in self.settings.items():
+            out[key] = value.form if isinstance(value, PolynomialModel) else value
+        return out
+
+
+class OrthogonalArrayGenerator(Generator):
+    """A verified orthogonal array with factors assigned to columns.
+
+    Options
+    -------
+    model : PolynomialModel, optional
+        The model to estimate; chooses the columns (default: the quadratic model).
+    columns : tuple of int, optional
+        Explicit 1-based columns in factor order (overrides the model-aware choice, which
+        is then only checked).
+    """
+
+    array: ClassVar[OrthogonalArray]
+    options = ("model", "columns")
+
+    def __init__(self, n_factors, **kwargs):
+        super().__init__(n_factors, **kwargs)
+        self.columns_: tuple[int, ...] | None = None
+        self.assignment_: ColumnAssignment | None = None
+
+    def generate(self) -> np.ndarray:
+        oa = self.array
+        model = self.settings.get("model") or PolynomialModel("quadratic", self.n_factors)
+        if model.n_features != self.n_factors:
+            raise ConfigError(f"{self.path('model')}: has {model.n_features} factors, the design {self.n_factors}")
+        columns = self.settings.get("columns")
+        if columns is not None:
+            columns = tuple(int(c) for c in columns)
+            if len(columns) != self.n_factors:
+                raise ConfigError(f"{self.path('columns')}: needs {self.n_factors} columns, got {len(columns)}")
+            if len(set(columns)) != len(columns) or any(c < 1 or c > oa.n_columns for c in columns):
+                raise ConfigError(f"{self.path('columns')}: must be distinct, between 1 and {oa.n_columns}")
+            rank, d_eff = score_columns(oa, columns, model)
+            if rank < model.n_terms:
+                raise DesignError(
+                    f"{oa.label} columns {list(columns)} cannot estimate the {model.form} model: "
+                    f"rank {rank} < {model.n_terms} terms"
+                )
+            self.assignment_ = ColumnAssignment(columns, rank, model.n_terms, d_eff, 1)
+        else:
+            self.assignment_ = assign_columns(oa, model)
+        self.columns_ = self.assignment_.columns
+        return oa.coded(self.columns_)
+
+    def describe(self):
+        out = super().describe()
+        out["array"] = self.array.label
+        if self.columns_ is not None:
+            out["columns"] = list(self.columns_)
+        return out
+
+
+def _register_arrays() -> None:
+    arrays = orthogonal_arrays()
+    short_counts = Counter(oa.short_name for oa in arrays.values())
+    for label, oa in sorted(arrays.items(), key=lambda item: (item[1].n_runs, item[0])):
+        cls = type(f"OA_{label}", (OrthogonalArrayGenerator,), {"array": oa, "__doc__": f"The {label} orthogonal array."})
+        names = [label] + ([oa.short_name] if short_counts[oa.short_name] == 1 else [])
+        for name in names:
+            GENERATORS[name] = cls
+        cls.name = names[-1]
+
+
+_register_arrays()
+
+
+def _unit_to_coded(H: np.ndarray) -> np.ndarray:
+    return 2.0 * np.asarray(H, dtype=float) - 1.0
+
+
+@GENERATORS.register("lhs")
+class LatinHypercube(Generator):
+    """Latin hypercube through ``pyDOE3.lhs``: one point per stratum in every factor.
+
+    Options
+    -------
+    criterion : {"maximin", "centermaximin", "correlation", "lhsmu", "center", "random"}
+        Default ``maximin``.  ``random`` and ``center`` cost nothing extra and suit very
+        large designs; the others iterate (``iterations``, default 5).
+    iterations : int
+    """
+
+    sampling = True
+    seeded = True
+    options = ("criterion", "iterations")
+
+    def __init__(self, n_factors, **kwargs):
+        super().__init__(n_factors, **kwargs)
+        criterion = self.settings.setdefault("criterion", "maximin")
+        if criterion not in LHS_CRITERIA:
+            raise ConfigError(
+                f"{self.path('criterion')}: unknown value {criterion!r}; valid: {', '.join(LHS_CRITERIA)}"
+            )
+        if criterion == "correlation" and (self.n_factors < 2 or self.n < 3):
+            # Two points are always perfectly correlated; one column has nothing to decorrelate.
+            raise ConfigError(
+                f"{self.path('criterion')}: correlation needs at least 2 factors and 3 points "
+                f"(got {self.n_factors} factors, {self.n} points)"
+            )
+        iterations = self.settings.get("iterations")
+        if iterations is not None and (not isinstance(iterations, int) or iterations < 1):
+            raise ConfigError(f"{self.path('iterations')}: must be an integer >= 1")
+
+    def generate(self) -> np.ndarray:
+        import pyDOE3
+
+        criterion = self.settings["criterion"]
+        H = pyDOE3.lhs(
+            self.n_factors,
+            samples=self.n,
+            criterion=None if criterion == "random" else criterion,
+            iterations=self.settings.get("iterations"),
+            seed=np.random.default_rng(self.seed),
+        )
+        return _unit_to_coded(H)
+
+
+@GENERATORS.register("full-factorial")
+class FullFactorial(Generator):
+    """Every combination of equally spaced levels (``pyDOE3.fullfact``).
+
+    Options
+    -------
+    levels : int or tuple of int
+        Levels per factor (default 3); a factor with discrete levels uses their count.
+    """
+
+    options = ("levels",)
+
+    def _levels(self) -> list[int]:
+        levels = self.settings.get("levels", 3)
+        if isinstance(levels, (int, np.integer)) and not isinstance(levels, bool):
+            levels = [int(levels)] * self.n_factors
+        levels = list(levels)
+        if len(levels) != self.n_factors:
+            raise ConfigError(f"{self.path('levels')}: give one count or {self.n_factors} counts, got {len(levels)}")
+        if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 2 for v in levels):
+            raise ConfigError(f"{self.path('levels')}: every count must be an integer >= 2")
+        total = int(np.prod(levels))
+        if total > 1_000_000:
+            raise ConfigError(f"{self.path('levels')}: {total} runs is too many (at most 1,000,000)")
+        return [int(v) for v in levels]
+
+    def generate(self) -> np.ndarray:
+        import pyDOE3
+
+        levels = self._levels()
+        F = pyDOE3.fullfact(levels)
+        return -1.0 + 2.0 * F / (np.asarray(levels, dtype=float) - 1.0)
+
+
+@GENERATORS.register("ccd")
+class CentralComposite(Generator):
+    """Central composite design (``pyDOE3.ccdesign``).
+
+    Options
+    -------
+    variant : {"face", "inscribed"}
+        ``face`` (default): axial points on the faces (alpha = 1).  ``inscribed``: the
+        rotatable design scaled so the axial points sit on the bounds and the factorial
+        points inside them; every point stays within the bounds.
+    center : int
+        Centre points (default 1).
+    """
+
+    options = ("variant", "center")
+
+    def generate(self) -> np.ndarray:
+        import pyDOE3
+
+        if self.n_factors < 2:
+            raise ConfigError(f"{self.field}: ccd needs at least 2 factors")
+        variant = self.settings.get("variant", "face")
+        if variant not in ("face", "inscribed"):
+            raise ConfigError(f"{self.path('variant')}: unknown value {variant!r}; valid: face, inscribed")
+        center = self.settings.get("center", 1)
+        if isinstance(center, bool) or not isinstance(center, int) or center < 0:
+            raise ConfigError(f"{self.path('center')}: must be an integer >= 0")
+        if variant == "face":
+            D = pyDOE3.ccdesign(self.n_factors, center=(center, 0), alpha="orthogonal", face="faced")
+        else:
+            D = pyDOE3.ccdesign(self.n_factors, center=(center, 0), alpha="rotatable", face="inscribed")
+        return np.asarray(D, dtype=float)
+
+
+@GENERATORS.register("box-behnken")
+class BoxBehnken(Generator):
+    """Box-Behnken design (``pyDOE3.bbdesign``): edge midpoints plus centre points.
+
+    Options
+    -------
+    center : int
+        Centre points (default 1).
+    """
+
+    options = ("center",)
+
+    def generate(self) -> np.ndarray:
+        import pyDOE3
+
+        if self.n_factors < 3:
+            raise ConfigError(f"{self.field}: box-behnken needs at least 3 factors")
+        center = self.settings.get("center", 1)
+        if isinstance(center, bool) or not isinstance(center, int) or center < 1:
+            raise ConfigError(f"{self.path('center')}: must be an integer >= 1")
+        return np.asarray(pyDOE3.bbdesign(self.n_factors, center=center), dtype=float)

@@ -1,0 +1,144 @@
+"""Surrogate diagnostics as frozen records, so the report and the tracker read one set.
+
+* R^2 on the training data, adjusted R^2 for the polynomial;
+* PRESS and Q^2 from leave-one-out residuals: exact hat-matrix form ``e_i / (1 - h_ii)``
+  for the polynomial, the closed form of Rasmussen & Williams (Eq. 5.12) for the GP at its
+  fitted hyperparameters;
+* RMSE and maximum absolute error on an independent hold-out set;
+* for the polynomial, a coefficient table (estimate, standard error, t, p) when residual
+  degrees of freedom exist, and a plain statement when the model is saturated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from surrogates.gp import GaussianProcessSurrogate
+from surrogates.quadratic import QuadraticSurrogate
+
+__all__ = ["CoefficientRow", "SurrogateDiagnostics", "diagnose"]
+
+
+@dataclass(frozen=True)
+class CoefficientRow:
+    term: str
+    estimate: float
+    std_error: float
+    t_value: float
+    p_value: float
+
+
+@dataclass(frozen=True)
+class SurrogateDiagnostics:
+    """Goodness of fit and prediction of one surrogate for one response."""
+
+    kind: str
+    n_samples: int
+    r2: float
+    press: float
+    q2_loo: float
+    rmse_holdout: float | None = None
+    max_error_holdout: float | None = None
+    n_holdout: int = 0
+    form: str | None = None
+    n_terms: int | None = None
+    rank: int | None = None
+    residual_dof: int | None = None
+    adj_r2: float | None = None
+    saturated: bool = False
+    coefficients: tuple[CoefficientRow, ...] = ()
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        data["coefficients"] = [asdict(row) for row in self.coefficients]
+        data["notes"] = list(self.notes)
+        return data
+
+
+def _r2(y, fitted) -> float:
+    total = float(np.sum((y - np.mean(y)) ** 2))
+    return 1.0 - float(np.sum((y - fitted) ** 2)) / total if total > 0 else float("nan")
+
+
+def _holdout(estimator, X_holdout, y_holdout):
+    if X_holdout is None or y_holdout is None or len(y_holdout) == 0:
+        return None, None, 0
+    error = np.asarray(y_holdout, dtype=float) - estimator.predict(X_holdout)
+    return float(np.sqrt(np.mean(error**2))), float(np.max(np.abs(error))), int(len(error))
+
+
+def diagnose(estimator, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
+    """Diagnostics of a fitted surrogate on its training data and a hold-out set."""
+    y = np.asarray(y, dtype=float)
+    fitted = estimator.predict(X)
+    r2 = _r2(y, fitted)
+    total = float(np.sum((y - np.mean(y)) ** 2))
+    rmse, max_err, n_hold = _holdout(estimator, X_holdout, y_holdout)
+    if isinstance(estimator, QuadraticSurrogate):
+        return _diagnose_polynomial(estimator, X, y, fitted, r2, total, rmse, max_err, n_hold)
+    if isinstance(estimator, GaussianProcessSurrogate):
+        loo = estimator.loo_residuals()
+        press = float(np.sum(loo**2))
+        q2 = 1.0 - press / total if total > 0 else float("nan")
+        notes = ("leave-one-out at the fitted hyperparameters (not refitted per point)",)
+        return SurrogateDiagnostics("gp", len(y), r2, press, q2, rmse, max_err, n_hold, notes=notes)
+    raise TypeError(f"no diagnostics for {type(estimator).__name__}")
+
+
+def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) -> SurrogateDiagnostics:
+    design = est.model_matrix(X)
+    n, p = design.shape
+    dof = n - est.rank_
+    residuals = y - fitted
+    hat = np.einsum("ij,jk,ik->i", design, est.gram_pinv_, design)
+    notes = []
+    saturated = dof <= 0
+    if saturated:
+        press, q2, adj = float("nan"), float("nan"), None
+        notes.append(
+            f"saturated: {p} terms on {n} runs leaves no residual degrees of freedom; "
+            "R^2 is 1 by construction and leave-one-out is undefined"
+        )
+        rows: tuple[CoefficientRow, ...] = ()
+    else:
+        leverage_one = hat >= 1 - 1e-10
+        if leverage_one.any():
+            press, q2 = float("inf"), float("-inf")
+            notes.append(f"{int(leverage_one.sum())} runs have leverage 1: leaving one out loses a term")
+        else:
+            press = float(np.sum((residuals / (1 - hat)) ** 2))
+            q2 = 1.0 - press / total if total > 0 else float("nan")
+        adj = 1.0 - (1.0 - r2) * (n - 1) / dof if np.isfinite(r2) and n > 1 else None
+        sigma2 = float(residuals @ residuals) / dof
+        se = np.sqrt(np.maximum(np.diag(est.gram_pinv_) * sigma2, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(se > 0, est.coef_ / se, np.inf * np.sign(est.coef_))
+        pvals = 2 * stats.t.sf(np.abs(t), dof)
+        rows = tuple(
+            CoefficientRow(name, float(b), float(s), float(tv), float(pv))
+            for name, b, s, tv, pv in zip(est.term_names_, est.coef_, se, t, pvals)
+        )
+        if est.rank_ < p:
+            notes.append(f"rank {est.rank_} < {p} terms: minimum-norm fit, coefficients not unique")
+    return SurrogateDiagnostics(
+        kind="quadratic",
+        n_samples=n,
+        r2=r2,
+        press=press,
+        q2_loo=q2,
+        rmse_holdout=rmse,
+        max_error_holdout=max_err,
+        n_holdout=n_hold,
+        form=est.form,
+        n_terms=p,
+        rank=est.rank_,
+        residual_dof=dof,
+        adj_r2=adj,
+        saturated=saturated,
+        coefficients=rows,
+        notes=tuple(notes),
+    )

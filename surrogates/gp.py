@@ -1,0 +1,192 @@
+"""Gaussian-process surrogate on scikit-learn's ``GaussianProcessRegressor``."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import cho_solve
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+__all__ = ["GaussianProcessSurrogate"]
+
+_NUS = (0.5, 1.5, 2.5, math.inf)
+
+
+class GaussianProcessSurrogate(RegressorMixin, BaseEstimator):
+    """Gaussian process with an ARD Matern or RBF kernel.
+
+    Inputs are scaled to ``[0, 1]`` (by ``input_bounds`` or the training range) and
+    targets normalised to zero mean and unit variance, so the length-scale bounds are in
+    fractions of each factor's range.  The kernel is ``C * k(l_1..l_d) [+ White]``.
+
+    Parameters
+    ----------
+    kernel : {"matern", "rbf"}, default="matern"
+    nu : float, default=2.5
+        Matern smoothness: 0.5, 1.5, 2.5 or inf (inf is the RBF).
+    noise : bool, default=False
+        Add a fitted white-noise term (for noisy simulators); deterministic simulators
+        interpolate with only the ``alpha`` jitter.
+    noise_level : float, default=1e-6
+        Initial noise variance (normalised units) when ``noise`` is on.
+    noise_level_bounds : tuple, default=(1e-12, 1e-1)
+    length_scale_bounds : tuple, default=(1e-2, 1e2)
+    constant_bounds : tuple, default=(1e-3, 1e3)
+    n_restarts_optimizer : int, default=5
+    alpha : float, default=1e-10
+        Jitter added to the kernel diagonal.
+    input_bounds : array-like of shape (n_features, 2), default=None
+    random_state : int, default=None
+
+    Attributes
+    ----------
+    gpr_ : GaussianProcessRegressor
+    kernel_ : kernel with the fitted hyperparameters
+    length_scales_ : ndarray of shape (n_features_in_,)
+        In fractions of each factor's range.
+    y_mean_, y_scale_ : float
+    lower_, span_ : ndarray
+        Input scaling ``s = (x - lower_) / span_``.
+    """
+
+    def __init__(
+        self,
+        kernel: str = "matern",
+        nu: float = 2.5,
+        noise: bool = False,
+        noise_level: float = 1e-6,
+        noise_level_bounds=(1e-12, 1e-1),
+        length_scale_bounds=(1e-2, 1e2),
+        constant_bounds=(1e-3, 1e3),
+        n_restarts_optimizer: int = 5,
+        alpha: float = 1e-10,
+        input_bounds=None,
+        random_state=None,
+    ):
+        self.kernel = kernel
+        self.nu = nu
+        self.noise = noise
+        self.noise_level = noise_level
+        self.noise_level_bounds = noise_level_bounds
+        self.length_scale_bounds = length_scale_bounds
+        self.constant_bounds = constant_bounds
+        self.n_restarts_optimizer = n_restarts_optimizer
+        self.alpha = alpha
+        self.input_bounds = input_bounds
+        self.random_state = random_state
+
+    def _kernel(self, d: int):
+        if self.kernel not in ("matern", "rbf"):
+            raise ValueError(f"kernel: unknown value {self.kernel!r}; valid: matern, rbf")
+        if self.kernel == "matern" and self.nu not in _NUS:
+            raise ValueError(f"nu: must be one of 0.5, 1.5, 2.5, inf; got {self.nu!r}")
+        if self.kernel == "rbf" or self.nu == math.inf:
+            base = RBF(length_scale=np.full(d, 0.5), length_scale_bounds=self.length_scale_bounds)
+        else:
+            base = Matern(length_scale=np.full(d, 0.5), length_scale_bounds=self.length_scale_bounds, nu=self.nu)
+        k = ConstantKernel(1.0, self.constant_bounds) * base
+        if self.noise:
+            k = k + WhiteKernel(self.noise_level, self.noise_level_bounds)
+        return k
+
+    def fit(self, X, y):
+        """Fit the hyperparameters by maximum marginal likelihood.  Returns ``self``."""
+        X, y = validate_data(self, X, y, y_numeric=True)
+        if self.input_bounds is not None:
+            b = np.asarray(self.input_bounds, dtype=float)
+            if b.shape != (X.shape[1], 2) or not np.all(b[:, 1] > b[:, 0]):
+                raise ValueError("input_bounds must be (n_features, 2) with low < high")
+            self.lower_, span = b[:, 0], b[:, 1] - b[:, 0]
+        else:
+            self.lower_, span = X.min(axis=0), np.ptp(X, axis=0)
+        self.span_ = np.where(span > 0, span, 1.0)
+        S = (X - self.lower_) / self.span_
+        self.y_mean_ = float(np.mean(y))
+        scale = float(np.std(y))
+        self.y_scale_ = scale if scale > 0 else 1.0
+        target = (y - self.y_mean_) / self.y_scale_
+        self.gpr_ = GaussianProcessRegressor(
+            kernel=self._kernel(X.shape[1]),
+            alpha=self.alpha,
+            normalize_y=False,
+            n_restarts_optimizer=self.n_restarts_optimizer,
+            random_state=self.random_state,
+        ).fit(S, target)
+        self.kernel_ = self.gpr_.kernel_
+        self.X_train_scaled_ = S
+        return self
+
+    # ------------------------------------------------------------------ kernel parts
+
+    def _parts(self):
+        """(signal variance, length scales, nu or inf) of the fitted kernel."""
+        k = self.kernel_
+        product_kernel = k.k1 if isinstance(k.k2, WhiteKernel) else k
+        constant, base = product_kernel.k1, product_kernel.k2
+        nu = math.inf if isinstance(base, RBF) and not isinstance(base, Matern) else base.nu
+        return float(constant.constant_value), np.atleast_1d(base.length_scale).astype(float), nu
+
+    @property
+    def length_scales_(self) -> np.ndarray:
+        check_is_fitted(self)
+        return self._parts()[1]
+
+    def _scaled(self, X) -> np.ndarray:
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False)
+        return (X - self.lower_) / self.span_
+
+    def predict(self, X, return_std: bool = False):
+        """Posterior mean (and standard deviation) in the target's units."""
+        S = self._scaled(X)
+        if return_std:
+            mean, std = self.gpr_.predict(S, return_std=True)
+            return self.y_mean_ + self.y_scale_ * mean, self.y_scale_ * std
+        return self.y_mean_ + self.y_scale_ * self.gpr_.predict(S)
+
+    def predict_gradient(self, X) -> np.ndarray:
+        """Analytic gradient of the posterior mean in natural units, ``(n, n_features)``.
+
+        ``mu(x) = m + s sum_i alpha_i k(x, x_i)``; for the stationary kernels
+        ``dk/dx_d = -sigma^2 g(r) (x_d - x_id) / l_d^2`` with ``g = exp(-r^2/2)`` (RBF),
+        ``3 exp(-sqrt3 r)`` (nu 1.5), ``5/3 (1 + sqrt5 r) exp(-sqrt5 r)`` (nu 2.5) and
+        ``exp(-r) / r`` (nu 0.5, zero at a training point where it is not differentiable).
+        """
+        S = self._scaled(X)
+        sigma2, ell, nu = self._parts()
+        diff = (S[:, None, :] - self.X_train_scaled_[None, :, :]) / ell  # (n, m, d) in length scales
+        r = np.sqrt(np.sum(diff**2, axis=2))
+        if nu == math.inf:
+            g = np.exp(-0.5 * r**2)
+        elif nu == 2.5:
+            g = (5.0 / 3.0) * (1 + math.sqrt(5) * r) * np.exp(-math.sqrt(5) * r)
+        elif nu == 1.5:
+            g = 3.0 * np.exp(-math.sqrt(3) * r)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                g = np.where(r > 0, np.exp(-r) / r, 0.0)
+        dk = -sigma2 * g[:, :, None] * diff / ell  # d k / d s, (n, m, d)
+        alpha = np.asarray(self.gpr_.alpha_).ravel()
+        grad_scaled = np.einsum("nmd,m->nd", dk, alpha)
+        return self.y_scale_ * grad_scaled / self.span_
+
+    def loo_residuals(self) -> np.ndarray:
+        """Exact leave-one-out residuals ``y_i - mu_-i(x_i)`` at fixed hyperparameters.
+
+        Rasmussen & Williams (2006), Eq. 5.12: ``r_i = alpha_i / [K^-1]_ii``.
+        """
+        check_is_fitted(self)
+        L = self.gpr_.L_
+        K_inv = cho_solve((L, True), np.eye(L.shape[0]))
+        alpha = np.asarray(self.gpr_.alpha_).ravel()
+        return self.y_scale_ * alpha / np.diag(K_inv)
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.single_output = True
+        tags.target_tags.multi_output = False
+        return tags

@@ -1,0 +1,271 @@
+"""Polynomial response surfaces (the source's RSM) as a scikit-learn estimator."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from itertools import product
+from typing import Sequence
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.linear_model import LinearRegression
+from sklearn.preprocessing import PolynomialFeatures
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+from doe.models import FORMS, PolynomialModel
+from doeflow.errors import DesignError
+
+__all__ = ["QuadraticSurrogate", "RankDeficientWarning"]
+
+
+class RankDeficientWarning(UserWarning):
+    """The model matrix has lower rank than the model has terms."""
+
+
+def _input_scaling(X: np.ndarray, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half-range per feature: from ``bounds`` or the training data."""
+    if bounds is not None:
+        b = np.asarray(bounds, dtype=float)
+        if b.shape != (X.shape[1], 2) or not np.all(b[:, 1] > b[:, 0]):
+            raise ValueError(f"input_bounds must be (n_features, 2) with low < high, got shape {b.shape}")
+        lo, hi = b[:, 0], b[:, 1]
+    else:
+        lo, hi = X.min(axis=0), X.max(axis=0)
+    center = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo)
+    half = np.where(half > 0, half, 1.0)  # a constant feature: any scale will do
+    return center, half
+
+
+class QuadraticSurrogate(RegressorMixin, BaseEstimator):
+    """Polynomial least-squares surrogate in one of three forms.
+
+    Parameters
+    ----------
+    form : {"quadratic", "interaction", "linear"}, default="quadratic"
+        ``quadratic``: ``1, x_i, x_i^2, x_i x_j``.  ``interaction``: the source's form,
+        ``1, x_i, x_i^2`` plus ``x_i x_j, x_i x_j^2, x_i^2 x_j, x_i^2 x_j^2`` for each pair
+        among ``interaction_features``.  ``linear``: ``1, x_i``.
+    interaction_features : sequence of str or int, default=None
+        Factors that interact (names when fitted on a DataFrame, else column indices);
+        ``None`` means all.
+    on_rank_deficient : {"warn", "raise"}, default="warn"
+        ``warn`` fits the minimum-norm least-squares solution and warns with the rank and
+        the term count; ``raise`` refuses with :class:`~doeflow.errors.DesignError`.
+    input_bounds : array-like of shape (n_features, 2), default=None
+        Bounds for the internal scaling to ``[-1, 1]`` (the design space's); ``None``
+        uses the training range.
+    terms : sequence of str, default=None
+        Keep only these terms (names as in :attr:`term_names_`), e.g. from a sparse fit.
+
+    Attributes
+    ----------
+    coef_ : ndarray of shape (n_terms,)
+        Coefficients in coded units, in the order of :attr:`term_names_`.
+    intercept_ : float
+        The constant term (also ``coef_[0]`` when the constant is kept).
+    term_names_ : list of str
+    powers_ : ndarray of shape (n_terms, n_features_in_)
+    rank_ : int
+        Rank of the model matrix.
+    center_, half_range_ : ndarray of shape (n_features_in_,)
+        The internal scaling ``u = (x - center_) / half_range_``.
+    n_features_in_, feature_names_in_
+    """
+
+    def __init__(
+        self,
+        form: str = "quadratic",
+        interaction_features: Sequence[str | int] | None = None,
+        on_rank_deficient: str = "warn",
+        input_bounds=None,
+        terms: Sequence[str] | None = None,
+    ):
+        self.form = form
+        self.interaction_features = interaction_features
+        self.on_rank_deficient = on_rank_deficient
+        self.input_bounds = input_bounds
+        self.terms = terms
+
+    # ------------------------------------------------------------------ fitting
+
+    def _model(self, n_features: int) -> PolynomialModel:
+        if self.form not in FORMS:
+            raise ValueError(f"form: unknown value {self.form!r}; valid: {', '.join(FORMS)}")
+        feats = None
+        if self.form == "interaction" and self.interaction_features is not None:
+            names = list(getattr(self, "feature_names_in_", []))
+            feats = []
+            for f in self.interaction_features:
+                if isinstance(f, (int, np.integer)) and not isinstance(f, bool):
+                    if not 0 <= f < n_features:
+                        raise ValueError(f"interaction_features: index {f} out of range for {n_features} features")
+                    feats.append(int(f))
+                elif isinstance(f, str) and f in names:
+                    feats.append(names.index(f))
+                else:
+                    valid = ", ".join(names) if names else f"indices 0..{n_features - 1}"
+                    raise ValueError(f"interaction_features: unknown feature {f!r}; valid: {valid}")
+            feats = tuple(feats)
+        return PolynomialModel(self.form, n_features, feats)
+
+    def _feature_labels(self) -> list[str]:
+        if hasattr(self, "feature_names_in_"):
+            return [str(n) for n in self.feature_names_in_]
+        return [f"x{i}" for i in range(self.n_features_in_)]
+
+    def fit(self, X, y):
+        """Least squares on the model matrix in coded units.  Returns ``self``."""
+        if self.on_rank_deficient not in ("warn", "raise"):
+            raise ValueError(f"on_rank_deficient: unknown value {self.on_rank_deficient!r}; valid: warn, raise")
+        X, y = validate_data(self, X, y, y_numeric=True)
+        model = self._model(X.shape[1])
+        self.center_, self.half_range_ = _input_scaling(X, self.input_bounds)
+        U = (X - self.center_) / self.half_range_
+        self.poly_ = PolynomialFeatures(degree=model.degree, include_bias=True).fit(U)
+        # Columns of the full expansion that belong to the form.
+        lookup = {tuple(row): i for i, row in enumerate(self.poly_.powers_)}
+        powers = model.powers
+        names = model.term_names(self._feature_labels())
+        if self.terms is not None:
+            keep = [names.index(t) for t in self.terms if t in names]
+            unknown = [t for t in self.terms if t not in names]
+            if unknown:
+                raise ValueError(f"terms: unknown term {unknown[0]!r}; the {self.form} form has {', '.join(names)}")
+            powers, names = powers[keep], [names[i] for i in keep]
+        self.powers_ = powers
+        self.term_names_ = names
+        self.columns_ = np.array([lookup[tuple(row)] for row in powers])
+        design = self._design_matrix(U)
+        sv = np.linalg.svd(design, compute_uv=False)
+        tol = sv[0] * max(design.shape) * np.finfo(float).eps if sv.size and sv[0] > 0 else 0.0
+        self.rank_ = int(np.sum(sv > tol))
+        n_terms = len(names)
+        if self.rank_ < n_terms:
+            message = (
+                f"the design estimates {self.rank_} of the model's {n_terms} terms "
+                f"(rank {self.rank_} < {n_terms} terms, {design.shape[0]} samples)"
+            )
+            if self.on_rank_deficient == "raise":
+                raise DesignError(message)
+            warnings.warn(message + "; fitting the minimum-norm least-squares solution", RankDeficientWarning, stacklevel=2)
+        self.regressor_ = LinearRegression(fit_intercept=False).fit(design, y)
+        self.coef_ = np.asarray(self.regressor_.coef_, dtype=float).ravel()
+        constant = [i for i, row in enumerate(powers) if not row.any()]
+        self.intercept_ = float(self.coef_[constant[0]]) if constant else 0.0
+        residuals = y - design @ self.coef_
+        self.n_samples_fit_ = design.shape[0]
+        self.residual_dof_ = design.shape[0] - self.rank_
+        self.sigma2_ = float(residuals @ residuals / self.residual_dof_) if self.residual_dof_ > 0 else float("nan")
+        self.gram_pinv_ = np.linalg.pinv(design.T @ design)
+        return self
+
+    # ------------------------------------------------------------------ evaluation
+
+    def _coded(self, X) -> np.ndarray:
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False)
+        return (X - self.center_) / self.half_range_
+
+    def _design_matrix(self, U: np.ndarray) -> np.ndarray:
+        return self.poly_.transform(U)[:, self.columns_]
+
+    def predict(self, X, return_std: bool = False):
+        """Predictions; with ``return_std`` also the standard error of the fitted mean.
+
+        The standard error is ``sqrt(s^2 x' (X'X)^+ x)`` with ``s^2`` the residual mean
+        square; it is NaN when the model is saturated (no residual degrees of freedom).
+        """
+        U = self._coded(X)
+        design = self._design_matrix(U)
+        mean = design @ self.coef_
+        if not return_std:
+            return mean
+        var = np.einsum("ij,jk,ik->i", design, self.gram_pinv_, design) * self.sigma2_
+        return mean, np.sqrt(np.maximum(var, 0.0))
+
+    def model_matrix(self, X) -> np.ndarray:
+        """The fitted form's model matrix at ``X`` (coded units inside)."""
+        return self._design_matrix(self._coded(X))
+
+    def predict_gradient(self, X) -> np.ndarray:
+        """Analytic gradient of the prediction in natural units, ``(n_samples, n_features)``."""
+        U = self._coded(X)
+        grad = np.zeros_like(U)
+        for coef, row in zip(self.coef_, self.powers_):
+            if coef == 0.0:
+                continue
+            for j in np.flatnonzero(row):
+                reduced = row.copy()
+                reduced[j] -= 1
+                grad[:, j] += coef * row[j] * np.prod(U ** reduced, axis=1)
+        return grad / self.half_range_
+
+    def predict_hessian(self, X) -> np.ndarray:
+        """Analytic Hessian in natural units, ``(n_samples, n_features, n_features)``."""
+        U = self._coded(X)
+        n, d = U.shape
+        H = np.zeros((n, d, d))
+        for coef, row in zip(self.coef_, self.powers_):
+            if coef == 0.0:
+                continue
+            for j, k in product(range(d), repeat=2):
+                reduced = row.copy()
+                factor = reduced[j]
+                reduced[j] -= 1
+                factor *= reduced[k] if reduced[k] > 0 else 0
+                if factor == 0:
+                    continue
+                reduced[k] -= 1
+                H[:, j, k] += coef * factor * np.prod(U ** reduced, axis=1)
+        return H / np.outer(self.half_range_, self.half_range_)
+
+    # ------------------------------------------------------------------ reporting
+
+    def coefficients(self, units: str = "coded") -> dict[str, float]:
+        """Coefficients by term name, in ``coded`` or ``natural`` units.
+
+        Natural-unit coefficients multiply monomials of the raw factors; the forms are
+        closed under the affine change of variables, so both use the same term set.
+        """
+        check_is_fitted(self)
+        if units == "coded":
+            return dict(zip(self.term_names_, self.coef_.tolist()))
+        if units != "natural":
+            raise ValueError("units: valid values are coded, natural")
+        return dict(zip(self.term_names_, self._natural_coefficients().tolist()))
+
+    def _natural_coefficients(self) -> np.ndarray:
+        # u = (x - m) / h, so u^p = sum_q C(p, q) x^q (-m)^(p-q) / h^p.
+        index = {tuple(row): i for i, row in enumerate(self.powers_)}
+        out = np.zeros(len(self.powers_))
+        for coef, row in zip(self.coef_, self.powers_):
+            ranges = [range(p + 1) for p in row]
+            for q in product(*ranges):
+                factor = 1.0
+                for j, (p, qj) in enumerate(zip(row, q)):
+                    factor *= math.comb(p, qj) * (-self.center_[j]) ** (p - qj) / self.half_range_[j] ** p
+                key = tuple(q)
+                if key not in index:
+                    if factor * coef != 0.0:
+                        raise RuntimeError(f"term {key} outside the form (kept terms are not hierarchical)")
+                    continue
+                out[index[key]] += coef * factor
+        return out
+
+    def equation(self, response: str = "y", digits: int = 3) -> str:
+        """The fitted polynomial in natural units, written like the source's Eq. 6-2."""
+        parts = []
+        for i, (name, value) in enumerate(self.coefficients("natural").items()):
+            text = f"{abs(value):.{digits - 1}e}"
+            term = text if name == "1" else f"{text}*{name}"
+            sign = "-" if value < 0 else "+"
+            parts.append((f"-{term}" if value < 0 else term) if i == 0 else f" {sign} {term}")
+        return f"{response} = " + "".join(parts)
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.single_output = True
+        tags.target_tags.multi_output = False
+        return tags

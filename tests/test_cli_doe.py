@@ -1,0 +1,70 @@
+"""``doeflow doe``: CSV output, model-aware columns and flag errors."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipelines.cli import main
+from tests.test_cli_simulate import run_cli
+
+FACTORS = ["--factor", "k=18000:30000", "--factor", "c=600:1800", "--factor", "b=5:35", "--factor", "kt=50000:90000"]
+
+
+def test_l27_for_the_interaction_form(tmp_path, capsys):
+    out = tmp_path / "design.csv"
+    code = main(["doe", "L27", *FACTORS, "--model", "interaction", "--interaction-features", "k,c,b", "--out", str(out)])
+    assert code == 0
+    table = pd.read_csv(out)
+    assert list(table.columns) == ["k", "c", "b", "kt"] and len(table) == 27
+    assert "columns 1, 2, 5, 9" in capsys.readouterr().err
+    assert sorted(table["b"].unique()) == [5.0, 20.0, 35.0]
+
+
+def test_lhs_coded_on_stdout(capsys):
+    assert main(["doe", "lhs", "--factor", "x=0:1", "--factor", "y=-5:5", "--n", "8", "--seed", "3", "--coded"]) == 0
+    table = pd.read_csv(io.StringIO(capsys.readouterr().out))
+    assert table.shape == (8, 2) and np.all(np.abs(table.to_numpy()) <= 1)
+    assert main(["doe", "lhs", "--factor", "x=0:1", "--factor", "y=-5:5", "--n", "8", "--seed", "3", "--coded"]) == 0
+    again = pd.read_csv(io.StringIO(capsys.readouterr().out))
+    pd.testing.assert_frame_equal(table, again)
+
+
+def test_full_factorial_and_ccd(capsys):
+    assert main(["doe", "full-factorial", "--factor", "a=0:1", "--factor", "b=0:1", "--levels", "3,2"]) == 0
+    assert len(pd.read_csv(io.StringIO(capsys.readouterr().out))) == 6
+    assert main(["doe", "ccd", *FACTORS, "--variant", "inscribed"]) == 0
+    table = pd.read_csv(io.StringIO(capsys.readouterr().out))
+    assert table["k"].between(18000, 30000).all() and len(table) == 25
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["doe", "L27", *FACTORS, "--n", "5"], "--n: does not apply to L27"),
+        (["doe", "lhs", *FACTORS], "--n: lhs needs the number of points"),
+        (["doe", "lhs", *FACTORS, "--n", "5", "--variant", "face"], "--variant: does not apply to lhs"),
+        (["doe", "ccd", *FACTORS, "--seed", "1"], "--seed: does not apply to ccd"),
+        (["doe", "lhs", *FACTORS, "--n", "5", "--model", "linear"], "--model: does not apply to lhs"),
+        (["doe", "L27", *FACTORS, "--model", "cubic"], "--model: unknown value 'cubic'"),
+        (["doe", "L27", *FACTORS, "--interaction-features", "k,c"], "--interaction-features: applies only with --model interaction"),
+        (["doe", "L27", *FACTORS, "--model", "interaction", "--interaction-features", "k,z"], "'z' is not a factor"),
+        (["doe", "L27", *FACTORS, "--columns", "1,2,3,4"], "rank 9 < 15 terms"),
+        (["doe", "L9", *FACTORS], "15 terms"),
+        (["doe", "lhs", "--factor", "k=5:1", "--n", "4"], "--factor k: must be < high"),
+        (["doe", "lhs", "--factor", "k=a:b", "--n", "4"], "--factor k: LOW and HIGH must be numbers"),
+        (["doe", "lhs", "--factor", "k", "--n", "4"], "--factor: expected NAME=LOW:HIGH"),
+        (["doe", "lhs", "--factor", "k=0:1", "--factor", "k=0:2", "--n", "4"], "duplicate factor name 'k'"),
+        (["doe", "lhs", "--factor", "k=0:1", "--n", "4", "--criterion", "best"], "--criterion: unknown value 'best'"),
+        (["doe", "latin", "--factor", "k=0:1"], "KIND: unknown value 'latin'"),
+        (["doe", "full-factorial", "--factor", "k=0:1", "--levels", "x"], "--levels: expected integers"),
+    ],
+)
+def test_flag_errors_exit_2(args, fragment):
+    result = run_cli(*args)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert fragment in result.stderr, result.stderr
+    assert result.stdout == ""

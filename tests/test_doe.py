@@ -1,0 +1,258 @@
+"""Design spaces, generators, orthogonal arrays and model-aware column assignment."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from doe import (
+    GENERATORS,
+    DesignSpace,
+    Factor,
+    PolynomialModel,
+    assign_columns,
+    diagnose_design,
+    make_design,
+    orthogonal_arrays,
+    refused_arrays,
+)
+from doe.arrays import verify
+from doe.generators import OrthogonalArrayGenerator
+from doeflow.errors import ConfigError, DesignError
+
+SPACE = DesignSpace.from_bounds({"k": (18000, 30000), "c": (600, 1800), "b": (5, 35), "kt": (50000, 90000)})
+QUADRATIC = PolynomialModel("quadratic", 4)
+INTERACTION = PolynomialModel("interaction", 4, (0, 1, 2))
+
+
+# ------------------------------------------------------------------ orthogonal arrays
+
+
+@pytest.mark.parametrize("label", sorted(orthogonal_arrays()))
+def test_every_shipped_array_has_strength_two_and_balance(label):
+    a = orthogonal_arrays()[label].array
+    n = a.shape[0]
+    for j in range(a.shape[1]):
+        _, counts = np.unique(a[:, j], return_counts=True)
+        assert len(set(counts)) == 1  # level balance
+    for i, j in itertools.combinations(range(a.shape[1]), 2):
+        si, sj = len(np.unique(a[:, i])), len(np.unique(a[:, j]))
+        table = np.zeros((si, sj), dtype=int)
+        np.add.at(table, (a[:, i], a[:, j]), 1)
+        assert np.all(table == n // (si * sj)), (label, i, j)
+
+
+def test_labels_are_computed_and_the_corrupt_array_is_refused():
+    labels = set(orthogonal_arrays())
+    assert "L27(3^13)" in labels and "L27(2^1 3^12)" not in labels
+    assert "L36(2^11 3^12)" in labels and "L36(3^23)" not in labels
+    assert not any(label.startswith("L64(2^") for label in labels)
+    assert "L64(2^31)" in refused_arrays()
+    assert "L27" in GENERATORS and "L9" in GENERATORS and "L18" in GENERATORS
+
+
+def test_verify_refuses_a_damaged_array():
+    a = orthogonal_arrays()["L9(3^4)"].array.copy()
+    verify(a)
+    a[0, 1] = (a[0, 1] + 1) % 3
+    with pytest.raises(DesignError, match="not orthogonal"):
+        verify(a, "L9")
+
+
+def test_oa_levels_map_to_low_centre_high():
+    design = make_design(SPACE, "L27")
+    for name in SPACE.names:
+        f = SPACE[name]
+        assert sorted(design.points[name].unique()) == pytest.approx([f.low, f.center, f.high])
+        assert (design.points[name] == f.center).sum() == 9
+
+
+# ------------------------------------------------------------------ column assignment
+
+
+@pytest.mark.parametrize("model", [QUADRATIC, INTERACTION], ids=["quadratic-15", "interaction-21"])
+def test_l27_columns_1_2_5_9_estimate_both_forms(model):
+    assignment = assign_columns(orthogonal_arrays()["L27(3^13)"], model)
+    assert assignment.columns == (1, 2, 5, 9)
+    assert assignment.rank == model.n_terms
+    design = make_design(SPACE, "L27", model=model)
+    assert design.columns == (1, 2, 5, 9)
+    assert diagnose_design(design.coded, model).rank == model.n_terms
+
+
+def test_columns_1_to_4_give_rank_9():
+    with pytest.raises(DesignError) as info:
+        make_design(SPACE, "L27", model=QUADRATIC, columns=(1, 2, 3, 4))
+    assert "rank 9" in str(info.value) and "15 terms" in str(info.value)
+
+
+def test_a_model_no_assignment_can_estimate_is_refused():
+    with pytest.raises(DesignError) as info:
+        make_design(SPACE, "L27", model=PolynomialModel("interaction", 4))  # 33 terms
+    assert "33 terms" in str(info.value)
+    with pytest.raises(DesignError, match="15 terms"):
+        make_design(SPACE, "L9", model=QUADRATIC)  # 9 runs
+
+
+def test_assignment_respects_roles_of_the_interaction_form():
+    # Which factor does not interact changes the best columns' roles, not their quality.
+    a = assign_columns(orthogonal_arrays()["L27(3^13)"], PolynomialModel("interaction", 4, (1, 2, 3)))
+    b = assign_columns(orthogonal_arrays()["L27(3^13)"], INTERACTION)
+    assert a.rank == b.rank == 21
+    assert a.d_efficiency == pytest.approx(b.d_efficiency, rel=1e-9)
+
+
+# ------------------------------------------------------------------ generators
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(2, 40),
+    d=st.integers(1, 6),
+    seed=st.integers(0, 2**31 - 1),
+    criterion=st.sampled_from(["random", "center", "maximin", "centermaximin", "correlation"]),
+)
+def test_lhs_has_one_point_per_stratum(n, d, seed, criterion):
+    space = DesignSpace(tuple(Factor(f"x{i}", 0.0, 1.0) for i in range(d)))
+    if criterion == "correlation" and (d == 1 or n == 2):
+        with pytest.raises(ConfigError, match="correlation needs at least 2 factors and 3 points"):
+            make_design(space, "lhs", n=n, seed=seed, criterion=criterion)
+        return
+    design = make_design(space, "lhs", n=n, seed=seed, criterion=criterion)
+    U = (design.coded + 1) / 2  # unit cube
+    for j in range(d):
+        strata = np.floor(np.clip(U[:, j], 0, 1 - 1e-12) * n).astype(int)
+        assert sorted(strata) == list(range(n))
+
+
+def test_lhsmu_criterion_is_a_latin_hypercube():
+    design = make_design(SPACE, "lhs", n=20, seed=3, criterion="lhsmu")
+    U = (design.coded + 1) / 2
+    for j in range(4):
+        assert sorted(np.floor(U[:, j] * 20).astype(int)) == list(range(20))
+
+
+GENERATOR_OPTIONS = {"lhs": {"n": 12}, "full-factorial": {"levels": 3}, "ccd": {}, "box-behnken": {}}
+
+
+@pytest.mark.parametrize("kind", sorted(GENERATORS))
+def test_every_generator_is_deterministic_and_within_bounds(kind):
+    cls = GENERATORS[kind]
+    options = dict(GENERATOR_OPTIONS.get(kind, {}))
+    if issubclass(cls, OrthogonalArrayGenerator):
+        options["model"] = PolynomialModel("linear", 3)
+    space = DesignSpace(tuple(Factor(f"x{i}", -2.0, 5.0) for i in range(3)))
+    seed = 11 if cls.seeded else None
+    first = make_design(space, kind, seed=seed, **options)
+    second = make_design(space, kind, seed=seed, **options)
+    np.testing.assert_array_equal(first.coded, second.coded)
+    assert np.all(np.abs(first.coded) <= 1 + 1e-12)
+    assert space.contains(first.points).all()
+    if cls.seeded:
+        third = make_design(space, kind, seed=12, **options)
+        assert not np.array_equal(first.coded, third.coded)
+
+
+def test_composite_designs():
+    face = make_design(SPACE, "ccd")
+    assert face.n_runs == 16 + 8 + 1
+    assert np.all(np.isin(np.round(face.coded, 12), [-1.0, 0.0, 1.0]))
+    inscribed = make_design(SPACE, "ccd", variant="inscribed")
+    assert np.max(np.abs(inscribed.coded)) == pytest.approx(1.0)
+    factorial = inscribed.coded[np.all(np.abs(inscribed.coded) > 0, axis=1)]
+    assert np.allclose(np.abs(factorial), 1 / 2.0)  # rotatable alpha = 2^(4/4) = 2, scaled inside
+    bb = make_design(SPACE, "box-behnken")
+    assert bb.n_runs == 25 and not np.any(np.all(np.abs(bb.coded) == 1, axis=1))
+    assert make_design(SPACE, "full-factorial", levels=[2, 3, 2, 2]).n_runs == 24
+
+
+def test_d_efficiency_of_a_two_level_factorial_is_one():
+    space = DesignSpace.from_bounds({"a": (0, 1), "b": (0, 1), "c": (0, 1)})
+    d = make_design(space, "full-factorial", levels=2)
+    diag = d.diagnostics(PolynomialModel("linear", 3))
+    assert diag.d_efficiency == pytest.approx(1.0)
+    assert diag.max_abs_correlation == pytest.approx(0.0)
+    assert diag.min_distance == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize(
+    "kind, options, fragment",
+    [
+        ("L27", {"n": 10}, "doe.n: does not apply to L27"),
+        ("lhs", {}, "doe.n: lhs needs the number of points"),
+        ("lhs", {"n": 10, "criterion": "best"}, "doe.criterion: unknown value 'best'"),
+        ("ccd", {"variant": "circumscribed"}, "doe.variant: unknown value 'circumscribed'"),
+        ("ccd", {"levels": 3}, "doe.levels: does not apply to ccd"),
+        ("box-behnken", {"seed": 3}, "doe.seed: does not apply to box-behnken"),
+        ("full-factorial", {"levels": [2, 3]}, "doe.levels: give one count or 4 counts"),
+        ("L28", {}, "doe.kind: unknown value 'L28'"),
+    ],
+)
+def test_generator_input_errors(kind, options, fragment):
+    with pytest.raises(ConfigError) as info:
+        make_design(SPACE, kind, **options)
+    assert fragment in str(info.value)
+
+
+# ------------------------------------------------------------------ spaces
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    lows=st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=5),
+    widths=st.lists(st.floats(1e-3, 1e6), min_size=5, max_size=5),
+    u=st.lists(st.floats(-1, 1), min_size=5, max_size=5),
+)
+def test_coded_natural_round_trip(lows, widths, u):
+    space = DesignSpace(tuple(Factor(f"f{i}", lo, lo + w) for i, (lo, w) in enumerate(zip(lows, widths))))
+    U = np.array([u[: space.dim]])
+    X = space.to_natural(U)
+    # Coding loses eps * |x| / half_range: the round trip is exact to that condition number.
+    condition = (np.abs(space.lows) + np.abs(space.highs)) / space.half_ranges
+    assert np.all(np.abs(space.to_coded(X) - U) <= 8 * np.finfo(float).eps * (condition + 1))
+    np.testing.assert_allclose(space.to_natural(space.to_coded(X)).to_numpy(), X.to_numpy(), rtol=1e-12, atol=1e-9)
+
+
+def test_discrete_levels_snap():
+    space = DesignSpace((Factor("n", 1, 5, levels=(1, 2, 3, 5)), Factor("x", 0, 1)))
+    X = space.to_natural(np.array([[0.3, 0.0], [-0.95, 1.0]]))
+    assert X["n"].tolist() == [3.0, 1.0]
+
+
+@pytest.mark.parametrize(
+    "make, fragment",
+    [
+        (lambda: Factor("k", 5, 5), "low: must be < high"),
+        (lambda: Factor("k", 6, 5), "low: must be < high"),
+        (lambda: Factor("k", float("nan"), 5), "low: must be finite"),
+        (lambda: Factor("k", 0, float("inf")), "high: must be finite"),
+        (lambda: Factor("2k", 0, 1), "identifier"),
+        (lambda: Factor("k", 0, 1, levels=(0.5, 0.2)), "levels: must increase"),
+        (lambda: Factor("k", 0, 1, levels=(0.5, 2.0)), "levels: must lie within"),
+        (lambda: DesignSpace((Factor("k", 0, 1), Factor("k", 1, 2))), "duplicate factor name 'k'"),
+        (lambda: DesignSpace(()), "at least one factor"),
+    ],
+)
+def test_space_input_errors(make, fragment):
+    with pytest.raises(ConfigError, match=fragment):
+        make()
+
+
+def test_factor_from_study_table_names_the_path():
+    with pytest.raises(ConfigError, match=r"factors\.k\.lo: unknown key \(did you mean 'low'\?\)"):
+        Factor.from_mapping("k", {"lo": 1, "high": 2}, "factors.k")
+    with pytest.raises(ConfigError, match=r"factors\.k\.low: must be < high"):
+        Factor.from_mapping("k", {"low": 3, "high": 2}, "factors.k")
+    with pytest.raises(ConfigError, match=r"factors\.k\.high: required"):
+        Factor.from_mapping("k", {"low": 3}, "factors.k")
+
+
+def test_natural_points_are_a_dataframe_in_factor_order():
+    design = make_design(SPACE, "lhs", n=5, seed=0)
+    assert isinstance(design.points, pd.DataFrame)
+    assert list(design.points.columns) == ["k", "c", "b", "kt"]

@@ -1,0 +1,263 @@
+"""Surrogates on known functions: exact recovery, scikit-learn contract, gradients, diagnostics."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+from sklearn.base import clone
+from sklearn.utils.estimator_checks import check_estimator
+
+from doe import DesignSpace, PolynomialModel, make_design
+from doeflow.errors import DesignError
+from surrogates import (
+    SURROGATES,
+    GaussianProcessSurrogate,
+    QuadraticSurrogate,
+    RankDeficientWarning,
+    diagnose,
+)
+
+SPACE = DesignSpace.from_bounds({"k": (18000, 30000), "c": (600, 1800), "b": (5, 35), "kt": (50000, 90000)})
+RNG = np.random.default_rng(7)
+
+
+def l27(model):
+    return make_design(SPACE, "L27", model=model).points
+
+
+def polynomial(X: pd.DataFrame, model: PolynomialModel, coef: np.ndarray) -> np.ndarray:
+    """A known polynomial in natural units, written through the coded variables."""
+    U = SPACE.to_coded(X)
+    return model.matrix(U) @ coef
+
+
+@pytest.mark.parametrize(
+    "form, features, n_terms",
+    [("quadratic", None, 15), ("interaction", ["k", "c", "b"], 21)],
+)
+def test_exact_recovery_on_l27_columns_1_2_5_9(form, features, n_terms):
+    model = PolynomialModel(form, 4, (0, 1, 2) if features else None)
+    X = l27(model)
+    assert make_design(SPACE, "L27", model=model).columns == (1, 2, 5, 9)
+    coef = RNG.normal(size=n_terms)
+    y = polynomial(X, model, coef)
+    est = QuadraticSurrogate(form=form, interaction_features=features, on_rank_deficient="raise").fit(X, y)
+    assert len(est.term_names_) == n_terms
+    np.testing.assert_allclose(est.coef_, coef, atol=1e-10)
+    test_points = make_design(SPACE, "lhs", n=50, seed=1).points
+    np.testing.assert_allclose(est.predict(test_points), polynomial(test_points, model, coef), atol=1e-8)
+
+
+def test_columns_1_to_4_are_refused_or_warned():
+    model = PolynomialModel("quadratic", 4)
+    oa = make_design(SPACE, "L27", model=PolynomialModel("linear", 4), columns=(1, 2, 3, 4)).points
+    y = polynomial(oa, model, RNG.normal(size=15))
+    with pytest.raises(DesignError) as info:
+        QuadraticSurrogate(on_rank_deficient="raise").fit(oa, y)
+    assert "rank 9 < 15 terms" in str(info.value)
+    with pytest.warns(RankDeficientWarning, match="rank 9 < 15 terms"):
+        QuadraticSurrogate().fit(oa, y)
+
+
+def test_all_pairs_interacting_has_33_terms():
+    est = QuadraticSurrogate(form="interaction")
+    X = make_design(SPACE, "lhs", n=60, seed=2).points
+    est.fit(X, RNG.normal(size=60))
+    assert len(est.term_names_) == 33
+
+
+def test_natural_unit_coefficients_and_equation_reproduce_predictions():
+    X = make_design(SPACE, "lhs", n=40, seed=3).points
+    y = np.sin(X["k"] / 9000.0) + X["c"] * X["b"] / 1e4 + (X["kt"] / 7e4) ** 2
+    est = QuadraticSurrogate(form="interaction", interaction_features=["k", "c", "b"]).fit(X, y)
+    natural = est.coefficients("natural")
+    test = make_design(SPACE, "lhs", n=10, seed=4).points
+    by_hand = np.zeros(len(test))
+    for term, value in natural.items():
+        column = np.ones(len(test))
+        if term != "1":
+            for factor in term.split("*"):
+                name, _, power = factor.partition("^")
+                column = column * test[name].to_numpy() ** int(power or 1)
+        by_hand += value * column
+    np.testing.assert_allclose(by_hand, est.predict(test), rtol=1e-7)
+    # The equation, printed with enough digits, evaluates to the same numbers.
+    text = est.equation("RMS(Zs)", digits=17).split("=", 1)[1].replace("^", "**")
+    for _, row in test.iterrows():
+        value = eval(text, {}, row.to_dict())  # noqa: S307 - our own printed polynomial
+        assert value == pytest.approx(est.predict(row.to_frame().T)[0], rel=1e-7)
+    assert est.equation("RMS(Zs)").startswith("RMS(Zs) = ")
+
+
+@pytest.mark.parametrize("form", ["quadratic", "interaction", "linear"])
+def test_quadratic_gradient_and_hessian_match_finite_differences(form):
+    X = make_design(SPACE, "lhs", n=60, seed=5).points
+    y = RNG.normal(size=60)
+    est = QuadraticSurrogate(form=form).fit(X, y)
+    x0 = make_design(SPACE, "lhs", n=4, seed=6).points.to_numpy()
+    grad = est.predict_gradient(x0)
+    hess = est.predict_hessian(x0)
+    steps = 1e-6 * SPACE.half_ranges
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = steps[j]
+        fd = (est.predict(x0 + e) - est.predict(x0 - e)) / (2 * steps[j])
+        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(grad)))
+        fd_grad = (est.predict_gradient(x0 + e) - est.predict_gradient(x0 - e)) / (2 * steps[j])
+        np.testing.assert_allclose(hess[:, :, j], fd_grad, rtol=1e-5, atol=1e-7 * np.max(np.abs(hess)) + 1e-30)
+
+
+@pytest.mark.parametrize("kernel, nu", [("rbf", 2.5), ("matern", 1.5), ("matern", 2.5)])
+def test_gp_gradient_matches_finite_differences(kernel, nu):
+    X = make_design(SPACE, "lhs", n=30, seed=8).points
+    y = np.cos(X["k"] / 5000.0) + (X["b"] / 20.0) ** 2
+    est = GaussianProcessSurrogate(kernel=kernel, nu=nu, n_restarts_optimizer=1, random_state=0).fit(X, y)
+    x0 = make_design(SPACE, "lhs", n=5, seed=9).points.to_numpy()
+    grad = est.predict_gradient(x0)
+    steps = 1e-5 * SPACE.half_ranges
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = steps[j]
+        fd = (est.predict(x0 + e) - est.predict(x0 - e)) / (2 * steps[j])
+        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-4, atol=1e-8 * np.max(np.abs(grad)))
+
+
+def test_gp_interpolates_and_its_std_shrinks_at_training_points():
+    X = make_design(SPACE, "lhs", n=25, seed=10).points
+    y = np.sin(X["k"] / 6000.0) * np.cos(X["c"] / 500.0) + X["b"] / 35.0
+    est = GaussianProcessSurrogate(random_state=0).fit(X, y)
+    mean, std = est.predict(X, return_std=True)
+    np.testing.assert_allclose(mean, y, atol=1e-6 * np.ptp(y))
+    far = make_design(SPACE, "lhs", n=25, seed=11).points
+    _, std_far = est.predict(far, return_std=True)
+    assert np.max(std) < 1e-3 * np.median(std_far)
+
+
+def test_gp_noise_term_smooths():
+    X = make_design(SPACE, "lhs", n=40, seed=12).points
+    clean = X["k"] / 30000.0
+    noisy = clean + np.random.default_rng(0).normal(0, 0.05, 40)
+    est = GaussianProcessSurrogate(noise=True, random_state=0).fit(X, noisy)
+    mean = est.predict(X)
+    assert np.sqrt(np.mean((mean - noisy) ** 2)) > 0.01  # does not chase the noise
+    assert np.sqrt(np.mean((mean - clean) ** 2)) < 0.05
+
+
+@pytest.mark.parametrize(
+    "estimator",
+    [QuadraticSurrogate(), QuadraticSurrogate(form="interaction"), GaussianProcessSurrogate(n_restarts_optimizer=0)],
+    ids=["quadratic", "interaction", "gp"],
+)
+def test_scikit_learn_estimator_contract(estimator):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RankDeficientWarning)
+        check_estimator(estimator)
+
+
+def test_registry_and_clone():
+    for name, cls in SURROGATES.items():
+        est = cls()
+        assert clone(est).get_params() == est.get_params(), name
+
+
+def test_press_and_q2_match_brute_force_leave_one_out():
+    X = make_design(SPACE, "lhs", n=30, seed=13).points
+    y = (X["k"] / 2e4) ** 2 + X["c"] / 1e3 + np.sin(X["b"] / 5.0)
+    est = QuadraticSurrogate().fit(X, y)
+    report = diagnose(est, X, y)
+    loo = []
+    for i in range(len(X)):
+        keep = np.arange(len(X)) != i
+        refit = QuadraticSurrogate(input_bounds=np.column_stack([SPACE.lows, SPACE.highs])).fit(X[keep], y[keep])
+        loo.append(y.iloc[i] - refit.predict(X.iloc[[i]])[0])
+    press = float(np.sum(np.square(loo)))
+    assert report.press == pytest.approx(press, rel=1e-8)
+    assert report.q2_loo == pytest.approx(1 - press / np.sum((y - y.mean()) ** 2), rel=1e-8)
+    # R^2 and adjusted R^2 from their definitions.
+    rss = np.sum((y - est.predict(X)) ** 2)
+    tss = np.sum((y - y.mean()) ** 2)
+    assert report.r2 == pytest.approx(1 - rss / tss)
+    assert report.adj_r2 == pytest.approx(1 - (rss / (30 - 15)) / (tss / 29))
+
+
+def test_coefficient_table_matches_ordinary_least_squares():
+    X = make_design(SPACE, "lhs", n=40, seed=14).points
+    y = X["k"] / 1e4 + np.random.default_rng(1).normal(0, 0.1, 40)
+    est = QuadraticSurrogate(form="linear", input_bounds=np.column_stack([SPACE.lows, SPACE.highs])).fit(X, y)
+    report = diagnose(est, X, y)
+    U = SPACE.to_coded(X)
+    A = np.column_stack([np.ones(40), U])
+    beta, *_ = np.linalg.lstsq(A, y, rcond=None)
+    sigma2 = np.sum((y - A @ beta) ** 2) / (40 - 5)
+    se = np.sqrt(np.diag(np.linalg.inv(A.T @ A)) * sigma2)
+    np.testing.assert_allclose([r.estimate for r in report.coefficients], beta, rtol=1e-9)
+    np.testing.assert_allclose([r.std_error for r in report.coefficients], se, rtol=1e-9)
+    from scipy import stats
+
+    t = beta / se
+    np.testing.assert_allclose([r.p_value for r in report.coefficients], 2 * stats.t.sf(np.abs(t), 35), rtol=1e-7)
+
+
+def test_saturated_model_says_so():
+    model = PolynomialModel("quadratic", 2)
+    space = DesignSpace.from_bounds({"a": (0, 1), "b": (0, 1)})
+    coded = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1], [0, 1], [1, 0]], dtype=float)  # 6 runs, 6 terms
+    assert np.linalg.matrix_rank(model.matrix(coded)) == 6
+    points = space.to_natural(coded)
+    y = RNG.normal(size=6)
+    est = QuadraticSurrogate(on_rank_deficient="raise").fit(points, y)
+    assert est.rank_ == model.n_terms == 6
+    report = diagnose(est, points, y)
+    assert report.saturated and report.residual_dof == 0
+    assert math.isnan(report.q2_loo) and report.coefficients == ()
+    assert "saturated" in report.notes[0]
+
+
+def test_gp_loo_matches_refits_at_fixed_hyperparameters():
+    X = make_design(SPACE, "lhs", n=20, seed=15).points
+    y = np.sin(X["k"] / 7000.0) + X["kt"] / 9e4
+    bounds = np.column_stack([SPACE.lows, SPACE.highs])
+    est = GaussianProcessSurrogate(input_bounds=bounds, random_state=0).fit(X, y)
+    residuals = est.loo_residuals()
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    S = (X.to_numpy() - SPACE.lows) / (SPACE.highs - SPACE.lows)
+    target = (y.to_numpy() - est.y_mean_) / est.y_scale_
+    for i in range(len(X)):
+        keep = np.arange(len(X)) != i
+        gpr = GaussianProcessRegressor(kernel=est.kernel_, optimizer=None, alpha=est.alpha).fit(S[keep], target[keep])
+        expected = y.iloc[i] - (est.y_mean_ + est.y_scale_ * gpr.predict(S[[i]])[0])
+        assert residuals[i] == pytest.approx(expected, rel=1e-5, abs=1e-9)
+
+
+def test_holdout_errors():
+    X = make_design(SPACE, "lhs", n=30, seed=16).points
+    f = lambda d: (d["k"] / 2e4) ** 3 + d["c"] / 1e3  # noqa: E731 - cubic: the quadratic misses
+    est = QuadraticSurrogate().fit(X, f(X))
+    hold = make_design(SPACE, "lhs", n=15, seed=17).points
+    report = diagnose(est, X, f(X), hold, f(hold))
+    error = f(hold).to_numpy() - est.predict(hold)
+    assert report.rmse_holdout == pytest.approx(np.sqrt(np.mean(error**2)))
+    assert report.max_error_holdout == pytest.approx(np.max(np.abs(error)))
+    assert report.n_holdout == 15
+
+
+def test_prediction_std_of_the_polynomial():
+    X = make_design(SPACE, "lhs", n=30, seed=18).points
+    y = X["k"] / 1e4 + np.random.default_rng(2).normal(0, 0.2, 30)
+    est = QuadraticSurrogate(form="linear", input_bounds=np.column_stack([SPACE.lows, SPACE.highs])).fit(X, y)
+    _, std = est.predict(X.iloc[:5], return_std=True)
+    A = np.column_stack([np.ones(30), SPACE.to_coded(X)])
+    sigma2 = np.sum((y - est.predict(X)) ** 2) / (30 - 5)
+    expected = np.sqrt(np.einsum("ij,jk,ik->i", A[:5], np.linalg.inv(A.T @ A), A[:5]) * sigma2)
+    np.testing.assert_allclose(std, expected, rtol=1e-9)
+
+
+def test_unknown_interaction_feature_is_refused():
+    X = make_design(SPACE, "lhs", n=30, seed=19).points
+    with pytest.raises(ValueError, match="unknown feature 'damping'"):
+        QuadraticSurrogate(form="interaction", interaction_features=["k", "damping"]).fit(X, np.ones(30))
