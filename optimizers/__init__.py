@@ -1,1 +1,56 @@
-"""placeholder"""
+"""Optimisers: SQP, alpha-sweep Pareto fronts, cvxpy certificates and sparse fits, refinement.
+
+Every optimiser returns :class:`OptResult`.  Registry: :data:`METHODS`.
+"""
+
+from optimizers.certify import Certificate, certify, moment_relaxation
+from optimizers.polynomial import Polynomial
+from optimizers.problem import (
+    BatchEvaluator,
+    Constraint,
+    EvaluatorResponse,
+    FunctionResponse,
+    Problem,
+    Response,
+    SurrogateResponse,
+    WeightedResponse,
+)
+from optimizers.refine import Confirmation, Refinement, RefinementStep, confirm, direct_optimize, refine
+from optimizers.result import STATUS, OptResult, StartSpread
+from optimizers.sparse import SparseFit, lasso_select
+from optimizers.sqp import METHODS, kkt, minimize
+from optimizers.sweep import Sweep, SweepPoint, alpha_sweep, hypervolume_2d, nondominated
+
+__all__ = [
+    "METHODS",
+    "STATUS",
+    "minimize",
+    "kkt",
+    "OptResult",
+    "StartSpread",
+    "Problem",
+    "Response",
+    "FunctionResponse",
+    "SurrogateResponse",
+    "EvaluatorResponse",
+    "BatchEvaluator",
+    "WeightedResponse",
+    "Constraint",
+    "Polynomial",
+    "alpha_sweep",
+    "Sweep",
+    "SweepPoint",
+    "hypervolume_2d",
+    "nondominated",
+    "certify",
+    "moment_relaxation",
+    "Certificate",
+    "lasso_select",
+    "SparseFit",
+    "confirm",
+    "refine",
+    "direct_optimize",
+    "Confirmation",
+    "Refinement",
+    "RefinementStep",
+]

@@ -11,7 +11,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.linear_model import LinearRegression
 from sklearn.preprocessing import PolynomialFeatures
-from sklearn.utils.validation import check_is_fitted, validate_data
+from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
 from doe.models import FORMS, PolynomialModel
 from doeflow.errors import DesignError
@@ -115,13 +115,19 @@ class QuadraticSurrogate(RegressorMixin, BaseEstimator):
             return [str(n) for n in self.feature_names_in_]
         return [f"x{i}" for i in range(self.n_features_in_)]
 
-    def fit(self, X, y):
-        """Least squares on the model matrix in coded units.  Returns ``self``."""
+    def fit(self, X, y, sample_weight=None):
+        """(Weighted) least squares on the model matrix in coded units.  Returns ``self``.
+
+        ``sample_weight`` gives a local (moving least squares) fit, as the sequential
+        refinement uses; zero weights drop points.
+        """
         if self.on_rank_deficient not in ("warn", "raise"):
             raise ValueError(f"on_rank_deficient: unknown value {self.on_rank_deficient!r}; valid: warn, raise")
         X, y = validate_data(self, X, y, y_numeric=True)
+        weights = _check_sample_weight(sample_weight, X)
         model = self._model(X.shape[1])
-        self.center_, self.half_range_ = _input_scaling(X, self.input_bounds)
+        # Scale from the points that count: zero weight is the same as leaving a point out.
+        self.center_, self.half_range_ = _input_scaling(X[weights > 0] if np.any(weights > 0) else X, self.input_bounds)
         U = (X - self.center_) / self.half_range_
         self.poly_ = PolynomialFeatures(degree=model.degree, include_bias=True).fit(U)
         # Columns of the full expansion that belong to the form.
@@ -138,27 +144,30 @@ class QuadraticSurrogate(RegressorMixin, BaseEstimator):
         self.term_names_ = names
         self.columns_ = np.array([lookup[tuple(row)] for row in powers])
         design = self._design_matrix(U)
-        sv = np.linalg.svd(design, compute_uv=False)
+        root = np.sqrt(weights)
+        weighted = design * root[:, None]
+        sv = np.linalg.svd(weighted, compute_uv=False)
         tol = sv[0] * max(design.shape) * np.finfo(float).eps if sv.size and sv[0] > 0 else 0.0
         self.rank_ = int(np.sum(sv > tol))
         n_terms = len(names)
+        n_used = int(np.count_nonzero(weights))
         if self.rank_ < n_terms:
             message = (
                 f"the design estimates {self.rank_} of the model's {n_terms} terms "
-                f"(rank {self.rank_} < {n_terms} terms, {design.shape[0]} samples)"
+                f"(rank {self.rank_} < {n_terms} terms, {n_used} samples)"
             )
             if self.on_rank_deficient == "raise":
                 raise DesignError(message)
             warnings.warn(message + "; fitting the minimum-norm least-squares solution", RankDeficientWarning, stacklevel=2)
-        self.regressor_ = LinearRegression(fit_intercept=False).fit(design, y)
+        self.regressor_ = LinearRegression(fit_intercept=False).fit(design, y, sample_weight=weights)
         self.coef_ = np.asarray(self.regressor_.coef_, dtype=float).ravel()
         constant = [i for i, row in enumerate(powers) if not row.any()]
         self.intercept_ = float(self.coef_[constant[0]]) if constant else 0.0
-        residuals = y - design @ self.coef_
-        self.n_samples_fit_ = design.shape[0]
-        self.residual_dof_ = design.shape[0] - self.rank_
+        residuals = (y - design @ self.coef_) * root
+        self.n_samples_fit_ = n_used
+        self.residual_dof_ = n_used - self.rank_
         self.sigma2_ = float(residuals @ residuals / self.residual_dof_) if self.residual_dof_ > 0 else float("nan")
-        self.gram_pinv_ = np.linalg.pinv(design.T @ design)
+        self.gram_pinv_ = np.linalg.pinv(weighted.T @ weighted)
         return self
 
     # ------------------------------------------------------------------ evaluation
@@ -226,33 +235,37 @@ class QuadraticSurrogate(RegressorMixin, BaseEstimator):
     def coefficients(self, units: str = "coded") -> dict[str, float]:
         """Coefficients by term name, in ``coded`` or ``natural`` units.
 
-        Natural-unit coefficients multiply monomials of the raw factors; the forms are
-        closed under the affine change of variables, so both use the same term set.
+        Natural-unit coefficients multiply monomials of the raw factors.  The full forms
+        are closed under the affine change of variables, so both use the same terms; a
+        sparse term set may gain lower-order terms in natural units.
         """
         check_is_fitted(self)
         if units == "coded":
             return dict(zip(self.term_names_, self.coef_.tolist()))
         if units != "natural":
             raise ValueError("units: valid values are coded, natural")
-        return dict(zip(self.term_names_, self._natural_coefficients().tolist()))
+        return {self._term_name(key): value for key, value in self._natural_coefficients().items()}
 
-    def _natural_coefficients(self) -> np.ndarray:
+    def _term_name(self, key: tuple[int, ...]) -> str:
+        parts = []
+        for name, power in zip(self._feature_labels(), key):
+            if power == 1:
+                parts.append(name)
+            elif power > 1:
+                parts.append(f"{name}^{power}")
+        return "*".join(parts) or "1"
+
+    def _natural_coefficients(self) -> dict[tuple[int, ...], float]:
         # u = (x - m) / h, so u^p = sum_q C(p, q) x^q (-m)^(p-q) / h^p.
-        index = {tuple(row): i for i, row in enumerate(self.powers_)}
-        out = np.zeros(len(self.powers_))
+        out: dict[tuple[int, ...], float] = {tuple(int(v) for v in row): 0.0 for row in self.powers_}
         for coef, row in zip(self.coef_, self.powers_):
-            ranges = [range(p + 1) for p in row]
-            for q in product(*ranges):
+            for q in product(*[range(p + 1) for p in row]):
                 factor = 1.0
                 for j, (p, qj) in enumerate(zip(row, q)):
-                    factor *= math.comb(p, qj) * (-self.center_[j]) ** (p - qj) / self.half_range_[j] ** p
-                key = tuple(q)
-                if key not in index:
-                    if factor * coef != 0.0:
-                        raise RuntimeError(f"term {key} outside the form (kept terms are not hierarchical)")
-                    continue
-                out[index[key]] += coef * factor
-        return out
+                    factor *= math.comb(int(p), qj) * (-self.center_[j]) ** (int(p) - qj) / self.half_range_[j] ** int(p)
+                key = tuple(int(v) for v in q)
+                out[key] = out.get(key, 0.0) + coef * factor
+        return out  # the fitted terms first, in their order, then any the expansion adds
 
     def equation(self, response: str = "y", digits: int = 3) -> str:
         """The fitted polynomial in natural units, written like the source's Eq. 6-2."""

@@ -1,0 +1,300 @@
+"""Optimisation problems over a design space.
+
+Everything inside the optimisers works in the space's coded units ``u`` in ``[-1, 1]``
+(well scaled whatever the factors' magnitudes); results come back in natural units.
+
+A *response* is a scalar function of ``u`` evaluated for a batch of points, with a
+gradient: a fitted surrogate (analytic gradients), a plain function, the simulator itself
+through a batched evaluator (finite differences, all perturbed points in one batch), or a
+weighted sum.  Polynomial responses also expose their exact polynomial, which the global
+certificates use.
+
+Constraints follow one sign convention: each bound becomes ``g(u) <= 0`` with its own
+name and multiplier (``lower - r(u) <= 0``, ``r(u) - upper <= 0``); the SciPy adapters
+convert at the boundary.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from doe.space import DesignSpace
+from doeflow.errors import ConfigError
+from optimizers.polynomial import Polynomial
+
+__all__ = [
+    "Response",
+    "FunctionResponse",
+    "SurrogateResponse",
+    "EvaluatorResponse",
+    "BatchEvaluator",
+    "WeightedResponse",
+    "Constraint",
+    "Problem",
+]
+
+
+class Response:
+    """A scalar response ``r(u)``; subclasses implement :meth:`values` and :meth:`gradients`."""
+
+    name: str
+
+    def values(self, U: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def gradients(self, U: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def polynomial(self) -> Polynomial | None:
+        """The exact polynomial in coded units, if the response is one."""
+        return None
+
+
+@dataclass
+class FunctionResponse(Response):
+    """A response given by callables on coded points ``(n, d) -> (n,)`` and ``-> (n, d)``.
+
+    Without ``grad`` the gradient is a central finite difference.
+    """
+
+    name: str
+    fun: Callable[[np.ndarray], np.ndarray]
+    grad: Callable[[np.ndarray], np.ndarray] | None = None
+    poly: Polynomial | None = None
+    step: float = 1e-6
+
+    def values(self, U):
+        return np.asarray(self.fun(np.atleast_2d(U)), dtype=float).reshape(-1)
+
+    def gradients(self, U):
+        U = np.atleast_2d(U)
+        if self.grad is not None:
+            return np.asarray(self.grad(U), dtype=float).reshape(U.shape)
+        return _central_difference(self.values, U, self.step)
+
+    def polynomial(self):
+        return self.poly
+
+
+def _central_difference(values: Callable[[np.ndarray], np.ndarray], U: np.ndarray, step: float) -> np.ndarray:
+    n, d = U.shape
+    plus = np.repeat(U, d, axis=0) + np.tile(np.eye(d) * step, (n, 1))
+    minus = np.repeat(U, d, axis=0) - np.tile(np.eye(d) * step, (n, 1))
+    both = values(np.vstack([plus, minus]))
+    return ((both[: n * d] - both[n * d:]) / (2 * step)).reshape(n, d)
+
+
+@dataclass
+class SurrogateResponse(Response):
+    """A fitted surrogate (``predict``, ``predict_gradient`` in natural units)."""
+
+    name: str
+    estimator: object
+    space: DesignSpace
+
+    def _natural(self, U):
+        return self.space.to_natural(np.atleast_2d(U))
+
+    def values(self, U):
+        return np.asarray(self.estimator.predict(self._natural(U)), dtype=float)
+
+    def gradients(self, U):
+        return np.asarray(self.estimator.predict_gradient(self._natural(U))) * self.space.half_ranges
+
+    def polynomial(self):
+        est = self.estimator
+        if not hasattr(est, "powers_") or not hasattr(est, "coef_") or not hasattr(est, "center_"):
+            return None
+        # The surrogate's own coding s = (x - c_s) / h_s; ours x = c + h u.
+        poly = Polynomial.from_arrays(est.powers_, est.coef_)
+        shift = (self.space.centers - est.center_) / est.half_range_
+        gain = self.space.half_ranges / est.half_range_
+        return poly.substitute_affine(shift, gain)
+
+
+class BatchEvaluator:
+    """Evaluates a simulator on batches of coded points, caching and counting calls.
+
+    Parameters
+    ----------
+    evaluate : callable
+        ``DataFrame (natural units, factor columns) -> DataFrame (metrics)``.
+    space : DesignSpace
+    """
+
+    def __init__(self, evaluate: Callable[[pd.DataFrame], pd.DataFrame], space: DesignSpace) -> None:
+        self.evaluate = evaluate
+        self.space = space
+        self.cache: dict[tuple, dict[str, float]] = {}
+        self.n_simulations = 0
+        self.n_batches = 0
+
+    def metrics(self, U: np.ndarray) -> list[dict[str, float]]:
+        U = np.clip(np.atleast_2d(U), -1.0, 1.0)
+        keys = [tuple(np.round(u, 12)) for u in U]
+        missing = [i for i, k in enumerate(keys) if k not in self.cache]
+        unique: dict[tuple, int] = {}
+        for i in missing:
+            unique.setdefault(keys[i], i)
+        if unique:
+            rows = [U[i] for i in unique.values()]
+            frame = self.evaluate(self.space.to_natural(np.array(rows)))
+            self.n_simulations += len(rows)
+            self.n_batches += 1
+            for key, (_, row) in zip(unique, frame.iterrows()):
+                self.cache[key] = {k: float(v) for k, v in row.items()}
+        return [self.cache[k] for k in keys]
+
+    def response(self, metric: str, step: float = 1e-5) -> EvaluatorResponse:
+        return EvaluatorResponse(metric, self, step)
+
+
+@dataclass
+class EvaluatorResponse(Response):
+    """One metric of a :class:`BatchEvaluator`; gradients by central differences in one batch."""
+
+    name: str
+    evaluator: BatchEvaluator
+    step: float = 1e-5
+
+    def values(self, U):
+        return np.array([m[self.name] for m in self.evaluator.metrics(U)])
+
+    def gradients(self, U):
+        return _central_difference(self.values, np.atleast_2d(U), self.step)
+
+
+@dataclass
+class WeightedResponse(Response):
+    """``sum_i w_i (r_i(u) - offset_i) / scale_i``: the normalised weighted sum of a sweep."""
+
+    name: str
+    parts: tuple[tuple[float, Response, float, float], ...]
+
+    def values(self, U):
+        return sum(w * (r.values(U) - off) / sc for w, r, off, sc in self.parts)
+
+    def gradients(self, U):
+        return sum(w * r.gradients(U) / sc for w, r, off, sc in self.parts)
+
+    def polynomial(self):
+        out = None
+        for w, r, off, sc in self.parts:
+            p = r.polynomial()
+            if p is None:
+                return None
+            term = p.scale(w / sc, -w * off / sc)
+            out = term if out is None else out + term
+        return out
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """``lower <= response(u) <= upper`` (either side may be None)."""
+
+    response: Response
+    lower: float | None = None
+    upper: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.lower is None and self.upper is None:
+            raise ConfigError(f"constraint on {self.response.name}: give a lower or an upper bound")
+        for side in ("lower", "upper"):
+            value = getattr(self, side)
+            if value is not None and not math.isfinite(value):
+                raise ConfigError(f"constraint on {self.response.name}: {side} bound must be finite")
+        if self.lower is not None and self.upper is not None and not self.lower <= self.upper:
+            raise ConfigError(
+                f"constraint on {self.response.name}: empty range, lower {self.lower:g} > upper {self.upper:g}"
+            )
+
+    @property
+    def is_equality(self) -> bool:
+        return self.lower is not None and self.lower == self.upper
+
+    def parts(self) -> list[tuple[str, float, float]]:
+        """``(name, sign, bound)`` of each row ``sign * (r - bound) <= 0`` (``== 0`` for an equality)."""
+        if self.is_equality:
+            return [(f"{self.response.name} == {self.lower:.6g}", 1.0, self.lower)]
+        out = []
+        if self.lower is not None:
+            out.append((f"{self.response.name} >= {self.lower:.6g}", -1.0, self.lower))
+        if self.upper is not None:
+            out.append((f"{self.response.name} <= {self.upper:.6g}", 1.0, self.upper))
+        return out
+
+
+@dataclass
+class Problem:
+    """Minimise ``objective`` over ``space`` subject to ``constraints``."""
+
+    space: DesignSpace
+    objective: Response
+    constraints: Sequence[Constraint] = field(default_factory=tuple)
+    name: str = ""
+    _scales: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+
+    @property
+    def dim(self) -> int:
+        return self.space.dim
+
+    def inequality_names(self) -> list[str]:
+        return [name for c in self.constraints for name, _, _ in c.parts()]
+
+    def equality_mask(self) -> np.ndarray:
+        """Which rows of :meth:`inequalities` are equalities (``g == 0``)."""
+        return np.array([c.is_equality for c in self.constraints for _ in c.parts()], dtype=bool)
+
+    def violations(self, U: np.ndarray) -> np.ndarray:
+        """Constraint violation of each row, ``max(g, 0)`` (``|g|`` for equalities)."""
+        g = self.inequalities(U)
+        return np.where(self.equality_mask()[None, :], np.abs(g), np.maximum(g, 0.0))
+
+    def inequalities(self, U: np.ndarray) -> np.ndarray:
+        """All constraint rows ``g(u)`` (``<= 0``, or ``== 0`` for equalities), shape ``(n, rows)``."""
+        U = np.atleast_2d(U)
+        cols = []
+        for c in self.constraints:
+            r = c.response.values(U)
+            for _, sign, bound in c.parts():
+                cols.append(sign * (r - bound))
+        return np.column_stack(cols) if cols else np.zeros((U.shape[0], 0))
+
+    def inequality_jacobian(self, u: np.ndarray) -> np.ndarray:
+        """``dg/du`` at one point, shape ``(n_inequalities, d)``."""
+        rows = []
+        for c in self.constraints:
+            grad = c.response.gradients(np.atleast_2d(u))[0]
+            for _, sign, _ in c.parts():
+                rows.append(sign * grad)
+        return np.vstack(rows) if rows else np.zeros((0, self.dim))
+
+    def constraint_scales(self) -> np.ndarray:
+        """Typical size of each constraint row, to judge violations and activity relatively.
+
+        The larger of ``|bound|`` and the response's magnitude at the centre and the axis
+        points of the space (probed once, then cached), so a bound of zero still has a
+        meaningful scale.
+        """
+        if self._scales is None:
+            d = self.dim
+            probe = np.vstack([np.zeros(d), np.eye(d), -np.eye(d)])
+            scales = []
+            for c in self.constraints:
+                magnitude = float(np.max(np.abs(c.response.values(probe)))) if c.response is not None else 0.0
+                for _, _, bound in c.parts():
+                    scale = max(abs(bound), magnitude)
+                    scales.append(scale if scale > 0 else 1.0)
+            self._scales = np.asarray(scales)
+        return self._scales
+
+    def with_objective(self, objective: Response, name: str = "") -> Problem:
+        """The same space and constraints (and their scales) with another objective."""
+        problem = Problem(self.space, objective, tuple(self.constraints), name or self.name)
+        problem._scales = self._scales
+        return problem

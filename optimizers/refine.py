@@ -1,0 +1,206 @@
+"""Confirmation, sequential refinement and direct optimisation on the simulator.
+
+These work with callables, not with a simulator type: ``simulate(points) -> metrics``
+(natural units in, one row of metrics per point out), ``fit(X, Y) -> models`` and
+``problem_for(models) -> Problem``.  The pipeline supplies them.
+
+* :func:`confirm`: re-simulate an optimum and compare with the prediction.
+* :func:`refine`: the sequential RSM / trust-region loop.  While the confirmation error
+  of the objective or a constraint response exceeds the tolerance, add the confirmed
+  point and a few space-filling points in a box around it, refit locally, re-optimise.
+  The refit is a moving least-squares one: iteration ``k`` weights each point by
+  ``exp(-d^2 / 2 r_k^2)`` (``d`` its coded distance to the last optimum, ``r_k`` halving
+  each iteration, floor ``1e-3`` so every term stays estimable), which is what makes a
+  polynomial accurate where it matters.  Every iteration is recorded with its error.
+* :func:`direct_optimize`: the constrained optimum of the simulator itself (finite
+  differences in one batch per gradient), the comparison users ask for, with its cost in
+  simulations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from doe.design import make_design
+from doe.space import DesignSpace, Factor
+from optimizers.problem import BatchEvaluator, Constraint, Problem
+from optimizers.result import OptResult
+from optimizers.sqp import minimize
+
+__all__ = ["Confirmation", "RefinementStep", "Refinement", "confirm", "refine", "direct_optimize", "relative_error"]
+
+
+def relative_error(predicted: float, simulated: float) -> float:
+    scale = max(abs(simulated), 1e-300)
+    return abs(predicted - simulated) / scale
+
+
+@dataclass(frozen=True)
+class Confirmation:
+    x: dict[str, float]
+    predicted: dict[str, float]
+    simulated: dict[str, float]
+    relative_error: dict[str, float]
+
+    @property
+    def max_error(self) -> float:
+        return max(self.relative_error.values(), default=0.0)
+
+
+def confirm(
+    x: Mapping[str, float],
+    models: Mapping[str, Any],
+    simulate: Callable[[pd.DataFrame], pd.DataFrame],
+    responses: Sequence[str] | None = None,
+) -> Confirmation:
+    """Simulate ``x`` and compare each surrogate's prediction with the simulation."""
+    point = pd.DataFrame([dict(x)])
+    metrics = simulate(point).iloc[0]
+    names = list(responses) if responses is not None else list(models)
+    predicted = {r: float(models[r].predict(point)[0]) for r in names}
+    simulated = {k: float(v) for k, v in metrics.items()}
+    errors = {r: relative_error(predicted[r], simulated[r]) for r in names}
+    return Confirmation(dict(x), predicted, simulated, errors)
+
+
+@dataclass(frozen=True)
+class RefinementStep:
+    iteration: int
+    x: dict[str, float]
+    predicted: dict[str, float]
+    simulated: dict[str, float]
+    error: float  # largest relative error over the checked responses
+    n_points: int  # design points the surrogates were fitted on
+    success: bool
+
+
+@dataclass(frozen=True)
+class Refinement:
+    steps: tuple[RefinementStep, ...]
+    converged: bool
+    result: OptResult
+    models: dict[str, Any]
+    X: pd.DataFrame
+    Y: pd.DataFrame
+    message: str
+    confirmation: Confirmation = field(repr=False, default=None)  # type: ignore[assignment]
+
+    @property
+    def n_added(self) -> int:
+        return len(self.X) - self.steps[0].n_points if self.steps else 0
+
+
+def _local_points(space: DesignSpace, center: np.ndarray, radius: float, n: int, seed: int) -> pd.DataFrame:
+    """``n`` maximin LHS points in the box ``center +/- radius`` (coded), clipped to the space."""
+    if not radius > 0:
+        raise ValueError(f"radius must be > 0, got {radius}")
+    lo = np.clip(center - radius, -1, 1)  # a box of width >= radius even at a bound
+    hi = np.clip(center + radius, -1, 1)
+    box = DesignSpace(tuple(Factor(f"u{i}", float(a), float(b)) for i, (a, b) in enumerate(zip(lo, hi))))
+    coded = make_design(box, "lhs", n=max(n, 2), seed=seed, criterion="maximin").points.to_numpy()[:n]
+    return space.to_natural(coded)
+
+
+def refine(
+    space: DesignSpace,
+    X: pd.DataFrame,
+    Y: pd.DataFrame,
+    fit: Callable[..., dict[str, Any]],
+    problem_for: Callable[[dict[str, Any]], Problem],
+    simulate: Callable[[pd.DataFrame], pd.DataFrame],
+    check: Sequence[str],
+    *,
+    tolerance: float = 0.01,
+    max_iter: int = 4,
+    n_local: int = 3,
+    radius: float = 0.5,
+    seed: int = 0,
+    optimize_options: Mapping[str, Any] | None = None,
+) -> Refinement:
+    """Optimise on surrogates, confirm, and refine until the confirmation error is small.
+
+    Parameters
+    ----------
+    X, Y : DataFrame
+        Design points (factor columns) and their simulated metrics.
+    check : sequence of str
+        Responses whose confirmation error must be within ``tolerance`` (the objective and
+        the constrained responses).
+    fit : callable
+        ``fit(X, Y, weights) -> models``; ``weights`` is None for the first fit, then the
+        local weights of each point.
+    max_iter : int
+        Refinement iterations after the first optimum (0 = confirm only).
+    radius : float
+        Trust radius (coded units) of the first refinement; it halves each iteration.
+    """
+    options = dict(optimize_options or {})
+    X, Y = X.reset_index(drop=True), Y.reset_index(drop=True)
+    steps: list[RefinementStep] = []
+    center: np.ndarray | None = None
+    for iteration in range(max_iter + 1):
+        trust = radius * 0.5 ** max(iteration - 1, 0)
+        weights = None
+        if center is not None:
+            distance = np.linalg.norm(space.to_coded(X) - center, axis=1)
+            weights = np.maximum(np.exp(-0.5 * (distance / trust) ** 2), 1e-3)
+        models = fit(X, Y, weights)
+        problem = problem_for(models)
+        result = minimize(problem, doe_points=X, seed=seed + iteration, **options)
+        confirmation = confirm(result.x, models, simulate, check)
+        error = confirmation.max_error
+        steps.append(RefinementStep(iteration, result.x, confirmation.predicted, confirmation.simulated,
+                                    error, len(X), result.success))
+        if error <= tolerance or iteration == max_iter:
+            break
+        center = np.array(result.x_coded)
+        next_trust = radius * 0.5 ** iteration
+        new = pd.concat([pd.DataFrame([result.x]), _local_points(space, center, next_trust, n_local, seed + 101 * iteration)],
+                        ignore_index=True)[list(space.names)]
+        metrics = pd.concat([pd.DataFrame([confirmation.simulated]),
+                             simulate(new.iloc[1:].reset_index(drop=True))], ignore_index=True)
+        X = pd.concat([X, new], ignore_index=True)
+        Y = pd.concat([Y, metrics[Y.columns]], ignore_index=True)
+    converged = steps[-1].error <= tolerance
+    message = (
+        f"confirmed within {100 * tolerance:g} % after {len(steps) - 1} refinement iteration(s)"
+        if converged
+        else f"confirmation error {100 * steps[-1].error:.3g} % still above {100 * tolerance:g} % after "
+             f"{len(steps) - 1} iteration(s)"
+    )
+    return Refinement(tuple(steps), converged, result, models, X, Y, message, confirmation)
+
+
+def direct_optimize(
+    problem: Problem,
+    evaluator: BatchEvaluator,
+    starts: Sequence[Mapping[str, float]],
+    *,
+    method: str = "slsqp",
+    maxiter: int = 60,
+) -> OptResult:
+    """Optimise the simulator itself from the given starts (natural units).
+
+    The problem's responses should be :class:`~optimizers.problem.EvaluatorResponse` of
+    ``evaluator``; the result's ``extra`` records how many simulations it cost.
+    """
+    if not starts:
+        raise ValueError("direct_optimize needs at least one start")
+    before = evaluator.n_simulations
+    best: OptResult | None = None
+    total_nfev = total_nit = 0
+    for start in starts:
+        result = minimize(problem, method, x0=dict(start), n_starts=0, maxiter=maxiter)
+        total_nfev += result.nfev
+        total_nit += result.nit
+        better = best is None or (result.success and (not best.success or result.fun < best.fun)) or (
+            not best.success and not result.success and result.max_constraint_violation < best.max_constraint_violation
+        )
+        if better:
+            best = result
+    extra = dict(best.extra, n_simulations=evaluator.n_simulations - before, n_starts=len(starts))
+    return OptResult(**{**best.__dict__, "nfev": total_nfev, "nit": total_nit, "extra": extra})

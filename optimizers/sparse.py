@@ -1,0 +1,180 @@
+"""Sparse response surfaces: L1 (lasso) term selection solved with cvxpy.
+
+With few residual degrees of freedom (21 terms on 27 runs) a full polynomial fits noise.
+:func:`lasso_select` walks the lasso path ``min |y - Z b|^2 / 2n + lambda |b|_1`` over the
+standardised non-constant terms, refits each distinct support by ordinary least squares
+(the relaxed lasso) and scores it by its leave-one-out PRESS (exact, hat-matrix form).
+The chosen support is the smallest whose PRESS is within one standard error of the best
+(Breiman's one-standard-error rule; the error of PRESS comes from the spread of the
+squared leave-one-out residuals), so noise does not buy extra terms.  ``heredity`` adds every lower-order term
+a kept term contains (``k c^2`` keeps ``k``, ``c``, ``c^2``, ``k c``), which keeps the model
+meaningful in natural units.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from surrogates.quadratic import QuadraticSurrogate, RankDeficientWarning
+
+__all__ = ["SparseFit", "lasso_select"]
+
+
+@dataclass(frozen=True)
+class SparseFit:
+    form: str
+    terms: tuple[str, ...]
+    all_terms: tuple[str, ...]
+    lam: float
+    press: float
+    full_press: float
+    rmse_holdout: float | None
+    full_rmse_holdout: float | None
+    model: QuadraticSurrogate
+    path: tuple[tuple[float, int, float], ...]  # (lambda, support size, PRESS)
+
+    def to_dict(self) -> dict:
+        return {
+            "form": self.form,
+            "terms": list(self.terms),
+            "n_terms": len(self.terms),
+            "n_terms_full": len(self.all_terms),
+            "lambda": self.lam,
+            "press": self.press,
+            "full_press": self.full_press,
+            "rmse_holdout": self.rmse_holdout,
+            "full_rmse_holdout": self.full_rmse_holdout,
+        }
+
+
+def _loo_residuals(A: np.ndarray, y: np.ndarray) -> np.ndarray | None:
+    """Exact leave-one-out residuals ``e_i / (1 - h_ii)``, or None when undefined."""
+    if A.shape[1] >= A.shape[0]:
+        return None
+    Q, R = np.linalg.qr(A)
+    if np.min(np.abs(np.diag(R))) < 1e-10 * np.max(np.abs(np.diag(R))):
+        return None
+    beta = np.linalg.solve(R, Q.T @ y)
+    hat = np.sum(Q**2, axis=1)
+    if np.any(hat >= 1 - 1e-10):
+        return None
+    return (y - A @ beta) / (1 - hat)
+
+
+def _press(A: np.ndarray, y: np.ndarray) -> float:
+    loo = _loo_residuals(A, y)
+    return float("inf") if loo is None else float(np.sum(loo**2))
+
+
+def _closure(selected: set[int], powers: np.ndarray) -> set[int]:
+    """Add every term whose exponents are componentwise below a selected one's."""
+    out = set(selected)
+    for i in selected:
+        for j, row in enumerate(powers):
+            if np.all(row <= powers[i]):
+                out.add(j)
+    return out
+
+
+def lasso_select(
+    X,
+    y,
+    form: str = "quadratic",
+    interaction_features=None,
+    input_bounds=None,
+    X_holdout=None,
+    y_holdout=None,
+    n_lambdas: int = 40,
+    heredity: bool = True,
+    solver: str | None = None,
+) -> SparseFit:
+    """Select polynomial terms by the lasso path and leave-one-out PRESS.
+
+    Returns
+    -------
+    SparseFit
+        The selected terms, a :class:`QuadraticSurrogate` fitted on them, and the PRESS and
+        hold-out RMSE of the sparse and the full model.
+    """
+    import cvxpy as cp
+
+    y = np.asarray(y, dtype=float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RankDeficientWarning)
+        full = QuadraticSurrogate(form=form, interaction_features=interaction_features,
+                                  input_bounds=input_bounds).fit(X, y)
+    A = full.model_matrix(X)
+    names = list(full.term_names_)
+    constant = [i for i, row in enumerate(full.powers_) if not row.any()]
+    others = [i for i in range(A.shape[1]) if i not in constant]
+    Z = A[:, others]
+    mean, std = Z.mean(axis=0), Z.std(axis=0)
+    usable = std > 1e-12
+    Zs = (Z[:, usable] - mean[usable]) / std[usable]
+    yc = y - y.mean()
+    n = len(y)
+    beta = cp.Variable(Zs.shape[1])
+    lam = cp.Parameter(nonneg=True)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(yc - Zs @ beta) / (2 * n) + lam * cp.norm1(beta)))
+    lam_max = float(np.max(np.abs(Zs.T @ yc)) / n) if Zs.size else 0.0
+    grid = lam_max * np.logspace(0, -5, n_lambdas) if lam_max > 0 else np.array([0.0])
+    usable_index = [others[k] for k in np.flatnonzero(usable)]
+    seen: dict[frozenset, tuple[float, float]] = {}  # support -> (PRESS, its standard error)
+    path = []
+    candidates: dict[frozenset, float] = {}  # support -> first lambda reaching it
+    for value in grid:
+        lam.value = value
+        try:
+            prob.solve(solver=solver, warm_start=True) if solver else prob.solve(warm_start=True)
+        except cp.error.SolverError:
+            continue
+        if beta.value is None:
+            continue
+        b = np.asarray(beta.value)
+        threshold = 1e-6 * max(np.max(np.abs(b)), 1e-300)
+        chosen = {usable_index[k] for k in np.flatnonzero(np.abs(b) > threshold)}
+        support = set(constant) | chosen
+        if heredity:
+            support = _closure(support, full.powers_)
+        key = frozenset(support)
+        if key not in seen:
+            loo = _loo_residuals(A[:, sorted(support)], y)
+            if loo is None:
+                seen[key] = (float("inf"), float("inf"))
+            else:
+                squared = loo**2
+                seen[key] = (float(np.sum(squared)), float(np.sqrt(len(squared)) * np.std(squared)))
+        candidates.setdefault(key, float(value))
+        path.append((float(value), len(support), seen[key][0]))
+    finite = [k for k in candidates if np.isfinite(seen[k][0])]
+    if not finite:
+        raise RuntimeError("the lasso path gave no support with a defined leave-one-out error")
+    best_key = min(finite, key=lambda k: seen[k][0])
+    threshold = seen[best_key][0] + seen[best_key][1]
+    chosen_key = min((k for k in finite if seen[k][0] <= threshold), key=lambda k: (len(k), seen[k][0]))
+    best = (seen[chosen_key][0], len(chosen_key), candidates[chosen_key], chosen_key)
+    selected = [names[i] for i in sorted(best[3])]
+    model = QuadraticSurrogate(form=form, interaction_features=interaction_features,
+                               input_bounds=input_bounds, terms=selected).fit(X, y)
+
+    def holdout(est):
+        if X_holdout is None or y_holdout is None:
+            return None
+        err = np.asarray(y_holdout, dtype=float) - est.predict(X_holdout)
+        return float(np.sqrt(np.mean(err**2)))
+
+    return SparseFit(
+        form=form,
+        terms=tuple(selected),
+        all_terms=tuple(names),
+        lam=best[2],
+        press=best[0],
+        full_press=_press(A, y),
+        rmse_holdout=holdout(model),
+        full_rmse_holdout=holdout(full),
+        model=model,
+        path=tuple(path),
+    )

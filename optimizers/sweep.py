@@ -1,0 +1,200 @@
+"""Weighted alpha-sweep between two objectives (the source's Eq. 6-11) and its Pareto front.
+
+For each ``alpha`` the problem ``min (1 - alpha) f1~ + alpha f2~`` is solved under the
+common constraints, where each objective is normalised by the payoff table of the two
+single-objective optima::
+
+    fi~ = (fi - fi_utopia) / (fi_nadir - fi_utopia)
+
+with ``f1_utopia = f1(x1*)``, ``f1_nadir = f1(x2*)`` and likewise for f2 (so both run from
+0 to 1 between the two optima).  Each alpha starts from its neighbour's optimum and from
+seeded space-filling points.
+
+The output flags what a weighted sum cannot do well: dominated points, duplicates
+(several alphas landing on the same design) and gaps (a jump between neighbours, where
+the front is non-convex and no weight reaches it).  The 2-D hypervolume is computed
+against a stated reference point (default: the nadir plus 10 % of each range).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from optimizers.problem import Problem, Response, WeightedResponse
+from optimizers.result import OptResult
+from optimizers.sqp import minimize
+
+__all__ = ["SweepPoint", "Sweep", "alpha_sweep", "hypervolume_2d", "nondominated"]
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    alpha: float
+    x: dict[str, float]
+    f1: float
+    f2: float
+    f1_normalised: float
+    f2_normalised: float
+    success: bool
+    dominated: bool
+    duplicate_of: float | None  # the alpha whose point this repeats
+    result: OptResult
+
+
+@dataclass(frozen=True)
+class Sweep:
+    objectives: tuple[str, str]
+    points: tuple[SweepPoint, ...]
+    utopia: tuple[float, float]
+    nadir: tuple[float, float]
+    reference: tuple[float, float]
+    hypervolume: float
+    gaps: tuple[tuple[float, float], ...]  # alpha pairs between which the front jumps
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        for p, point in zip(data["points"], self.points):
+            p["result"] = point.result.to_dict()
+        return data
+
+
+def nondominated(f: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+    """Mask of the points of ``f`` (n, 2) that no other point dominates (minimisation)."""
+    n = len(f)
+    keep = np.ones(n, dtype=bool)
+    for i in range(n):
+        better_eq = np.all(f <= f[i] + tol, axis=1)
+        strictly = np.any(f < f[i] - tol, axis=1)
+        if np.any(better_eq & strictly):
+            keep[i] = False
+    return keep
+
+
+def hypervolume_2d(f: np.ndarray, reference: Sequence[float]) -> float:
+    """Area dominated by the points ``f`` (n, 2) and bounded by ``reference`` (minimisation)."""
+    ref = np.asarray(reference, dtype=float)
+    pts = np.asarray(f, dtype=float)
+    pts = pts[np.all(pts < ref, axis=1)]
+    if not len(pts):
+        return 0.0
+    pts = pts[nondominated(pts)]
+    pts = pts[np.argsort(pts[:, 0])]
+    area, previous_f2 = 0.0, ref[1]
+    for f1, f2 in pts:
+        if f2 < previous_f2:
+            area += (ref[0] - f1) * (previous_f2 - f2)
+            previous_f2 = f2
+    return float(area)
+
+
+def alpha_sweep(
+    problem: Problem,
+    objective2: Response,
+    alphas: Sequence[float] | None = None,
+    *,
+    n_starts: int = 4,
+    seed: int | None = 0,
+    doe_points=None,
+    reference: Sequence[float] | None = None,
+    method: str = "slsqp",
+    endpoints: tuple[OptResult, OptResult] | None = None,
+) -> Sweep:
+    """Sweep ``(1 - alpha) f1~ + alpha f2~`` with ``f1 = problem.objective``.
+
+    Parameters
+    ----------
+    problem : Problem
+        Holds the space, ``f1`` and the constraints (shared by every alpha).
+    objective2 : Response
+        ``f2``.
+    alphas : sequence of float
+        Default ``0, 0.1, ..., 1``.
+    endpoints : (OptResult, OptResult), optional
+        Already computed single-objective optima of f1 and f2 (reused, not re-solved).
+    reference : (float, float), optional
+        Hypervolume reference point in raw objective units.
+    """
+    alphas = np.linspace(0.0, 1.0, 11) if alphas is None else np.asarray(alphas, dtype=float)
+    if np.any(alphas < 0) or np.any(alphas > 1):
+        raise ValueError("alphas must lie in [0, 1]")
+    f1, f2 = problem.objective, objective2
+    p2 = problem.with_objective(f2, problem.name)
+    if endpoints is None:
+        opt1 = minimize(problem, method, doe_points=doe_points, n_starts=n_starts, seed=seed)
+        opt2 = minimize(p2, method, doe_points=doe_points, n_starts=n_starts, seed=seed)
+    else:
+        opt1, opt2 = endpoints
+    u1, u2 = np.array(opt1.x_coded)[None, :], np.array(opt2.x_coded)[None, :]
+    utopia = (float(f1.values(u1)[0]), float(f2.values(u2)[0]))
+    nadir = (float(f1.values(u2)[0]), float(f2.values(u1)[0]))
+    notes = []
+    spans = []
+    for i, (lo, hi) in enumerate(zip(utopia, nadir)):
+        span = hi - lo
+        if not span > 1e-12 * max(abs(lo), abs(hi), 1e-300):
+            notes.append(f"objective {i + 1} barely changes between the two optima: the objectives do not conflict")
+            span = max(abs(lo), 1e-300)
+        spans.append(span)
+    points = []
+    previous_x = None
+    for alpha in alphas:
+        weighted = WeightedResponse(
+            f"sweep[{alpha:.3g}]",
+            ((1.0 - alpha, f1, utopia[0], spans[0]), (alpha, f2, utopia[1], spans[1])),
+        )
+        sub = problem.with_objective(weighted, f"alpha={alpha:.3g}")
+        starts = previous_x if previous_x is not None else None
+        result = minimize(sub, method, x0=starts, doe_points=doe_points, n_starts=n_starts, seed=seed)
+        # Keep the endpoints' own optima where they are better (same problem at alpha 0 / 1).
+        for end_alpha, end in ((0.0, opt1), (1.0, opt2)):
+            if alpha == end_alpha and end.success and (not result.success or end.fun < result.fun - 1e-12):
+                result = minimize(sub, method, x0=end.x, n_starts=0)
+        u = np.array(result.x_coded)[None, :]
+        v1, v2 = float(f1.values(u)[0]), float(f2.values(u)[0])
+        points.append([alpha, result, v1, v2])
+        if result.success:
+            previous_x = result.x
+    values = np.array([[p[2], p[3]] for p in points])
+    ok = np.array([p[1].success for p in points])
+    mask = np.zeros(len(points), dtype=bool)
+    if ok.any():
+        mask[ok] = nondominated(values[ok], tol=1e-12 * np.max(np.abs(values[ok])))
+    norm = (values - np.array(utopia)) / np.array(spans)
+    final = []
+    duplicate_of: list[float | None] = []
+    for i, (alpha, result, v1, v2) in enumerate(points):
+        dup = None
+        for j in range(i):
+            if points[j][1].success and result.success and np.max(np.abs(norm[i] - norm[j])) < 1e-6:
+                dup = float(points[j][0])
+                break
+        duplicate_of.append(dup)
+        final.append(SweepPoint(float(alpha), result.x, v1, v2, float(norm[i, 0]), float(norm[i, 1]),
+                                bool(result.success), bool(not mask[i]), dup, result))
+    # Gaps: a jump between neighbouring distinct points much larger than the even spacing.
+    distinct = [i for i in range(len(final)) if final[i].success and duplicate_of[i] is None]
+    gaps = []
+    if len(distinct) >= 2:
+        steps = [np.linalg.norm(norm[b] - norm[a]) for a, b in zip(distinct[:-1], distinct[1:])]
+        even = np.sqrt(2.0) / max(len(alphas) - 1, 1)
+        for (a, b), step in zip(zip(distinct[:-1], distinct[1:]), steps):
+            if step > 3 * even:
+                gaps.append((float(final[a].alpha), float(final[b].alpha)))
+    if gaps:
+        pairs = ", ".join(f"alpha {a:g} to {b:g}" for a, b in gaps)
+        notes.append(
+            f"the front jumps between {pairs}: a weighted sum cannot reach the non-convex (concave) parts "
+            "of a front, so designs there are missing"
+        )
+    if any(d is not None for d in duplicate_of):
+        notes.append("several alphas give the same design (flagged duplicate_of)")
+    if reference is None:
+        reference = (nadir[0] + 0.1 * spans[0], nadir[1] + 0.1 * spans[1])
+    front = values[ok & mask] if ok.any() else np.zeros((0, 2))
+    hv = hypervolume_2d(front, reference)
+    return Sweep((f1.name, f2.name), tuple(final), utopia, nadir, tuple(float(r) for r in reference), hv,
+                 tuple(gaps), tuple(notes))
