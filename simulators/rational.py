@@ -138,10 +138,14 @@ class Rational:
             return False
         poles = self.poles()
         scale = max(1.0, float(np.max(np.abs(poles)))) if poles.size else 1.0
-        axis_tol = 1e-7 * scale
-        if np.any(poles.real > axis_tol):
+        # On the imaginary axis is a relative notion (|Re p| small against |p|): a slow real
+        # pole like -3e-4 beside -3e3 is stable, not marginal.  Only poles indistinguishable
+        # from the origin use the absolute scale.
+        at_origin = np.abs(poles) <= 1e-12 * scale
+        on_axis_mask = at_origin | (np.abs(poles.real) <= 1e-7 * np.abs(poles))
+        if np.any((poles.real > 0) & ~on_axis_mask):
             return False
-        on_axis = poles[np.abs(poles.real) <= axis_tol]
+        on_axis = poles[on_axis_mask]
         for p in on_axis:
             if np.sum(np.abs(on_axis - p) <= 1e-6 * scale) > 1:
                 return False  # a repeated pole on the imaginary axis
@@ -201,6 +205,11 @@ def _nonnegative_real_part_on_axis(num: np.ndarray, den: np.ndarray) -> bool:
     probes += [1e-3, 1.0, 1e3, 1e6, -1.0, -1e3]
     w = np.asarray(probes)
     values = np.polyval(product, w)
-    # Compare against the size of the terms being summed, not against zero.
-    magnitude = np.polyval(np.abs(product), np.abs(w))
+    # Tolerance: the larger of the product's size |N(jw)| |D(jw)| (so a lossless network,
+    # Re Q = 0 from rounded coefficients, passes) and the rounding scale of evaluating the
+    # expanded polynomial (which matters where N(jw) vanishes).
+    magnitude = np.maximum(
+        np.abs(np.polyval(n_jw, w)) * np.abs(np.polyval(d_jw, w)),
+        np.polyval(np.abs(product), np.abs(w)),
+    )
     return bool(np.all(values >= -1e-9 * magnitude))
