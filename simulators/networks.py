@@ -57,13 +57,17 @@ class Network:
     def inerters(self) -> tuple[Inerter, ...]:
         return tuple(leaf for leaf in self.leaves() if isinstance(leaf, Inerter))
 
-    def admittance(self, values: Mapping[str, float]) -> Rational:
-        """``Q(s)`` with the parameters set to ``values``."""
+    def admittance(self, values: Mapping[str, float], cancel: bool = True) -> Rational:
+        """``Q(s)`` with the parameters set to ``values``.
+
+        ``cancel=False`` keeps the common factors that series connections create (exact
+        arithmetic, no root finding); the passivity check uses that form.
+        """
         raise NotImplementedError
 
     def is_positive_real(self, values: Mapping[str, float]) -> bool:
         """Whether ``Q(s)`` is positive-real for these values (passivity)."""
-        return self.admittance(values).is_positive_real()
+        return self.admittance(values, cancel=False).is_positive_real()
 
     def expression(self) -> str:
         """The canonical expression; :func:`parse_network` reads it back."""
@@ -108,24 +112,24 @@ class Element(Network):
 class Spring(Element):
     kind: ClassVar[str] = "spring"
 
-    def admittance(self, values):
-        return Rational.make([self._number(values)], [1.0, 0.0])
+    def admittance(self, values, cancel=True):
+        return Rational.make([self._number(values)], [1.0, 0.0], cancel)
 
 
 @dataclass(frozen=True)
 class Damper(Element):
     kind: ClassVar[str] = "damper"
 
-    def admittance(self, values):
-        return Rational.make([self._number(values)], [1.0])
+    def admittance(self, values, cancel=True):
+        return Rational.make([self._number(values)], [1.0], cancel)
 
 
 @dataclass(frozen=True)
 class Inerter(Element):
     kind: ClassVar[str] = "inerter"
 
-    def admittance(self, values):
-        return Rational.make([self._number(values), 0.0], [1.0])
+    def admittance(self, values, cancel=True):
+        return Rational.make([self._number(values), 0.0], [1.0], cancel)
 
 
 @dataclass(frozen=True)
@@ -151,10 +155,10 @@ class Series(_Composite):
 
     kind: ClassVar[str] = "series"
 
-    def admittance(self, values):
-        result = self.children[0].admittance(values)
+    def admittance(self, values, cancel=True):
+        result = self.children[0].admittance(values, cancel)
         for child in self.children[1:]:
-            result = result.series(child.admittance(values))
+            result = result.series(child.admittance(values, cancel), cancel)
         return result
 
     def realise(self, builder, top, bottom, prefix="node"):
@@ -170,10 +174,10 @@ class Parallel(_Composite):
 
     kind: ClassVar[str] = "parallel"
 
-    def admittance(self, values):
-        result = self.children[0].admittance(values)
+    def admittance(self, values, cancel=True):
+        result = self.children[0].admittance(values, cancel)
         for child in self.children[1:]:
-            result = result + child.admittance(values)
+            result = result.add(child.admittance(values, cancel), cancel)
         return result
 
     def realise(self, builder, top, bottom, prefix="node"):

@@ -7,6 +7,7 @@ parallel admittances add, series admittances combine as ``Y1 Y2 / (Y1 + Y2)``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,31 +30,58 @@ def trim(coefficients: np.ndarray) -> np.ndarray:
     return c[nonzero[0]:]
 
 
+def _close(a: complex, b: complex, scale: float) -> bool:
+    """Roots that coincide to the precision ``np.roots`` gives repeated roots (~sqrt(eps))."""
+    return abs(a - b) <= 1e-5 * max(abs(a), abs(b)) or max(abs(a), abs(b)) <= 1e-12 * scale
+
+
 def _cancel_common_roots(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Remove common factors of ``num`` and ``den`` (numerically, by pairing roots)."""
-    # Exact factors of s first: trailing zeros in both.
+    """Remove common factors of ``num`` and ``den`` (for a tidy representation).
+
+    Exact factors of ``s`` go first.  Other roots are grouped into clusters (a repeated
+    root comes back from ``np.roots`` split by ~sqrt(eps), its copies spread around the
+    true root, whose mean they recover to rounding); the common multiplicity of matching
+    clusters is divided out with ``polydiv``.  Only the display relies on this:
+    :meth:`Rational.is_positive_real` is exact on uncancelled polynomials too.
+    """
     while num.size > 1 and den.size > 1 and num[-1] == 0.0 and den[-1] == 0.0:
         num, den = num[:-1], den[:-1]
     if num.size < 2 or den.size < 2:
         return num, den
-    num_roots = list(np.roots(num))
-    den_roots = list(np.roots(den))
-    kept_num: list[complex] = []
-    for r in num_roots:
-        match = None
-        for i, q in enumerate(den_roots):
-            if abs(r - q) <= 1e-6 * max(1.0, abs(r), abs(q)):
-                match = i
+    den_roots, num_roots = np.roots(den), np.roots(num)
+    scale = max([1.0] + [abs(r) for r in den_roots])
+    den_clusters = _clusters(den_roots, scale)
+    common: list[complex] = []
+    for cluster in _clusters(num_roots, scale):
+        z = complex(np.mean(cluster))
+        for other in den_clusters:
+            p = complex(np.mean(other))
+            if _close(z, p, scale):
+                common += [p] * min(len(cluster), len(other))
                 break
-        if match is None:
-            kept_num.append(r)
-        else:
-            den_roots.pop(match)
-    if len(kept_num) == len(num_roots):
+    if not common:
         return num, den
-    new_num = num[0] * np.real_if_close(np.poly(kept_num)) if kept_num else num[:1].copy()
-    new_den = den[0] * np.real_if_close(np.poly(den_roots)) if den_roots else den[:1].copy()
-    return np.real(np.atleast_1d(new_num)), np.real(np.atleast_1d(new_den))
+    factor = np.real(np.poly(common))
+    return _chop(np.polydiv(num, factor)[0]), _chop(np.polydiv(den, factor)[0])
+
+
+def _chop(c: np.ndarray) -> np.ndarray:
+    """Zero coefficients that are rounding noise of a division (below 1e-13 of the largest)."""
+    c = np.asarray(c, dtype=float).copy()
+    c[np.abs(c) <= 1e-13 * np.max(np.abs(c))] = 0.0
+    return trim(c)
+
+
+def _clusters(roots: np.ndarray, scale: float) -> list[list[complex]]:
+    clusters: list[list[complex]] = []
+    for r in roots:
+        for c in clusters:
+            if _close(r, c[0], scale):
+                c.append(r)
+                break
+        else:
+            clusters.append([r])
+    return clusters
 
 
 @dataclass(frozen=True)
@@ -92,13 +120,17 @@ class Rational:
         """``deg(den) - deg(num)``."""
         return (self.den.size - 1) - (self.num.size - 1)
 
-    def __add__(self, other: Rational) -> Rational:
+    def add(self, other: Rational, cancel: bool = True) -> Rational:
+        """Parallel connection: admittances add."""
         return Rational.make(
             np.polyadd(np.polymul(self.num, other.den), np.polymul(other.num, self.den)),
             np.polymul(self.den, other.den),
+            cancel,
         )
 
-    def series(self, other: Rational) -> Rational:
+    __add__ = add
+
+    def series(self, other: Rational, cancel: bool = True) -> Rational:
         """Admittance of two admittances in series: ``Y1 Y2 / (Y1 + Y2)``.
 
         An open element (zero admittance) in series opens the whole branch.
@@ -108,6 +140,7 @@ class Rational:
         return Rational.make(
             np.polymul(self.num, other.num),
             np.polyadd(np.polymul(self.num, other.den), np.polymul(other.num, self.den)),
+            cancel,
         )
 
     def __call__(self, s):
@@ -124,10 +157,12 @@ class Rational:
     def is_positive_real(self) -> bool:
         """Whether the function is positive-real (the admittance of a passive network).
 
-        Checks, for the reduced function: relative degree in {-1, 0, 1} with a positive
-        leading ratio, no pole in the open right half-plane, poles on the imaginary axis
-        simple with real positive residues, and ``Re Q(j w) >= 0`` for every real ``w``
-        (exactly, through the real roots of the even polynomial ``Re N(jw) D(-jw)``).
+        Checks relative degree in {-1, 0, 1} with a positive leading ratio, no pole in the
+        open right half-plane, poles on the imaginary axis simple with real positive
+        residues, and ``Re Q(j w) >= 0`` for every real ``w`` (through the real roots of
+        the even polynomial ``Re N(jw) D(-jw)``).  None of this needs common factors to
+        be cancelled: a factor ``C`` multiplies ``N(jw) conj(D(jw))`` by ``|C(jw)|^2 >= 0``,
+        and poles are counted net of the numerator's roots at the same place.
         """
         if self.is_zero():
             return True
@@ -136,20 +171,28 @@ class Rational:
             return False
         if self.relative_degree != 0 and num[0] / den[0] <= 0:
             return False
-        poles = self.poles()
-        scale = max(1.0, float(np.max(np.abs(poles)))) if poles.size else 1.0
-        # On the imaginary axis is a relative notion (|Re p| small against |p|): a slow real
-        # pole like -3e-4 beside -3e3 is stable, not marginal.  Only poles indistinguishable
-        # from the origin use the absolute scale.
-        at_origin = np.abs(poles) <= 1e-12 * scale
-        on_axis_mask = at_origin | (np.abs(poles.real) <= 1e-7 * np.abs(poles))
-        if np.any((poles.real > 0) & ~on_axis_mask):
-            return False
-        on_axis = poles[on_axis_mask]
-        for p in on_axis:
-            if np.sum(np.abs(on_axis - p) <= 1e-6 * scale) > 1:
+        den_roots = self.poles()
+        num_roots = self.zeros()
+        scale = max([1.0] + [abs(r) for r in den_roots])
+        for cluster in _clusters(den_roots, scale):
+            p = complex(np.mean(cluster))
+            order = len(cluster) - sum(1 for z in num_roots if _close(z, p, scale))
+            if order <= 0:
+                continue  # a common factor, not a pole of Q
+            at_origin = abs(p) <= 1e-12 * scale
+            on_axis = at_origin or abs(p.real) <= 1e-7 * abs(p)
+            if not on_axis:
+                if p.real > 0:
+                    return False  # a pole in the right half-plane
+                continue
+            if order > 1:
                 return False  # a repeated pole on the imaginary axis
-            residue = np.polyval(num, p) / np.polyval(np.polyder(den), p)
+            # Residue of a simple pole behind m common factors (L'Hopital on N/D).
+            m = len(cluster) - 1
+            p = 0j if at_origin else p
+            n_m = np.polyval(np.polyder(num, m), p) / math.factorial(m) if m else np.polyval(num, p)
+            d_m = np.polyval(np.polyder(den, m + 1), p) / math.factorial(m + 1)
+            residue = n_m / d_m
             if residue.real <= 0 or abs(residue.imag) > 1e-6 * max(1.0, abs(residue)):
                 return False
         return _nonnegative_real_part_on_axis(num, den)
@@ -205,11 +248,11 @@ def _nonnegative_real_part_on_axis(num: np.ndarray, den: np.ndarray) -> bool:
     probes += [1e-3, 1.0, 1e3, 1e6, -1.0, -1e3]
     w = np.asarray(probes)
     values = np.polyval(product, w)
-    # Tolerance: the larger of the product's size |N(jw)| |D(jw)| (so a lossless network,
-    # Re Q = 0 from rounded coefficients, passes) and the rounding scale of evaluating the
-    # expanded polynomial (which matters where N(jw) vanishes).
-    magnitude = np.maximum(
-        np.abs(np.polyval(n_jw, w)) * np.abs(np.polyval(d_jw, w)),
-        np.polyval(np.abs(product), np.abs(w)),
-    )
+    # Norm-wise tolerance: rounding in a coefficient is relative to the polynomial's largest
+    # one, so compare with max|n| sum|w|^i * max|d| sum|w|^j.  A lossless network
+    # (Re Q = 0 from rounded coefficients) passes; a negative element violates by O(1).
+    def coefficient_scale(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return np.max(np.abs(c)) * np.polyval(np.ones(c.size), np.abs(x))
+
+    magnitude = coefficient_scale(num, w) * coefficient_scale(den, w)
     return bool(np.all(values >= -1e-9 * magnitude))
