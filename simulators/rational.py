@@ -65,6 +65,30 @@ def _cancel_common_roots(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, 
     return _chop(np.polydiv(num, factor)[0]), _chop(np.polydiv(den, factor)[0])
 
 
+def _verified_cancel(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cancel common factors, keeping the reduced form only if it is the same function.
+
+    Checked at frequencies spanning the roots' scale; when roots are too close to tell a
+    common factor from two distinct ones, the exact uncancelled form is kept.
+    """
+    n2, d2 = _cancel_common_roots(num, den)
+    if n2.size == num.size and d2.size == den.size:
+        return num, den
+    roots = np.concatenate([np.roots(num), np.roots(den)]) if num.size > 1 else np.roots(den)
+    magnitudes = np.abs(roots[np.abs(roots) > 0])
+    lo = float(np.min(magnitudes)) if magnitudes.size else 1.0
+    hi = float(np.max(magnitudes)) if magnitudes.size else 1.0
+    # Probes in the right half-plane, clear of the imaginary-axis poles of lossless branches.
+    s = np.geomspace(lo / 10, hi * 10, 31) * (0.3 + 1j)
+    with np.errstate(all="ignore"):
+        exact = np.polyval(num, s) / np.polyval(den, s)
+        reduced = np.polyval(n2, s) / np.polyval(d2, s)
+        error = np.abs(reduced - exact) / np.maximum(np.abs(exact), 1e-300)
+    if np.all(np.isfinite(error)) and np.max(error) <= 1e-9:
+        return n2, d2
+    return num, den
+
+
 def _chop(c: np.ndarray) -> np.ndarray:
     """Zero coefficients that are rounding noise of a division (below 1e-13 of the largest)."""
     c = np.asarray(c, dtype=float).copy()
@@ -103,7 +127,7 @@ class Rational:
         if not np.any(n):
             return cls(np.zeros(1), np.ones(1))
         if cancel:
-            n, d = _cancel_common_roots(n, d)
+            n, d = _verified_cancel(n, d)
         # Normalise so the denominator is monic: a unique representation for comparison.
         lead = d[0]
         return cls(n / lead, d / lead)
