@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from itertools import product
 from typing import Mapping
 
@@ -12,7 +13,7 @@ import numpy as np
 __all__ = ["Polynomial"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Polynomial:
     """``sum_a c_a u^a`` over ``n_vars`` variables; ``terms`` maps exponent tuples to coefficients."""
 
@@ -60,22 +61,29 @@ class Polynomial:
                     out[q] = out.get(q, 0.0) + factor
         return Polynomial(self.n_vars, out)
 
+    @cached_property
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        keys = [k for k, c in self.terms.items() if c != 0.0]
+        if not keys:
+            return np.zeros((0, self.n_vars), dtype=int), np.zeros(0)
+        return np.array(keys, dtype=int), np.array([self.terms[k] for k in keys])
+
     def __call__(self, U: np.ndarray) -> np.ndarray:
         U = np.atleast_2d(np.asarray(U, dtype=float))
-        value = np.zeros(U.shape[0])
-        for key, c in self.terms.items():
-            value += c * np.prod(U ** np.asarray(key), axis=1)
-        return value
+        powers, coef = self._arrays
+        return np.prod(U[:, None, :] ** powers[None, :, :], axis=2) @ coef
 
     def gradient(self, U: np.ndarray) -> np.ndarray:
         U = np.atleast_2d(np.asarray(U, dtype=float))
+        powers, coef = self._arrays
         grad = np.zeros_like(U)
-        for key, c in self.terms.items():
-            k = np.asarray(key)
-            for j in np.flatnonzero(k):
-                lowered = k.copy()
-                lowered[j] -= 1
-                grad[:, j] += c * k[j] * np.prod(U**lowered, axis=1)
+        for j in range(self.n_vars):
+            mask = powers[:, j] > 0
+            if not mask.any():
+                continue
+            lowered = powers[mask].copy()
+            lowered[:, j] -= 1
+            grad[:, j] = np.prod(U[:, None, :] ** lowered[None, :, :], axis=2) @ (coef[mask] * powers[mask, j])
         return grad
 
     def quadratic_parts(self) -> tuple[float, np.ndarray, np.ndarray]:

@@ -91,19 +91,38 @@ def _central_difference(values: Callable[[np.ndarray], np.ndarray], U: np.ndarra
 
 @dataclass
 class SurrogateResponse(Response):
-    """A fitted surrogate (``predict``, ``predict_gradient`` in natural units)."""
+    """A fitted surrogate (``predict``, ``predict_gradient`` in natural units).
+
+    A polynomial surrogate is evaluated through its exact polynomial in the space's coded
+    units (the same numbers without a DataFrame and input validation per call, which is
+    what an optimiser's thousands of small calls cost).
+    """
 
     name: str
     estimator: object
     space: DesignSpace
+    _poly: Polynomial | None = field(default=None, init=False, repr=False)
+    _checked: bool = field(default=False, init=False, repr=False)
+
+    def _fast(self) -> Polynomial | None:
+        if not self._checked:
+            self._poly = self.polynomial()
+            self._checked = True
+        return self._poly
 
     def _natural(self, U):
         return self.space.to_natural(np.atleast_2d(U))
 
     def values(self, U):
+        poly = self._fast()
+        if poly is not None:
+            return poly(U)
         return np.asarray(self.estimator.predict(self._natural(U)), dtype=float)
 
     def gradients(self, U):
+        poly = self._fast()
+        if poly is not None:
+            return poly.gradient(U)
         return np.asarray(self.estimator.predict_gradient(self._natural(U))) * self.space.half_ranges
 
     def polynomial(self):

@@ -313,9 +313,104 @@ def cmd_doe(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- run, validate, ui
+
+
+def _run_parser(sub) -> None:
+    p = sub.add_parser("run", help="run every stage of a study", description="Run a study file end to end.")
+    p.add_argument("study", metavar="STUDY.toml")
+    p.add_argument("--out", help="output folder (default ./doeflow-out/<study name>)")
+    p.add_argument("--tracking-uri", help="MLflow store (default $MLFLOW_TRACKING_URI or sqlite:///./mlflow.db)")
+    p.add_argument("--executor", default="serial", help="serial | process | dask")
+    p.add_argument("--workers", type=int, help="worker processes (process, dask)")
+    p.add_argument("--dask-address", help="address of an existing Dask scheduler")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out, reusing finished points")
+    p.add_argument("--quiet", action="store_true", help="no progress bars and no summary (only run id and paths)")
+    p.add_argument("--no-report", action="store_true", help="skip the HTML report")
+
+
+@command("run")
+def cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from pipelines.config import load_study
+    from pipelines.executors import EXECUTORS
+    from pipelines.study import RunOptions, run_study
+
+    study = load_study(args.study)
+    if args.executor not in EXECUTORS:
+        from doeflow.registry import unknown_choice
+
+        raise unknown_choice("--executor", args.executor, sorted(EXECUTORS))
+    options = RunOptions(
+        out_dir=Path(args.out) if args.out else None,
+        tracking_uri=args.tracking_uri,
+        executor=args.executor,
+        workers=args.workers,
+        dask_address=args.dask_address,
+        resume=args.resume,
+        quiet=args.quiet,
+        report=not args.no_report,
+    )
+    outcome = run_study(study, options)
+    if args.quiet:
+        print(f"MLflow run {outcome.run.run_id}")
+        if outcome.report_path is not None:
+            print(f"report: {outcome.report_path}")
+    else:
+        print(outcome.summary)
+    return 0
+
+
+def _validate_parser(sub) -> None:
+    p = sub.add_parser("validate", help="check a study file (no simulation)")
+    p.add_argument("study", metavar="STUDY.toml")
+
+
+@command("validate")
+def cmd_validate(args: argparse.Namespace) -> int:
+    from pipelines.config import load_study
+    from pipelines.study import plan_designs
+
+    study = load_study(args.study)
+    design, holdout = plan_designs(study)
+    cols = f" (columns {', '.join(map(str, design.columns))})" if design.columns else ""
+    print(f"{args.study}: valid; {design.n_runs} {study.doe.kind} runs{cols}"
+          + (f" + {holdout.n_runs} hold-out" if holdout is not None else "")
+          + f", {len(study.objectives)} objective(s), responses: {', '.join(study.responses)}")
+    return 0
+
+
+def _ui_parser(sub) -> None:
+    p = sub.add_parser("ui", help="the MLflow UI on the default store (127.0.0.1)")
+    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--tracking-uri", help="store to browse (default as for run)")
+
+
+@command("ui")
+def cmd_ui(args: argparse.Namespace) -> int:
+    import subprocess
+    from pathlib import Path
+
+    from pipelines.tracking import default_tracking_uri
+
+    if not 0 < args.port < 65536:
+        raise ConfigError(f"--port: must be between 1 and 65535, got {args.port}")
+    uri = args.tracking_uri or default_tracking_uri()
+    command_line = [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(args.port),
+                    "--backend-store-uri", uri]
+    if not uri.startswith(("http://", "https://")):
+        command_line += ["--default-artifact-root", (Path.cwd() / "mlartifacts").as_uri()]
+    print(f"MLflow UI on http://127.0.0.1:{args.port} ({uri}); Ctrl-C stops it", file=sys.stderr)
+    try:
+        return subprocess.call(command_line)
+    except KeyboardInterrupt:
+        return 0
+
+
 # ---------------------------------------------------------------------------- main
 
-_PARSER_BUILDERS: list[Callable[[Any], None]] = [_simulate_parser, _doe_parser]
+_PARSER_BUILDERS: list[Callable[[Any], None]] = [_run_parser, _validate_parser, _simulate_parser, _doe_parser, _ui_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,227 @@
+"""Where simulations run: ``serial``, ``process`` (concurrent.futures) or ``dask``.
+
+Workers only simulate; the driver stores results and logs.  A task is a chunk of points:
+many for the batched LTI models (one kernel call), one for expensive simulators.  Each
+task returns, per point, its metrics or its error, so one bad point never costs the rest
+of its chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import threading
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from functools import lru_cache
+from typing import Any, Callable, Iterator, Sequence
+
+import pandas as pd
+
+from doeflow.errors import ConfigError, DoeflowError
+from doeflow.registry import Registry
+
+__all__ = ["EXECUTORS", "SimulatorSpec", "simulate_chunk", "make_executor"]
+
+EXECUTORS = Registry("executor")
+
+
+# ---------------------------------------------------------------------------- the task
+
+
+def SimulatorSpec(model: str, settings: dict[str, Any]) -> str:  # noqa: N802 - a tiny constructor
+    """A picklable, hashable description: JSON of model + settings."""
+    return json.dumps({"model": model, "settings": settings}, sort_keys=True, default=str)
+
+
+@lru_cache(maxsize=16)
+def _simulator(spec: str):
+    from simulators import make_simulator
+
+    data = json.loads(spec)
+    return make_simulator(data["model"], **data["settings"])
+
+
+def _run_with_timeout(fn: Callable[[], Any], timeout: float | None):
+    """Run ``fn`` with a wall-clock limit (a thread: works in any worker, cannot kill)."""
+    if timeout is None:
+        return fn()
+    box: dict[str, Any] = {}
+
+    def target():
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # re-raised in the caller
+            box["error"] = exc
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if thread.is_alive():
+        raise TimeoutError(f"no result within {timeout:g} s")
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+def _finite_metrics(row: pd.Series) -> dict[str, float]:
+    metrics = {str(k): float(v) for k, v in row.items()}
+    bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"non-finite metric {bad[0]} = {metrics[bad[0]]}")
+    return metrics
+
+
+def simulate_chunk(spec: str, rows: Sequence[dict[str, float]], timeout: float | None = None) -> list[dict[str, Any]]:
+    """Simulate a chunk of points; per point ``{"metrics"}`` or ``{"error"}`` and ``seconds``.
+
+    The whole chunk goes to ``simulate_many`` at once (the batched kernel); if that fails
+    the points are retried one by one so the failure is pinned to the points that cause it.
+    """
+    simulator = _simulator(spec)
+    frame = pd.DataFrame(list(rows))
+    start = time.perf_counter()
+    if len(rows) > 1 and timeout is None:
+        try:
+            result = simulator.simulate_many(frame)
+            elapsed = (time.perf_counter() - start) / len(rows)
+            out = []
+            for _, row in result.iterrows():
+                try:
+                    out.append({"metrics": _finite_metrics(row), "seconds": elapsed})
+                except ValueError as exc:
+                    out.append({"error": str(exc), "seconds": elapsed})
+            return out
+        except Exception:  # noqa: BLE001 - isolate the failing points below
+            pass
+    out = []
+    for row in rows:
+        t0 = time.perf_counter()
+        try:
+            result = _run_with_timeout(lambda: simulator.simulate_many(pd.DataFrame([row])), timeout)
+            out.append({"metrics": _finite_metrics(result.iloc[0]), "seconds": time.perf_counter() - t0})
+        except Exception as exc:  # noqa: BLE001 - the user's simulator: record, do not crash
+            message = str(exc) if isinstance(exc, DoeflowError) else f"{type(exc).__name__}: {exc}"
+            out.append({"error": message, "seconds": time.perf_counter() - t0})
+    return out
+
+
+# ---------------------------------------------------------------------------- executors
+
+
+class Executor:
+    """Runs tasks ``(fn, *args)`` and yields ``(index, result)`` as they complete."""
+
+    name = ""
+
+    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+        self.workers = workers or max(1, os.cpu_count() or 1)
+        self.address = address
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        pass
+
+    def map(self, fn, tasks: Sequence[tuple]) -> Iterator[tuple[int, Any]]:
+        raise NotImplementedError
+
+
+@EXECUTORS.register("serial")
+class SerialExecutor(Executor):
+    def map(self, fn, tasks):
+        for i, args in enumerate(tasks):
+            yield i, fn(*args)
+
+
+@EXECUTORS.register("process")
+class ProcessExecutor(Executor):
+    def __init__(self, workers=None, address=None):
+        super().__init__(workers, address)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _ensure(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(max_workers=self.workers)
+        return self._pool
+
+    def map(self, fn, tasks):
+        pool = self._ensure()
+        futures = {pool.submit(fn, *args): i for i, args in enumerate(tasks)}
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    yield futures[future], future.result()
+        finally:
+            for future in pending:
+                future.cancel()
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+@EXECUTORS.register("dask")
+class DaskExecutor(Executor):
+    """A ``distributed`` client: a LocalCluster on 127.0.0.1, or ``address`` of a scheduler."""
+
+    def __init__(self, workers=None, address=None):
+        super().__init__(workers, address)
+        self._client = None
+        self._cluster = None
+
+    def _ensure(self):
+        if self._client is None:
+            from distributed import Client, LocalCluster
+
+            if self.address:
+                self._client = Client(self.address, timeout="10s")
+            else:
+                self._cluster = LocalCluster(
+                    n_workers=self.workers, threads_per_worker=1, processes=True,
+                    host="127.0.0.1", dashboard_address=None, silence_logs=40,
+                )
+                self._client = Client(self._cluster)
+            # Workers import the simulator's modules the way the driver does.
+            path = list(sys.path)
+            self._client.run(lambda: sys.path.extend(p for p in path if p not in sys.path))
+        return self._client
+
+    def map(self, fn, tasks):
+        from distributed import as_completed
+
+        client = self._ensure()
+        futures = {client.submit(fn, *args, pure=False): i for i, args in enumerate(tasks)}
+        try:
+            for future in as_completed(list(futures)):
+                yield futures[future], future.result()
+        finally:
+            for future in futures:
+                if not future.done():
+                    future.cancel()
+
+    def close(self):
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+
+def make_executor(name: str, workers: int | None = None, address: str | None = None) -> Executor:
+    cls = EXECUTORS.lookup(name, "--executor")
+    if address and name != "dask":
+        raise ConfigError("--dask-address: applies only with --executor dask")
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {workers}")
+    return cls(workers, address)

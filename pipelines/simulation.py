@@ -1,0 +1,113 @@
+"""The driver's side of simulation: cache, chunk, dispatch, store, report failures.
+
+Every simulation of a study (DOE, hold-out, confirmations, refinement, the direct
+optimiser, sweep points, compared designs) goes through :class:`SimulationService`, so
+each finished point is on disk the moment its batch completes and a resumed run never
+simulates it again.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from doeflow.errors import StudyError
+from pipelines.executors import Executor, SimulatorSpec, simulate_chunk
+from pipelines.store import PointRecord, PointStore, point_key
+
+__all__ = ["SimulationService", "SimulatorVariant"]
+
+
+@dataclass(frozen=True)
+class SimulatorVariant:
+    """A simulator as workers rebuild it: model + settings (layout, road, times)."""
+
+    model: str
+    settings: dict[str, Any]
+    batch_size: int
+    metric_names: tuple[str, ...]
+    cache_settings: dict[str, Any]
+
+    @property
+    def spec(self) -> str:
+        return SimulatorSpec(self.model, self.settings)
+
+
+@dataclass
+class SimulationService:
+    store: PointStore
+    executor: Executor
+    on_error: str = "stop"
+    timeout: float | None = None
+    progress: bool = False
+    counts: dict[str, int] = field(default_factory=lambda: {"simulated": 0, "cached": 0, "failed": 0})
+    failures: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def run(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str) -> list[PointRecord]:
+        """Simulate ``rows`` (full parameter dicts); records in the same order.
+
+        With ``on_error = "stop"`` a failed point raises :class:`StudyError` after every
+        finished point is stored; with ``"skip"`` failed points come back with their error.
+        """
+        start = time.perf_counter()
+        rows = [{k: float(v) for k, v in row.items()} for row in rows]
+        keys = [point_key(variant.cache_settings, row) for row in rows]
+        todo: dict[str, dict[str, float]] = {}
+        for key, row in zip(keys, rows):
+            if not self.store.finished(key) and key not in todo:
+                todo[key] = row
+        self.counts["cached"] += sum(1 for k in keys if self.store.finished(k))
+        if todo:
+            self._simulate(variant, todo, stage)
+        self.seconds += time.perf_counter() - start
+        records = [self.store.get(k) for k in keys]
+        failed = [r for r in records if r is not None and not r.ok]
+        if failed and self.on_error == "stop":
+            first = failed[0]
+            raise StudyError(
+                f"{stage}: {len(set(r.key for r in failed))} point(s) failed; first {first.params}: {first.error} "
+                "(finished points are kept; set study.on_error = \"skip\" to go on without them, or fix and --resume)"
+            )
+        return records  # type: ignore[return-value]
+
+    def _simulate(self, variant: SimulatorVariant, todo: dict[str, dict[str, float]], stage: str) -> None:
+        items = list(todo.items())
+        size = max(1, variant.batch_size)
+        chunks = [items[i:i + size] for i in range(0, len(items), size)]
+        tasks = [(variant.spec, [row for _, row in chunk], self.timeout) for chunk in chunks]
+        bar = None
+        if self.progress and len(items) > 1:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(items), desc=f"simulate {stage}", unit="pt", file=sys.stderr, leave=False)
+        try:
+            for index, results in self.executor.map(simulate_chunk, tasks):
+                chunk = chunks[index]
+                records = []
+                for (key, row), result in zip(chunk, results):
+                    error = result.get("error")
+                    records.append(PointRecord(key, row, result.get("metrics"), error, float(result.get("seconds", 0.0))))
+                    if error:
+                        self.counts["failed"] += 1
+                        self.failures.append({"stage": stage, "params": row, "error": error})
+                    else:
+                        self.counts["simulated"] += 1
+                self.store.add(records)  # on disk before the next batch
+                if bar is not None:
+                    bar.update(len(records))
+        finally:
+            if bar is not None:
+                bar.close()
+
+    @staticmethod
+    def frame(records: Sequence[PointRecord], metric_names: Sequence[str] | None = None) -> pd.DataFrame:
+        """Metrics as a DataFrame (NaN rows for failed points)."""
+        names = list(metric_names) if metric_names else sorted({k for r in records if r.ok for k in r.metrics})
+        data = [[(r.metrics or {}).get(n, np.nan) if r.ok else np.nan for n in names] for r in records]
+        return pd.DataFrame(data, columns=names)

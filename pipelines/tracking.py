@@ -1,0 +1,280 @@
+"""Tracking: a small protocol with an MLflow implementation and an in-memory one.
+
+Stages never import mlflow; they talk to a :class:`Tracker`.  The MLflow tracker works on
+explicit run ids through ``MlflowClient`` (child runs carry ``mlflow.parentRunId``), logs
+in batches within MLflow's per-request limits, and creates the store in the driver.
+
+Default store: ``MLFLOW_TRACKING_URI`` if set, else ``sqlite:///./mlflow.db`` in the
+current folder (MLflow's own default, so ``mlflow ui`` there finds it), with the
+experiment's artifacts in ``./mlartifacts``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Protocol
+
+import pandas as pd
+
+from doeflow.errors import TrackingError
+
+__all__ = ["Tracker", "MlflowTracker", "MemoryTracker", "default_tracking_uri", "RunInfo", "flatten"]
+
+_MAX_PARAMS = 100
+_MAX_METRICS = 1000
+_MAX_PARAM_LENGTH = 6000
+
+
+def default_tracking_uri() -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+
+
+def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"road": {"height": 0.05}}`` -> ``{"road.height": 0.05}``."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    tracking_uri: str
+    experiment_id: str
+    run_id: str
+
+
+class Tracker(Protocol):
+    def open(self, experiment: str, run_name: str, tags: Mapping[str, str], resume_run_id: str | None = None) -> RunInfo: ...
+    def status(self, run_id: str) -> str | None: ...
+    def log_params(self, run_id: str, params: Mapping[str, Any]) -> None: ...
+    def log_metrics(self, run_id: str, metrics: Mapping[str, float]) -> None: ...
+    def set_tags(self, run_id: str, tags: Mapping[str, str]) -> None: ...
+    def log_artifact(self, run_id: str, path: Path, artifact_path: str | None = None) -> None: ...
+    def log_table(self, run_id: str, table: pd.DataFrame, artifact_file: str) -> None: ...
+    def child(self, parent: RunInfo, name: str, params: Mapping[str, Any], metrics: Mapping[str, float],
+              tags: Mapping[str, str]) -> str: ...
+    def delete_children(self, parent: RunInfo) -> int: ...
+    def close(self, run_id: str, status: str) -> None: ...
+
+
+def _finite(metrics: Mapping[str, float]) -> dict[str, float]:
+    return {k: float(v) for k, v in metrics.items() if v is not None and math.isfinite(float(v))}
+
+
+def _param_value(value: Any) -> str:
+    text = str(value)
+    return text if len(text) <= _MAX_PARAM_LENGTH else text[: _MAX_PARAM_LENGTH - 3] + "..."
+
+
+class MlflowTracker:
+    """Tracking into an MLflow store (sqlite file or an ``http://`` server)."""
+
+    def __init__(self, tracking_uri: str | None = None, artifact_root: Path | None = None) -> None:
+        os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+        for name in ("mlflow", "alembic"):
+            logging.getLogger(name).setLevel(logging.WARNING)
+        self.tracking_uri = tracking_uri or default_tracking_uri()
+        self.artifact_root = artifact_root or Path.cwd() / "mlartifacts"
+        self._client = None
+
+    def check(self) -> None:
+        """Fail fast (before any simulation) when the store is unreachable."""
+        if self.tracking_uri.startswith(("http://", "https://")):
+            url = self.tracking_uri.rstrip("/") + "/health"
+            try:
+                with urllib.request.urlopen(url, timeout=5) as response:
+                    if response.status >= 400:
+                        raise TrackingError(f"tracking server {self.tracking_uri} answered {response.status}")
+            except (urllib.error.URLError, OSError) as exc:
+                reason = getattr(exc, "reason", exc)
+                raise TrackingError(f"tracking server {self.tracking_uri} is unreachable ({reason})") from None
+        self.client.search_experiments(max_results=1)  # creates a sqlite store, checks a server
+
+    @property
+    def client(self):
+        if self._client is None:
+            from mlflow.tracking import MlflowClient
+
+            # mlflow sets its loggers to INFO on import; store migrations are not news.
+            for name in ("mlflow", "alembic"):
+                logging.getLogger(name).setLevel(logging.WARNING)
+
+            try:
+                self._client = MlflowClient(tracking_uri=self.tracking_uri)
+            except Exception as exc:  # noqa: BLE001 - any store error is a tracking error
+                raise TrackingError(f"cannot open the tracking store {self.tracking_uri}: {exc}") from None
+        return self._client
+
+    def _call(self, what: str, fn, *args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except TrackingError:
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise TrackingError(f"MLflow {what} failed: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+
+    def _experiment(self, name: str) -> str:
+        existing = self._call("get_experiment_by_name", self.client.get_experiment_by_name, name)
+        if existing is not None:
+            if existing.lifecycle_stage == "deleted":
+                self._call("restore_experiment", self.client.restore_experiment, existing.experiment_id)
+            return existing.experiment_id
+        location = None
+        if not self.tracking_uri.startswith(("http://", "https://")):
+            location = self.artifact_root.resolve().as_uri()
+        return self._call("create_experiment", self.client.create_experiment, name, artifact_location=location)
+
+    def open(self, experiment, run_name, tags, resume_run_id=None):
+        experiment_id = self._experiment(experiment)
+        if resume_run_id is not None:
+            self._call("update_run", self.client.update_run, resume_run_id, status="RUNNING")
+            return RunInfo(self.tracking_uri, experiment_id, resume_run_id)
+        run = self._call("create_run", self.client.create_run, experiment_id, run_name=run_name, tags=dict(tags))
+        return RunInfo(self.tracking_uri, experiment_id, run.info.run_id)
+
+    def status(self, run_id):
+        try:
+            return self.client.get_run(run_id).info.status
+        except Exception:  # noqa: BLE001 - a missing run
+            return None
+
+    def log_params(self, run_id, params):
+        from mlflow.entities import Param
+
+        existing = self._call("get_run", self.client.get_run, run_id).data.params
+        items = [(k, _param_value(v)) for k, v in params.items()]
+        new = [Param(k, v) for k, v in items if k not in existing]
+        changed = [k for k, v in items if k in existing and existing[k] != v]
+        if changed:
+            raise TrackingError(f"MLflow parameter {changed[0]!r} already logged with another value")
+        for i in range(0, len(new), _MAX_PARAMS):
+            self._call("log_batch", self.client.log_batch, run_id, params=new[i:i + _MAX_PARAMS])
+
+    def log_metrics(self, run_id, metrics):
+        from mlflow.entities import Metric
+
+        stamp = int(time.time() * 1000)
+        items = [Metric(k, v, stamp, 0) for k, v in _finite(metrics).items()]
+        for i in range(0, len(items), _MAX_METRICS):
+            self._call("log_batch", self.client.log_batch, run_id, metrics=items[i:i + _MAX_METRICS])
+
+    def set_tags(self, run_id, tags):
+        from mlflow.entities import RunTag
+
+        items = [RunTag(k, str(v)) for k, v in tags.items()]
+        for i in range(0, len(items), _MAX_PARAMS):
+            self._call("log_batch", self.client.log_batch, run_id, tags=items[i:i + _MAX_PARAMS])
+
+    def log_artifact(self, run_id, path, artifact_path=None):
+        self._call("log_artifact", self.client.log_artifact, run_id, str(path), artifact_path)
+
+    def log_table(self, run_id, table, artifact_file):
+        self._call("log_table", self.client.log_table, run_id, table, artifact_file)
+
+    def child(self, parent, name, params, metrics, tags):
+        run = self._call(
+            "create_run", self.client.create_run, parent.experiment_id, run_name=name,
+            tags={"mlflow.parentRunId": parent.run_id, **dict(tags)},
+        )
+        run_id = run.info.run_id
+        self.log_params(run_id, params)
+        self.log_metrics(run_id, metrics)
+        self._call("set_terminated", self.client.set_terminated, run_id, "FINISHED")
+        return run_id
+
+    def delete_children(self, parent):
+        runs = self._call(
+            "search_runs", self.client.search_runs, [parent.experiment_id],
+            filter_string=f"tags.mlflow.parentRunId = '{parent.run_id}'", max_results=50000,
+        )
+        for run in runs:
+            self._call("delete_run", self.client.delete_run, run.info.run_id)
+        return len(runs)
+
+    def close(self, run_id, status):
+        self._call("set_terminated", self.client.set_terminated, run_id, status)
+
+
+@dataclass
+class _MemoryRun:
+    name: str
+    experiment: str
+    parent: str | None
+    status: str = "RUNNING"
+    params: dict[str, str] = field(default_factory=dict)
+    metrics: dict[str, float] = field(default_factory=dict)
+    tags: dict[str, str] = field(default_factory=dict)
+    artifacts: list[str] = field(default_factory=list)
+
+
+class MemoryTracker:
+    """Keeps everything in dicts: for tests of the stages without a store."""
+
+    def __init__(self) -> None:
+        self.tracking_uri = "memory://"
+        self.runs: dict[str, _MemoryRun] = {}
+        self.experiments: dict[str, str] = {}
+
+    def check(self) -> None:
+        pass
+
+    def open(self, experiment, run_name, tags, resume_run_id=None):
+        experiment_id = self.experiments.setdefault(experiment, str(len(self.experiments)))
+        if resume_run_id is not None and resume_run_id in self.runs:
+            self.runs[resume_run_id].status = "RUNNING"
+            return RunInfo(self.tracking_uri, experiment_id, resume_run_id)
+        run_id = f"run{len(self.runs)}"
+        self.runs[run_id] = _MemoryRun(run_name, experiment_id, None, tags=dict(tags))
+        return RunInfo(self.tracking_uri, experiment_id, run_id)
+
+    def status(self, run_id):
+        return self.runs[run_id].status if run_id in self.runs else None
+
+    def log_params(self, run_id, params):
+        for k, v in params.items():
+            value = _param_value(v)
+            if k in self.runs[run_id].params and self.runs[run_id].params[k] != value:
+                raise TrackingError(f"parameter {k!r} already logged with another value")
+            self.runs[run_id].params[k] = value
+
+    def log_metrics(self, run_id, metrics):
+        self.runs[run_id].metrics.update(_finite(metrics))
+
+    def set_tags(self, run_id, tags):
+        self.runs[run_id].tags.update({k: str(v) for k, v in tags.items()})
+
+    def log_artifact(self, run_id, path, artifact_path=None):
+        self.runs[run_id].artifacts.append(f"{artifact_path}/{Path(path).name}" if artifact_path else Path(path).name)
+
+    def log_table(self, run_id, table, artifact_file):
+        self.runs[run_id].artifacts.append(artifact_file)
+
+    def child(self, parent, name, params, metrics, tags):
+        run_id = f"run{len(self.runs)}"
+        run = _MemoryRun(name, parent.experiment_id, parent.run_id, tags=dict(tags))
+        self.runs[run_id] = run
+        self.log_params(run_id, params)
+        self.log_metrics(run_id, metrics)
+        run.status = "FINISHED"
+        return run_id
+
+    def delete_children(self, parent):
+        children = [k for k, r in self.runs.items() if r.parent == parent.run_id]
+        for k in children:
+            del self.runs[k]
+        return len(children)
+
+    def close(self, run_id, status):
+        self.runs[run_id].status = status
