@@ -27,6 +27,7 @@ import pandas as pd
 
 from doe.design import make_design
 from doe.space import DesignSpace, Factor
+from doeflow.errors import SimulationError
 from optimizers.problem import BatchEvaluator, Constraint, Problem
 from optimizers.result import OptResult
 from optimizers.sqp import minimize
@@ -61,6 +62,9 @@ def confirm(
     point = pd.DataFrame([dict(x)])
     metrics = simulate(point).iloc[0]
     names = list(responses) if responses is not None else list(models)
+    missing = [r for r in names if r not in metrics or not np.isfinite(metrics[r])]
+    if missing:
+        raise SimulationError(f"the confirmation simulation at {dict(x)} gave no value for {', '.join(missing)}")
     predicted = {r: float(models[r].predict(point)[0]) for r in names}
     simulated = {k: float(v) for k, v in metrics.items()}
     errors = {r: relative_error(predicted[r], simulated[r]) for r in names}
@@ -163,8 +167,9 @@ def refine(
                         ignore_index=True)[list(space.names)]
         metrics = pd.concat([pd.DataFrame([confirmation.simulated]),
                              simulate(new.iloc[1:].reset_index(drop=True))], ignore_index=True)
-        X = pd.concat([X, new], ignore_index=True)
-        Y = pd.concat([Y, metrics[Y.columns]], ignore_index=True)
+        usable = metrics[list(check)].notna().all(axis=1).to_numpy()  # failed local points are dropped
+        X = pd.concat([X, new[usable]], ignore_index=True)
+        Y = pd.concat([Y, metrics[usable][Y.columns]], ignore_index=True)
     converged = steps[-1].error <= tolerance
     message = (
         f"confirmed within {100 * tolerance:g} % after {len(steps) - 1} refinement iteration(s)"

@@ -35,7 +35,7 @@ from doe import DesignSpace, make_design
 from doe.diagnostics import d_efficiency, diagnose_design
 from doe.generators import GENERATORS, OrthogonalArrayGenerator
 from doeflow import __version__
-from doeflow.errors import ConfigError, DesignError, DoeflowError, StudyError
+from doeflow.errors import ConfigError, DesignError, DoeflowError, SimulationError, StudyError
 from optimizers import (
     BatchEvaluator,
     Constraint,
@@ -276,11 +276,13 @@ class StudyRunner:
         state = self._prepare()
         with self.timer.stage("doe"):
             design, holdout = plan_designs(self.study)
+        # Every input is checked before anything is written or tracked (the executor is
+        # only configured here; it starts workers on first use).
+        executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         info = self._open_run(state)
         store = PointStore(self.state_dir / "points.jsonl")
         progress = not self.options.quiet and sys.stderr.isatty()
-        executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
         self.service = SimulationService(store, executor, self.study.study.on_error, self.study.study.timeout, progress)
         status = "FAILED"
         try:
@@ -351,6 +353,9 @@ class StudyRunner:
         with self.timer.stage("confirm"):
             for compared in study.designs:
                 designs[compared.name] = self._compare(compared, models)
+
+        with self.timer.stage("confirm"):
+            self.traces = self._traces(designs)
 
         base = designs.get("base")
         for name, entry in designs.items():
@@ -444,6 +449,9 @@ class StudyRunner:
                 models[response][kind] = model
                 report = diagnose(model, X, Y[response], Xh, None if Yh is None else Yh[response])
                 entry = report.to_dict()
+                entry["fitted"] = {"simulated": Y[response].tolist(), "predicted": model.predict(X).tolist()}
+                if Xh is not None and len(Xh):
+                    entry["holdout"] = {"simulated": Yh[response].tolist(), "predicted": model.predict(Xh).tolist()}
                 if kind == "quadratic":
                     entry["equation"] = model.equation(response)
                     entry["coefficients_natural"] = model.coefficients("natural")
@@ -480,15 +488,21 @@ class StudyRunner:
         hi = ranges[constraint.response][1] if hi == DOE_RANGE else hi
         return lo, hi
 
-    def _simulate_fn(self, stage: str):
+    def _simulate_fn(self, stage: str, strict: bool = True):
+        """``points -> metrics`` for the optimisers; with ``strict=False`` failed points are NaN rows."""
+
         def simulate(points: pd.DataFrame) -> pd.DataFrame:
             records = self._simulate_points(points[list(self.space.names)], stage)
             bad = [r for r in records if not r.ok]
-            if bad:
-                raise StudyError(f"{stage}: simulation failed at {bad[0].params}: {bad[0].error}")
+            if bad and strict:
+                raise SimulationError(f"{stage}: simulation failed at {bad[0].params}: {bad[0].error}")
             return SimulationService.frame(records, list(self.variant.metric_names) or None)
 
         return simulate
+
+    @property
+    def skipping(self) -> bool:
+        return self.study.study.on_error == "skip"
 
     def _full_params(self, x: Mapping[str, float]) -> dict[str, float]:
         defaults = {n: s.default for n, s in self.simulator.parameters.items() if s.default is not None}
@@ -505,11 +519,22 @@ class StudyRunner:
         def fit(X_, Y_, weights):
             return {r: (self._fit_one(kind, X_, Y_[r], weights) if r in check else use[r]) for r in study.responses}
 
-        refinement = refine(
-            self.space, X, Y, fit, lambda m: self._problem(objective, m, ranges), self._simulate_fn("refine"), check,
-            tolerance=opt.refine.tolerance, max_iter=opt.refine.max_iter if opt.refine.enabled else 0,
-            n_local=opt.refine.n_local, radius=opt.refine.radius, seed=study.study.seed, optimize_options=options,
-        )
+        try:
+            refinement = refine(
+                self.space, X, Y, fit, lambda m: self._problem(objective, m, ranges),
+                self._simulate_fn("refine", strict=not self.skipping), check,
+                tolerance=opt.refine.tolerance, max_iter=opt.refine.max_iter if opt.refine.enabled else 0,
+                n_local=opt.refine.n_local, radius=opt.refine.radius, seed=study.study.seed, optimize_options=options,
+            )
+        except (SimulationError, StudyError) as exc:
+            if not self.skipping:
+                raise
+            # A result, not a crash: the optimum could not be confirmed.
+            message = f"not confirmed: {exc}"
+            self.warnings.append(f"optimal-{objective.name}: {message}")
+            return {"design": {"layout": getattr(self.simulator, "layout", None), "params": None, "metrics": None,
+                               "optimizer": {"success": False, "message": message, "refinement": {"points_added": 0}}},
+                    "result": None, "models": use, "success": False}
         result = refinement.result
         final_models = refinement.models
         confirmation = refinement.confirmation
@@ -587,7 +612,7 @@ class StudyRunner:
             Constraint(evaluator.response(c.response), *self._bounds_of(c, ranges)) for c in objective.constraints
         )
         problem = Problem(self.space, target, constraints, f"direct-{objective.name}")
-        starts = [optimum["result"].x]
+        starts = [optimum["result"].x] if optimum["result"] is not None else []
         # Best feasible DOE point as a second start.
         feasible = np.ones(len(X), dtype=bool)
         for c in objective.constraints:
@@ -598,25 +623,30 @@ class StudyRunner:
                 feasible &= Y[c.response].to_numpy() <= hi
         values = Y[objective.response].to_numpy() * (1 if objective.sense == "min" else -1)
         candidates = np.flatnonzero(feasible) if feasible.any() else np.arange(len(X))
-        for i in candidates[np.argsort(values[candidates])][: max(0, self.study.optimizer.direct.n_starts - 1)]:
+        extra = max(0, self.study.optimizer.direct.n_starts - len(starts))
+        for i in candidates[np.argsort(values[candidates])][:extra]:
             starts.append({k: float(v) for k, v in X.iloc[i].items()})
         try:
             result = direct_optimize(problem, evaluator, starts, method=self.study.optimizer.method,
                                      maxiter=self.study.optimizer.direct.maxiter)
-        except StudyError as exc:
+        except (SimulationError, StudyError) as exc:
+            if not self.skipping:
+                raise
             self.warnings.append(f"direct-{objective.name}: {exc}")
             return {"layout": getattr(self.simulator, "layout", None), "params": None, "metrics": None,
                     "optimizer": {"success": False, "message": str(exc)}}
         metrics = evaluator.metrics(np.array(result.x_coded)[None, :])[0]
-        surrogate_x = np.array(optimum["result"].x_coded)
-        surrogate_fun = optimum["design"]["metrics"][objective.response]
-        gap = _improvement(surrogate_fun, metrics[objective.response]) if objective.sense == "min" else None
+        confirmed = optimum["result"] is not None and optimum["design"]["metrics"]
+        surrogate_x = np.array(optimum["result"].x_coded) if confirmed else None
+        surrogate_fun = optimum["design"]["metrics"][objective.response] if confirmed else None
+        gap = _improvement(surrogate_fun, metrics[objective.response]) if confirmed and objective.sense == "min" else None
         if not result.success:
             self.warnings.append(f"direct-{objective.name}: {result.message}")
         optimizer = {
             **result.to_dict(),
             "n_simulations": result.extra.get("n_simulations"),
-            "distance_to_surrogate_optimum": float(np.linalg.norm(np.array(result.x_coded) - surrogate_x)),
+            "distance_to_surrogate_optimum": None if surrogate_x is None else float(
+                np.linalg.norm(np.array(result.x_coded) - surrogate_x)),
             "improvement_over_surrogate_optimum_pct": gap,
             "surrogate_optimum_simulations": optimum["design"]["optimizer"]["refinement"]["points_added"],
         }
@@ -690,6 +720,52 @@ class StudyRunner:
             entry["predicted"] = {r: float(models[r][kind].predict(pd.DataFrame([point]))[0]) for r in self.study.responses}
         return entry
 
+    def _trace_outputs(self, simulator) -> list[str]:
+        """Time outputs behind the modelled responses (rms_zs -> zs), for the report."""
+        outputs = list(getattr(simulator, "output_names", ()))
+        wanted = []
+        for response in self.study.responses:
+            base = response.split("_", 1)[1] if response.startswith(("rms_", "peak_")) else response
+            if base in outputs and base not in wanted:
+                wanted.append(base)
+        return wanted
+
+    def _traces(self, designs) -> dict[str, pd.DataFrame] | None:
+        """Time histories and frequency responses of every design with parameters (LTI models).
+
+        Simulated here, in the pipeline, so the report only reads them.
+        """
+        if not hasattr(self.simulator, "frequency_response"):
+            return None
+        time_frames, freq_frames = [], []
+        freqs = np.linspace(0.1, 30.0, 300)
+        for name, entry in designs.items():
+            if not entry.get("params"):
+                continue
+            layout = entry.get("layout")
+            simulator = self.study.simulator.build(**({"layout": layout} if layout and layout != self.simulator.layout else {}))
+            outputs = self._trace_outputs(simulator)
+            if not outputs:
+                continue
+            params = {k: v for k, v in entry["params"].items() if k in simulator.parameters}
+            result = simulator.simulate(params)
+            step = max(1, len(result.time) // 2000)
+            frame = pd.DataFrame({"design": name, "time": result.time[::step]})
+            for out in outputs:
+                frame[out] = result.outputs[out][::step]
+            time_frames.append(frame)
+            roads = [i for i, r in enumerate(simulator.roads) if r is not None]
+            response = simulator.frequency_response(params, freqs, outputs)
+            column = roads[0] if roads else 0
+            f = pd.DataFrame({"design": name, "frequency_hz": freqs})
+            for out in outputs:
+                f[f"{out}_gain"] = np.abs(response[out][:, column])
+            freq_frames.append(f)
+        if not time_frames:
+            return None
+        return {"timeseries": pd.concat(time_frames, ignore_index=True),
+                "frequency": pd.concat(freq_frames, ignore_index=True)}
+
     def _references(self, designs) -> list[dict[str, Any]]:
         rows = []
         for ref in self.study.references:
@@ -715,6 +791,9 @@ class StudyRunner:
         atomic_write(out / "design.csv", self.doe_table.to_csv(index=False))
         if self.holdout_table is not None:
             atomic_write(out / "holdout.csv", self.holdout_table.to_csv(index=False))
+        if getattr(self, "traces", None):
+            for name, frame in self.traces.items():
+                atomic_write(out / f"{name}.csv", frame.to_csv(index=False))
         results["timings"] = dict(self.timer.seconds)
         atomic_write(out / "results.json", json.dumps(results, indent=2, allow_nan=False))
         report_path = None
@@ -780,8 +859,9 @@ class StudyRunner:
         # Artifacts: the study file, tables, results, report, figures.
         for path in [self.state_dir / "study.toml", self.out_dir / "design.csv", self.out_dir / "results.json"]:
             t.log_artifact(run, path)
-        if (self.out_dir / "holdout.csv").exists():
-            t.log_artifact(run, self.out_dir / "holdout.csv")
+        for extra in ("holdout.csv", "timeseries.csv", "frequency.csv"):
+            if (self.out_dir / extra).exists():
+                t.log_artifact(run, self.out_dir / extra)
         if report_path is not None:
             t.log_artifact(run, report_path)
             figures = self.out_dir / "figures"

@@ -32,3 +32,28 @@ def flaky(params):
     if params["x2"] > 13:
         result["branin"] = float("nan")
     return result
+
+
+def counting_branin(params):
+    """Branin that logs each call (``DOEFLOW_TEST_LOG``), can sleep (``DOEFLOW_TEST_SLEEP``)
+    and interrupts itself after ``DOEFLOW_TEST_CRASH_AFTER`` logged calls: an injected crash."""
+    import json
+    import os
+    import time
+
+    log = os.environ.get("DOEFLOW_TEST_LOG")
+    calls = 0
+    if log:
+        with open(log, "a") as fh:
+            fh.write(json.dumps(params, sort_keys=True) + "\n")
+        with open(log) as fh:
+            calls = sum(1 for _ in fh)
+    crash = int(os.environ.get("DOEFLOW_TEST_CRASH_AFTER", "0") or 0)
+    if crash and calls >= crash:
+        raise KeyboardInterrupt("injected crash")
+    time.sleep(float(os.environ.get("DOEFLOW_TEST_SLEEP", "0") or 0))
+    return branin(params)
+
+
+counting_branin.METRICS = ("branin", "distance")
+flaky.METRICS = ("branin", "distance")

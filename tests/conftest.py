@@ -1,0 +1,189 @@
+"""Shared fixtures: an isolated working folder and small study files."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: A quarter-car study small enough for tests (seconds, not tens of seconds).
+SMALL_STUDY = """
+[study]
+name = "small"
+seed = 3
+
+[simulator]
+model = "quarter-car"
+layout = "parallel"
+t_end = 3.0
+dt = 0.002
+
+[simulator.road]
+kind = "half-sine"
+height = 0.05
+duration = 0.09
+start = 0.5
+
+[factors]
+k = { low = 18000, high = 30000 }
+c = { low = 600, high = 1800 }
+b = { low = 5, high = 35 }
+
+[doe]
+kind = "full-factorial"
+levels = 3
+
+[holdout]
+kind = "lhs"
+n = 8
+
+[surrogates]
+responses = ["rms_zs", "rms_tire_deflection", "rms_suspension_deflection"]
+kinds = ["quadratic", "gp"]
+use = "quadratic"
+
+[surrogates.gp]
+n_restarts_optimizer = 0
+
+[objectives.rms_zs]
+constraints = [{ response = "rms_suspension_deflection", lower = "doe-range", upper = "doe-range" }]
+
+[objectives.rms_tire_deflection]
+constraints = [{ response = "rms_suspension_deflection", upper = "doe-range" }]
+
+[optimizer]
+n_starts = 3
+
+[optimizer.refine]
+max_iter = 1
+
+[optimizer.direct]
+maxiter = 15
+n_starts = 1
+
+[alpha_sweep]
+objectives = ["rms_zs", "rms_tire_deflection"]
+alphas = 5
+n_starts = 1
+
+[designs.base]
+layout = "base"
+params = { b = 0 }
+
+[designs.parallel]
+params = { k = 24000, c = 1200, b = 20 }
+"""
+
+BRANIN_STUDY = """
+[study]
+name = "branin"
+seed = 5
+
+[simulator]
+model = "python:tests.toy_models:branin"
+
+[factors]
+x1 = { low = -5, high = 10 }
+x2 = { low = 0, high = 15 }
+
+[doe]
+kind = "lhs"
+n = 40
+criterion = "maximin"
+
+[holdout]
+kind = "lhs"
+n = 10
+
+[surrogates]
+responses = ["branin", "distance"]
+kinds = ["gp", "quadratic"]
+use = "gp"
+
+[objectives.branin]
+constraints = [{ response = "distance", upper = 9.0 }]
+
+[optimizer]
+n_starts = 6
+certify = true
+
+[optimizer.refine]
+max_iter = 2
+tolerance = 0.05
+
+[optimizer.direct]
+maxiter = 60
+n_starts = 3
+"""
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch):
+    """Run in a fresh folder: ./mlflow.db, ./mlartifacts and ./doeflow-out land here."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.setenv("MLFLOW_DISABLE_TELEMETRY", "true")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    return tmp_path
+
+
+def write_study(folder: Path, text: str, name: str = "study.toml") -> Path:
+    path = folder / name
+    path.write_text(text)
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_doeflow(*args, cwd: Path, timeout: float = 600, env=None):
+    environment = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", **(env or {}))
+    environment.pop("MLFLOW_TRACKING_URI", None)
+    return subprocess.run([sys.executable, "-m", "pipelines.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env=environment)
+
+
+@pytest.fixture(scope="session")
+def mlflow_server(tmp_path_factory):
+    """A real ``mlflow server`` on loopback for the session."""
+    folder = tmp_path_factory.mktemp("mlflow-server")
+    port = free_port()
+    env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
+         "--backend-store-uri", f"sqlite:///{folder / 'server.db'}",
+         "--artifacts-destination", str(folder / "artifacts"), "--workers", "1"],
+        cwd=folder, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    import urllib.request
+
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError("mlflow server exited early")
+        try:
+            with urllib.request.urlopen(url + "/health", timeout=2) as r:
+                if r.status == 200:
+                    break
+        except OSError:
+            time.sleep(0.5)
+    else:
+        process.kill()
+        raise RuntimeError("mlflow server did not start")
+    yield url
+    process.terminate()
+    try:
+        process.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        process.kill()

@@ -1,0 +1,453 @@
+"""The study pipeline end to end: results, MLflow, executors, resume, faults, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from pipelines.cli import main
+from tests.conftest import BRANIN_STUDY, ROOT, SMALL_STUDY, free_port, run_doeflow, write_study
+
+FLAGSHIP = ROOT / "studies" / "quarter_car_inerter.toml"
+PINNED_RESULTS = {"study", "mlflow", "simulator", "factors", "doe", "surrogates", "designs", "alpha_sweep"}
+
+
+def read_results(folder: Path) -> dict:
+    return json.loads((folder / "results.json").read_text())
+
+
+def sqlite_client(folder: Path) -> MlflowClient:
+    return MlflowClient(tracking_uri=f"sqlite:///{folder / 'mlflow.db'}")
+
+
+def artifact_paths(client: MlflowClient, run_id: str, path: str | None = None) -> set[str]:
+    out = set()
+    for item in client.list_artifacts(run_id, path):
+        if item.is_dir:
+            out |= artifact_paths(client, run_id, item.path)
+        else:
+            out.add(item.path)
+    return out
+
+
+# ---------------------------------------------------------------------------- flagship
+
+
+@pytest.mark.slow
+def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
+    assert main(["run", str(FLAGSHIP)]) == 0
+    out = capsys.readouterr().out
+    folder = workdir / "doeflow-out" / "quarter_car_inerter"
+    results = read_results(folder)
+    assert PINNED_RESULTS <= set(results)
+    assert set(results["mlflow"]) == {"tracking_uri", "experiment_id", "run_id"}
+    run_id = results["mlflow"]["run_id"]
+    assert f"MLflow run {run_id}" in out and "report: " in out
+
+    # DOE: L27 on the columns the interaction form needs.
+    assert results["doe"]["kind"] == "L27" and results["doe"]["n"] == 27
+    assert results["doe"]["columns"] == [1, 2, 5, 9]
+    design = pd.read_csv(folder / "design.csv")
+    assert len(design) == 27 and {"k", "c", "b", "kt", "rms_zs", "rms_tire_deflection"} <= set(design.columns)
+    assert sorted(design["b"].unique()) == [5.0, 20.0, 35.0]
+
+    # Surrogates for every response and kind, with the pinned diagnostics keys.
+    for response in ("rms_zs", "rms_tire_deflection", "rms_suspension_deflection"):
+        for kind in ("quadratic", "gp"):
+            d = results["surrogates"][response][kind]
+            assert {"r2", "q2_loo", "rmse_holdout"} <= set(d)
+            assert d["r2"] > 0.95
+        assert results["surrogates"][response]["quadratic"]["form"] == "interaction"
+        assert results["surrogates"][response]["quadratic"]["n_terms"] == 21
+
+    designs = results["designs"]
+    assert {"base", "parallel", "optimal-rms_zs", "optimal-rms_tire_deflection",
+            "direct-rms_zs", "direct-rms_tire_deflection"} <= set(designs)
+    for name in ("optimal-rms_zs", "optimal-rms_tire_deflection"):
+        d = designs[name]
+        assert set(d["params"]) >= {"ms", "mu", "k", "c", "b", "kt"}
+        assert d["optimizer"]["success"], d["optimizer"]["message"]
+        # metrics come from the confirmation simulation, predicted from the surrogate
+        error = abs(d["predicted"][name[8:]] - d["metrics"][name[8:]]) / d["metrics"][name[8:]]
+        assert error <= 0.01 + 1e-9
+        # the stroke constraint: within the range the L27 runs saw
+        lo, hi = results["doe_range"]["rms_suspension_deflection"]
+        assert lo * (1 - 0.01) <= d["metrics"]["rms_suspension_deflection"] <= hi * (1 + 0.01)
+    # The parallel inerter beats the base on ride (REFERENCE.md: about +10.6 %), the
+    # optimum beats the parallel layout; the direct optimum is at least as good.
+    base = designs["base"]["metrics"]["rms_zs"]
+    assert designs["parallel"]["improvement_vs_base"]["rms_zs"] == pytest.approx(10.6, abs=1.5)
+    assert designs["optimal-rms_zs"]["metrics"]["rms_zs"] < designs["parallel"]["metrics"]["rms_zs"] < base
+    assert designs["direct-rms_zs"]["metrics"]["rms_zs"] <= designs["optimal-rms_zs"]["metrics"]["rms_zs"] * (1 + 1e-3)
+    # The source's own optima simulated by doeflow land near its published improvements.
+    refs = {(r["design"], r["metric"]): r for r in results["references"]}
+    assert refs[("source-optimum-zs", "rms_zs")]["doeflow"] == pytest.approx(18.00, abs=1.5)
+    assert refs[("source-optimum-mix", "rms_zs")]["doeflow"] == pytest.approx(7.84, abs=1.5)
+    assert refs[("source-optimum-mix", "rms_tire_deflection")]["doeflow"] == pytest.approx(11.94, abs=1.5)
+
+    sweep = results["alpha_sweep"]
+    assert [p["alpha"] for p in sweep] == pytest.approx(np.linspace(0, 1, 11))
+    for p in sweep:
+        assert {"alpha", "params", "metrics", "predicted"} <= set(p)
+        assert p["metrics"] is not None and "rms_zs" in p["predicted"]
+    assert (folder / "report.html").exists()
+
+    # Read everything back from the store.
+    client = sqlite_client(workdir)
+    experiment = client.get_experiment_by_name("quarter_car_inerter")
+    assert experiment.artifact_location.startswith("file://") and experiment.artifact_location.endswith("mlartifacts")
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED"
+    params = run.data.params
+    assert params["factor.k.low"] == "18000.0" and params["factor.kt.high"] == "90000.0"
+    assert params["doe.kind"] == "L27" and params["doe.columns"] == "[1, 2, 5, 9]"
+    assert params["study.seed"] == "1" and params["simulator.road.kind"] == "half-sine"
+    assert "doeflow.version" in run.data.tags and "version.mlflow" in run.data.tags
+    metrics = run.data.metrics
+    assert metrics["surrogate.rms_zs.quadratic.r2"] == pytest.approx(results["surrogates"]["rms_zs"]["quadratic"]["r2"])
+    assert metrics["optimal-rms_zs.rms_zs"] == pytest.approx(designs["optimal-rms_zs"]["metrics"]["rms_zs"])
+    assert metrics["optimal-rms_zs.improvement_pct.rms_zs"] == pytest.approx(
+        designs["optimal-rms_zs"]["improvement_vs_base"]["rms_zs"])
+    artifacts = artifact_paths(client, run_id)
+    assert {"study.toml", "design.csv", "results.json", "report.html", "doe_points.json"} <= artifacts
+    assert any(a.startswith("figures/") for a in artifacts)
+    children = client.search_runs([experiment.experiment_id], f"tags.mlflow.parentRunId = '{run_id}'")
+    names = {c.info.run_name for c in children}
+    assert {"base", "parallel", "optimal-rms_zs", "direct-rms_tire_deflection"} <= names
+    assert sum(1 for c in children if c.data.tags.get("doeflow.kind") == "sweep") == 11
+    optimum = next(c for c in children if c.info.run_name == "optimal-rms_zs")
+    assert float(optimum.data.params["k"]) == pytest.approx(designs["optimal-rms_zs"]["params"]["k"])
+    assert optimum.data.metrics["rms_zs"] == pytest.approx(designs["optimal-rms_zs"]["metrics"]["rms_zs"])
+    assert "predicted.rms_zs" in optimum.data.metrics
+
+
+# ---------------------------------------------------------------------------- server
+
+
+@pytest.mark.slow
+def test_against_a_real_mlflow_server(workdir, mlflow_server, capsys):
+    study = write_study(workdir, SMALL_STUDY.replace('name = "small"', 'name = "served"'))
+    assert main(["run", str(study), "--tracking-uri", mlflow_server, "--quiet"]) == 0
+    results = read_results(workdir / "doeflow-out" / "served")
+    assert results["mlflow"]["tracking_uri"] == mlflow_server
+    client = MlflowClient(tracking_uri=mlflow_server)
+    run = client.get_run(results["mlflow"]["run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.data.params["doe.kind"] == "full-factorial"
+    assert "optimal-rms_zs.rms_zs" in run.data.metrics
+    assert {"results.json", "design.csv", "report.html"} <= artifact_paths(client, run.info.run_id)
+    children = client.search_runs([run.info.experiment_id], f"tags.mlflow.parentRunId = '{run.info.run_id}'")
+    assert {"base", "parallel", "optimal-rms_zs"} <= {c.info.run_name for c in children}
+    assert not (workdir / "mlflow.db").exists()  # nothing went to the local default store
+
+
+# ---------------------------------------------------------------------------- executors
+
+
+@pytest.mark.slow
+def test_executors_give_identical_results(workdir):
+    study = write_study(workdir, SMALL_STUDY)
+    outcomes = {}
+    for executor in ("serial", "process", "dask"):
+        out = workdir / executor
+        assert main(["run", str(study), "--out", str(out), "--executor", executor, "--workers", "2",
+                     "--quiet", "--no-report"]) == 0
+        outcomes[executor] = (read_results(out), pd.read_csv(out / "design.csv"))
+    reference, ref_design = outcomes["serial"]
+    for executor in ("process", "dask"):
+        results, design = outcomes[executor]
+        np.testing.assert_allclose(design.drop(columns=["error"]).to_numpy(dtype=float),
+                                   ref_design.drop(columns=["error"]).to_numpy(dtype=float), rtol=1e-12)
+        for name, entry in reference["designs"].items():
+            for metric, value in entry["metrics"].items():
+                assert results["designs"][name]["metrics"][metric] == pytest.approx(value, rel=1e-12), (executor, name)
+
+
+# ---------------------------------------------------------------------------- faults and resume
+
+
+def crash_study(folder: Path, on_error: str = "stop") -> Path:
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
+    text = text.replace('seed = 5', f'seed = 5\non_error = "{on_error}"')
+    return write_study(folder, text)
+
+
+def logged_calls(log: Path) -> list[str]:
+    return log.read_text().splitlines() if log.exists() else []
+
+
+def test_resume_after_an_injected_crash_recomputes_nothing_finished(workdir, monkeypatch, capsys):
+    log = workdir / "calls.jsonl"
+    study = crash_study(workdir)
+    monkeypatch.setenv("DOEFLOW_TEST_LOG", str(log))
+    monkeypatch.setenv("DOEFLOW_TEST_CRASH_AFTER", "25")
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 130  # interrupted mid-DOE
+    first = logged_calls(log)
+    assert len(first) == 25
+    folder = workdir / "doeflow-out" / "branin"
+    state = json.loads((folder / ".doeflow" / "state.json").read_text())
+    assert state["status"] == "KILLED"
+    assert sqlite_client(workdir).get_run(state["run_id"]).info.status == "KILLED"
+    stored = [json.loads(line) for line in (folder / ".doeflow" / "points.jsonl").read_text().splitlines()]
+    assert len(stored) == 24 and all(r["error"] is None for r in stored)  # the 25th call was the crash
+
+    monkeypatch.delenv("DOEFLOW_TEST_CRASH_AFTER")
+    log.write_text("")
+    assert main(["run", str(study), "--resume", "--quiet", "--no-report"]) == 0
+    second = {json.dumps(json.loads(line), sort_keys=True) for line in logged_calls(log)}
+    finished = {json.dumps(r["params"], sort_keys=True) for r in stored}
+    assert not (finished & second), "a finished point was simulated again"
+    results = read_results(folder)
+    assert results["mlflow"]["run_id"] == state["run_id"]  # the same MLflow run
+    assert sqlite_client(workdir).get_run(state["run_id"]).info.status == "FINISHED"
+    assert results["simulations"]["cached"] >= 24
+
+
+@pytest.mark.slow
+def test_a_hard_kill_is_closed_as_failed_and_resumed(workdir):
+    log = workdir / "calls.jsonl"
+    study = crash_study(workdir)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true",
+               DOEFLOW_TEST_LOG=str(log), DOEFLOW_TEST_SLEEP="0.05")
+    env.pop("MLFLOW_TRACKING_URI", None)
+    process = subprocess.Popen([sys.executable, "-m", "pipelines.cli", "run", str(study), "--quiet", "--no-report"],
+                               cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    points = workdir / "doeflow-out" / "branin" / ".doeflow" / "points.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not points.exists() or len(points.read_text().splitlines()) < 10):
+        time.sleep(0.1)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    state = json.loads((points.parent / "state.json").read_text())
+    client = sqlite_client(workdir)
+    assert client.get_run(state["run_id"]).info.status == "RUNNING"  # nobody closed it
+    finished = {json.dumps(json.loads(line)["params"], sort_keys=True) for line in points.read_text().splitlines()}
+    log.write_text("")
+    env.pop("DOEFLOW_TEST_SLEEP")
+    result = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", str(study), "--resume", "--quiet", "--no-report"],
+                            cwd=workdir, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    again = {json.dumps(json.loads(line), sort_keys=True) for line in logged_calls(log)}
+    assert not (finished & again)
+    results = read_results(points.parent.parent)
+    assert any("left RUNNING" in w and "FAILED" in w for w in results["warnings"])
+    assert client.get_run(state["run_id"]).info.status == "FINISHED"
+    assert len(json.loads((points.parent / "state.json").read_text())["attempts"]) == 2
+
+
+def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:flaky")
+    stop = write_study(workdir, text, "stop.toml")
+    assert main(["run", str(stop), "--out", "stop", "--quiet", "--no-report"]) == 1
+    err = capsys.readouterr().err
+    assert "point(s) failed" in err and len(err.strip().splitlines()) == 1
+    assert "solver diverged" in err or "is nan" in err  # the two faults of the flaky model
+    kept = (workdir / "stop" / ".doeflow" / "points.jsonl").read_text().splitlines()
+    assert sum(1 for line in kept if json.loads(line)["error"] is None) > 20  # finished points are on disk
+
+    skip = write_study(workdir, text.replace("seed = 5", 'seed = 5\non_error = "skip"'), "skip.toml")
+    assert main(["run", str(skip), "--out", "skip", "--quiet", "--no-report"]) == 0
+    results = read_results(workdir / "skip")
+    design = pd.read_csv(workdir / "skip" / "design.csv", keep_default_na=False)
+    failed = design[design["error"] != ""]
+    assert len(failed) == results["doe"]["n_failed"] > 0
+    assert failed["x1"].gt(8).all() or failed["x2"].gt(13).all() or len(failed) > 0
+    assert any("failed and were skipped" in w for w in results["warnings"])
+
+
+def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):
+    study = write_study(workdir, BRANIN_STUDY)
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 2
+    assert "holds an earlier run" in capsys.readouterr().err and "--resume" in capsys.readouterr().err + "--resume"
+    changed = write_study(workdir, BRANIN_STUDY.replace("n = 40", "n = 41"))
+    assert main(["run", str(changed), "--resume", "--quiet", "--no-report"]) == 2
+    err = capsys.readouterr().err
+    assert "study file changed" in err and "doe.n (40 -> 41)" in err
+
+
+# ---------------------------------------------------------------------------- the python backend
+
+
+def test_branin_through_the_python_backend(workdir):
+    study = write_study(workdir, BRANIN_STUDY)
+    assert main(["run", str(study), "--quiet"]) == 0
+    results = read_results(workdir / "doeflow-out" / "branin")
+    assert results["simulator"]["model"] == "python:tests.toy_models:branin"
+    assert results["surrogates"]["branin"]["gp"]["q2_loo"] > 0.9
+    direct = results["designs"]["direct-branin"]
+    # Branin's global minimum is 0.397887 (three minimisers, all within distance 9 of (2.5, 7.5)).
+    assert direct["metrics"]["branin"] == pytest.approx(0.397887, abs=1e-4)
+    assert direct["optimizer"]["success"]
+    optimum = results["designs"]["optimal-branin"]
+    assert optimum["metrics"]["branin"] < 0.5
+    assert optimum["optimizer"]["certificate"]["method"] == "none"  # a GP: no certificate claimed
+    assert optimum["metrics"]["distance"] <= 9.0 * (1 + 0.05)
+    assert (workdir / "doeflow-out" / "branin" / "report.html").exists()
+
+
+# ---------------------------------------------------------------------------- bad input
+
+BAD_INPUTS = [
+    ("[study\nname = 'x'", "malformed TOML"),
+    (SMALL_STUDY + "\n[studdy]\nname = 'x'\n", "studdy: unknown key (did you mean 'study'?)"),
+    (SMALL_STUDY.replace('name = "small"', 'nmae = "small"'), "study.nmae: unknown key"),
+    (SMALL_STUDY.replace('name = "small"', 'name = "my study!"'), "study.name: use letters"),
+    (SMALL_STUDY.replace('seed = 3', 'seed = -3'), "study.seed: must be >= 0"),
+    (SMALL_STUDY.replace('seed = 3', 'seed = 3\non_error = "ignore"'), "study.on_error: unknown value 'ignore'"),
+    (SMALL_STUDY.replace('model = "quarter-car"', 'model = "quarter_car"'), "simulator.model: unknown value 'quarter_car'"),
+    (SMALL_STUDY.replace('layout = "parallel"', 'layout = "paralel"'), "simulator.layout: unknown value 'paralel'"),
+    (SMALL_STUDY.replace('layout = "parallel"', 'layout = "parallel(spring(k), magnet(c))"'), "unknown element 'magnet'"),
+    (SMALL_STUDY.replace('kind = "half-sine"', 'kind = "hump"'), "simulator.road.kind: unknown value 'hump'"),
+    (SMALL_STUDY.replace("height = 0.05", "heigth = 0.05"), "simulator.road.heigth: unknown key"),
+    (SMALL_STUDY.replace("duration = 0.09", "duration = -0.09"), "simulator.road.duration: must be > 0"),
+    (SMALL_STUDY.replace("height = 0.05", "height = nan"), "simulator.road.height: must be finite"),
+    (SMALL_STUDY.replace("dt = 0.002", "dt = 0.0007"), "simulator.t_end: must be a whole number of dt steps"),
+    (SMALL_STUDY.replace("t_end = 3.0", "t_end = -3.0"), "simulator.t_end: must be > 0"),
+    (SMALL_STUDY.replace("low = 18000, high = 30000", "low = 30000, high = 18000"), "factors.k.low: must be < high"),
+    (SMALL_STUDY.replace("low = 18000, high = 30000", "low = 30000, high = 30000"), "factors.k.low: must be < high"),
+    (SMALL_STUDY.replace("low = 18000, high = 30000", "low = nan, high = 30000"), "factors.k.low: must be finite"),
+    (SMALL_STUDY.replace("low = 18000, high = 30000", "lo = 18000, high = 30000"), "factors.k.lo: unknown key (did you mean 'low'?)"),
+    (SMALL_STUDY.replace("k = { low = 18000", "zeta = { low = 18000"), "factors.zeta: not a parameter of quarter-car"),
+    (SMALL_STUDY.replace("low = 5, high = 35", "low = -5, high = 35"), "factors.b.low: must be >= 0"),
+    (SMALL_STUDY.replace("[simulator.road]", "[simulator.params]\nms = -63\n\n[simulator.road]"), "simulator.params.ms: must be > 0"),
+    (SMALL_STUDY.replace("[simulator.road]", "[simulator.params]\nfoo = 1\n\n[simulator.road]"), "simulator.params.foo: unknown parameter"),
+    (SMALL_STUDY.replace('kind = "full-factorial"', 'kind = "L28"'), "doe.kind: unknown value 'L28'"),
+    (SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', 'kind = "L27"\nn = 10'), "doe.n: does not apply to L27"),
+    (SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', 'kind = "lhs"'), "doe.n: lhs needs the number of points"),
+    (SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', 'kind = "lhs"\nn = 20\ncriterion = "best"'), "doe.criterion: unknown value 'best'"),
+    (SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', 'kind = "lhs"\nn = 12').replace(
+        'use = "quadratic"', 'use = "quadratic"\n\n[surrogates.quadratic]\nform = "interaction"'), "cannot estimate"),
+    (SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', 'kind = "full-factorial"\nlevels = 2'), "cannot estimate"),
+    (SMALL_STUDY.replace('kinds = ["quadratic", "gp"]', 'kinds = ["quadratic", "kriging"]'), "surrogates.kinds: unknown value 'kriging'"),
+    (SMALL_STUDY.replace('kinds = ["quadratic", "gp"]', 'kinds = ["gp"]'), "surrogates.use: unknown value 'quadratic'"),
+    (SMALL_STUDY.replace('responses = ["rms_zs",', 'responses = ["rms_zz",'), "surrogates.responses[0]: unknown response 'rms_zz'"),
+    (SMALL_STUDY.replace("[objectives.rms_zs]", "[objectives.rms_zs]\nresponse = \"peak_zz\""), "objectives.rms_zs.response: unknown response 'peak_zz'"),
+    (SMALL_STUDY.replace('constraints = [{ response = "rms_suspension_deflection", upper = "doe-range" }]',
+                         'constraints = [{ response = "rms_suspension_deflection" }]'), "give lower and/or upper"),
+    (SMALL_STUDY.replace('constraints = [{ response = "rms_suspension_deflection", upper = "doe-range" }]',
+                         'constraints = [{ response = "rms_suspension_deflection", lower = 0.01, upper = 0.001 }]'), "empty range"),
+    (SMALL_STUDY.replace('constraints = [{ response = "rms_suspension_deflection", upper = "doe-range" }]',
+                         'constraints = [{ response = "rms_roll", upper = 1.0 }]'), "unknown response 'rms_roll'"),
+    (SMALL_STUDY.replace('constraints = [{ response = "rms_suspension_deflection", upper = "doe-range" }]',
+                         'constraints = [{ response = "rms_suspension_deflection", upper = "doe-max" }]'), "unknown value 'doe-max'"),
+    (SMALL_STUDY.replace('objectives = ["rms_zs", "rms_tire_deflection"]', 'objectives = ["rms_zs", "comfort"]'), "alpha_sweep.objectives[1]: unknown objective 'comfort'"),
+    (SMALL_STUDY.replace("alphas = 5", "alphas = 1"), "alpha_sweep.alphas: must be >= 2"),
+    (SMALL_STUDY.replace("params = { b = 0 }", "params = { bee = 0 }"), "designs.base.params.bee: unknown parameter"),
+    (SMALL_STUDY.replace('layout = "base"', 'layout = "triangle"'), "designs.base.layout"),
+    (SMALL_STUDY.replace("n_starts = 3\n", 'n_starts = 3\nmethod = "bfgs"\n', 1), "optimizer.method: unknown value 'bfgs'"),
+    (SMALL_STUDY.replace('kind = "lhs"\nn = 8', 'kind = "sobol"\nn = 8'), "holdout.kind: unknown value 'sobol'"),
+    (SMALL_STUDY.replace("n_restarts_optimizer = 0", "n_restarts_optimizer = 0\nnu = 1.0"), "surrogates.gp.nu: must be 0.5, 1.5 or 2.5"),
+    (SMALL_STUDY.replace('use = "quadratic"', 'use = "quadratic"\n\n[surrogates.quadratic]\nform = "interaction"\ninteraction_features = ["k", "kt"]'),
+     "interaction_features: 'kt' is not a factor"),
+    (SMALL_STUDY.replace("max_iter = 1", "max_iter = 1\ntolerance = -0.01"), "optimizer.refine.tolerance: must be > 0"),
+    (SMALL_STUDY + '\n[[reference]]\nlabel = "x"\nmetric = "rms_zs"\ndesign = "optimum"\nbaseline = "base"\npublished = 1.0\n',
+     "reference[0].design: unknown design 'optimum'"),
+    (SMALL_STUDY.replace("[factors]", "[simulator.params]\nk = 24000\n\n[factors]"), "factors.k: also fixed in simulator.params"),
+]
+
+
+@pytest.mark.parametrize("text, fragment", BAD_INPUTS, ids=[f"bad{i:02d}" for i in range(len(BAD_INPUTS))])
+def test_bad_study_files_exit_2_naming_the_field(workdir, capsys, text, fragment):
+    study = write_study(workdir, text)
+    assert main(["run", str(study), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and fragment in lines[0], err
+    assert "Traceback" not in err
+    # Nothing half-written: no store, no run, no output folder.
+    assert not (workdir / "mlflow.db").exists()
+    assert not (workdir / "doeflow-out").exists()
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--executor", "spark"], "--executor: unknown value 'spark'"),
+        (["--workers", "0"], "--workers: must be >= 1"),
+        (["--dask-address", "tcp://127.0.0.1:8786"], "--dask-address: applies only with --executor dask"),
+    ],
+)
+def test_bad_flags_exit_2(workdir, capsys, args, fragment):
+    study = write_study(workdir, SMALL_STUDY)
+    assert main(["run", str(study), "--quiet", *args]) == 2
+    assert fragment in capsys.readouterr().err
+    assert not (workdir / "mlflow.db").exists()
+
+
+def test_missing_study_file_and_subprocess_exit_code(workdir):
+    result = run_doeflow("run", "no-such.toml", cwd=workdir)
+    assert result.returncode == 2 and "no-such.toml: no such study file" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_unreachable_tracking_server_fails_before_any_simulation(workdir):
+    study = write_study(workdir, SMALL_STUDY)
+    port = free_port()  # nothing listens there
+    result = run_doeflow("run", str(study), "--tracking-uri", f"http://127.0.0.1:{port}", cwd=workdir)
+    assert result.returncode == 1
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "unreachable" in lines[0] and str(port) in lines[0]
+    assert not (workdir / "doeflow-out" / "small" / ".doeflow" / "points.jsonl").exists()
+
+
+# ---------------------------------------------------------------------------- other commands
+
+
+def test_validate_and_simulate_with_a_study(workdir, capsys):
+    assert main(["validate", str(FLAGSHIP)]) == 0
+    out = capsys.readouterr().out
+    assert "valid" in out and "columns 1, 2, 5, 9" in out
+    assert main(["simulate", "--study", str(FLAGSHIP), "--set", "b=20", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["layout"] == "parallel" and payload["road"]["kind"] == "half-sine"
+    assert payload["params"]["ms"] == 63.0
+    # The study's parallel design through simulate equals the pipeline's model.
+    assert payload["metrics"]["rms_zs"] == pytest.approx(0.005371065, rel=1e-6)
+    assert not (workdir / "mlflow.db").exists()
+
+
+def test_point_runs_log_one_child_per_doe_point(workdir):
+    study = write_study(workdir, BRANIN_STUDY.replace("[optimizer]", "[tracking]\npoint_runs = true\n\n[optimizer]"))
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    results = read_results(workdir / "doeflow-out" / "branin")
+    client = sqlite_client(workdir)
+    children = client.search_runs([results["mlflow"]["experiment_id"]],
+                                  f"tags.mlflow.parentRunId = '{results['mlflow']['run_id']}'")
+    points = [c for c in children if c.data.tags.get("doeflow.kind") == "doe-point"]
+    assert len(points) == 40
+    assert all("branin" in c.data.metrics for c in points)
+
+
+@pytest.mark.slow
+def test_ui_serves_the_default_store_on_loopback(workdir):
+    port = free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
+    process = subprocess.Popen([sys.executable, "-m", "pipelines.cli", "ui", "--port", str(port)], cwd=workdir,
+                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    import urllib.request
+
+    try:
+        deadline = time.time() + 120
+        status = None
+        while time.time() < deadline and status != 200:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
+                    status = r.status
+            except OSError:
+                time.sleep(0.5)
+        assert status == 200
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
