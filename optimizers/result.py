@@ -57,7 +57,8 @@ class OptResult:
         multiplier has either sign, ``df*/d(value) = -l``.
     active_constraints : tuple of str
     kkt_residual : float
-        Relative stationarity residual ``|grad f + sum l grad g|_inf / |grad f|_inf``.
+        Relative stationarity residual ``|grad f + sum l grad g|_inf / max(|grad f|_inf, f_scale)``
+        with ``f_scale`` the objective's size at the starts (per coded unit).
     x_coded : tuple of float
     constraint_values : dict
         ``g(x)`` of every inequality (``<= 0`` is satisfied).

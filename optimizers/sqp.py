@@ -31,11 +31,14 @@ ACTIVE_TOL = 1e-5
 BOUND_TOL = 1e-7
 
 
-def kkt(problem: Problem, u: np.ndarray) -> tuple[dict[str, float], tuple[str, ...], float]:
+def kkt(problem: Problem, u: np.ndarray, f_scale: float | None = None) -> tuple[dict[str, float], tuple[str, ...], float]:
     """Multipliers, active constraints and relative stationarity residual at ``u``.
 
     Solves ``min |grad f + sum_i l_i grad g_i|`` with ``l >= 0`` over the active
     inequalities and bounds (coded units; multipliers are invariant to that scaling).
+    The residual is relative to ``max(|grad f|, f_scale)``: ``f_scale`` is the objective's
+    size over the domain (per coded unit), which does not vanish at a stationary point
+    the way ``|grad f|`` does.
     """
     d = problem.dim
     grad_f = problem.objective.gradients(u[None, :])[0]
@@ -74,7 +77,7 @@ def kkt(problem: Problem, u: np.ndarray) -> tuple[dict[str, float], tuple[str, .
                 multipliers[label] += float(value)
     else:
         residual_vec = grad_f
-    scale = max(np.max(np.abs(grad_f)), 1e-300)
+    scale = max(float(np.max(np.abs(grad_f))), abs(f_scale or 0.0), 1e-300)
     active = tuple(dict.fromkeys(label.removesuffix(" (-)") for label in labels))
     return multipliers, active, float(np.max(np.abs(residual_vec)) / scale)
 
@@ -250,7 +253,7 @@ def minimize(
         )
     g_best = problem.inequalities(best.u[None, :])[0]
     names = problem.inequality_names()
-    multipliers, active, residual = kkt(problem, best.u)
+    multipliers, active, residual = kkt(problem, best.u, f_scale)
     spread = _spread(runs, len(starts))
     return OptResult(
         x={k: float(v) for k, v in problem.space.to_natural(best.u[None, :]).iloc[0].items()},

@@ -408,9 +408,52 @@ def cmd_ui(args: argparse.Namespace) -> int:
         return 0
 
 
+# ---------------------------------------------------------------------------- report
+
+
+def _report_parser(sub) -> None:
+    p = sub.add_parser("report", help="rebuild a study's HTML report from its MLflow artifacts",
+                       description="Rebuild report.html from the artifacts of an MLflow run (no simulation).")
+    p.add_argument("run_id", metavar="RUN_ID")
+    p.add_argument("--tracking-uri", help="MLflow store (default as for run)")
+    p.add_argument("--out", help="folder to write report.html and figures/ into (default ./report-RUN_ID)")
+
+
+@command("report")
+def cmd_report(args: argparse.Namespace) -> int:
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from doeflow.errors import TrackingError
+    from pipelines.tracking import MlflowTracker
+    from reports import write_report
+
+    tracker = MlflowTracker(args.tracking_uri)
+    tracker.check()
+    if tracker.status(args.run_id) is None:
+        raise ConfigError(f"RUN_ID: no run {args.run_id!r} in {tracker.tracking_uri}")
+    out = Path(args.out) if args.out else Path(f"report-{args.run_id}")
+    with tempfile.TemporaryDirectory() as folder:
+        names = {a.path for a in tracker.client.list_artifacts(args.run_id)}
+        if "results.json" not in names:
+            raise TrackingError(f"run {args.run_id} has no results.json artifact (not a doeflow run?)")
+        for name in ("results.json", "design.csv", "timeseries.csv", "frequency.csv"):
+            if name in names:
+                tracker.client.download_artifacts(args.run_id, name, folder)
+        results = json.loads((Path(folder) / "results.json").read_text())
+        for name in ("design.csv", "timeseries.csv", "frequency.csv"):
+            if (Path(folder) / name).exists():
+                out.mkdir(parents=True, exist_ok=True)
+                (out / name).write_bytes((Path(folder) / name).read_bytes())
+        path = write_report(results, out)
+    print(f"report: {path}")
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 
-_PARSER_BUILDERS: list[Callable[[Any], None]] = [_run_parser, _validate_parser, _simulate_parser, _doe_parser, _ui_parser]
+_PARSER_BUILDERS: list[Callable[[Any], None]] = [_run_parser, _validate_parser, _simulate_parser, _doe_parser, _report_parser, _ui_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -280,7 +280,8 @@ class StudyRunner:
         # only configured here; it starts workers on first use).
         executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        info = self._open_run(state)
+        with self.timer.stage("track"):
+            info = self._open_run(state)
         store = PointStore(self.state_dir / "points.jsonl")
         progress = not self.options.quiet and sys.stderr.isatty()
         self.service = SimulationService(store, executor, self.study.study.on_error, self.study.study.timeout, progress)

@@ -83,6 +83,7 @@ class MlflowTracker:
 
     def __init__(self, tracking_uri: str | None = None, artifact_root: Path | None = None) -> None:
         os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+        os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
         for name in ("mlflow", "alembic"):
             logging.getLogger(name).setLevel(logging.WARNING)
         self.tracking_uri = tracking_uri or default_tracking_uri()

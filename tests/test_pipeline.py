@@ -78,6 +78,7 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
         d = designs[name]
         assert set(d["params"]) >= {"ms", "mu", "k", "c", "b", "kt"}
         assert d["optimizer"]["success"], d["optimizer"]["message"]
+        assert d["optimizer"]["kkt_residual"] < 1e-4
         # metrics come from the confirmation simulation, predicted from the surrogate
         error = abs(d["predicted"][name[8:]] - d["metrics"][name[8:]]) / d["metrics"][name[8:]]
         assert error <= 0.01 + 1e-9
@@ -292,6 +293,7 @@ def test_branin_through_the_python_backend(workdir):
     assert direct["optimizer"]["success"]
     optimum = results["designs"]["optimal-branin"]
     assert optimum["metrics"]["branin"] < 0.5
+    assert optimum["optimizer"]["kkt_residual"] < 1e-3  # stationary on the GP
     assert optimum["optimizer"]["certificate"]["method"] == "none"  # a GP: no certificate claimed
     assert optimum["metrics"]["distance"] <= 9.0 * (1 + 0.05)
     assert (workdir / "doeflow-out" / "branin" / "report.html").exists()

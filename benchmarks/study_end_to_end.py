@@ -1,0 +1,70 @@
+"""Whole studies, cold: a fresh process, a fresh folder and a fresh MLflow store.
+
+``--json`` prints ``{"total_s", "stages": {NAME: seconds}}`` for the flagship study (stages:
+import, doe, simulate, fit, optimise, sweep, confirm, track, report), and the same for the
+10,000-point LHS study under ``"lhs_10000"`` (quadratic surrogate; the GP on a random
+subset of 1000 points).  Targets: flagship <= 20 s, 10,000 points <= 60 s on 2 cores.
+
+Usage: ``python benchmarks/study_end_to_end.py --json [--skip-large]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from pipelines.config import load_study
+from pipelines.study import RunOptions, run_study
+import mlflow, sklearn, cvxpy, matplotlib  # the heavy imports a run needs, counted here
+imported = time.perf_counter() - t0
+outcome = run_study(load_study(sys.argv[1]), RunOptions(quiet=True))
+stages = {"import": imported, **outcome.timings}
+print(json.dumps({"stages": stages, "n_doe": outcome.results["doe"]["n"]}))
+"""
+
+
+def run_cold(study: Path) -> dict:
+    with tempfile.TemporaryDirectory(prefix="doeflow-bench-") as folder:
+        env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true")
+        env.pop("MLFLOW_TRACKING_URI", None)
+        start = time.perf_counter()
+        done = subprocess.run([sys.executable, "-c", _CHILD, str(study)], cwd=folder, env=env,
+                              capture_output=True, text=True, check=False)
+        total = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"study {study.name} failed:\n{done.stderr}")
+    data = json.loads(done.stdout.strip().splitlines()[-1])
+    order = ["import", "doe", "simulate", "fit", "optimise", "sweep", "confirm", "track", "report"]
+    stages = {name: round(data["stages"].get(name, 0.0), 3) for name in order}
+    return {"total_s": round(total, 2), "stages": stages, "doe_points": data["n_doe"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--skip-large", action="store_true", help="only the flagship study")
+    args = parser.parse_args()
+    flagship = run_cold(ROOT / "studies" / "quarter_car_inerter.toml")
+    result = {"total_s": flagship["total_s"], "stages": flagship["stages"]}
+    if not args.skip_large:
+        large = run_cold(ROOT / "studies" / "quarter_car_lhs_10000.toml")
+        result["lhs_10000"] = {**large, "gp": "fitted on a random subset of 1000 points"}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

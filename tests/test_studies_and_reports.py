@@ -1,0 +1,134 @@
+"""Shipped studies and the HTML report (including in a real browser)."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from doe import DesignSpace, PolynomialModel, make_design
+from pipelines.cli import main
+from pipelines.config import load_study
+from pipelines.study import plan_designs
+from simulators import HalfCar
+from tests.conftest import BRANIN_STUDY, ROOT, write_study
+
+STUDIES = sorted((ROOT / "studies").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", STUDIES, ids=[p.stem for p in STUDIES])
+def test_every_shipped_study_validates(path, capsys):
+    assert main(["validate", str(path)]) == 0
+    assert "valid" in capsys.readouterr().out
+    design, _ = plan_designs(load_study(path))
+    assert design.n_runs >= 20
+
+
+def test_half_car_l27_reproduces_the_source_range_of_peak_body_displacement():
+    # REFERENCE.md section 3: a 0.1 m right step reproduces the source's range of peak z2
+    # over its L27 runs, 0.0641 - 0.0755 m (Eq. 6-15, 6-16; Table 6-11 bounds).
+    space = DesignSpace.from_bounds({"k": (20000, 28000), "c": (1000, 1400), "b": (10, 30), "kt": (60000, 80000)})
+    design = make_design(space, "L27", model=PolynomialModel("interaction", 4, (0, 1, 2)))
+    peaks = HalfCar().simulate_many(design.points)["peak_z2"]
+    assert peaks.min() == pytest.approx(0.0641, abs=0.001)
+    assert peaks.max() == pytest.approx(0.0755, abs=0.003)  # the source's column choice is unknown
+
+
+@pytest.mark.slow
+def test_half_car_study_end_to_end(workdir):
+    assert main(["run", str(ROOT / "studies" / "half_car_roll.toml"), "--quiet", "--no-report"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "half_car_roll" / "results.json").read_text())
+    designs = results["designs"]
+    # REFERENCE.md: parallel vs base is 0.1405 -> 0.1327 rad (5.6 %), not the source's 14 %.
+    assert designs["base"]["metrics"]["peak_roll"] == pytest.approx(0.1405, abs=5e-4)
+    assert designs["parallel"]["improvement_vs_base"]["peak_roll"] == pytest.approx(5.6, abs=0.2)
+    optimum = designs["optimal-peak_roll"]
+    assert optimum["optimizer"]["success"]
+    assert optimum["metrics"]["peak_roll"] < designs["source-optimum"]["metrics"]["peak_roll"]
+    lo, hi = results["doe_range"]["peak_z2"]
+    assert lo * 0.99 <= optimum["metrics"]["peak_z2"] <= hi * 1.01
+
+
+@pytest.fixture(scope="module")
+def branin_run(tmp_path_factory):
+    import os
+
+    folder = tmp_path_factory.mktemp("report")
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        study = write_study(folder, BRANIN_STUDY.replace('[optimizer]', '[alpha_sweep]\nobjectives = ["branin", "distance"]\nalphas = 5\n\n[objectives.distance]\n\n[optimizer]'))
+        assert main(["run", str(study), "--quiet"]) == 0
+    finally:
+        os.chdir(cwd)
+    out = folder / "doeflow-out" / "branin"
+    return folder, out, json.loads((out / "results.json").read_text())
+
+
+def test_report_holds_every_design_and_the_run(branin_run):
+    _, out, results = branin_run
+    html = (out / "report.html").read_text()
+    assert results["mlflow"]["run_id"] in html
+    for name in results["designs"]:
+        assert f"<td>{name}</td>" in html
+    # Self-contained: figures are embedded, nothing is fetched.
+    assert "data:image/png;base64," in html
+    assert not re.search(r'src="(?!data:)', html)
+    assert (out / "figures" / "parity.png").exists()
+
+
+def test_report_rebuilds_from_mlflow_artifacts_alone(branin_run, monkeypatch, capsys):
+    folder, out, results = branin_run
+    monkeypatch.chdir(folder)
+    original = (out / "report.html").read_text()
+    aside = folder / "moved-aside"
+    out.rename(aside)  # only the store is left (restored for the other tests afterwards)
+    try:
+        assert main(["report", results["mlflow"]["run_id"], "--out", "rebuilt"]) == 0
+    finally:
+        aside.rename(out)
+    rebuilt = (folder / "rebuilt" / "report.html").read_text()
+
+    def tables(text: str) -> list[str]:
+        return re.findall(r'<table id="[a-z-]+">.*?</table>', text, flags=re.S)
+
+    assert tables(rebuilt) == tables(original)
+    assert main(["report", "no-such-run", "--out", "x"]) == 2
+
+
+def test_browser_renders_the_report(branin_run):
+    from playwright.sync_api import sync_playwright  # a test extra: always installed
+
+    _, out, results = branin_run
+    chromium = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(chromium).exists():
+        pytest.fail("Debian's chromium is required for browser tests (.ci/run installs it)")
+    errors = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=chromium,
+            args=["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"],
+        )
+        page = browser.new_page()
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto((out / "report.html").as_uri())
+        assert page.title().startswith("branin")
+        assert page.inner_text("#run-id") == results["mlflow"]["run_id"]
+        rows = page.locator("#design-table tbody tr")
+        assert rows.count() == len(results["designs"])
+        widths = page.eval_on_selector_all("img", "els => els.map(e => e.naturalWidth)")
+        assert widths and all(w > 100 for w in widths)
+        assert page.locator("#sweep-table tbody tr").count() == len(results["alpha_sweep"])
+        page.click("a[href='#surrogates']")
+        assert page.evaluate("location.hash") == "#surrogates"
+        page.click("#doe-runs > summary")
+        assert page.locator("#doe-table").is_visible()
+        page.screenshot(path=str(out / "screenshot.png"), full_page=True)
+        browser.close()
+    assert not errors, errors
