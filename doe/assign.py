@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from doe.arrays import OrthogonalArray
+from doe.diagnostics import d_efficiency, rank_and_d_efficiency
 from doe.models import PolynomialModel
 from doeflow.errors import DesignError
 
@@ -37,14 +38,7 @@ class ColumnAssignment:
 
 def score_columns(oa: OrthogonalArray, columns: tuple[int, ...], model: PolynomialModel) -> tuple[int, float]:
     """Rank of the model matrix and its D-efficiency ``det(X'X / N)^(1/p)`` (0 if deficient)."""
-    X = model.matrix(oa.coded(columns))
-    sv = np.linalg.svd(X, compute_uv=False)
-    tol = sv[0] * max(X.shape) * np.finfo(float).eps if sv.size else 0.0
-    rank = int(np.sum(sv > tol))
-    if rank < model.n_terms:
-        return rank, 0.0
-    log_det = 2.0 * np.sum(np.log(sv)) - model.n_terms * np.log(X.shape[0])
-    return rank, float(np.exp(log_det / model.n_terms))
+    return d_efficiency(oa.coded(columns), model)
 
 
 def _role_groups(model: PolynomialModel) -> list[list[int]]:
@@ -82,17 +76,9 @@ def _assignments(n_columns: int, groups: list[list[int]], d: int):
 def _score_many(oa: OrthogonalArray, candidates: list[tuple[int, ...]], model: PolynomialModel):
     """Ranks and D-efficiencies of many assignments in one batched computation."""
     coded = oa.coded(tuple(range(1, oa.n_columns + 1)))  # (N, n_columns)
-    index = np.asarray(candidates) - 1  # (C, d)
-    U = coded[:, index]  # (N, C, d)
+    U = coded[:, np.asarray(candidates) - 1]  # (N, C, d)
     X = np.prod(U[:, :, None, :] ** model.powers[None, None, :, :], axis=3)  # (N, C, p)
-    X = np.moveaxis(X, 1, 0)  # (C, N, p)
-    sv = np.linalg.svd(X, compute_uv=False)  # (C, p)
-    tol = sv[:, :1] * max(X.shape[1:]) * np.finfo(float).eps
-    ranks = np.sum(sv > tol, axis=1)
-    with np.errstate(divide="ignore"):
-        log_det = 2.0 * np.sum(np.log(sv), axis=1) - model.n_terms * np.log(X.shape[1])
-    d_eff = np.where(ranks >= model.n_terms, np.exp(log_det / model.n_terms), 0.0)
-    return ranks, d_eff
+    return rank_and_d_efficiency(np.moveaxis(X, 1, 0))
 
 
 def assign_columns(oa: OrthogonalArray, model: PolynomialModel) -> ColumnAssignment:

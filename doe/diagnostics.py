@@ -9,7 +9,23 @@ from scipy.spatial.distance import pdist
 
 from doe.models import PolynomialModel
 
-__all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency"]
+__all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency"]
+
+
+def rank_and_d_efficiency(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rank and ``det(X'X / N)^(1/p)`` (0 when rank-deficient) of model matrices.
+
+    ``X`` is one matrix ``(N, p)`` or a stack ``(..., N, p)`` (one singular value
+    decomposition for the whole stack, as the column search needs).
+    """
+    X = np.asarray(X, dtype=float)
+    n_rows, n_terms = X.shape[-2:]
+    sv = np.linalg.svd(X, compute_uv=False)
+    tol = sv[..., :1] * max(n_rows, n_terms) * np.finfo(float).eps
+    ranks = np.sum(sv > tol, axis=-1)
+    with np.errstate(divide="ignore"):
+        log_det = 2.0 * np.sum(np.log(sv), axis=-1) - n_terms * np.log(n_rows)
+    return ranks, np.where(ranks >= n_terms, np.exp(log_det / n_terms), 0.0)
 
 
 def d_efficiency(U: np.ndarray, model: PolynomialModel) -> tuple[int, float]:
@@ -17,13 +33,8 @@ def d_efficiency(U: np.ndarray, model: PolynomialModel) -> tuple[int, float]:
 
     1 for an orthogonal two-level design and the linear model; below 1 otherwise.
     """
-    X = model.matrix(U)
-    sv = np.linalg.svd(X, compute_uv=False)
-    tol = sv[0] * max(X.shape) * np.finfo(float).eps if sv.size else 0.0
-    rank = int(np.sum(sv > tol))
-    if rank < model.n_terms:
-        return rank, 0.0
-    return rank, float(np.exp((2.0 * np.sum(np.log(sv)) - model.n_terms * np.log(X.shape[0])) / model.n_terms))
+    rank, value = rank_and_d_efficiency(model.matrix(U))
+    return int(rank), float(value)
 
 
 @dataclass(frozen=True)

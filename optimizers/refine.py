@@ -28,7 +28,7 @@ import pandas as pd
 from doe.design import make_design
 from doe.space import DesignSpace, Factor
 from doeflow.errors import SimulationError
-from optimizers.problem import BatchEvaluator, Constraint, Problem
+from optimizers.problem import BatchEvaluator, Problem
 from optimizers.result import OptResult
 from optimizers.sqp import minimize
 

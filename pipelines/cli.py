@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from typing import Any, Callable, Sequence
 
 from doeflow import __version__
 from doeflow.errors import ConfigError, DoeflowError
+from doeflow.serialization import to_jsonable
 
 __all__ = ["main", "build_parser"]
 
@@ -81,21 +81,11 @@ def _cli_simulator(args: argparse.Namespace):
         if args.model:
             raise ConfigError("simulate: give MODEL or --study, not both")
         study = load_study(args.study)
-        overrides = {}
-        if args.layout is not None:
-            overrides["layout"] = args.layout
-        if args.t_end is not None:
-            overrides["t_end"] = args.t_end
-        if args.dt is not None:
-            overrides["dt"] = args.dt
-        if args.road or road_sets:
-            overrides["road"] = {**({"kind": args.road} if args.road else {}), **road_sets}
-        simulator = study.simulator.build(**overrides)
+        simulator = study.simulator.build(**_flag_settings(args, road_sets))
         fixed = dict(study.simulator.params)
         return simulator, fixed
     if not args.model:
         raise ConfigError("simulate: give MODEL (quarter-car, half-car, python:pkg.module:function) or --study FILE")
-    settings: dict[str, Any] = {}
     if args.model.startswith("python:"):
         for flag, value in (("--layout", args.layout), ("--road", args.road), ("--t-end", args.t_end), ("--dt", args.dt)):
             if value is not None:
@@ -103,26 +93,19 @@ def _cli_simulator(args: argparse.Namespace):
         if road_sets:
             raise ConfigError("--road-set: does not apply to a python: model")
         return make_simulator(args.model, field="MODEL"), {}
-    if args.layout is not None:
-        settings["layout"] = args.layout
-    if args.t_end is not None:
-        settings["t_end"] = args.t_end
-    if args.dt is not None:
-        settings["dt"] = args.dt
+    names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt"}
+    return make_simulator(args.model, field="MODEL", names=names, **_flag_settings(args, road_sets)), {}
+
+
+def _flag_settings(args: argparse.Namespace, road_sets: dict[str, Any]) -> dict[str, Any]:
+    """Simulator settings given by ``--layout``, ``--t-end``, ``--dt``, ``--road`` and ``--road-set``."""
+    settings: dict[str, Any] = {}
+    for key in ("layout", "t_end", "dt"):
+        if getattr(args, key) is not None:
+            settings[key] = getattr(args, key)
     if args.road or road_sets:
         settings["road"] = {**({"kind": args.road} if args.road else {}), **road_sets}
-    names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt"}
-    return make_simulator(args.model, field="MODEL", names=names, **settings), {}
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
+    return settings
 
 
 @command("simulate")
@@ -148,7 +131,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "notes": list(result.notes),
     }
     if args.json:
-        print(json.dumps(_jsonable(payload), indent=2, allow_nan=False))
+        print(json.dumps(to_jsonable(payload, infinity="text"), indent=2, allow_nan=False))
         return 0
     print(_format_simulation(payload))
     return 0

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import re
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -21,7 +20,7 @@ from doe.models import FORMS, PolynomialModel
 from doe.generators import GENERATORS, LHS_CRITERIA
 from doe.space import DesignSpace, Factor
 from doeflow.errors import ConfigError
-from doeflow.validation import as_bool, as_choice, as_float, as_int, as_str, check_keys, join_path
+from doeflow.validation import as_bool, as_choice, as_float, as_int, as_str, check_keys
 
 __all__ = ["Study", "load_study", "parse_study", "DOE_RANGE"]
 

@@ -17,14 +17,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import platform
 import subprocess
 import sys
 import time
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -32,9 +31,10 @@ import numpy as np
 import pandas as pd
 
 from doe import DesignSpace, make_design
-from doe.diagnostics import d_efficiency, diagnose_design
+from doe.diagnostics import d_efficiency
 from doe.generators import GENERATORS, OrthogonalArrayGenerator
 from doeflow import __version__
+from doeflow.serialization import to_jsonable
 from doeflow.errors import ConfigError, DesignError, DoeflowError, SimulationError, StudyError
 from optimizers import (
     BatchEvaluator,
@@ -44,10 +44,8 @@ from optimizers import (
     WeightedResponse,
     alpha_sweep,
     certify,
-    confirm,
     direct_optimize,
     lasso_select,
-    minimize,
     refine,
 )
 from pipelines.config import DOE_RANGE, Study
@@ -150,21 +148,6 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             pass
     return out
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
 
 
 def _improvement(base: float, value: float) -> float | None:
@@ -402,7 +385,7 @@ class StudyRunner:
             "simulations": {**self.service.counts, "failures": self.service.failures[:50]},
             "warnings": self.warnings,
         }
-        return _jsonable(results)
+        return to_jsonable(results)
 
     # -- fitting
 

@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError
+from doeflow.validation import join_path
 
 __all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table"]
 
@@ -142,7 +143,7 @@ def validate_parameter_table(
     for name in table:
         if name not in specs:
             raise ConfigError(
-                f"{_join(path, name)}: unknown parameter; valid: {', '.join(specs)}"
+                f"{join_path(path, name)}: unknown parameter; valid: {', '.join(specs)}"
             )
     arrays = {}
     lengths = set()
@@ -150,7 +151,7 @@ def validate_parameter_table(
         try:
             arr = np.atleast_1d(np.asarray(value, dtype=float))
         except (TypeError, ValueError):
-            raise ConfigError(f"{_join(path, name)}: expected a number, got {value!r}") from None
+            raise ConfigError(f"{join_path(path, name)}: expected a number, got {value!r}") from None
         arrays[name] = arr
         if arr.size != 1:
             lengths.add(arr.size)
@@ -162,7 +163,7 @@ def validate_parameter_table(
         if name in arrays:
             values = np.broadcast_to(arrays[name], (n,)).astype(float)
         elif spec.default is None:
-            raise ConfigError(f"{_join(path, name)}: no default; give a value (it is used by the layout)")
+            raise ConfigError(f"{join_path(path, name)}: no default; give a value (it is used by the layout)")
         else:
             values = np.full(n, float(spec.default))
         valid = np.isfinite(values)
@@ -173,12 +174,6 @@ def validate_parameter_table(
         if not valid.all():
             i = int(np.argmin(valid))
             where = "" if n == 1 else f" (row {i})"
-            raise ConfigError(f"{_join(path, name)}: {spec.problem(float(values[i]))}{where}")
+            raise ConfigError(f"{join_path(path, name)}: {spec.problem(float(values[i]))}{where}")
         full[name] = values
     return full
-
-
-def _join(path: str, name: str) -> str:
-    if path.startswith("--"):
-        return f"{path} {name}"
-    return f"{path}.{name}" if path else name

@@ -222,7 +222,6 @@ def simulate_batch(
     y_pre = np.einsum("npk,nk->np", C, z) + D @ u0
 
     # Active window: samples first..last, explicit recursion.
-    window = last - first
     Z = _forced_window(Phi, G0, G1, z, u_plus[first:last + 1], u_minus[first:last + 1])
     z = Z[:, -1]
     Y_win = Z @ np.swapaxes(C, 1, 2) + np.swapaxes(D @ u_plus[first:last + 1].T, 1, 2)

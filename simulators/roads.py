@@ -101,10 +101,9 @@ class Flat(Road):
         return np.zeros(np.shape(t))
 
 
-@ROADS.register("half-sine")
 @dataclass(frozen=True)
-class HalfSine(Road):
-    """A bump ``height sin(pi tau / duration)`` for ``0 <= tau <= duration``."""
+class _Bump(Road):
+    """A single bump of ``height`` over ``duration`` seconds from ``start``; zero elsewhere."""
 
     height: float = 0.05
     duration: float = 0.09
@@ -115,31 +114,32 @@ class HalfSine(Road):
         _positive("duration", self.duration)
         _nonnegative("start", self.start)
 
+    def shape(self, phase: np.ndarray) -> np.ndarray:
+        """The bump at ``phase`` in [0, 1] (fraction of its duration), for height 1."""
+        raise NotImplementedError
+
     def height_at(self, t):
         tau = np.asarray(t, dtype=float) - self.start
         inside = (tau >= 0) & (tau <= self.duration)
-        return np.where(inside, self.height * np.sin(np.pi * np.clip(tau, 0, self.duration) / self.duration), 0.0)
+        return np.where(inside, self.height * self.shape(np.clip(tau, 0, self.duration) / self.duration), 0.0)
+
+
+@ROADS.register("half-sine")
+@dataclass(frozen=True)
+class HalfSine(_Bump):
+    """A bump ``height sin(pi tau / duration)`` for ``0 <= tau <= duration``."""
+
+    def shape(self, phase):
+        return np.sin(np.pi * phase)
 
 
 @ROADS.register("cosine")
 @dataclass(frozen=True)
-class Cosine(Road):
+class Cosine(_Bump):
     """A smooth bump ``height (1 - cos(2 pi tau / duration)) / 2``."""
 
-    height: float = 0.05
-    duration: float = 0.09
-    start: float = 1.0
-
-    def __post_init__(self) -> None:
-        _finite("height", self.height)
-        _positive("duration", self.duration)
-        _nonnegative("start", self.start)
-
-    def height_at(self, t):
-        tau = np.asarray(t, dtype=float) - self.start
-        inside = (tau >= 0) & (tau <= self.duration)
-        phase = 2 * np.pi * np.clip(tau, 0, self.duration) / self.duration
-        return np.where(inside, 0.5 * self.height * (1 - np.cos(phase)), 0.0)
+    def shape(self, phase):
+        return 0.5 * (1 - np.cos(2 * np.pi * phase))
 
 
 @ROADS.register("step")

@@ -18,7 +18,6 @@ with each strut between a wheel and the body point ``z2 -/+ a phi`` (Eq. 4-4 to 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, ClassVar, Mapping
 

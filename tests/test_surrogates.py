@@ -98,7 +98,7 @@ def test_quadratic_gradient_and_hessian_match_finite_differences(form):
     X = make_design(SPACE, "lhs", n=60, seed=5).points
     y = RNG.normal(size=60)
     est = QuadraticSurrogate(form=form).fit(X, y)
-    x0 = make_design(SPACE, "lhs", n=4, seed=6).points.to_numpy()
+    x0 = make_design(SPACE, "lhs", n=4, seed=6).points
     grad = est.predict_gradient(x0)
     hess = est.predict_hessian(x0)
     steps = 1e-6 * SPACE.half_ranges
@@ -116,7 +116,7 @@ def test_gp_gradient_matches_finite_differences(kernel, nu):
     X = make_design(SPACE, "lhs", n=30, seed=8).points
     y = np.cos(X["k"] / 5000.0) + (X["b"] / 20.0) ** 2
     est = GaussianProcessSurrogate(kernel=kernel, nu=nu, n_restarts_optimizer=1, random_state=0).fit(X, y)
-    x0 = make_design(SPACE, "lhs", n=5, seed=9).points.to_numpy()
+    x0 = make_design(SPACE, "lhs", n=5, seed=9).points
     grad = est.predict_gradient(x0)
     steps = 1e-5 * SPACE.half_ranges
     for j in range(4):
