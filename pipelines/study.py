@@ -744,6 +744,7 @@ class StudyRunner:
             f = pd.DataFrame({"design": name, "frequency_hz": freqs})
             for out in outputs:
                 f[f"{out}_gain"] = np.abs(response[out][:, column])
+                f[f"{out}_phase_deg"] = np.degrees(np.unwrap(np.angle(response[out][:, column])))
             freq_frames.append(f)
         if not time_frames:
             return None
@@ -835,6 +836,10 @@ class StudyRunner:
                 cert = opt.get("certificate") or {}
                 if cert.get("gap") is not None:
                     metrics[f"{name}.certified_gap"] = cert["gap"]
+        for response, fit in (results.get("sparse") or {}).items():
+            metrics[f"sparse.{response}.n_terms"] = fit["n_terms"]
+            if fit.get("rmse_holdout") is not None:
+                metrics[f"sparse.{response}.rmse_holdout"] = fit["rmse_holdout"]
         summary = results.get("alpha_sweep_summary") or {}
         if summary.get("hypervolume") is not None:
             metrics["alpha_sweep.hypervolume"] = summary["hypervolume"]

@@ -70,6 +70,12 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
         assert results["surrogates"][response]["quadratic"]["form"] == "interaction"
         assert results["surrogates"][response]["quadratic"]["n_terms"] == 21
 
+    # Sparse fits: fewer terms than the 21 of the full form, with their hold-out error.
+    for response in ("rms_zs", "rms_tire_deflection", "rms_suspension_deflection"):
+        fit = results["sparse"][response]
+        assert fit["n_terms_full"] == 21 and 1 < fit["n_terms"] <= 21
+        assert fit["rmse_holdout"] is not None and fit["rmse_holdout"] < 3 * fit["full_rmse_holdout"]
+
     designs = results["designs"]
     assert {"base", "parallel", "optimal-rms_zs", "optimal-rms_tire_deflection",
             "direct-rms_zs", "direct-rms_tire_deflection"} <= set(designs)
@@ -174,6 +180,22 @@ def test_executors_give_identical_results(workdir):
                 assert results["designs"][name]["metrics"][metric] == pytest.approx(value, rel=1e-12), (executor, name)
 
 
+@pytest.mark.slow
+def test_dask_address_of_an_existing_scheduler(workdir):
+    from distributed import LocalCluster
+
+    study = write_study(workdir, SMALL_STUDY)
+    assert main(["run", str(study), "--out", "serial", "--quiet", "--no-report"]) == 0
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        assert main(["run", str(study), "--out", "remote", "--executor", "dask", "--dask-address",
+                     cluster.scheduler_address, "--quiet", "--no-report"]) == 0
+    serial, remote = read_results(workdir / "serial"), read_results(workdir / "remote")
+    for name, entry in serial["designs"].items():
+        for metric, value in entry["metrics"].items():
+            assert remote["designs"][name]["metrics"][metric] == pytest.approx(value, rel=1e-12)
+
+
 # ---------------------------------------------------------------------------- faults and resume
 
 
@@ -264,6 +286,21 @@ def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):
     assert len(failed) == results["doe"]["n_failed"] > 0
     assert failed["x1"].gt(8).all() or failed["x2"].gt(13).all() or len(failed) > 0
     assert any("failed and were skipped" in w for w in results["warnings"])
+
+
+def test_a_point_that_hangs_times_out_and_is_recorded(workdir):
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:sluggish")
+    text = text.replace("seed = 5", 'seed = 5\non_error = "skip"\ntimeout = 0.5')
+    text = text.replace("[optimizer.direct]\nmaxiter = 60", "[optimizer.direct]\nenabled = false\nmaxiter = 60")
+    study = write_study(workdir, text)
+    start = time.perf_counter()
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    assert time.perf_counter() - start < 60  # no 30 s hang per point
+    results = read_results(workdir / "doeflow-out" / "branin")
+    design = pd.read_csv(workdir / "doeflow-out" / "branin" / "design.csv", keep_default_na=False)
+    timed_out = design[design["error"].str.contains("no result within 0.5 s")]
+    assert len(timed_out) == results["doe"]["n_failed"] > 0
+    assert (timed_out["x1"] > 8).all() and (design[design["error"] == ""]["x1"] <= 8).all()
 
 
 def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):

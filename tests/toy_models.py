@@ -57,3 +57,15 @@ def counting_branin(params):
 
 counting_branin.METRICS = ("branin", "distance")
 flaky.METRICS = ("branin", "distance")
+
+
+def sluggish(params):
+    """Branin that hangs (sleeps 30 s) for x1 > 8: for the per-point timeout."""
+    import time
+
+    if params["x1"] > 8:
+        time.sleep(30)
+    return branin(params)
+
+
+sluggish.METRICS = ("branin", "distance")
