@@ -226,7 +226,6 @@ class StudyRunner:
         return RunState(self.study.name, self.study.digest, self.study.source)
 
     def _open_run(self, state: RunState) -> RunInfo:
-        self.tracker.check()  # an unreachable store fails here, before any simulation
         tags = {
             "doeflow.version": __version__,
             "doeflow.study": self.study.name,
@@ -262,8 +261,9 @@ class StudyRunner:
         # Every input is checked before anything is written or tracked (the executor is
         # only configured here; it starts workers on first use).
         executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
-        self.state_dir.mkdir(parents=True, exist_ok=True)
         with self.timer.stage("track"):
+            self.tracker.check()  # an unreachable store fails here, before anything is written
+            self.state_dir.mkdir(parents=True, exist_ok=True)
             info = self._open_run(state)
         store = PointStore(self.state_dir / "points.jsonl")
         progress = not self.options.quiet and sys.stderr.isatty()
@@ -273,21 +273,19 @@ class StudyRunner:
             with executor:
                 results = self._stages(design, holdout, info)
             report_path = self._finish(results, info)
+            self.tracker.close(info.run_id, "FINISHED")
             status = "FINISHED"
-            state.status = status
-            state.save(self.state_dir / "state.json")
         except KeyboardInterrupt:
             status = "KILLED"
             raise
         finally:
+            state.status = status
+            state.save(self.state_dir / "state.json")
             if status != "FINISHED":
-                state.status = status
-                state.save(self.state_dir / "state.json")
                 try:
                     self.tracker.close(info.run_id, status)
                 except DoeflowError:
-                    pass
-        self.tracker.close(info.run_id, "FINISHED")
+                    pass  # the store itself may be what failed; the state file says FAILED
         summary = self._summary(results, info, report_path)
         return StudyOutcome(results, self.out_dir, info, report_path, summary, dict(self.timer.seconds), self.warnings)
 

@@ -437,7 +437,7 @@ def test_unreachable_tracking_server_fails_before_any_simulation(workdir):
     assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "unreachable" in lines[0] and str(port) in lines[0]
-    assert not (workdir / "doeflow-out" / "small" / ".doeflow" / "points.jsonl").exists()
+    assert not (workdir / "doeflow-out").exists()  # nothing written, nothing simulated
 
 
 # ---------------------------------------------------------------------------- other commands
