@@ -3,7 +3,7 @@
 ``--json`` prints ``{"total_s", "stages": {NAME: seconds}}`` for the flagship study (stages:
 import, doe, simulate, fit, optimise, sweep, confirm, track, report), and the same for the
 10,000-point LHS study under ``"lhs_10000"`` (quadratic surrogate; the GP on a random
-subset of 1000 points).  Targets: flagship <= 20 s, 10,000 points <= 60 s on 2 cores.
+subset of 600 points).  Targets: flagship <= 20 s, 10,000 points <= 60 s on 2 cores.
 
 Usage: ``python benchmarks/study_end_to_end.py --json [--skip-large]``.
 """
@@ -59,7 +59,7 @@ def main() -> None:
     result = {"total_s": flagship["total_s"], "stages": flagship["stages"]}
     if not args.skip_large:
         large = run_cold(ROOT / "studies" / "quarter_car_lhs_10000.toml")
-        result["lhs_10000"] = {**large, "gp": "fitted on a random subset of 1000 points"}
+        result["lhs_10000"] = {**large, "gp": "fitted on a random subset of 600 points (surrogates.gp.max_points)"}
     if args.json:
         print(json.dumps(result))
     else:
