@@ -23,7 +23,7 @@ import pandas as pd
 from doeflow.errors import ConfigError, DoeflowError
 from doeflow.registry import Registry
 
-__all__ = ["EXECUTORS", "SimulatorSpec", "simulate_chunk", "make_executor"]
+__all__ = ["EXECUTORS", "simulator_spec", "simulate_chunk", "make_executor"]
 
 EXECUTORS = Registry("executor")
 
@@ -31,7 +31,7 @@ EXECUTORS = Registry("executor")
 # ---------------------------------------------------------------------------- the task
 
 
-def SimulatorSpec(model: str, settings: dict[str, Any]) -> str:  # noqa: N802 - a tiny constructor
+def simulator_spec(model: str, settings: dict[str, Any]) -> str:
     """A picklable, hashable description: JSON of model + settings."""
     return json.dumps({"model": model, "settings": settings}, sort_keys=True, default=str)
 

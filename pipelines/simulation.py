@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import StudyError
-from pipelines.executors import Executor, SimulatorSpec, simulate_chunk
+from pipelines.executors import Executor, simulator_spec, simulate_chunk
 from pipelines.store import PointRecord, PointStore, point_key
 
 __all__ = ["SimulationService", "SimulatorVariant"]
@@ -35,7 +35,7 @@ class SimulatorVariant:
 
     @property
     def spec(self) -> str:
-        return SimulatorSpec(self.model, self.settings)
+        return simulator_spec(self.model, self.settings)
 
 
 @dataclass

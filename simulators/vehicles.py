@@ -28,7 +28,7 @@ from doeflow.errors import ConfigError
 from doeflow.validation import as_choice, as_float, join_path
 from simulators.base import ParameterSpec, Pole, SimResult, validate_parameter_table
 from simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
-from simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference
+from simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
 from simulators.networks import Network, layout_name, resolve_layout
 from simulators.roads import HalfSine, Iso8608, Road, Step, make_road
 
@@ -233,8 +233,6 @@ class LinearVehicle:
         return {m: metrics[m] for m in self.metric_names if m in metrics}, (response, channels)
 
     def _state_space_groups(self, params: dict[str, np.ndarray]):
-        from simulators.mechanics import reduce_to_state_space
-
         n = len(next(iter(params.values())))
         return reduce_to_state_space(self.mechanical_model, params, n)
 
