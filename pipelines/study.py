@@ -486,8 +486,10 @@ class StudyRunner:
     def skipping(self) -> bool:
         return self.study.study.on_error == "skip"
 
-    def _full_params(self, x: Mapping[str, float]) -> dict[str, float]:
-        defaults = {n: s.default for n, s in self.simulator.parameters.items() if s.default is not None}
+    def _full_params(self, x: Mapping[str, float], simulator=None) -> dict[str, float]:
+        """Every parameter of ``simulator`` (default the study's): defaults, fixed values, then ``x``."""
+        specs = (simulator or self.simulator).parameters
+        defaults = {n: s.default for n, s in specs.items() if s.default is not None}
         return {**defaults, **self.fixed, **{k: float(v) for k, v in x.items()}}
 
     def _optimise(self, objective, models, X, Y, ranges) -> dict[str, Any]:
@@ -685,11 +687,10 @@ class StudyRunner:
         return entries, summary
 
     def _compare(self, compared, models) -> dict[str, Any]:
-        settings = self.study.simulator.kwargs(**({"layout": compared.layout} if compared.layout else {}))
-        simulator = self.study.simulator.build(**({"layout": compared.layout} if compared.layout else {}))
-        variant = self._variant(simulator, settings)
-        defaults = {n: s.default for n, s in simulator.parameters.items() if s.default is not None}
-        params = {**defaults, **self.fixed, **compared.params}
+        override = {"layout": compared.layout} if compared.layout else {}
+        simulator = self.study.simulator.build(**override)
+        variant = self._variant(simulator, self.study.simulator.kwargs(**override))
+        params = self._full_params(compared.params, simulator)
         records = self.service.run(variant, [params], f"design {compared.name}")
         entry = {"layout": getattr(simulator, "layout", None), "params": params,
                  "metrics": records[0].metrics if records[0].ok else None}

@@ -121,12 +121,6 @@ class MechanicalModel:
     def n_coordinates(self) -> int:
         return len(self.coordinates)
 
-    def output_index(self, name: str) -> int:
-        for i, out in enumerate(self.outputs):
-            if out.name == name:
-                return i
-        raise KeyError(name)
-
     @property
     def output_names(self) -> tuple[str, ...]:
         return tuple(o.name for o in self.outputs)
@@ -279,12 +273,6 @@ class StateSpaceBatch:
         """``C`` and ``D`` rows of the named outputs."""
         idx = [self.output_names.index(n) for n in names]
         return self.C[:, idx, :], self.D[:, idx, :]
-
-    def take(self, designs: np.ndarray) -> StateSpaceBatch:
-        return StateSpaceBatch(
-            self.A[designs], self.B[designs], self.C[designs], self.D[designs],
-            self.output_names, self.state_names,
-        )
 
 
 def _split(matrix: np.ndarray, basis: np.ndarray, rtol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
