@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from scipy import linalg, signal
 
-from simulators import QuarterCar
+from doeflow.simulators import QuarterCar
 
 
 def lsim_metrics(car: QuarterCar, row: dict, t: np.ndarray, u: np.ndarray) -> dict[str, float]:

@@ -24,8 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 _CHILD = r"""
 import json, sys, time
 t0 = time.perf_counter()
-from pipelines.config import load_study
-from pipelines.study import RunOptions, run_study
+from doeflow.pipelines.config import load_study
+from doeflow.pipelines.study import RunOptions, run_study
 import mlflow, sklearn, cvxpy, matplotlib  # the heavy imports a run needs, counted here
 imported = time.perf_counter() - t0
 outcome = run_study(load_study(sys.argv[1]), RunOptions(quiet=True))

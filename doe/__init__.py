@@ -4,13 +4,13 @@ Generators produce coded points in ``[-1, 1]``; the :class:`DesignSpace` maps th
 natural units.  Registry: :data:`GENERATORS`.
 """
 
-from doe.arrays import OrthogonalArray, array_label, orthogonal_arrays, refused_arrays, strength2_violations
-from doe.assign import ColumnAssignment, assign_columns
-from doe.design import Design, make_design
-from doe.diagnostics import DesignDiagnostics, d_efficiency, diagnose_design
-from doe.generators import GENERATORS, LHS_CRITERIA, Generator
-from doe.models import FORMS, PolynomialModel
-from doe.space import DesignSpace, Factor
+from doeflow.doe.arrays import OrthogonalArray, array_label, orthogonal_arrays, refused_arrays, strength2_violations
+from doeflow.doe.assign import ColumnAssignment, assign_columns
+from doeflow.doe.design import Design, make_design
+from doeflow.doe.diagnostics import DesignDiagnostics, d_efficiency, diagnose_design
+from doeflow.doe.generators import GENERATORS, LHS_CRITERIA, Generator
+from doeflow.doe.models import FORMS, PolynomialModel
+from doeflow.doe.space import DesignSpace, Factor
 
 __all__ = [
     "GENERATORS",

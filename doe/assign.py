@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from doe.arrays import OrthogonalArray
-from doe.diagnostics import d_efficiency, rank_and_d_efficiency
-from doe.models import PolynomialModel
+from doeflow.doe.arrays import OrthogonalArray
+from doeflow.doe.diagnostics import d_efficiency, rank_and_d_efficiency
+from doeflow.doe.models import PolynomialModel
 from doeflow.errors import DesignError
 
 __all__ = ["ColumnAssignment", "assign_columns", "score_columns"]

@@ -8,10 +8,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from doe.diagnostics import DesignDiagnostics, diagnose_design
-from doe.generators import GENERATORS
-from doe.models import PolynomialModel
-from doe.space import DesignSpace
+from doeflow.doe.diagnostics import DesignDiagnostics, diagnose_design
+from doeflow.doe.generators import GENERATORS
+from doeflow.doe.models import PolynomialModel
+from doeflow.doe.space import DesignSpace
 
 __all__ = ["Design", "make_design"]
 

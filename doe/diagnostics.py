@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.spatial.distance import pdist
 
-from doe.models import PolynomialModel
+from doeflow.doe.models import PolynomialModel
 
 __all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency"]
 

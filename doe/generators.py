@@ -22,9 +22,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from doe.arrays import OrthogonalArray, orthogonal_arrays
-from doe.assign import ColumnAssignment, assign_columns, score_columns
-from doe.models import PolynomialModel
+from doeflow.doe.arrays import OrthogonalArray, orthogonal_arrays
+from doeflow.doe.assign import ColumnAssignment, assign_columns, score_columns
+from doeflow.doe.models import PolynomialModel
 from doeflow.errors import ConfigError, DesignError
 from doeflow.registry import Registry
 
@@ -62,6 +62,8 @@ class Generator:
     sampling: ClassVar[bool] = False
     seeded: ClassVar[bool] = False
     options: ClassVar[tuple[str, ...]] = ()
+    #: Takes the surrogate's polynomial model (``model`` option) to choose its columns.
+    model_aware: ClassVar[bool] = False
 
     def __init__(self, n_factors: int, *, n: int | None = None, seed: int | None = None, field: str = "doe", **options: Any):
         self.field = field
@@ -120,6 +122,7 @@ class OrthogonalArrayGenerator(Generator):
 
     array: ClassVar[OrthogonalArray]
     options = ("model", "columns")
+    model_aware = True
 
     def __init__(self, n_factors, **kwargs):
         super().__init__(n_factors, **kwargs)

@@ -3,9 +3,9 @@
 Every optimiser returns :class:`OptResult`.  Registry: :data:`METHODS`.
 """
 
-from optimizers.certify import Certificate, certify, moment_relaxation
-from optimizers.polynomial import Polynomial
-from optimizers.problem import (
+from doeflow.optimizers.certify import Certificate, certify, moment_relaxation
+from doeflow.optimizers.polynomial import Polynomial
+from doeflow.optimizers.problem import (
     BatchEvaluator,
     Constraint,
     EvaluatorResponse,
@@ -15,11 +15,11 @@ from optimizers.problem import (
     SurrogateResponse,
     WeightedResponse,
 )
-from optimizers.refine import Confirmation, Refinement, RefinementStep, confirm, direct_optimize, refine
-from optimizers.result import STATUS, OptResult, StartSpread
-from optimizers.sparse import SparseFit, lasso_select
-from optimizers.sqp import METHODS, kkt, minimize
-from optimizers.sweep import Sweep, SweepPoint, alpha_sweep, hypervolume_2d, nondominated
+from doeflow.optimizers.refine import Confirmation, Refinement, RefinementStep, confirm, direct_optimize, refine
+from doeflow.optimizers.result import STATUS, OptResult, StartSpread
+from doeflow.optimizers.sparse import SparseFit, lasso_select
+from doeflow.optimizers.sqp import METHODS, kkt, minimize
+from doeflow.optimizers.sweep import Sweep, SweepPoint, alpha_sweep, hypervolume_2d, nondominated
 
 __all__ = [
     "METHODS",

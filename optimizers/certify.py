@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from optimizers.polynomial import Polynomial
-from optimizers.problem import Problem
-from optimizers.result import OptResult
+from doeflow.optimizers.polynomial import Polynomial
+from doeflow.optimizers.problem import Problem
+from doeflow.optimizers.result import OptResult
 
 __all__ = ["Certificate", "certify", "moment_relaxation"]
 

@@ -23,9 +23,9 @@ from typing import Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from doe.space import DesignSpace
+from doeflow.doe.space import DesignSpace
 from doeflow.errors import ConfigError
-from optimizers.polynomial import Polynomial
+from doeflow.optimizers.polynomial import Polynomial
 
 __all__ = [
     "Response",
@@ -126,13 +126,16 @@ class SurrogateResponse(Response):
         return np.asarray(self.estimator.predict_gradient(self._natural(U))) * self.space.half_ranges
 
     def polynomial(self):
-        est = self.estimator
-        if not hasattr(est, "powers_") or not hasattr(est, "coef_") or not hasattr(est, "center_"):
+        # The plug-in protocol: a surrogate that can state itself as a polynomial
+        # (doeflow.surrogates.Surrogate.as_polynomial) is evaluated and certified exactly.
+        as_polynomial = getattr(self.estimator, "as_polynomial", None)
+        form = as_polynomial() if callable(as_polynomial) else None
+        if form is None:
             return None
         # The surrogate's own coding s = (x - c_s) / h_s; ours x = c + h u.
-        poly = Polynomial.from_arrays(est.powers_, est.coef_)
-        shift = (self.space.centers - est.center_) / est.half_range_
-        gain = self.space.half_ranges / est.half_range_
+        poly = Polynomial.from_arrays(form.powers, form.coefficients)
+        shift = (self.space.centers - form.center) / form.half_range
+        gain = self.space.half_ranges / form.half_range
         return poly.substitute_affine(shift, gain)
 
 

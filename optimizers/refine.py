@@ -25,12 +25,12 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from doe.design import make_design
-from doe.space import DesignSpace, Factor
+from doeflow.doe.design import make_design
+from doeflow.doe.space import DesignSpace, Factor
 from doeflow.errors import SimulationError
-from optimizers.problem import BatchEvaluator, Problem
-from optimizers.result import OptResult
-from optimizers.sqp import minimize
+from doeflow.optimizers.problem import BatchEvaluator, Problem
+from doeflow.optimizers.result import OptResult
+from doeflow.optimizers.sqp import minimize
 
 __all__ = ["Confirmation", "RefinementStep", "Refinement", "confirm", "refine", "direct_optimize", "relative_error"]
 

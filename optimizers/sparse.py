@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surrogates.quadratic import QuadraticSurrogate, RankDeficientWarning
+from doeflow.surrogates.quadratic import QuadraticSurrogate, RankDeficientWarning
 
 __all__ = ["SparseFit", "lasso_select"]
 

@@ -16,10 +16,10 @@ from typing import ClassVar
 import numpy as np
 from scipy import optimize
 
-from doe.design import make_design
+from doeflow.doe.design import make_design
 from doeflow.registry import Registry
-from optimizers.problem import Problem
-from optimizers.result import STATUS, OptResult, StartSpread
+from doeflow.optimizers.problem import Problem
+from doeflow.optimizers.result import STATUS, OptResult, StartSpread
 
 __all__ = ["METHODS", "minimize", "kkt", "SLSQP", "TrustConstr"]
 

@@ -23,9 +23,9 @@ from typing import Sequence
 
 import numpy as np
 
-from optimizers.problem import Problem, Response, WeightedResponse
-from optimizers.result import OptResult
-from optimizers.sqp import minimize
+from doeflow.optimizers.problem import Problem, Response, WeightedResponse
+from doeflow.optimizers.result import OptResult
+from doeflow.optimizers.sqp import minimize
 
 __all__ = ["SweepPoint", "Sweep", "alpha_sweep", "hypervolume_2d", "nondominated"]
 

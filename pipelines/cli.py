@@ -72,11 +72,11 @@ def _assignments(items: Sequence[str], flag: str) -> dict[str, Any]:
 
 def _cli_simulator(args: argparse.Namespace):
     """The simulator and fixed parameters described by ``simulate``'s flags."""
-    from simulators import make_simulator
+    from doeflow.simulators import make_simulator
 
     road_sets = _assignments(args.road_sets, "--road-set")
     if args.study:
-        from pipelines.config import load_study
+        from doeflow.pipelines.config import load_study
 
         if args.model:
             raise ConfigError("simulate: give MODEL or --study, not both")
@@ -201,7 +201,7 @@ def _doe_parser(sub) -> None:
 
 
 def _parse_factor(text: str):
-    from doe import Factor
+    from doeflow.doe import Factor
     from doeflow.validation import FieldError
 
     name, sep, bounds = text.partition("=")
@@ -229,9 +229,9 @@ def _int_list(text: str, flag: str) -> list[int] | int:
 
 @command("doe")
 def cmd_doe(args: argparse.Namespace) -> int:
-    from doe import GENERATORS, DesignSpace, PolynomialModel, make_design
-    from doe.generators import OrthogonalArrayGenerator
-    from doe.models import FORMS
+    from doeflow.doe import GENERATORS, DesignSpace, PolynomialModel, make_design
+    from doeflow.doe.generators import OrthogonalArrayGenerator
+    from doeflow.doe.models import FORMS
     from doeflow.validation import FieldError
 
     if not args.factor:
@@ -316,9 +316,9 @@ def _run_parser(sub) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from pipelines.config import load_study
-    from pipelines.executors import EXECUTORS
-    from pipelines.study import RunOptions, run_study
+    from doeflow.pipelines.config import load_study
+    from doeflow.pipelines.executors import EXECUTORS
+    from doeflow.pipelines.study import RunOptions, run_study
 
     study = load_study(args.study)
     if args.executor not in EXECUTORS:
@@ -352,8 +352,8 @@ def _validate_parser(sub) -> None:
 
 @command("validate")
 def cmd_validate(args: argparse.Namespace) -> int:
-    from pipelines.config import load_study
-    from pipelines.study import plan_designs
+    from doeflow.pipelines.config import load_study
+    from doeflow.pipelines.study import plan_designs
 
     study = load_study(args.study)
     design, holdout = plan_designs(study)
@@ -375,7 +375,7 @@ def cmd_ui(args: argparse.Namespace) -> int:
     import subprocess
     from pathlib import Path
 
-    from pipelines.tracking import default_tracking_uri
+    from doeflow.pipelines.tracking import default_tracking_uri
 
     if not 0 < args.port < 65536:
         raise ConfigError(f"--port: must be between 1 and 65535, got {args.port}")
@@ -409,8 +409,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from doeflow.errors import TrackingError
-    from pipelines.tracking import MlflowTracker
-    from reports import write_report
+    from doeflow.pipelines.tracking import MlflowTracker
+    from doeflow.reports import write_report
 
     tracker = MlflowTracker(args.tracking_uri)
     tracker.check()

@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from doe.models import FORMS, PolynomialModel
-from doe.generators import GENERATORS, LHS_CRITERIA
-from doe.space import DesignSpace, Factor
+from doeflow.doe.models import FORMS, PolynomialModel
+from doeflow.doe.generators import GENERATORS, LHS_CRITERIA
+from doeflow.doe.space import DesignSpace, Factor
 from doeflow.errors import ConfigError
 from doeflow.validation import as_bool, as_choice, as_float, as_int, as_str, check_keys
 
@@ -114,7 +114,7 @@ class SimulatorConfig:
 
     def build(self, **overrides: Any):
         """The simulator; settings errors name their study-file field."""
-        from simulators import make_simulator
+        from doeflow.simulators import make_simulator
 
         kwargs = self.kwargs(**overrides)
         if self.model.startswith("python:"):
@@ -238,6 +238,10 @@ class SurrogatesConfig:
     quadratic: QuadraticConfig = QuadraticConfig()
     gp: GPConfig = GPConfig()
     sparse: bool = False
+
+    def options(self, kind: str) -> Any:
+        """The options of one surrogate kind (``[surrogates.KIND]``)."""
+        return getattr(self, kind, None)
 
     @classmethod
     def parse(cls, data: Any) -> SurrogatesConfig:
@@ -363,7 +367,7 @@ class OptimizerConfig:
 
     @classmethod
     def parse(cls, data: Any) -> OptimizerConfig:
-        from optimizers import METHODS
+        from doeflow.optimizers import METHODS
 
         path = "optimizer"
         data = _table(data, path)
@@ -529,6 +533,12 @@ class Study:
             names.append(obj.response)
             names += [c.response for c in obj.constraints]
         return tuple(dict.fromkeys(names))
+
+    def polynomial_surrogate_kinds(self) -> tuple[str, ...]:
+        """The fitted kinds that state themselves as polynomials (the DOE must estimate them)."""
+        from doeflow.surrogates import SURROGATES
+
+        return tuple(k for k in self.surrogates.kinds if SURROGATES.lookup(k).polynomial)
 
     def surrogate_model(self) -> PolynomialModel:
         q = self.surrogates.quadratic

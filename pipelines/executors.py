@@ -38,7 +38,7 @@ def simulator_spec(model: str, settings: dict[str, Any]) -> str:
 
 @lru_cache(maxsize=16)
 def _simulator(spec: str):
-    from simulators import make_simulator
+    from doeflow.simulators import make_simulator
 
     data = json.loads(spec)
     return make_simulator(data["model"], **data["settings"])

@@ -17,8 +17,8 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import StudyError
-from pipelines.executors import Executor, simulator_spec, simulate_chunk
-from pipelines.store import PointRecord, PointStore, point_key
+from doeflow.pipelines.executors import Executor, simulator_spec, simulate_chunk
+from doeflow.pipelines.store import PointRecord, PointStore, point_key
 
 __all__ = ["SimulationService", "SimulatorVariant"]
 

@@ -15,7 +15,8 @@ from typing import Any, Mapping
 
 import pandas as pd
 
-from reports import figures as _figures
+from doeflow.reports import figures as _figures
+from doeflow.results import StudyResults
 
 __all__ = ["write_report", "render_report"]
 
@@ -48,9 +49,17 @@ def _read(folder: Path, name: str) -> pd.DataFrame | None:
     return pd.read_csv(path) if path.exists() else None
 
 
-def render_report(results: Mapping[str, Any], folder: Path) -> tuple[str, list[_figures.Figure]]:
-    """The HTML text and the figures, from results and the tables in ``folder``."""
+def render_report(record: StudyResults | Mapping[str, Any], folder: Path) -> tuple[str, list[_figures.Figure]]:
+    """The HTML text and the figures, from the results record and the tables in ``folder``.
+
+    ``record`` is a :class:`~doeflow.results.StudyResults` (or the content of a
+    ``results.json``, read into one); the template and figures read its plain-data view.
+    """
     from jinja2 import Environment, FileSystemLoader, select_autoescape
+
+    if not isinstance(record, StudyResults):
+        record = StudyResults.from_dict(record)
+    results = record.to_dict()
 
     figs: list[_figures.Figure] = []
     timeseries = _read(folder, "timeseries.csv")
@@ -86,7 +95,7 @@ def render_report(results: Mapping[str, Any], folder: Path) -> tuple[str, list[_
     return html, figs
 
 
-def write_report(results: Mapping[str, Any], folder: str | Path) -> Path:
+def write_report(results: StudyResults | Mapping[str, Any], folder: str | Path) -> Path:
     """Write ``report.html`` and ``figures/`` into ``folder``; returns the report path."""
     folder = Path(folder)
     html, figs = render_report(results, folder)

@@ -9,11 +9,11 @@ from __future__ import annotations
 from typing import Any
 
 from doeflow.registry import Registry
-from simulators.base import ParameterSpec, Pole, SimResult, Simulator, validate_parameter_table
-from simulators.networks import LAYOUTS, Damper, Inerter, Network, Parallel, Series, Spring, parse_network, resolve_layout
-from simulators.python_backend import PythonSimulator
-from simulators.roads import ROADS, Road, iso8608_kappa, make_road
-from simulators.vehicles import HalfCar, LinearVehicle, QuarterCar
+from doeflow.simulators.base import ParameterSpec, Pole, SimResult, Simulator, validate_parameter_table
+from doeflow.simulators.networks import LAYOUTS, Damper, Inerter, Network, Parallel, Series, Spring, parse_network, resolve_layout
+from doeflow.simulators.python_backend import PythonSimulator
+from doeflow.simulators.roads import ROADS, Road, iso8608_kappa, make_road
+from doeflow.simulators.vehicles import HalfCar, LinearVehicle, QuarterCar
 
 MODELS = Registry("simulator model")
 MODELS["quarter-car"] = QuarterCar

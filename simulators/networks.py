@@ -24,8 +24,8 @@ from typing import ClassVar, Iterator, Mapping
 
 from doeflow.errors import ConfigError
 from doeflow.registry import unknown_choice
-from simulators.mechanics import ModelBuilder, Point
-from simulators.rational import Rational
+from doeflow.simulators.mechanics import ModelBuilder, Point
+from doeflow.simulators.rational import Rational
 
 __all__ = [
     "Network",

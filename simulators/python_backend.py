@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError, SimulationError
-from simulators.base import ParameterSpec, SimResult, validate_parameter_table
+from doeflow.simulators.base import ParameterSpec, SimResult, validate_parameter_table
 
 __all__ = ["PythonSimulator", "load_function"]
 

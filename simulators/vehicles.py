@@ -26,11 +26,11 @@ import pandas as pd
 
 from doeflow.errors import ConfigError
 from doeflow.validation import as_choice, as_float, join_path
-from simulators.base import ParameterSpec, Pole, SimResult, validate_parameter_table
-from simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
-from simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
-from simulators.networks import Network, layout_name, resolve_layout
-from simulators.roads import HalfSine, Iso8608, Road, Step, make_road
+from doeflow.simulators.base import ParameterSpec, Pole, SimResult, validate_parameter_table
+from doeflow.simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
+from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
+from doeflow.simulators.networks import Network, layout_name, resolve_layout
+from doeflow.simulators.roads import HalfSine, Iso8608, Road, Step, make_road
 
 __all__ = ["LinearVehicle", "QuarterCar", "HalfCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
 

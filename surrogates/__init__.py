@@ -4,16 +4,23 @@ Registry :data:`SURROGATES`: ``quadratic`` (any polynomial form) and ``gp``.
 """
 
 from doeflow.registry import Registry
-from surrogates.diagnostics import CoefficientRow, SurrogateDiagnostics, diagnose
-from surrogates.gp import GaussianProcessSurrogate
-from surrogates.quadratic import QuadraticSurrogate, RankDeficientWarning
+from doeflow.surrogates.base import NoOptions, PolynomialForm, Surrogate
+from doeflow.surrogates.diagnostics import CoefficientRow, SurrogateDiagnostics, diagnose
+from doeflow.surrogates.gp import GaussianProcessSurrogate, GPOptions
+from doeflow.surrogates.quadratic import QuadraticOptions, QuadraticSurrogate, RankDeficientWarning
 
+#: Surrogate kinds by name: the plug-in point (see :class:`Surrogate`).
 SURROGATES = Registry("surrogate kind")
-SURROGATES["quadratic"] = QuadraticSurrogate
-SURROGATES["gp"] = GaussianProcessSurrogate
+SURROGATES.register("quadratic")(QuadraticSurrogate)
+SURROGATES.register("gp")(GaussianProcessSurrogate)
 
 __all__ = [
     "SURROGATES",
+    "Surrogate",
+    "PolynomialForm",
+    "NoOptions",
+    "QuadraticOptions",
+    "GPOptions",
     "QuadraticSurrogate",
     "GaussianProcessSurrogate",
     "RankDeficientWarning",

@@ -16,10 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import stats
 
-from surrogates.gp import GaussianProcessSurrogate
-from surrogates.quadratic import QuadraticSurrogate
-
-__all__ = ["CoefficientRow", "SurrogateDiagnostics", "diagnose"]
+__all__ = ["CoefficientRow", "SurrogateDiagnostics", "diagnose", "fit_statistics", "polynomial_diagnostics"]
 
 
 @dataclass(frozen=True)
@@ -71,22 +68,31 @@ def _holdout(estimator, X_holdout, y_holdout):
     return float(np.sqrt(np.mean(error**2))), float(np.max(np.abs(error))), int(len(error))
 
 
-def diagnose(estimator, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
-    """Diagnostics of a fitted surrogate on its training data and a hold-out set."""
+def fit_statistics(estimator, X, y, X_holdout=None, y_holdout=None) -> dict:
+    """What every surrogate's diagnostics share: R^2, the total sum of squares, hold-out errors."""
     y = np.asarray(y, dtype=float)
     fitted = estimator.predict(X)
-    r2 = _r2(y, fitted)
-    total = float(np.sum((y - np.mean(y)) ** 2))
     rmse, max_err, n_hold = _holdout(estimator, X_holdout, y_holdout)
-    if isinstance(estimator, QuadraticSurrogate):
-        return _diagnose_polynomial(estimator, X, y, fitted, r2, total, rmse, max_err, n_hold)
-    if isinstance(estimator, GaussianProcessSurrogate):
-        loo = estimator.loo_residuals()
-        press = float(np.sum(loo**2))
-        q2 = 1.0 - press / total if total > 0 else float("nan")
-        notes = ("leave-one-out at the fitted hyperparameters (not refitted per point)",)
-        return SurrogateDiagnostics("gp", len(y), r2, press, q2, rmse, max_err, n_hold, notes=notes)
-    raise TypeError(f"no diagnostics for {type(estimator).__name__}")
+    return {"n": len(y), "y": y, "fitted": fitted, "r2": _r2(y, fitted),
+            "total": float(np.sum((y - np.mean(y)) ** 2)), "rmse": rmse, "max_error": max_err, "n_holdout": n_hold}
+
+
+def diagnose(estimator, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
+    """Diagnostics of a fitted surrogate on its training data and a hold-out set.
+
+    Each surrogate kind states its own (:meth:`~doeflow.surrogates.base.Surrogate.diagnose`).
+    """
+    method = getattr(estimator, "diagnose", None)
+    if method is None:
+        raise TypeError(f"no diagnostics for {type(estimator).__name__}: it is not a doeflow Surrogate")
+    return method(X, y, X_holdout, y_holdout)
+
+
+def polynomial_diagnostics(est, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
+    """Diagnostics of a fitted polynomial: exact PRESS by the hat matrix, coefficient table."""
+    stats_ = fit_statistics(est, X, y, X_holdout, y_holdout)
+    return _diagnose_polynomial(est, X, stats_["y"], stats_["fitted"], stats_["r2"], stats_["total"],
+                                stats_["rmse"], stats_["max_error"], stats_["n_holdout"])
 
 
 def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) -> SurrogateDiagnostics:
@@ -125,7 +131,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         if est.rank_ < p:
             notes.append(f"rank {est.rank_} < {p} terms: minimum-norm fit, coefficients not unique")
     return SurrogateDiagnostics(
-        kind="quadratic",
+        kind=getattr(est, "name", "quadratic"),
         n_samples=n,
         r2=r2,
         press=press,

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 from scipy.linalg import cho_solve
@@ -11,12 +13,32 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-__all__ = ["GaussianProcessSurrogate"]
+from doeflow.surrogates.base import Surrogate
+from doeflow.surrogates.diagnostics import SurrogateDiagnostics, fit_statistics
+from doeflow.validation import FieldError, setting
+
+__all__ = ["GaussianProcessSurrogate", "GPOptions"]
+
+
+@dataclass(frozen=True)
+class GPOptions:
+    """``[surrogates.gp]``: kernel and fitting of the Gaussian process."""
+
+    kernel: Literal["matern", "rbf"] = setting("matern", doc="ARD kernel: matern or rbf")
+    nu: float = setting(2.5, exclusive_minimum=0.0, doc="Matern smoothness: 0.5, 1.5 or 2.5")
+    noise: bool = setting(False, doc="fit a white-noise term (noisy simulators)")
+    n_restarts_optimizer: int = setting(3, minimum=0, doc="restarts of the marginal-likelihood optimiser")
+    alpha: float = setting(1e-10, exclusive_minimum=0.0, doc="jitter added to the kernel diagonal")
+    max_points: int = setting(1000, minimum=2, doc="fit on a random subset of at most this many points (cost ~ n^3)")
+
+    def __post_init__(self) -> None:
+        if self.kernel == "matern" and self.nu not in (0.5, 1.5, 2.5):
+            raise FieldError("nu", "must be 0.5, 1.5 or 2.5 for the Matern kernel (or use kernel = \"rbf\")")
 
 _NUS = (0.5, 1.5, 2.5, math.inf)
 
 
-class GaussianProcessSurrogate(RegressorMixin, BaseEstimator):
+class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
     """Gaussian process with an ARD Matern or RBF kernel.
 
     Inputs are scaled to ``[0, 1]`` (by ``input_bounds`` or the training range) and
@@ -52,6 +74,8 @@ class GaussianProcessSurrogate(RegressorMixin, BaseEstimator):
     lower_, span_ : ndarray
         Input scaling ``s = (x - lower_) / span_``.
     """
+
+    Options = GPOptions
 
     def __init__(
         self,
@@ -184,6 +208,26 @@ class GaussianProcessSurrogate(RegressorMixin, BaseEstimator):
         K_inv = cho_solve((L, True), np.eye(L.shape[0]))
         alpha = np.asarray(self.gpr_.alpha_).ravel()
         return self.y_scale_ * alpha / np.diag(K_inv)
+
+    # ------------------------------------------------------------------ plug-in protocol
+
+    @classmethod
+    def from_options(cls, options: GPOptions, *, input_bounds, random_state=None) -> GaussianProcessSurrogate:
+        return cls(kernel=options.kernel, nu=options.nu, noise=options.noise,
+                   n_restarts_optimizer=options.n_restarts_optimizer, alpha=options.alpha,
+                   input_bounds=input_bounds, random_state=random_state)
+
+    def diagnose(self, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
+        stats = fit_statistics(self, X, y, X_holdout, y_holdout)
+        press = float(np.sum(self.loo_residuals() ** 2))
+        total = stats["total"]
+        q2 = 1.0 - press / total if total > 0 else float("nan")
+        notes = ("leave-one-out at the fitted hyperparameters (not refitted per point)",)
+        return SurrogateDiagnostics(self.name, stats["n"], stats["r2"], press, q2, stats["rmse"], stats["max_error"],
+                                    stats["n_holdout"], notes=notes)
+
+    def describe(self, response: str) -> dict[str, Any]:
+        return {"length_scales": self.length_scales_.tolist()}
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()

@@ -5,7 +5,8 @@ from __future__ import annotations
 import math
 import warnings
 from itertools import product
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, Sequence
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
@@ -13,10 +14,23 @@ from sklearn.linear_model import LinearRegression
 from sklearn.preprocessing import PolynomialFeatures
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
-from doe.models import FORMS, PolynomialModel
+from doeflow.doe.models import FORMS, PolynomialModel
 from doeflow.errors import DesignError
+from doeflow.surrogates.base import PolynomialForm, Surrogate
+from doeflow.surrogates.diagnostics import SurrogateDiagnostics, polynomial_diagnostics
+from doeflow.validation import setting
 
-__all__ = ["QuadraticSurrogate", "RankDeficientWarning"]
+__all__ = ["QuadraticSurrogate", "QuadraticOptions", "RankDeficientWarning"]
+
+
+@dataclass(frozen=True)
+class QuadraticOptions:
+    """``[surrogates.quadratic]``: the polynomial form."""
+
+    form: Literal["linear", "quadratic", "interaction"] = setting(
+        "quadratic", doc="polynomial form: quadratic (1, x, x^2, x_i x_j), interaction (the source's form) or linear")
+    interaction_features: tuple[str, ...] | None = setting(
+        None, doc="factors that interact in the interaction form (default: all)")
 
 
 class RankDeficientWarning(UserWarning):
@@ -38,7 +52,7 @@ def _input_scaling(X: np.ndarray, bounds) -> tuple[np.ndarray, np.ndarray]:
     return center, half
 
 
-class QuadraticSurrogate(RegressorMixin, BaseEstimator):
+class QuadraticSurrogate(Surrogate, RegressorMixin, BaseEstimator):
     """Polynomial least-squares surrogate in one of three forms.
 
     Parameters
@@ -73,6 +87,10 @@ class QuadraticSurrogate(RegressorMixin, BaseEstimator):
         The internal scaling ``u = (x - center_) / half_range_``.
     n_features_in_, feature_names_in_
     """
+
+    Options = QuadraticOptions
+    polynomial = True  # certifiable; the DOE is checked against its model's rank
+    supports_sample_weight = True
 
     def __init__(
         self,
@@ -276,6 +294,24 @@ class QuadraticSurrogate(RegressorMixin, BaseEstimator):
             sign = "-" if value < 0 else "+"
             parts.append((f"-{term}" if value < 0 else term) if i == 0 else f" {sign} {term}")
         return f"{response} = " + "".join(parts)
+
+    # ------------------------------------------------------------------ plug-in protocol
+
+    @classmethod
+    def from_options(cls, options: QuadraticOptions, *, input_bounds, random_state=None) -> QuadraticSurrogate:
+        features = list(options.interaction_features) if options.interaction_features else None
+        return cls(form=options.form, interaction_features=features, on_rank_deficient="raise",
+                   input_bounds=input_bounds)
+
+    def diagnose(self, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
+        return polynomial_diagnostics(self, X, y, X_holdout, y_holdout)
+
+    def describe(self, response: str) -> dict[str, Any]:
+        return {"equation": self.equation(response), "coefficients_natural": self.coefficients("natural")}
+
+    def as_polynomial(self) -> PolynomialForm:
+        check_is_fitted(self)
+        return PolynomialForm(self.powers_, self.coef_, self.center_, self.half_range_)
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipelines.cli import main
+from doeflow.pipelines.cli import main
 from tests.test_cli_simulate import run_cli
 
 FACTORS = ["--factor", "k=18000:30000", "--factor", "c=600:1800", "--factor", "b=5:35", "--factor", "kt=50000:90000"]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.cli import main
+from doeflow.pipelines.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def run_cli(*args, cwd=None):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, cwd=cwd or ROOT, env=env
+        [sys.executable, "-m", "doeflow.pipelines.cli", *args], capture_output=True, text=True, cwd=cwd or ROOT, env=env
     )
 
 

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from doe import (
+from doeflow.doe import (
     GENERATORS,
     DesignSpace,
     Factor,
@@ -21,8 +21,8 @@ from doe import (
     orthogonal_arrays,
     refused_arrays,
 )
-from doe.arrays import verify
-from doe.generators import OrthogonalArrayGenerator
+from doeflow.doe.arrays import verify
+from doeflow.doe.generators import OrthogonalArrayGenerator
 from doeflow.errors import ConfigError, DesignError
 
 SPACE = DesignSpace.from_bounds({"k": (18000, 30000), "c": (600, 1800), "b": (5, 35), "kt": (50000, 90000)})

@@ -9,7 +9,7 @@ import pytest
 from scipy import signal
 
 from doeflow.errors import ConfigError
-from simulators import HalfCar
+from doeflow.simulators import HalfCar
 
 P = dict(ms=126.0, i_roll=15.1, mu=12.0, a=0.6, k=24000.0, c=1200.0, b=20.0, kt=70000.0)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import linalg
 
-from simulators import kernel
+from doeflow.simulators import kernel
 
 
 def random_stable(n_designs, n, rng):

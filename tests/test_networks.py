@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from doeflow.errors import ConfigError
-from simulators import QuarterCar
-from simulators.networks import (
+from doeflow.simulators import QuarterCar
+from doeflow.simulators.networks import (
     LAYOUTS,
     Damper,
     Inerter,

@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from doe import DesignSpace, Factor, make_design
-from optimizers import (
+from doeflow.doe import DesignSpace, Factor, make_design
+from doeflow.optimizers import (
     METHODS,
     BatchEvaluator,
     Constraint,
@@ -26,7 +26,7 @@ from optimizers import (
     minimize,
     refine,
 )
-from surrogates import QuadraticSurrogate
+from doeflow.surrogates import QuadraticSurrogate
 
 
 def natural(space):

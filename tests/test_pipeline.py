@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from pipelines.cli import main
+from doeflow.pipelines.cli import main
 from tests.conftest import BRANIN_STUDY, ROOT, SMALL_STUDY, free_port, run_doeflow, write_study
 
 FLAGSHIP = ROOT / "studies" / "quarter_car_inerter.toml"
@@ -243,7 +243,7 @@ def test_a_hard_kill_is_closed_as_failed_and_resumed(workdir):
     env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true",
                DOEFLOW_TEST_LOG=str(log), DOEFLOW_TEST_SLEEP="0.05")
     env.pop("MLFLOW_TRACKING_URI", None)
-    process = subprocess.Popen([sys.executable, "-m", "pipelines.cli", "run", str(study), "--quiet", "--no-report"],
+    process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet", "--no-report"],
                                cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     points = workdir / "doeflow-out" / "branin" / ".doeflow" / "points.jsonl"
     deadline = time.time() + 120
@@ -257,7 +257,7 @@ def test_a_hard_kill_is_closed_as_failed_and_resumed(workdir):
     finished = {json.dumps(json.loads(line)["params"], sort_keys=True) for line in points.read_text().splitlines()}
     log.write_text("")
     env.pop("DOEFLOW_TEST_SLEEP")
-    result = subprocess.run([sys.executable, "-m", "pipelines.cli", "run", str(study), "--resume", "--quiet", "--no-report"],
+    result = subprocess.run([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--resume", "--quiet", "--no-report"],
                             cwd=workdir, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     again = {json.dumps(json.loads(line), sort_keys=True) for line in logged_calls(log)}
@@ -472,7 +472,7 @@ def test_point_runs_log_one_child_per_doe_point(workdir):
 def test_ui_serves_the_default_store_on_loopback(workdir):
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
-    process = subprocess.Popen([sys.executable, "-m", "pipelines.cli", "ui", "--port", str(port)], cwd=workdir,
+    process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "ui", "--port", str(port)], cwd=workdir,
                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     import urllib.request
 

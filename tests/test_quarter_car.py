@@ -18,9 +18,9 @@ import pytest
 from scipy import integrate, signal
 
 from doeflow.errors import ConfigError
-from simulators import QuarterCar
-from simulators.kernel import simulate_batch
-from simulators.mechanics import ModelBuilder, OutputTerm, reduce_to_state_space
+from doeflow.simulators import QuarterCar
+from doeflow.simulators.kernel import simulate_batch
+from doeflow.simulators.mechanics import ModelBuilder, OutputTerm, reduce_to_state_space
 
 RNG = np.random.default_rng(20261213)
 DEFAULTS = dict(ms=63.0, mu=12.0, k=24000.0, c=1200.0, b=20.0, kt=70000.0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from doeflow.errors import ConfigError
-from simulators.roads import ROADS, Iso8608, iso8608_kappa, make_road
+from doeflow.simulators.roads import ROADS, Iso8608, iso8608_kappa, make_road
 
 T = np.arange(0, 5.0 + 5e-4, 1e-3)
 

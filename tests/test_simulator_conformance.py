@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from doeflow.errors import ConfigError
-from simulators import MODELS, Simulator, make_simulator
+from doeflow.simulators import MODELS, Simulator, make_simulator
 
 BACKENDS = {name: (name, {"x": "k"} if name == "quarter-car" else {}) for name in MODELS}
 BACKENDS["python"] = ("python:tests.toy_models:branin", {})

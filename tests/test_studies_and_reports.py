@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from doe import DesignSpace, PolynomialModel, make_design
-from pipelines.cli import main
-from pipelines.config import load_study
-from pipelines.study import plan_designs
-from simulators import HalfCar
+from doeflow.doe import DesignSpace, PolynomialModel, make_design
+from doeflow.pipelines.cli import main
+from doeflow.pipelines.config import load_study
+from doeflow.pipelines.study import plan_designs
+from doeflow.simulators import HalfCar
 from tests.conftest import BRANIN_STUDY, ROOT, write_study
 
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))

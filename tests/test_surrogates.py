@@ -11,9 +11,9 @@ import pytest
 from sklearn.base import clone
 from sklearn.utils.estimator_checks import check_estimator
 
-from doe import DesignSpace, PolynomialModel, make_design
+from doeflow.doe import DesignSpace, PolynomialModel, make_design
 from doeflow.errors import DesignError
-from surrogates import (
+from doeflow.surrogates import (
     SURROGATES,
     GaussianProcessSurrogate,
     QuadraticSurrogate,

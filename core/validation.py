@@ -13,7 +13,7 @@ import dataclasses
 import difflib
 import math
 import typing
-from typing import Any, Iterable, Mapping, TypeVar
+from typing import Any, Callable, Iterable, Mapping, TypeVar
 
 from doeflow.errors import ConfigError
 
@@ -29,6 +29,8 @@ __all__ = [
     "from_mapping",
     "parse_assignment",
     "parse_scalar",
+    "setting",
+    "choices_of",
 ]
 
 T = TypeVar("T")
@@ -118,8 +120,84 @@ def as_choice(value: Any, path: str, choices: Iterable[str]) -> str:
     return value
 
 
+def setting(
+    default: Any = dataclasses.MISSING,
+    *,
+    doc: str = "",
+    minimum: float | None = None,
+    exclusive_minimum: float | None = None,
+    maximum: float | None = None,
+    choices: Iterable[str] | Callable[[], Iterable[str]] | None = None,
+    default_factory: Any = dataclasses.MISSING,
+    required_hint: str = "",
+) -> Any:
+    """A dataclass field with what the config schema needs to know about it.
+
+    Parameters
+    ----------
+    default, default_factory
+        As for :func:`dataclasses.field`; a field with neither is required.
+    doc : str
+        One line for the README's study-file table and the JSON Schema.
+    minimum, exclusive_minimum, maximum : float, optional
+        Bounds of a number (of each number, for a list of numbers).
+    choices : sequence of str, or a callable returning one
+        Allowed values (of each item, for a list).  A callable is evaluated when a value
+        is checked, so a registry's names are listed as they are then (plug-ins included).
+    required_hint : str
+        Appended to the "required" error (what the field is for).
+    """
+    metadata = {
+        "doc": doc, "minimum": minimum, "exclusive_minimum": exclusive_minimum, "maximum": maximum,
+        "choices": choices, "required_hint": required_hint,
+    }
+    return dataclasses.field(default=default, default_factory=default_factory, metadata=metadata)
+
+
+def choices_of(meta: Mapping[str, Any]) -> list[str] | None:
+    """The allowed values a field's metadata names (None when any value is allowed)."""
+    choices = meta.get("choices")
+    if choices is None:
+        return None
+    return list(choices() if callable(choices) else choices)
+
+
+def _check_meta(value: Any, meta: Mapping[str, Any], path: str) -> Any:
+    """Apply a field's bounds and choices to a converted value (each item of a tuple)."""
+    if not meta or value is None:
+        return value
+    if isinstance(value, tuple):
+        for item in value:
+            _check_meta(item, meta, path)
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        as_float(value, path, minimum=meta.get("minimum"), exclusive_minimum=meta.get("exclusive_minimum"),
+                 maximum=meta.get("maximum"))
+    choices = choices_of(meta)
+    if choices is not None and isinstance(value, str):
+        as_choice(value, path, choices)
+    return value
+
+
 def _convert(annotation: Any, value: Any, path: str) -> Any:
     origin = typing.get_origin(annotation)
+    if dataclasses.is_dataclass(annotation):
+        return from_mapping(annotation, value, path)
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        if isinstance(value, str) or not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{path}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if origin in (dict, Mapping, typing.get_origin(Mapping[str, Any])):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{path}: expected a table, got {value!r}")
+        args = typing.get_args(annotation)
+        item = args[1] if len(args) == 2 else Any
+        return {str(k): _convert(item, v, join_path(path, str(k))) for k, v in value.items()}
     if origin is typing.Union or origin is getattr(__import__("types"), "UnionType", None):
         args = [a for a in typing.get_args(annotation) if a is not type(None)]
         if value is None:
@@ -170,7 +248,14 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], path: str, **extra: Any)
     kwargs = {}
     for key, value in data.items():
         name = aliases.get(key, key)
-        kwargs[name] = _convert(hints.get(name, Any), value, join_path(path, key))
+        where = join_path(path, key)
+        kwargs[name] = _check_meta(_convert(hints.get(name, Any), value, where), fields[name].metadata, where)
+    for name, f in fields.items():
+        if name in kwargs or name.startswith("_"):
+            continue
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            hint = f.metadata.get("required_hint", "")
+            raise ConfigError(f"{join_path(path, external.get(name, name))}: required" + (f" ({hint})" if hint else ""))
     try:
         return cls(**kwargs, **extra)
     except FieldError as exc:

@@ -1,0 +1,192 @@
+"""The results model: what a study found, as typed, frozen records.
+
+One :class:`StudyResults` is the only thing ``results.json``, the HTML report, the MLflow
+mapping and the console summary are produced from.  It lives in the base package so that
+``doeflow.reports`` (which never imports the pipeline) and ``doeflow.pipelines`` share it.
+
+:meth:`StudyResults.to_dict` gives the ``results.json`` layout (every key pinned by earlier
+releases is kept; keys are only ever added) and :meth:`StudyResults.from_dict` reads it
+back, so a report can be rebuilt from the saved file alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from doeflow.serialization import to_jsonable
+
+__all__ = ["DesignResult", "SweepPoint", "ReferenceRow", "StudyResults", "OPTIONAL_DESIGN_KEYS"]
+
+#: Keys of a design entry that ``results.json`` leaves out when they do not apply.
+OPTIONAL_DESIGN_KEYS = ("predicted", "optimizer", "improvement_vs_base", "error")
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """One simulated design: a compared design, an optimum or a direct optimum.
+
+    Attributes
+    ----------
+    layout : str or None
+        The strut layout (vehicle models) or None.
+    params : mapping or None
+        Every parameter the simulator was given (None when no design was found).
+    metrics : mapping or None
+        Simulated metrics (None when the simulation failed or no design was found).
+    predicted : mapping or None
+        The surrogates' predictions at ``params`` (where the design lies in the space).
+    optimizer : mapping or None
+        The optimiser's record (:class:`~doeflow.optimizers.OptResult` fields and more).
+    improvement_vs_base : mapping or None
+        ``100 (base - value) / |base|`` per metric, when a ``base`` design exists.
+    error : str or None
+        Why the simulation failed.
+    """
+
+    layout: str | None
+    params: Mapping[str, float] | None
+    metrics: Mapping[str, float] | None
+    predicted: Mapping[str, float] | None = None
+    optimizer: Mapping[str, Any] | None = None
+    improvement_vs_base: Mapping[str, float | None] | None = None
+    error: str | None = None
+
+    @property
+    def success(self) -> bool | None:
+        """The optimiser's verdict (None for a design that was not optimised)."""
+        return None if self.optimizer is None else bool(self.optimizer.get("success"))
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {"layout": self.layout, "params": self.params, "metrics": self.metrics}
+        for key in OPTIONAL_DESIGN_KEYS:
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value
+        return to_jsonable(out)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DesignResult:
+        return cls(**{f.name: data.get(f.name) for f in dataclasses.fields(cls)})
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    """One point of the alpha sweep, predicted on the surrogates and simulated."""
+
+    alpha: float
+    params: Mapping[str, float]
+    metrics: Mapping[str, float] | None
+    predicted: Mapping[str, float]
+    success: bool
+    dominated: bool
+    duplicate_of: int | None
+    error: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SweepPoint:
+        return cls(**{f.name: data.get(f.name) for f in dataclasses.fields(cls)})
+
+
+@dataclass(frozen=True)
+class ReferenceRow:
+    """A published number beside doeflow's (``[[reference]]`` in the study file)."""
+
+    label: str
+    source: str
+    kind: str
+    metric: str
+    design: str
+    baseline: str | None
+    published: float
+    doeflow: float | None
+    difference: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ReferenceRow:
+        return cls(**{f.name: data.get(f.name) for f in dataclasses.fields(cls)})
+
+
+@dataclass(frozen=True)
+class StudyResults:
+    """Everything a study found; the single source of every output.
+
+    The field names are the top-level keys of ``results.json``.  Nested records that are
+    plain data by nature (surrogate diagnostics, the DOE's settings) stay mappings.
+    """
+
+    study: Mapping[str, Any]
+    mlflow: Mapping[str, Any]
+    simulator: Mapping[str, Any]
+    factors: Mapping[str, Any]
+    doe: Mapping[str, Any]
+    holdout: Mapping[str, Any] | None
+    responses: tuple[str, ...]
+    doe_range: Mapping[str, tuple[float, float]]
+    surrogates: Mapping[str, Mapping[str, Any]]
+    sparse: Mapping[str, Any]
+    designs: Mapping[str, DesignResult]
+    alpha_sweep: tuple[SweepPoint, ...]
+    alpha_sweep_summary: Mapping[str, Any] | None
+    references: tuple[ReferenceRow, ...]
+    simulations: Mapping[str, Any]
+    warnings: tuple[str, ...] = ()
+    timings: Mapping[str, float] = field(default_factory=dict)
+
+    # -- views the outputs share
+
+    @property
+    def base(self) -> DesignResult | None:
+        return self.designs.get("base")
+
+    def optima(self) -> dict[str, DesignResult]:
+        """The surrogate optima (``optimal-*``) and direct optima (``direct-*``)."""
+        return {n: d for n, d in self.designs.items() if n.startswith(("optimal-", "direct-"))}
+
+    # -- results.json
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "designs":
+                value = {name: d.to_dict() for name, d in value.items()}
+            elif f.name in ("alpha_sweep", "references"):
+                value = [item.to_dict() for item in value]
+            elif f.name == "doe_range":
+                value = {name: list(v) for name, v in value.items()}
+            out[f.name] = value
+        return to_jsonable(out)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> StudyResults:
+        kwargs: dict[str, Any] = {f.name: data.get(f.name) for f in dataclasses.fields(cls)}
+        kwargs["designs"] = {n: DesignResult.from_dict(d) for n, d in (data.get("designs") or {}).items()}
+        kwargs["alpha_sweep"] = tuple(SweepPoint.from_dict(p) for p in data.get("alpha_sweep") or [])
+        kwargs["references"] = tuple(ReferenceRow.from_dict(r) for r in data.get("references") or [])
+        kwargs["responses"] = tuple(data.get("responses") or ())
+        kwargs["doe_range"] = {n: tuple(v) for n, v in (data.get("doe_range") or {}).items()}
+        kwargs["warnings"] = tuple(data.get("warnings") or ())
+        kwargs["timings"] = dict(data.get("timings") or {})
+        kwargs["sparse"] = data.get("sparse") or {}
+        return cls(**kwargs)
+
+    @classmethod
+    def read(cls, path: str | Path) -> StudyResults:
+        """Read a ``results.json`` file."""
+        return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+
+    def replace(self, **changes: Any) -> StudyResults:
+        return dataclasses.replace(self, **changes)

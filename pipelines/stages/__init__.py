@@ -1,0 +1,40 @@
+"""The stages of a study, in order.
+
+Each stage is one class in its own module: a function of the study and the typed outputs
+of the stages it requires (see :class:`~doeflow.pipelines.stages.base.Stage`).
+
+=========== ================================================================ ==========
+stage       output                                                           timing key
+=========== ================================================================ ==========
+design      the DOE and hold-out designs                                     doe
+simulate    every DOE and hold-out point                                     simulate
+fit         surrogates per response and kind, diagnostics, sparse fits       fit
+optimise    surrogate optima: refinement, confirmation, certificates         optimise
+direct      optima on the simulator itself                                   optimise
+sweep       the alpha sweep, every point simulated                           sweep
+compare     compared designs, improvements, published numbers, traces        confirm
+results     the results record; results.json and the tables                  confirm
+report      the HTML report                                                  report
+track       MLflow: parameters, metrics, artifacts, child runs               track
+=========== ================================================================ ==========
+"""
+
+from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.pipelines.stages.compare import CompareStage
+from doeflow.pipelines.stages.design import DesignStage, plan_designs
+from doeflow.pipelines.stages.direct import DirectStage
+from doeflow.pipelines.stages.fit import FitStage
+from doeflow.pipelines.stages.optimise import OptimiseStage
+from doeflow.pipelines.stages.report import ReportStage
+from doeflow.pipelines.stages.results import ResultsStage
+from doeflow.pipelines.stages.simulate import SimulateStage
+from doeflow.pipelines.stages.sweep import SweepStage
+from doeflow.pipelines.stages.track import TrackStage
+
+#: The stages of every study, in the order they run.
+STAGES: tuple[type[Stage], ...] = (
+    DesignStage, SimulateStage, FitStage, OptimiseStage, DirectStage, SweepStage, CompareStage,
+    ResultsStage, ReportStage, TrackStage,
+)
+
+__all__ = ["STAGES", "Stage", "StageContext", "plan_designs"]

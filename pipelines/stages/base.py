@@ -1,0 +1,163 @@
+"""What every stage shares: the context it runs in and the :class:`Stage` base class.
+
+A stage is a function of the study (through :class:`StageContext`) and of the typed
+outputs of the stages it ``requires``; it returns one frozen output record and never
+sets state anywhere else.  The runner times it, persists its output in the run's state
+folder and, on ``--resume``, skips it when its key (the study, doeflow's version, the
+keys of the stages it depends on) is unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+import pandas as pd
+
+from doeflow.doe import DesignSpace
+from doeflow.errors import SimulationError
+from doeflow.optimizers import Constraint, Problem, SurrogateResponse, WeightedResponse
+from doeflow.pipelines.config import DOE_RANGE, Study
+from doeflow.pipelines.simulation import SimulationService, SimulatorVariant
+from doeflow.pipelines.tracking import RunInfo
+
+__all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target"]
+
+
+def variant_of(simulator: Any, settings: Mapping[str, Any]) -> SimulatorVariant:
+    """How workers rebuild ``simulator`` (LTI vehicle models batch 1024 designs per task)."""
+    batch = 1024 if hasattr(simulator, "mechanical_model") else 1
+    return SimulatorVariant(simulator.model, dict(settings), batch, tuple(simulator.metric_names), simulator.settings())
+
+
+def improvement(base: float | None, value: float | None) -> float | None:
+    """``100 (base - value) / |base|``, or None where it is undefined."""
+    if base is None or value is None or not np.isfinite(base) or base == 0:
+        return None
+    return 100.0 * (base - value) / abs(base)
+
+
+def as_target(response, sense: str):
+    """An objective to minimise: ``response`` itself, or its negative for ``sense = "max"``."""
+    return response if sense == "min" else WeightedResponse(response.name, ((-1.0, response, 0.0, 1.0),))
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """The study and the services a stage may use (read-only for the stages).
+
+    Attributes
+    ----------
+    study : Study
+    out_dir, state_dir : Path
+    simulator : Simulator
+        The study's simulator, built once.
+    fixed : mapping
+        ``[simulator.params]``: fixed values of non-design parameters.
+    variant : SimulatorVariant
+    service : SimulationService or None
+        Every simulation goes through it (cache, store, executor); None in stages that
+        run before the store is opened.
+    run : RunInfo or None
+        The tracked run.
+    notes : tuple of str
+        Warnings raised by the runner itself (a resumed run closed as FAILED, ...).
+    options : object
+        The run's options (``RunOptions``).
+    tracker : Tracker
+    """
+
+    study: Study
+    out_dir: Path
+    state_dir: Path
+    simulator: Any
+    fixed: Mapping[str, float]
+    variant: SimulatorVariant
+    options: Any
+    tracker: Any = None
+    service: SimulationService | None = None
+    run: RunInfo | None = None
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def space(self) -> DesignSpace:
+        return self.study.space
+
+    @property
+    def skipping(self) -> bool:
+        """``study.on_error = "skip"``: failures become results instead of errors."""
+        return self.study.study.on_error == "skip"
+
+    @property
+    def layout(self) -> str | None:
+        return getattr(self.simulator, "layout", None)
+
+    def bounds(self) -> np.ndarray:
+        return np.column_stack([self.space.lows, self.space.highs])
+
+    def full_params(self, x: Mapping[str, float], simulator: Any = None) -> dict[str, float]:
+        """Every parameter of ``simulator`` (default the study's): defaults, fixed values, then ``x``."""
+        specs = (simulator or self.simulator).parameters
+        defaults = {n: s.default for n, s in specs.items() if s.default is not None}
+        return {**defaults, **self.fixed, **{k: float(v) for k, v in x.items()}}
+
+    def simulate_points(self, points: pd.DataFrame, stage: str, variant: SimulatorVariant | None = None):
+        """Simulate design points (natural units) through the service; records in order."""
+        rows = [{**self.fixed, **row} for row in points.to_dict("records")]
+        return self.service.run(variant or self.variant, rows, stage)
+
+    def simulate_fn(self, stage: str, strict: bool = True):
+        """``points -> metrics`` for the optimisers; with ``strict=False`` failed points are NaN rows."""
+
+        def simulate(points: pd.DataFrame) -> pd.DataFrame:
+            records = self.simulate_points(points[list(self.space.names)], stage)
+            bad = [r for r in records if not r.ok]
+            if bad and strict:
+                raise SimulationError(f"{stage}: simulation failed at {bad[0].params}: {bad[0].error}")
+            return SimulationService.frame(records, list(self.variant.metric_names) or None)
+
+        return simulate
+
+    @staticmethod
+    def bounds_of(constraint, ranges: Mapping[str, tuple[float, float]]) -> tuple[float | None, float | None]:
+        """A constraint's bounds with ``"doe-range"`` replaced by the response's DOE range."""
+        lo, hi = constraint.lower, constraint.upper
+        lo = ranges[constraint.response][0] if lo == DOE_RANGE else lo
+        hi = ranges[constraint.response][1] if hi == DOE_RANGE else hi
+        return lo, hi
+
+    def problem(self, objective, models: Mapping[str, Any], ranges, space: DesignSpace | None = None) -> Problem:
+        """The optimisation problem of ``objective`` on the surrogates ``models``."""
+        space = space or self.space
+        target = as_target(SurrogateResponse(objective.response, models[objective.response], space), objective.sense)
+        constraints = [
+            Constraint(SurrogateResponse(c.response, models[c.response], space), *self.bounds_of(c, ranges))
+            for c in objective.constraints
+        ]
+        return Problem(space, target, tuple(constraints), objective.name)
+
+
+class Stage:
+    """One step of a study.
+
+    Subclasses set :attr:`name` (the persisted output's name), :attr:`timer` (the key of
+    ``results.json`` ``timings`` the stage's seconds count towards) and :attr:`requires`
+    (the stages whose outputs :meth:`run` receives), and implement :meth:`run`.
+    """
+
+    name: ClassVar[str]
+    timer: ClassVar[str]
+    requires: ClassVar[tuple[str, ...]] = ()
+
+    def applies(self, ctx: StageContext) -> bool:
+        """Whether the stage runs at all for this study (its output is None otherwise)."""
+        return True
+
+    def key_data(self, ctx: StageContext) -> Mapping[str, Any]:
+        """Inputs besides the study and the upstream stages that decide the output."""
+        return {}
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> Any:  # pragma: no cover - abstract
+        raise NotImplementedError

@@ -1,0 +1,134 @@
+"""Stage ``compare``: the compared designs simulated, improvements against ``base``, the
+published numbers, and the time histories and frequency responses the report plots."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from doeflow.pipelines.stages.base import Stage, StageContext, improvement, variant_of
+from doeflow.results import DesignResult, ReferenceRow
+
+__all__ = ["CompareOutput", "CompareStage"]
+
+
+@dataclass(frozen=True)
+class CompareOutput:
+    """Every design of the study in results order, the reference rows and the traces."""
+
+    designs: Mapping[str, DesignResult]
+    references: tuple[ReferenceRow, ...]
+    traces: Mapping[str, pd.DataFrame] | None
+    warnings: tuple[str, ...] = ()
+
+
+def _compare(ctx: StageContext, compared, models: Mapping[str, Any]) -> DesignResult:
+    override = {"layout": compared.layout} if compared.layout else {}
+    simulator = ctx.study.simulator.build(**override)
+    variant = variant_of(simulator, ctx.study.simulator.kwargs(**override))
+    params = ctx.full_params(compared.params, simulator)
+    record = ctx.service.run(variant, [params], f"design {compared.name}")[0]
+    predicted = None
+    same_model = getattr(simulator, "layout", None) == ctx.layout
+    point = pd.DataFrame([{n: params[n] for n in ctx.space.names}])
+    if same_model and ctx.space.contains(point).all():
+        predicted = {r: float(models[r].predict(point)[0]) for r in ctx.study.responses}
+    return DesignResult(getattr(simulator, "layout", None), params, record.metrics if record.ok else None,
+                        predicted, error=record.error or None)
+
+
+def _trace_outputs(ctx: StageContext, simulator) -> list[str]:
+    """Time outputs behind the modelled responses (rms_zs -> zs), for the report."""
+    outputs = list(getattr(simulator, "output_names", ()))
+    wanted = []
+    for response in ctx.study.responses:
+        base = response.split("_", 1)[1] if response.startswith(("rms_", "peak_")) else response
+        if base in outputs and base not in wanted:
+            wanted.append(base)
+    return wanted
+
+
+def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> dict[str, pd.DataFrame] | None:
+    """Time histories and frequency responses of every design with parameters (LTI models).
+
+    Simulated here, in the pipeline, so the report only reads them.
+    """
+    if not hasattr(ctx.simulator, "frequency_response"):
+        return None
+    time_frames, freq_frames = [], []
+    freqs = np.linspace(0.1, 30.0, 300)
+    for name, entry in designs.items():
+        if not entry.params:
+            continue
+        layout = entry.layout
+        simulator = ctx.study.simulator.build(**({"layout": layout} if layout and layout != ctx.layout else {}))
+        outputs = _trace_outputs(ctx, simulator)
+        if not outputs:
+            continue
+        params = {k: v for k, v in entry.params.items() if k in simulator.parameters}
+        result = simulator.simulate(params)
+        step = max(1, len(result.time) // 2000)
+        frame = pd.DataFrame({"design": name, "time": result.time[::step]})
+        for out in outputs:
+            frame[out] = result.outputs[out][::step]
+        time_frames.append(frame)
+        roads = [i for i, r in enumerate(simulator.roads) if r is not None]
+        response = simulator.frequency_response(params, freqs, outputs)
+        column = roads[0] if roads else 0
+        f = pd.DataFrame({"design": name, "frequency_hz": freqs})
+        for out in outputs:
+            f[f"{out}_gain"] = np.abs(response[out][:, column])
+            f[f"{out}_phase_deg"] = np.degrees(np.unwrap(np.angle(response[out][:, column])))
+        freq_frames.append(f)
+    if not time_frames:
+        return None
+    return {"timeseries": pd.concat(time_frames, ignore_index=True),
+            "frequency": pd.concat(freq_frames, ignore_index=True)}
+
+
+def _references(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple[ReferenceRow, ...]:
+    rows = []
+    for ref in ctx.study.references:
+        design = designs.get(ref.design)
+        value = ((design.metrics if design else None) or {}).get(ref.metric)
+        if ref.kind == "improvement":
+            baseline = designs.get(ref.baseline)
+            base = (baseline.metrics if baseline else None) or {}
+            ours = improvement(base.get(ref.metric), value) if value is not None else None
+        else:
+            ours = value
+        rows.append(ReferenceRow(
+            label=ref.label, source=ref.source, kind=ref.kind, metric=ref.metric, design=ref.design,
+            baseline=ref.baseline, published=ref.published, doeflow=ours,
+            difference=None if ours is None else ours - ref.published,
+        ))
+    return tuple(rows)
+
+
+class CompareStage(Stage):
+    name = "compare"
+    timer = "confirm"
+    requires = ("fit", "optimise", "direct")
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> CompareOutput:
+        models = inputs["fit"].use(ctx.study.surrogates.use)
+        designs: dict[str, DesignResult] = {
+            f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()
+        }
+        if inputs.get("direct") is not None:
+            designs.update(inputs["direct"].designs)
+        for compared in ctx.study.designs:
+            designs[compared.name] = _compare(ctx, compared, models)
+        traces = _traces(ctx, designs)
+        base = designs.get("base")
+        if base is not None:
+            for name, entry in designs.items():
+                if entry.metrics:
+                    change = {m: improvement(base.metrics.get(m) if base.metrics else None, v)
+                              for m, v in entry.metrics.items()}
+                    designs[name] = dataclasses.replace(entry, improvement_vs_base=change)
+        return CompareOutput(designs, _references(ctx, designs), traces)

@@ -1,0 +1,65 @@
+"""Stage ``design``: the DOE and the hold-out design, checked against the surrogate model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from doeflow.doe import Design, make_design
+from doeflow.doe.diagnostics import d_efficiency
+from doeflow.doe.generators import GENERATORS
+from doeflow.errors import DesignError
+from doeflow.pipelines.config import Study
+from doeflow.pipelines.stages.base import Stage, StageContext
+
+__all__ = ["DesignOutput", "DesignStage", "plan_designs"]
+
+
+@dataclass(frozen=True)
+class DesignOutput:
+    design: Design
+    holdout: Design | None
+
+
+def plan_designs(study: Study) -> tuple[Design, Design | None]:
+    """The DOE and hold-out designs, checked against the surrogate model (no simulation).
+
+    Raises
+    ------
+    DesignError
+        When the DOE cannot estimate the polynomial surrogate.
+    """
+    model = study.surrogate_model()
+    polynomial = study.polynomial_surrogate_kinds()
+    doe = study.doe
+    cls = GENERATORS.lookup(doe.kind, "doe.kind")
+    options = dict(doe.options)
+    if getattr(cls, "model_aware", False) and polynomial:
+        options["model"] = model  # orthogonal arrays choose columns that estimate the model
+    seed = doe.seed if doe.seed is not None else (study.study.seed if cls.seeded else None)
+    try:
+        design = make_design(study.space, doe.kind, n=doe.n, seed=seed, field="doe", **options)
+    except DesignError as exc:
+        raise DesignError(f"doe: {exc}") from None
+    if polynomial:
+        rank, _ = d_efficiency(design.coded, model)
+        if rank < model.n_terms:
+            raise DesignError(
+                f"doe: the {doe.kind} design ({design.n_runs} runs) cannot estimate the "
+                f"{model.description(study.space.names)}: rank {rank} < {model.n_terms} terms"
+            )
+    holdout = None
+    h = study.holdout
+    if h is not None and h.enabled:
+        hcls = GENERATORS.lookup(h.kind, "holdout.kind")
+        hseed = h.seed if h.seed is not None else (study.study.seed + 1 if hcls.seeded else None)
+        holdout = make_design(study.space, h.kind, n=h.n, seed=hseed, field="holdout", **h.options)
+    return design, holdout
+
+
+class DesignStage(Stage):
+    name = "design"
+    timer = "doe"
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> DesignOutput:
+        return DesignOutput(*plan_designs(ctx.study))

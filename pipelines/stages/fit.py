@@ -1,0 +1,99 @@
+"""Stage ``fit``: every surrogate kind for every response, with diagnostics; sparse fits."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from doeflow.errors import DesignError, StudyError
+from doeflow.optimizers import lasso_select
+from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.surrogates import SURROGATES
+
+__all__ = ["FitOutput", "FitStage", "fit_surrogate"]
+
+
+@dataclass(frozen=True)
+class FitOutput:
+    """Fitted surrogates ``models[response][kind]``, their diagnostics and the DOE ranges."""
+
+    models: Mapping[str, Mapping[str, Any]]
+    diagnostics: Mapping[str, Mapping[str, Any]]
+    sparse: Mapping[str, Any]
+    ranges: Mapping[str, tuple[float, float]]
+    warnings: tuple[str, ...] = ()
+
+    def use(self, kind: str) -> dict[str, Any]:
+        """The surrogates of one kind, by response."""
+        return {response: kinds[kind] for response, kinds in self.models.items()}
+
+
+def _training_subset(ctx: StageContext, kind: str, n: int) -> np.ndarray | None:
+    """Rows to fit on when the kind caps its training set (``max_points``), else None."""
+    cap = getattr(ctx.study.surrogates.options(kind), "max_points", None)
+    if cap is None or n <= cap:
+        return None
+    rng = np.random.default_rng(ctx.study.study.seed)
+    return np.sort(rng.choice(n, cap, replace=False))
+
+
+def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, weights=None):
+    """A fitted surrogate of ``kind`` (the registry's class, built from its study options)."""
+    cls = SURROGATES.lookup(kind, "surrogates.kinds")
+    model = cls.from_options(ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
+                             random_state=ctx.study.study.seed)
+    keep = _training_subset(ctx, kind, len(X))
+    if keep is not None:
+        X, y = X.iloc[keep], y.iloc[keep]
+        weights = None if weights is None else np.asarray(weights)[keep]
+    kwargs = {"sample_weight": weights} if cls.supports_sample_weight else {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # GP optimiser convergence chatter
+        try:
+            model.fit(X, y, **kwargs)
+        except DesignError as exc:
+            raise StudyError(f"surrogate {kind} for {y.name}: {exc} (after failed points were skipped)") from None
+    return model
+
+
+class FitStage(Stage):
+    name = "fit"
+    timer = "fit"
+    requires = ("simulate",)
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> FitOutput:
+        sim = inputs["simulate"]
+        X, Y = sim.doe.X, sim.doe.Y
+        Xh = sim.holdout.X if sim.holdout is not None else None
+        Yh = sim.holdout.Y if sim.holdout is not None else None
+        study = ctx.study
+        models: dict[str, dict[str, Any]] = {}
+        diagnostics: dict[str, dict[str, Any]] = {}
+        sparse: dict[str, Any] = {}
+        for response in study.responses:
+            models[response], diagnostics[response] = {}, {}
+            yh = None if Yh is None else Yh[response]
+            for kind in study.surrogates.kinds:
+                model = fit_surrogate(ctx, kind, X, Y[response])
+                models[response][kind] = model
+                entry = model.diagnose(X, Y[response], Xh, yh).to_dict()
+                entry["fitted"] = {"simulated": Y[response].tolist(), "predicted": model.predict(X).tolist()}
+                if Xh is not None and len(Xh):
+                    entry["holdout"] = {"simulated": yh.tolist(), "predicted": model.predict(Xh).tolist()}
+                entry.update(model.describe(response))
+                if _training_subset(ctx, kind, len(X)) is not None:
+                    cap = study.surrogates.options(kind).max_points
+                    entry["notes"] = entry["notes"] + [f"fitted on a random subset of {cap} of {len(X)} points"]
+                diagnostics[response][kind] = entry
+            if study.surrogates.sparse:
+                q = study.surrogates.quadratic
+                fit = lasso_select(X, Y[response], q.form,
+                                   list(q.interaction_features) if q.interaction_features else None,
+                                   ctx.bounds(), Xh, yh)
+                sparse[response] = fit.to_dict()
+        ranges = {r: (float(Y[r].min()), float(Y[r].max())) for r in study.responses}
+        return FitOutput(models, diagnostics, sparse, ranges)

@@ -1,0 +1,133 @@
+"""Stage ``optimise``: per objective, the surrogate optimum with refinement, confirmation
+and (where the surrogates can state themselves as polynomials) a global certificate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import pandas as pd
+
+from doeflow.errors import SimulationError, StudyError
+from doeflow.optimizers import OptResult, certify, refine
+from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.pipelines.stages.fit import fit_surrogate
+from doeflow.results import DesignResult
+
+__all__ = ["Optimum", "OptimiseOutput", "OptimiseStage", "constraint_check"]
+
+
+@dataclass(frozen=True)
+class Optimum:
+    """One objective's surrogate optimum: the design, the optimiser's result, the models used."""
+
+    design: DesignResult
+    result: OptResult | None
+    models: Mapping[str, Any]
+    success: bool
+
+    @property
+    def confirmed(self) -> bool:
+        return self.result is not None and bool(self.design.metrics)
+
+
+@dataclass(frozen=True)
+class OptimiseOutput:
+    optima: Mapping[str, Optimum]
+    warnings: tuple[str, ...] = ()
+
+
+def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float], ranges) -> list[dict[str, Any]]:
+    """Each bound of ``objective``'s constraints against simulated ``metrics``."""
+    out = []
+    for c in objective.constraints:
+        lo, hi = ctx.bounds_of(c, ranges)
+        value = metrics[c.response]
+        for side, bound in (("lower", lo), ("upper", hi)):
+            if bound is None:
+                continue
+            excess = (bound - value) if side == "lower" else (value - bound)
+            out.append({
+                "constraint": f"{c.response} {'>=' if side == 'lower' else '<='} {bound:.6g}",
+                "value": value, "bound": bound, "satisfied": excess <= 0,
+                "relative": max(excess, 0.0) / max(abs(bound), 1e-300),
+            })
+    return out
+
+
+def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optimum:
+    study = ctx.study
+    kind = study.surrogates.use
+    use = fit.use(kind)
+    X, Y, ranges = sim.doe.X, sim.doe.Y, fit.ranges
+    check = [objective.response] + [c.response for c in objective.constraints]
+    opt = study.optimizer
+    options = {"method": opt.method, "n_starts": opt.n_starts}
+
+    def refit(X_, Y_, weights):
+        return {r: (fit_surrogate(ctx, kind, X_, Y_[r], weights) if r in check else use[r]) for r in study.responses}
+
+    try:
+        refinement = refine(
+            ctx.space, X, Y, refit, lambda m: ctx.problem(objective, m, ranges),
+            ctx.simulate_fn("refine", strict=not ctx.skipping), check,
+            tolerance=opt.refine.tolerance, max_iter=opt.refine.max_iter if opt.refine.enabled else 0,
+            n_local=opt.refine.n_local, radius=opt.refine.radius, seed=study.study.seed, optimize_options=options,
+        )
+    except (SimulationError, StudyError) as exc:
+        if not ctx.skipping:
+            raise
+        # A result, not a crash: the optimum could not be confirmed.
+        message = f"not confirmed: {exc}"
+        notes.append(f"optimal-{objective.name}: {message}")
+        design = DesignResult(ctx.layout, None, None, optimizer={
+            "success": False, "message": message, "refinement": {"points_added": 0}})
+        return Optimum(design, None, use, False)
+    result, final_models, confirmation = refinement.result, refinement.models, refinement.confirmation
+    problem = ctx.problem(objective, final_models, ranges)
+    # Certification eligibility comes from the surrogate (its as_polynomial), not its name.
+    certificate = certify(problem, result).to_dict() if opt.certify else None
+    simulated = dict(confirmation.simulated)
+    violations = constraint_check(ctx, objective, simulated, ranges)
+    tolerance = opt.refine.tolerance if opt.refine.enabled else 1e-3
+    success, message = result.success, result.message
+    infeasible = [v for v in violations if v["relative"] > tolerance]
+    if result.success and infeasible:
+        success = False
+        worst = max(infeasible, key=lambda v: v["relative"])
+        message = (f"infeasible after simulation: {worst['constraint']} (simulated {worst['value']:.6g}, "
+                   f"{100 * worst['relative']:.2g} % outside)")
+        notes.append(f"optimal-{objective.name}: {message}")
+    elif not result.success:
+        notes.append(f"optimal-{objective.name}: {result.message}")
+    if not refinement.converged and opt.refine.enabled:
+        notes.append(f"optimal-{objective.name}: {refinement.message}")
+    point = pd.DataFrame([result.x])
+    predicted = {r: float(final_models[r].predict(point)[0]) for r in study.responses}
+    optimizer = {
+        **result.to_dict(), "success": success, "message": message, "surrogate": kind,
+        "certificate": certificate,
+        "confirmation_error": confirmation.relative_error,
+        "constraint_check": violations,
+        "refinement": {
+            "enabled": opt.refine.enabled, "converged": refinement.converged, "message": refinement.message,
+            "tolerance": opt.refine.tolerance, "points_added": refinement.n_added,
+            "iterations": [
+                {"iteration": s.iteration, "x": s.x, "predicted": s.predicted, "simulated": s.simulated,
+                 "error": s.error, "n_points": s.n_points} for s in refinement.steps
+            ],
+        },
+    }
+    design = DesignResult(ctx.layout, ctx.full_params(result.x), simulated, predicted, optimizer)
+    return Optimum(design, result, final_models, success)
+
+
+class OptimiseStage(Stage):
+    name = "optimise"
+    timer = "optimise"
+    requires = ("simulate", "fit")
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> OptimiseOutput:
+        notes: list[str] = []
+        optima = {obj.name: _optimise(ctx, obj, inputs["simulate"], inputs["fit"], notes) for obj in ctx.study.objectives}
+        return OptimiseOutput(optima, tuple(notes))

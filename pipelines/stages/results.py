@@ -1,0 +1,92 @@
+"""Stage ``results``: the one :class:`~doeflow.results.StudyResults` every output is made
+from, written as ``results.json`` beside the DOE, hold-out and trace tables."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from doeflow import __version__
+from doeflow.pipelines.store import atomic_write
+from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.results import StudyResults
+
+__all__ = ["ResultsOutput", "ResultsStage", "write_results"]
+
+#: Stages whose outputs carry warnings, in the order they are reported.
+_WARNING_STAGES = ("simulate", "fit", "optimise", "direct", "sweep", "compare")
+
+
+@dataclass(frozen=True)
+class ResultsOutput:
+    results: StudyResults
+    files: tuple[str, ...]
+
+
+def write_results(out_dir: Path, results: StudyResults) -> Path:
+    """Write ``results.json`` atomically (readers never see half of it)."""
+    path = out_dir / "results.json"
+    atomic_write(path, results.to_json())
+    return path
+
+
+class ResultsStage(Stage):
+    name = "results"
+    timer = "confirm"
+    requires = ("design", "simulate", "fit", "sweep", "compare", "optimise", "direct")
+
+    def key_data(self, ctx: StageContext) -> Mapping[str, Any]:
+        return {"run": None if ctx.run is None else ctx.run.run_id}
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> ResultsOutput:
+        study, info = ctx.study, ctx.run
+        design, holdout = inputs["design"].design, inputs["design"].holdout
+        sim, fit, compare, sweep = inputs["simulate"], inputs["fit"], inputs["compare"], inputs.get("sweep")
+        warnings = list(ctx.notes)
+        for name in _WARNING_STAGES:
+            if inputs.get(name) is not None:
+                warnings += list(inputs[name].warnings)
+        counts = {"simulated": 0, "cached": 0, "failed": 0}
+        failures: list[dict[str, Any]] = []
+        for record in inputs.get("_simulations", ()):
+            for key in counts:
+                counts[key] += record["counts"][key]
+            failures += record["failures"]
+        results = StudyResults(
+            study={"name": study.name, "description": study.study.description, "seed": study.study.seed,
+                   "file": study.path, "digest": study.digest, "doeflow_version": __version__},
+            mlflow={"tracking_uri": info.tracking_uri, "experiment_id": info.experiment_id, "run_id": info.run_id},
+            simulator={**ctx.simulator.settings(), "fixed_params": dict(ctx.fixed),
+                       "parameters": {n: s.default for n, s in ctx.simulator.parameters.items()}},
+            factors=ctx.space.to_dict(),
+            doe={**design.settings, "n": design.n_runs, "n_failed": sim.doe.n_failed,
+                 "diagnostics": design.diagnostics(study.surrogate_model()).to_dict()},
+            holdout=None if holdout is None else {**holdout.settings, "n": holdout.n_runs,
+                                                  "n_failed": sim.holdout.n_failed},
+            responses=tuple(study.responses),
+            doe_range=dict(fit.ranges),
+            surrogates=fit.diagnostics,
+            sparse=fit.sparse,
+            designs=compare.designs,
+            alpha_sweep=sweep.points if sweep is not None else (),
+            alpha_sweep_summary=sweep.summary if sweep is not None else None,
+            references=compare.references,
+            simulations={**counts, "failures": failures[:50]},
+            warnings=tuple(warnings),
+            timings=dict(inputs.get("_timings", {})),
+        )
+        # Plain data from here on: a round trip makes the record equal to what is on disk.
+        results = StudyResults.from_dict(results.to_dict())
+        out = ctx.out_dir
+        files = ["design.csv"]
+        atomic_write(out / "design.csv", sim.doe.table(run_column=True).to_csv(index=False))
+        if sim.holdout is not None:
+            atomic_write(out / "holdout.csv", sim.holdout.table().to_csv(index=False))
+            files.append("holdout.csv")
+        for name, frame in (compare.traces or {}).items():
+            atomic_write(out / f"{name}.csv", frame.to_csv(index=False))
+            files.append(f"{name}.csv")
+        write_results(out, results)
+        files.append("results.json")
+        return ResultsOutput(results, tuple(files))

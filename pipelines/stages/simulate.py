@@ -1,0 +1,83 @@
+"""Stage ``simulate``: every DOE and hold-out point, through the point store."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from doeflow.errors import StudyError
+from doeflow.pipelines.simulation import SimulationService
+from doeflow.pipelines.stages.base import Stage, StageContext
+
+__all__ = ["SimulatedDesign", "SimulateOutput", "SimulateStage"]
+
+
+@dataclass(frozen=True)
+class SimulatedDesign:
+    """Points (natural units), their metrics (NaN rows where a point failed) and errors."""
+
+    points: pd.DataFrame
+    metrics: pd.DataFrame
+    errors: tuple[str | None, ...]
+
+    @property
+    def ok(self) -> np.ndarray:
+        return np.array([e is None for e in self.errors], dtype=bool)
+
+    @property
+    def X(self) -> pd.DataFrame:
+        return self.points[self.ok].reset_index(drop=True)
+
+    @property
+    def Y(self) -> pd.DataFrame:
+        return self.metrics[self.ok].reset_index(drop=True)
+
+    @property
+    def n_failed(self) -> int:
+        return int((~self.ok).sum())
+
+    def table(self, run_column: bool = False) -> pd.DataFrame:
+        """Points, metrics and errors side by side (``design.csv``, ``holdout.csv``)."""
+        table = pd.concat([self.points, self.metrics], axis=1)
+        if run_column:
+            table.insert(0, "run", np.arange(1, len(table) + 1))
+        table["error"] = [e or "" for e in self.errors]
+        return table
+
+
+@dataclass(frozen=True)
+class SimulateOutput:
+    doe: SimulatedDesign
+    holdout: SimulatedDesign | None
+    metric_names: tuple[str, ...]
+    warnings: tuple[str, ...] = ()
+
+
+class SimulateStage(Stage):
+    name = "simulate"
+    timer = "simulate"
+    requires = ("design",)
+
+    def key_data(self, ctx: StageContext) -> Mapping[str, Any]:
+        return {"simulator": ctx.variant.cache_settings}
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> SimulateOutput:
+        design, holdout = inputs["design"].design, inputs["design"].holdout
+        doe_records = ctx.simulate_points(design.points, "doe")
+        hold_records = ctx.simulate_points(holdout.points, "holdout") if holdout is not None else []
+        names = tuple(ctx.variant.metric_names) or tuple(sorted({k for r in doe_records if r.ok for k in r.metrics}))
+
+        def simulated(points, records) -> SimulatedDesign:
+            errors = tuple(None if r.ok else (r.error or "failed") for r in records)
+            return SimulatedDesign(points, SimulationService.frame(records, list(names)), errors)
+
+        doe = simulated(design.points, doe_records)
+        for name in ctx.study.responses:
+            if name not in doe.metrics.columns:
+                raise StudyError(f"the simulator returned no metric {name!r}; it returned {', '.join(names)}")
+        warnings = (f"{doe.n_failed} DOE point(s) failed and were skipped",) if doe.n_failed else ()
+        hold = simulated(holdout.points, hold_records) if holdout is not None else None
+        return SimulateOutput(doe, hold, names, warnings)

@@ -1,0 +1,133 @@
+"""Stage ``track``: the study in MLflow: parameters, metrics, artifacts and child runs.
+
+The driver logs; workers only simulate.  Everything logged comes from the results record
+and the files written beside it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import pandas as pd
+
+from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.pipelines.tracking import flatten
+from doeflow.results import StudyResults
+
+__all__ = ["TrackOutput", "TrackStage", "run_params", "run_metrics"]
+
+
+@dataclass(frozen=True)
+class TrackOutput:
+    run_id: str
+    n_children: int
+
+
+def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
+    """The parent run's parameters."""
+    study = ctx.study
+    params: dict[str, Any] = {"study.seed": study.study.seed, "study.on_error": study.study.on_error}
+    for name, f in results.factors.items():
+        params[f"factor.{name}.low"] = f["low"]
+        params[f"factor.{name}.high"] = f["high"]
+    doe = results.doe
+    params.update({"doe.kind": doe["kind"], "doe.n": doe["n"]})
+    for key in ("columns", "array", "criterion", "seed", "levels", "variant"):
+        if key in doe:
+            params[f"doe.{key}"] = doe[key]
+    params.update({f"simulator.{k}": v for k, v in flatten(
+        {k: v for k, v in results.simulator.items() if k != "parameters"}).items()})
+    params.update({
+        "surrogates.kinds": ",".join(study.surrogates.kinds), "surrogates.use": study.surrogates.use,
+        "surrogates.form": study.surrogates.quadratic.form,
+        "surrogates.interaction_features": ",".join(study.surrogates.quadratic.interaction_features or ()),
+        "optimizer.method": study.optimizer.method, "optimizer.n_starts": study.optimizer.n_starts,
+        "optimizer.refine.tolerance": study.optimizer.refine.tolerance,
+    })
+    return params
+
+
+def run_metrics(results: StudyResults) -> dict[str, float]:
+    """The parent run's metrics."""
+    metrics: dict[str, float] = {}
+    for response, kinds in results.surrogates.items():
+        for kind, d in kinds.items():
+            for key in ("r2", "q2_loo", "rmse_holdout", "max_error_holdout", "adj_r2"):
+                if d.get(key) is not None:
+                    metrics[f"surrogate.{response}.{kind}.{key}"] = d[key]
+    for name, entry in results.designs.items():
+        for m, v in (entry.metrics or {}).items():
+            if v is not None:
+                metrics[f"{name}.{m}"] = v
+        for m, v in (entry.improvement_vs_base or {}).items():
+            if v is not None and m in results.responses:
+                metrics[f"{name}.improvement_pct.{m}"] = v
+        opt = entry.optimizer
+        if opt and opt.get("kkt_residual") is not None:
+            metrics[f"{name}.kkt_residual"] = opt["kkt_residual"]
+            cert = opt.get("certificate") or {}
+            if cert.get("gap") is not None:
+                metrics[f"{name}.certified_gap"] = cert["gap"]
+    for response, fit in (results.sparse or {}).items():
+        metrics[f"sparse.{response}.n_terms"] = fit["n_terms"]
+        if fit.get("rmse_holdout") is not None:
+            metrics[f"sparse.{response}.rmse_holdout"] = fit["rmse_holdout"]
+    summary = results.alpha_sweep_summary or {}
+    if summary.get("hypervolume") is not None:
+        metrics["alpha_sweep.hypervolume"] = summary["hypervolume"]
+    return metrics
+
+
+class TrackStage(Stage):
+    name = "track"
+    timer = "track"
+    requires = ("results", "report")
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> TrackOutput:
+        t, info, study = ctx.tracker, ctx.run, ctx.study
+        results: StudyResults = inputs["results"].results
+        report = inputs.get("report")
+        run = info.run_id
+        t.log_params(run, run_params(ctx, results))
+        t.log_metrics(run, run_metrics(results))
+        t.set_tags(run, {"doeflow.status": "ok" if not results.warnings else f"{len(results.warnings)} warning(s)"})
+        # Artifacts: the study file, tables, results, report, figures.
+        out = ctx.out_dir
+        t.log_artifact(run, ctx.state_dir / "study.toml")
+        for name in inputs["results"].files:
+            t.log_artifact(run, out / name)
+        if report is not None:
+            t.log_artifact(run, report.path)
+            figures = out / "figures"
+            if figures.is_dir():
+                for fig in sorted(figures.iterdir()):
+                    t.log_artifact(run, fig, "figures")
+        doe_table = pd.read_csv(out / "design.csv")
+        t.log_table(run, doe_table.drop(columns=["error"]), "doe_points.json")
+        # Child runs: every compared design, optimum and sweep point (idempotent on resume).
+        t.delete_children(info)
+        n_children = 0
+        for name, entry in results.designs.items():
+            if not entry.params:
+                continue
+            kind = "optimum" if name.startswith(("optimal-", "direct-")) else "design"
+            child_metrics = dict(entry.metrics or {})
+            child_metrics.update({f"predicted.{k}": v for k, v in (entry.predicted or {}).items()})
+            t.child(info, name, {**entry.params, "layout": entry.layout}, child_metrics,
+                    {"doeflow.kind": kind, "doeflow.design": name})
+            n_children += 1
+        for point in results.alpha_sweep:
+            child_metrics = dict(point.metrics or {})
+            child_metrics.update({f"predicted.{k}": v for k, v in point.predicted.items()})
+            t.child(info, f"alpha={point.alpha:.2f}", {**point.params, "alpha": point.alpha}, child_metrics,
+                    {"doeflow.kind": "sweep"})
+            n_children += 1
+        if study.tracking.point_runs:
+            factor_names = list(ctx.space.names)
+            for row in doe_table.to_dict("records"):
+                params_row = {k: row[k] for k in factor_names}
+                child_metrics = {k: v for k, v in row.items() if k not in factor_names and k not in ("run", "error")}
+                t.child(info, f"doe-{row['run']}", params_row, child_metrics, {"doeflow.kind": "doe-point"})
+                n_children += 1
+        return TrackOutput(run, n_children)

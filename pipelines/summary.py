@@ -1,0 +1,77 @@
+"""The console summary of a study, from its results record."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from doeflow.results import StudyResults
+
+__all__ = ["summarize"]
+
+
+def _f(value, fmt: str) -> str:
+    return "n/a" if value is None else format(value, fmt)
+
+
+def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path: Path | None,
+              resumed_without_work: bool = False) -> str:
+    """A few lines: the DOE, the simulations, the surrogates, every design, the sweep."""
+    lines = []
+    doe = results.doe
+    cols = f", columns {', '.join(map(str, doe['columns']))}" if doe.get("columns") else ""
+    hold = results.holdout
+    lines.append(f"study {results.study['name']}: {doe['n']} {doe['kind']} runs{cols}"
+                 + (f" + {hold['n']} hold-out" if hold else ""))
+    if resumed_without_work:
+        lines.append("resumed: every stage had finished and nothing changed; nothing was re-run or re-logged")
+    sims = results.simulations
+    lines.append(f"simulations: {sims['simulated']} new, {sims['cached']} from the store, {sims['failed']} failed")
+    lines.append("surrogates (R^2 / Q^2 LOO / hold-out RMSE):")
+    for response, kinds in results.surrogates.items():
+        parts = [f"{kind} {_f(d.get('r2'), '.4f')} / {_f(d.get('q2_loo'), '.4f')} / {_f(d.get('rmse_holdout'), '.3g')}"
+                 for kind, d in kinds.items()]
+        lines.append(f"  {response:<28} " + "   ".join(parts))
+    lines.append("designs (simulated; % improvement vs base):")
+    for name, entry in results.designs.items():
+        metrics = entry.metrics or {}
+        imp = entry.improvement_vs_base or {}
+        cells = []
+        for r in results.responses:
+            if metrics.get(r) is not None:
+                pct = imp.get(r)
+                cells.append(f"{r} {metrics[r]:.5g}" + ("" if pct is None else f" ({pct:+.2f} %)"))
+        status = ""
+        opt = entry.optimizer
+        if opt is not None:
+            status = "  ok" if opt.get("success") else f"  FAILED: {opt.get('message')}"
+            if name.startswith("optimal-"):
+                err = max((opt.get("confirmation_error") or {}).values(), default=None)
+                if err is not None:
+                    status += f", confirmation error {100 * err:.2g} %"
+                gap = (opt.get("certificate") or {}).get("gap")
+                if gap is not None:
+                    status += f", certified gap {100 * max(gap, 0.0):.2g} %"
+            if name.startswith("direct-") and opt.get("n_simulations") is not None:
+                status += f", {opt['n_simulations']} simulations"
+        lines.append(f"  {name:<28} " + "; ".join(cells) + status)
+    if results.alpha_sweep:
+        s = results.alpha_sweep_summary
+        lines.append(f"alpha sweep: {len(results.alpha_sweep)} points, hypervolume {s['hypervolume']:.4g} "
+                     f"(reference {', '.join(f'{v:.4g}' for v in s['reference_point'])})")
+        for note in s["notes"]:
+            lines.append(f"  note: {note}")
+    if results.references:
+        lines.append("beside the source's published numbers:")
+        lines.append(f"  {'result':<42} {'source':<10} {'published':>10} {'doeflow':>10}")
+        for r in results.references:
+            unit = " %" if r.kind == "improvement" else ""
+            ours = "n/a" if r.doeflow is None else f"{r.doeflow:.2f}{unit}"
+            lines.append(f"  {r.label:<42} {r.source:<10} {r.published:>8.2f}{unit} {ours:>10}")
+    for w in results.warnings:
+        lines.append(f"warning: {w}")
+    mlflow = results.mlflow
+    lines.append(f"MLflow run {mlflow['run_id']} (experiment {experiment}, {mlflow['tracking_uri']})")
+    if report_path is not None:
+        lines.append(f"report: {report_path}")
+    lines.append(f"results: {out_dir / 'results.json'}")
+    return "\n".join(lines)
