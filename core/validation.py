@@ -31,6 +31,8 @@ __all__ = [
     "parse_scalar",
     "setting",
     "choices_of",
+    "keyed_item",
+    "dynamic_tables",
 ]
 
 T = TypeVar("T")
@@ -130,6 +132,7 @@ def setting(
     choices: Iterable[str] | Callable[[], Iterable[str]] | None = None,
     default_factory: Any = dataclasses.MISSING,
     required_hint: str = "",
+    check: bool = True,
 ) -> Any:
     """A dataclass field with what the config schema needs to know about it.
 
@@ -146,10 +149,14 @@ def setting(
         is checked, so a registry's names are listed as they are then (plug-ins included).
     required_hint : str
         Appended to the "required" error (what the field is for).
+    check : bool
+        False where the value is checked by what it configures (a DOE generator's options
+        are checked by the generator, naming the field): the bounds and choices are then
+        only documented (README table, JSON Schema), not checked twice.
     """
     metadata = {
         "doc": doc, "minimum": minimum, "exclusive_minimum": exclusive_minimum, "maximum": maximum,
-        "choices": choices, "required_hint": required_hint,
+        "choices": choices, "required_hint": required_hint, "check": check,
     }
     return dataclasses.field(default=default, default_factory=default_factory, metadata=metadata)
 
@@ -164,7 +171,7 @@ def choices_of(meta: Mapping[str, Any]) -> list[str] | None:
 
 def _check_meta(value: Any, meta: Mapping[str, Any], path: str) -> Any:
     """Apply a field's bounds and choices to a converted value (each item of a tuple)."""
-    if not meta or value is None:
+    if not meta or value is None or not meta.get("check", True):
         return value
     if isinstance(value, tuple):
         for item in value:
@@ -197,6 +204,10 @@ def _convert(annotation: Any, value: Any, path: str) -> Any:
             raise ConfigError(f"{path}: expected a table, got {value!r}")
         args = typing.get_args(annotation)
         item = args[1] if len(args) == 2 else Any
+        if dataclasses.is_dataclass(item) and keyed_item(item):
+            # Tables by name ([objectives.NAME], [factors] k = {...}): the key is a field.
+            return {str(k): from_mapping(item, v, join_path(path, str(k)), **{keyed_item(item): str(k)})
+                    for k, v in value.items()}
         return {str(k): _convert(item, v, join_path(path, str(k))) for k, v in value.items()}
     if origin is typing.Union or origin is getattr(__import__("types"), "UnionType", None):
         args = [a for a in typing.get_args(annotation) if a is not type(None)]
@@ -204,12 +215,17 @@ def _convert(annotation: Any, value: Any, path: str) -> Any:
             return None
         if len(args) == 1:
             return _convert(args[0], value, path)
+        errors = []
         for arg in args:  # first alternative that accepts the value
             try:
                 return _convert(arg, value, path)
-            except ConfigError:
-                continue
-        raise ConfigError(f"{path}: unsupported value {value!r}")
+            except ConfigError as exc:
+                errors.append((arg, exc))
+        # Report the alternative of the value's own kind (a string against a Literal, ...).
+        for arg, exc in errors:
+            if isinstance(value, str) == (arg is str or typing.get_origin(arg) is typing.Literal):
+                raise exc
+        raise errors[0][1]
     if origin is typing.Literal:
         return as_choice(value, path, typing.get_args(annotation))
     if annotation is float:
@@ -221,6 +237,17 @@ def _convert(annotation: Any, value: Any, path: str) -> Any:
     if annotation is str:
         return as_str(value, path)
     return value
+
+
+def keyed_item(cls: type) -> str | None:
+    """The field of ``cls`` filled from its table's key (``key_field``), if any."""
+    return getattr(cls, "key_field", None)
+
+
+def dynamic_tables(cls: type) -> dict[str, type]:
+    """Sub-tables ``cls`` takes by registered name (``table_types()``), e.g. one per surrogate kind."""
+    types_ = getattr(cls, "table_types", None)
+    return dict(types_()) if callable(types_) else {}
 
 
 def from_mapping(cls: type[T], data: Mapping[str, Any], path: str, **extra: Any) -> T:
@@ -242,11 +269,22 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], path: str, **extra: Any)
     # or would shadow one (``class`` -> ``road_class``).
     aliases: dict[str, str] = dict(getattr(cls, "field_aliases", {}))
     external = {internal: key for key, internal in aliases.items()}
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in extra}
-    check_keys(data, [external.get(name, name) for name in fields if not name.startswith("_")], path)
+    dynamic_field = getattr(cls, "dynamic_field", None)
+    tables = dynamic_tables(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)
+              if f.init and f.name not in extra and f.name != dynamic_field}
+    allowed = [external.get(name, name) for name in fields if not name.startswith("_")] + list(tables)
+    check_keys(data, allowed, path)
     hints = typing.get_type_hints(cls)
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
+    if dynamic_field:
+        # Every registered sub-table, given or not (defaults for those left out).
+        kwargs[dynamic_field] = {
+            name: from_mapping(item, data.get(name, {}), join_path(path, name)) for name, item in tables.items()
+        }
     for key, value in data.items():
+        if key in tables:
+            continue
         name = aliases.get(key, key)
         where = join_path(path, key)
         kwargs[name] = _check_meta(_convert(hints.get(name, Any), value, where), fields[name].metadata, where)
@@ -259,7 +297,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], path: str, **extra: Any)
     try:
         return cls(**kwargs, **extra)
     except FieldError as exc:
-        raise ConfigError(f"{join_path(path, exc.field)}: {exc.detail}") from None
+        raise ConfigError(f"{join_path(path, exc.field) if exc.field else path}: {exc.detail}") from None
 
 
 def parse_scalar(text: str) -> Any:

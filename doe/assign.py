@@ -20,6 +20,7 @@ import numpy as np
 from doeflow.doe.arrays import OrthogonalArray
 from doeflow.doe.diagnostics import d_efficiency, rank_and_d_efficiency
 from doeflow.doe.models import PolynomialModel
+from doeflow.doe.polynomial import monomials
 from doeflow.errors import DesignError
 
 __all__ = ["ColumnAssignment", "assign_columns", "score_columns"]
@@ -77,7 +78,7 @@ def _score_many(oa: OrthogonalArray, candidates: list[tuple[int, ...]], model: P
     """Ranks and D-efficiencies of many assignments in one batched computation."""
     coded = oa.coded(tuple(range(1, oa.n_columns + 1)))  # (N, n_columns)
     U = coded[:, np.asarray(candidates) - 1]  # (N, C, d)
-    X = np.prod(U[:, :, None, :] ** model.powers[None, None, :, :], axis=3)  # (N, C, p)
+    X = monomials(U, model.powers)  # (N, C, p)
     return rank_and_d_efficiency(np.moveaxis(X, 1, 0))
 
 

@@ -42,6 +42,8 @@ __all__ = [
 GENERATORS = Registry("DOE kind")
 
 LHS_CRITERIA = ("maximin", "centermaximin", "correlation", "lhsmu", "center", "random")
+#: Central composite variants: face-centred, or inscribed (rotatable, every point within the bounds).
+CCD_VARIANTS = ("face", "inscribed")
 
 
 class Generator:
@@ -282,8 +284,8 @@ class CentralComposite(Generator):
         if self.n_factors < 2:
             raise ConfigError(f"{self.field}: ccd needs at least 2 factors")
         variant = self.settings.get("variant", "face")
-        if variant not in ("face", "inscribed"):
-            raise ConfigError(f"{self.path('variant')}: unknown value {variant!r}; valid: face, inscribed")
+        if variant not in CCD_VARIANTS:
+            raise ConfigError(f"{self.path('variant')}: unknown value {variant!r}; valid: {', '.join(CCD_VARIANTS)}")
         center = self.settings.get("center", 1)
         if isinstance(center, bool) or not isinstance(center, int) or center < 0:
             raise ConfigError(f"{self.path('center')}: must be an integer >= 0")

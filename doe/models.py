@@ -27,6 +27,8 @@ import numpy as np
 
 from doeflow.errors import ConfigError
 
+from doeflow.doe.polynomial import monomials  # noqa: E402  (the one monomial evaluation)
+
 __all__ = ["FORMS", "PolynomialModel"]
 
 FORMS = ("linear", "quadratic", "interaction")
@@ -109,8 +111,7 @@ class PolynomialModel:
 
     def matrix(self, U: np.ndarray) -> np.ndarray:
         """Model matrix ``(n_samples, n_terms)`` at coded points ``U``."""
-        U = np.asarray(U, dtype=float)
-        return np.prod(U[:, None, :] ** self.powers[None, :, :], axis=2)
+        return monomials(U, self.powers)
 
     def description(self, feature_names: Sequence[str] | None = None) -> str:
         if self.form != "interaction":

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError
-from doeflow.validation import FieldError, as_float, check_keys, join_path
+from doeflow.validation import FieldError, from_mapping, setting
 
 __all__ = ["Factor", "DesignSpace"]
 
@@ -35,10 +35,13 @@ class Factor:
     """
 
     name: str
-    low: float
-    high: float
-    unit: str | None = None
-    levels: tuple[float, ...] | None = None
+    low: float = setting(doc="lower bound, natural units")
+    high: float = setting(doc="upper bound, natural units")
+    unit: str | None = setting(None, doc="unit, for tables and axes (e.g. N/m)")
+    levels: tuple[float, ...] | None = setting(None, doc="discrete settings; the factor takes only these")
+
+    #: In a study file the factor's name is its key: ``[factors] k = { low = 1, high = 2 }``.
+    key_field = "name"
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME.match(self.name):
@@ -86,26 +89,7 @@ class Factor:
     @classmethod
     def from_mapping(cls, name: str, data: Mapping[str, Any], path: str) -> Factor:
         """``k = { low = 18000, high = 30000, unit = "N/m" }`` from a study file."""
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"{path}: expected a table such as {{ low = 1, high = 2 }}, got {data!r}")
-        check_keys(data, ("low", "high", "unit", "levels"), path)
-        for key in ("low", "high"):
-            if key not in data:
-                raise ConfigError(f"{join_path(path, key)}: required")
-        low = as_float(data["low"], join_path(path, "low"))
-        high = as_float(data["high"], join_path(path, "high"))
-        levels = data.get("levels")
-        if levels is not None and (not isinstance(levels, (list, tuple)) or not levels):
-            raise ConfigError(f"{join_path(path, 'levels')}: expected a list of numbers")
-        if levels is not None:
-            levels = tuple(as_float(v, join_path(path, "levels")) for v in levels)
-        unit = data.get("unit")
-        if unit is not None and not isinstance(unit, str):
-            raise ConfigError(f"{join_path(path, 'unit')}: expected a string")
-        try:
-            return cls(name, low, high, unit, levels)
-        except FieldError as exc:
-            raise ConfigError(f"{join_path(path, exc.field)}: {exc.detail}") from None
+        return from_mapping(cls, data, path, name=name)
 
 
 @dataclass(frozen=True)

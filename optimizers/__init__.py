@@ -18,11 +18,14 @@ from doeflow.optimizers.problem import (
 from doeflow.optimizers.refine import Confirmation, Refinement, RefinementStep, confirm, direct_optimize, refine
 from doeflow.optimizers.result import STATUS, OptResult, StartSpread
 from doeflow.optimizers.sparse import SparseFit, lasso_select
+from doeflow.optimizers.method import LocalRun, Method
 from doeflow.optimizers.sqp import METHODS, kkt, minimize
 from doeflow.optimizers.sweep import Sweep, SweepPoint, alpha_sweep, hypervolume_2d, nondominated
 
 __all__ = [
     "METHODS",
+    "Method",
+    "LocalRun",
     "STATUS",
     "minimize",
     "kkt",

@@ -1,4 +1,4 @@
-"""Sparse response surfaces: L1 (lasso) term selection solved with cvxpy.
+"""Sparse response surfaces: L1 (lasso) term selection along scikit-learn's lasso path.
 
 With few residual degrees of freedom (21 terms on 27 runs) a full polynomial fits noise.
 :func:`lasso_select` walks the lasso path ``min |y - Z b|^2 / 2n + lambda |b|_1`` over the
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from doeflow.doe.polynomial import qr_fit
 from doeflow.surrogates.quadratic import QuadraticSurrogate, RankDeficientWarning
 
 __all__ = ["SparseFit", "lasso_select"]
@@ -54,14 +55,13 @@ def _loo_residuals(A: np.ndarray, y: np.ndarray) -> np.ndarray | None:
     """Exact leave-one-out residuals ``e_i / (1 - h_ii)``, or None when undefined."""
     if A.shape[1] >= A.shape[0]:
         return None
-    Q, R = np.linalg.qr(A)
-    if np.min(np.abs(np.diag(R))) < 1e-10 * np.max(np.abs(np.diag(R))):
+    fit = qr_fit(A)
+    if fit.rank < A.shape[1]:
         return None
-    beta = np.linalg.solve(R, Q.T @ y)
-    hat = np.sum(Q**2, axis=1)
+    hat = fit.leverage
     if np.any(hat >= 1 - 1e-10):
         return None
-    return (y - A @ beta) / (1 - hat)
+    return fit.residuals(y) / (1 - hat)
 
 
 def _press(A: np.ndarray, y: np.ndarray) -> float:
@@ -89,7 +89,6 @@ def lasso_select(
     y_holdout=None,
     n_lambdas: int = 40,
     heredity: bool = True,
-    solver: str | None = None,
 ) -> SparseFit:
     """Select polynomial terms by the lasso path and leave-one-out PRESS.
 
@@ -99,7 +98,8 @@ def lasso_select(
         The selected terms, a :class:`QuadraticSurrogate` fitted on them, and the PRESS and
         hold-out RMSE of the sparse and the full model.
     """
-    import cvxpy as cp
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.linear_model import lasso_path
 
     y = np.asarray(y, dtype=float)
     with warnings.catch_warnings():
@@ -116,24 +116,21 @@ def lasso_select(
     Zs = (Z[:, usable] - mean[usable]) / std[usable]
     yc = y - y.mean()
     n = len(y)
-    beta = cp.Variable(Zs.shape[1])
-    lam = cp.Parameter(nonneg=True)
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(yc - Zs @ beta) / (2 * n) + lam * cp.norm1(beta)))
     lam_max = float(np.max(np.abs(Zs.T @ yc)) / n) if Zs.size else 0.0
     grid = lam_max * np.logspace(0, -5, n_lambdas) if lam_max > 0 else np.array([0.0])
+    # The same objective |y - Z b|^2 / 2n + lambda |b|_1 on the whole grid, warm-started by
+    # coordinate descent along the path.
+    if Zs.shape[1] and lam_max > 0:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            _, coefs, _ = lasso_path(Zs, yc, alphas=grid, max_iter=100_000, tol=1e-10)
+    else:
+        coefs = np.zeros((Zs.shape[1], len(grid)))
     usable_index = [others[k] for k in np.flatnonzero(usable)]
     seen: dict[frozenset, tuple[float, float]] = {}  # support -> (PRESS, its standard error)
     path = []
     candidates: dict[frozenset, float] = {}  # support -> first lambda reaching it
-    for value in grid:
-        lam.value = value
-        try:
-            prob.solve(solver=solver, warm_start=True) if solver else prob.solve(warm_start=True)
-        except cp.error.SolverError:
-            continue
-        if beta.value is None:
-            continue
-        b = np.asarray(beta.value)
+    for value, b in zip(grid, coefs.T):
         threshold = 1e-6 * max(np.max(np.abs(b)), 1e-300)
         chosen = {usable_index[k] for k in np.flatnonzero(np.abs(b) > threshold)}
         support = set(constant) | chosen

@@ -10,19 +10,19 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
-from typing import ClassVar
 
 import numpy as np
 from scipy import optimize
 
 from doeflow.doe.design import make_design
 from doeflow.registry import Registry
+from doeflow.optimizers.method import LocalRun, Method
 from doeflow.optimizers.problem import Problem
 from doeflow.optimizers.result import STATUS, OptResult, StartSpread
 
 __all__ = ["METHODS", "minimize", "kkt", "SLSQP", "TrustConstr"]
 
+#: Local optimiser methods by name: the plug-in point (see :class:`~doeflow.optimizers.method.Method`).
 METHODS = Registry("optimizer method")
 
 #: A constraint counts as satisfied when ``g <= FEAS_TOL * scale``.
@@ -82,29 +82,6 @@ def kkt(problem: Problem, u: np.ndarray, f_scale: float | None = None) -> tuple[
     return multipliers, active, float(np.max(np.abs(residual_vec)) / scale)
 
 
-@dataclass
-class _Run:
-    u: np.ndarray
-    fun: float
-    violation: float  # relative
-    converged: bool
-    nfev: int
-    nit: int
-    status: int
-    message: str
-
-
-class _Method:
-    name: ClassVar[str] = ""
-
-    def __init__(self, maxiter: int = 200, tol: float = 1e-12):
-        self.maxiter = maxiter
-        self.tol = tol
-
-    def run(self, problem: Problem, u0: np.ndarray, f_scale: float) -> _Run:
-        raise NotImplementedError
-
-
 def _scaled_functions(problem: Problem, f_scale: float):
     scales = problem.constraint_scales()
     equality = problem.equality_mask()
@@ -125,7 +102,7 @@ def _scaled_functions(problem: Problem, f_scale: float):
 
 
 @METHODS.register("slsqp")
-class SLSQP(_Method):
+class SLSQP(Method):
     """SciPy SLSQP; SciPy wants ``c(u) >= 0``, so it gets ``-g``."""
 
     def run(self, problem, u0, f_scale):
@@ -143,11 +120,11 @@ class SLSQP(_Method):
             )
         u = np.clip(res.x, -1.0, 1.0)
         status = 0 if res.success else (1 if res.status == 9 else 3)
-        return _Run(u, float("nan"), float("nan"), bool(res.success), int(res.nfev), int(res.nit), status, str(res.message))
+        return LocalRun(u, float("nan"), float("nan"), bool(res.success), int(res.nfev), int(res.nit), status, str(res.message))
 
 
 @METHODS.register("trust-constr")
-class TrustConstr(_Method):
+class TrustConstr(Method):
     """SciPy trust-constr (interior point); constraints as ``g(u) <= 0`` directly."""
 
     def run(self, problem, u0, f_scale):
@@ -166,7 +143,7 @@ class TrustConstr(_Method):
         u = np.clip(res.x, -1.0, 1.0)
         converged = res.status in (1, 2)
         status = 0 if converged else (1 if res.status == 0 else 3)
-        return _Run(u, float("nan"), float("nan"), converged, int(res.nfev), int(res.nit), status, str(res.message))
+        return LocalRun(u, float("nan"), float("nan"), converged, int(res.nfev), int(res.nit), status, str(res.message))
 
 
 def _starts(problem: Problem, x0, doe_points, n_starts: int, seed: int | None, n_doe: int) -> list[np.ndarray]:
@@ -225,7 +202,7 @@ def minimize(
     f_scale = float(np.max(np.abs(f_start))) if np.all(np.isfinite(f_start)) else 1.0
     f_scale = f_scale if f_scale > 0 else 1.0
     scales = problem.constraint_scales()
-    runs: list[_Run] = []
+    runs: list[LocalRun] = []
     for u0 in starts:
         run = solver.run(problem, u0, f_scale)
         run.fun = float(problem.objective.values(run.u[None, :])[0])
@@ -274,7 +251,7 @@ def minimize(
     )
 
 
-def _spread(runs: list[_Run], n_starts: int) -> StartSpread:
+def _spread(runs: list[LocalRun], n_starts: int) -> StartSpread:
     good = [r for r in runs if r.violation <= FEAS_TOL and math.isfinite(r.fun)]
     converged = [r for r in runs if r.converged]
     distinct: list[np.ndarray] = []

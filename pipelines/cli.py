@@ -397,7 +397,8 @@ def cmd_ui(args: argparse.Namespace) -> int:
 def _report_parser(sub) -> None:
     p = sub.add_parser("report", help="rebuild a study's HTML report from its MLflow artifacts",
                        description="Rebuild report.html from the artifacts of an MLflow run (no simulation).")
-    p.add_argument("run_id", metavar="RUN_ID")
+    p.add_argument("run_id", metavar="RUN_ID|FOLDER",
+                   help="an MLflow run id, or a study's output folder (its persisted results.json and tables)")
     p.add_argument("--tracking-uri", help="MLflow store (default as for run)")
     p.add_argument("--out", help="folder to write report.html and figures/ into (default ./report-RUN_ID)")
 
@@ -411,7 +412,21 @@ def cmd_report(args: argparse.Namespace) -> int:
     from doeflow.errors import TrackingError
     from doeflow.pipelines.tracking import MlflowTracker
     from doeflow.reports import write_report
+    from doeflow.results import StudyResults
 
+    local = Path(args.run_id)
+    if (local / "results.json").is_file():
+        # An output folder: the report from its persisted results and tables, in place
+        # unless --out says otherwise.
+        out = Path(args.out) if args.out else local
+        if out.resolve() != local.resolve():
+            out.mkdir(parents=True, exist_ok=True)
+            for name in ("design.csv", "holdout.csv", "timeseries.csv", "frequency.csv"):
+                if (local / name).exists():
+                    (out / name).write_bytes((local / name).read_bytes())
+        path = write_report(StudyResults.read(local / "results.json"), out)
+        print(f"report: {path}")
+        return 0
     tracker = MlflowTracker(args.tracking_uri)
     tracker.check()
     if tracker.status(args.run_id) is None:
@@ -424,7 +439,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         for name in ("results.json", "design.csv", "timeseries.csv", "frequency.csv"):
             if name in names:
                 tracker.client.download_artifacts(args.run_id, name, folder)
-        results = json.loads((Path(folder) / "results.json").read_text())
+        results = StudyResults.read(Path(folder) / "results.json")
         for name in ("design.csv", "timeseries.csv", "frequency.csv"):
             if (Path(folder) / name).exists():
                 out.mkdir(parents=True, exist_ok=True)
@@ -434,9 +449,33 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- schema
+
+
+def _schema_parser(sub) -> None:
+    p = sub.add_parser("schema", help="print the study file's JSON Schema",
+                       description="Print the JSON Schema of study files (editors validate TOML with it), "
+                       "or with --markdown the study-file table of the README.")
+    p.add_argument("--markdown", action="store_true", help="the README's table instead of the JSON Schema")
+
+
+@command("schema")
+def cmd_schema(args: argparse.Namespace) -> int:
+    from doeflow.pipelines.schema import StudyFile
+    from doeflow.schema import json_schema, markdown_table
+
+    if args.markdown:
+        print(markdown_table(StudyFile))
+    else:
+        print(json.dumps(json_schema(StudyFile, "doeflow study file"), indent=2))
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 
-_PARSER_BUILDERS: list[Callable[[Any], None]] = [_run_parser, _validate_parser, _simulate_parser, _doe_parser, _report_parser, _ui_parser]
+_PARSER_BUILDERS: list[Callable[[Any], None]] = [
+    _run_parser, _validate_parser, _simulate_parser, _doe_parser, _report_parser, _ui_parser, _schema_parser,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -382,15 +382,9 @@ def _free_response(Phi, C, d, length):
 
 
 def _lyapunov(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Batched solution of ``A P + P A' + Q = 0`` (Kronecker form, small n)."""
-    N, n, _ = A.shape
-    if n > 12:
-        return np.stack([linalg.solve_continuous_lyapunov(A[i], -Q[i]) for i in range(N)])
-    eye = np.eye(n)
-    L = np.einsum("nij,kl->nikjl", A, eye).reshape(N, n * n, n * n)
-    L += np.einsum("ij,nkl->nikjl", eye, A).reshape(N, n * n, n * n)
-    P = np.linalg.solve(L, -Q.reshape(N, n * n, 1)).reshape(N, n, n)
-    return 0.5 * (P + np.swapaxes(P, 1, 2))
+    """Batched solution of ``A P + P A' + Q = 0`` (SciPy's Bartels-Stewart, batched since 1.16)."""
+    P = linalg.solve_continuous_lyapunov(A, -Q)
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
 def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.ndarray:

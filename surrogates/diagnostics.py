@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import stats
 
+from doeflow.doe.polynomial import qr_fit
+
 __all__ = ["CoefficientRow", "SurrogateDiagnostics", "diagnose", "fit_statistics", "polynomial_diagnostics"]
 
 
@@ -100,7 +102,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
     n, p = design.shape
     dof = n - est.rank_
     residuals = y - fitted
-    hat = np.einsum("ij,jk,ik->i", design, est.gram_pinv_, design)
+    hat = qr_fit(design).leverage
     notes = []
     saturated = dof <= 0
     if saturated:
@@ -120,7 +122,8 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
             q2 = 1.0 - press / total if total > 0 else float("nan")
         adj = 1.0 - (1.0 - r2) * (n - 1) / dof if np.isfinite(r2) and n > 1 else None
         sigma2 = float(residuals @ residuals) / dof
-        se = np.sqrt(np.maximum(np.diag(est.gram_pinv_) * sigma2, 0.0))
+        variance = np.diag(est.gram_pinv_) if est.rank_ < p else est.qr_.unscaled_cov_diag
+        se = np.sqrt(np.maximum(variance * sigma2, 0.0))
         with np.errstate(divide="ignore", invalid="ignore"):
             t = np.where(se > 0, est.coef_ / se, np.inf * np.sign(est.coef_))
         pvals = 2 * stats.t.sf(np.abs(t), dof)

@@ -22,7 +22,7 @@ __all__ = ["GaussianProcessSurrogate", "GPOptions"]
 
 @dataclass(frozen=True)
 class GPOptions:
-    """``[surrogates.gp]``: kernel and fitting of the Gaussian process."""
+    """The Gaussian process: kernel and fitting."""
 
     kernel: Literal["matern", "rbf"] = setting("matern", doc="ARD kernel: matern or rbf")
     nu: float = setting(2.5, exclusive_minimum=0.0, doc="Matern smoothness: 0.5, 1.5 or 2.5")

@@ -4,17 +4,16 @@ from __future__ import annotations
 
 import math
 import warnings
-from itertools import product
 from dataclasses import dataclass
 from typing import Any, Literal, Sequence
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.linear_model import LinearRegression
-from sklearn.preprocessing import PolynomialFeatures
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
 from doeflow.doe.models import FORMS, PolynomialModel
+from doeflow.doe.polynomial import monomial_gradient, monomial_hessian, monomials, qr_fit, substitute_affine
 from doeflow.errors import DesignError
 from doeflow.surrogates.base import PolynomialForm, Surrogate
 from doeflow.surrogates.diagnostics import SurrogateDiagnostics, polynomial_diagnostics
@@ -25,7 +24,7 @@ __all__ = ["QuadraticSurrogate", "QuadraticOptions", "RankDeficientWarning"]
 
 @dataclass(frozen=True)
 class QuadraticOptions:
-    """``[surrogates.quadratic]``: the polynomial form."""
+    """The quadratic (polynomial) surrogate's form."""
 
     form: Literal["linear", "quadratic", "interaction"] = setting(
         "quadratic", doc="polynomial form: quadratic (1, x, x^2, x_i x_j), interaction (the source's form) or linear")
@@ -147,9 +146,6 @@ class QuadraticSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         # Scale from the points that count: zero weight is the same as leaving a point out.
         self.center_, self.half_range_ = _input_scaling(X[weights > 0] if np.any(weights > 0) else X, self.input_bounds)
         U = (X - self.center_) / self.half_range_
-        self.poly_ = PolynomialFeatures(degree=model.degree, include_bias=True).fit(U)
-        # Columns of the full expansion that belong to the form.
-        lookup = {tuple(row): i for i, row in enumerate(self.poly_.powers_)}
         powers = model.powers
         names = model.term_names(self._feature_labels())
         if self.terms is not None:
@@ -160,13 +156,12 @@ class QuadraticSurrogate(Surrogate, RegressorMixin, BaseEstimator):
             powers, names = powers[keep], [names[i] for i in keep]
         self.powers_ = powers
         self.term_names_ = names
-        self.columns_ = np.array([lookup[tuple(row)] for row in powers])
         design = self._design_matrix(U)
         root = np.sqrt(weights)
         weighted = design * root[:, None]
-        sv = np.linalg.svd(weighted, compute_uv=False)
-        tol = sv[0] * max(design.shape) * np.finfo(float).eps if sv.size and sv[0] > 0 else 0.0
-        self.rank_ = int(np.sum(sv > tol))
+        # One rank-revealing QR gives the rank, the leverages and the standard errors.
+        self.qr_ = qr_fit(weighted)
+        self.rank_ = self.qr_.rank
         n_terms = len(names)
         n_used = int(np.count_nonzero(weights))
         if self.rank_ < n_terms:
@@ -185,7 +180,7 @@ class QuadraticSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.n_samples_fit_ = n_used
         self.residual_dof_ = n_used - self.rank_
         self.sigma2_ = float(residuals @ residuals / self.residual_dof_) if self.residual_dof_ > 0 else float("nan")
-        self.gram_pinv_ = np.linalg.pinv(weighted.T @ weighted)
+        self.gram_pinv_ = self.qr_.unscaled_cov if self.rank_ == n_terms else np.linalg.pinv(weighted.T @ weighted)
         return self
 
     # ------------------------------------------------------------------ evaluation
@@ -196,7 +191,7 @@ class QuadraticSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         return (X - self.center_) / self.half_range_
 
     def _design_matrix(self, U: np.ndarray) -> np.ndarray:
-        return self.poly_.transform(U)[:, self.columns_]
+        return monomials(U, self.powers_)
 
     def predict(self, X, return_std: bool = False):
         """Predictions; with ``return_std`` also the standard error of the fitted mean.
@@ -218,34 +213,11 @@ class QuadraticSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     def predict_gradient(self, X) -> np.ndarray:
         """Analytic gradient of the prediction in natural units, ``(n_samples, n_features)``."""
-        U = self._coded(X)
-        grad = np.zeros_like(U)
-        for coef, row in zip(self.coef_, self.powers_):
-            if coef == 0.0:
-                continue
-            for j in np.flatnonzero(row):
-                reduced = row.copy()
-                reduced[j] -= 1
-                grad[:, j] += coef * row[j] * np.prod(U ** reduced, axis=1)
-        return grad / self.half_range_
+        return monomial_gradient(self._coded(X), self.powers_, self.coef_) / self.half_range_
 
     def predict_hessian(self, X) -> np.ndarray:
         """Analytic Hessian in natural units, ``(n_samples, n_features, n_features)``."""
-        U = self._coded(X)
-        n, d = U.shape
-        H = np.zeros((n, d, d))
-        for coef, row in zip(self.coef_, self.powers_):
-            if coef == 0.0:
-                continue
-            for j, k in product(range(d), repeat=2):
-                reduced = row.copy()
-                factor = reduced[j]
-                reduced[j] -= 1
-                factor *= reduced[k] if reduced[k] > 0 else 0
-                if factor == 0:
-                    continue
-                reduced[k] -= 1
-                H[:, j, k] += coef * factor * np.prod(U ** reduced, axis=1)
+        H = monomial_hessian(self._coded(X), self.powers_, self.coef_)
         return H / np.outer(self.half_range_, self.half_range_)
 
     # ------------------------------------------------------------------ reporting
@@ -274,16 +246,8 @@ class QuadraticSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         return "*".join(parts) or "1"
 
     def _natural_coefficients(self) -> dict[tuple[int, ...], float]:
-        # u = (x - m) / h, so u^p = sum_q C(p, q) x^q (-m)^(p-q) / h^p.
-        out: dict[tuple[int, ...], float] = {tuple(int(v) for v in row): 0.0 for row in self.powers_}
-        for coef, row in zip(self.coef_, self.powers_):
-            for q in product(*[range(p + 1) for p in row]):
-                factor = 1.0
-                for j, (p, qj) in enumerate(zip(row, q)):
-                    factor *= math.comb(int(p), qj) * (-self.center_[j]) ** (int(p) - qj) / self.half_range_[j] ** int(p)
-                key = tuple(int(v) for v in q)
-                out[key] = out.get(key, 0.0) + coef * factor
-        return out  # the fitted terms first, in their order, then any the expansion adds
+        # u = (x - m) / h = -m / h + x / h: an affine substitution.
+        return substitute_affine(self.powers_, self.coef_, -self.center_ / self.half_range_, 1.0 / self.half_range_)
 
     def equation(self, response: str = "y", digits: int = 3) -> str:
         """The fitted polynomial in natural units, written like the source's Eq. 6-2."""
