@@ -109,14 +109,9 @@ class SimulatorConfig:
 
     def build(self, **overrides: Any):
         """The simulator; settings errors name their study-file field."""
-        from doeflow.errors import ConfigError
         from doeflow.simulators import make_simulator
 
         kwargs = self.kwargs(**overrides)
-        if self.model.startswith("python:"):
-            for key in kwargs:
-                raise ConfigError(f"simulator.{key}: does not apply to a python: model")
-            return make_simulator(self.model)
         names = {k: f"simulator.{k}" for k in ("layout", "road", "road_left", "road_right") + SIMULATOR_SETTINGS}
         return make_simulator(self.model, field="simulator.model", names=names, **kwargs)
 

@@ -1,7 +1,9 @@
 """Simulators: the protocol, the inerter suspension models, roads, networks, backends.
 
-Registry :data:`MODELS` maps model names to classes; :func:`make_simulator` also accepts
-``python:package.module:function`` addresses.
+Two registries, the plug-in points: :data:`MODELS` maps model names to classes
+(``quarter-car``), :data:`BACKENDS` maps address prefixes to backend classes
+(``python:package.module:function``); a backend builds itself with
+``from_address(address, names=..., **settings)``.
 """
 
 from __future__ import annotations
@@ -19,8 +21,13 @@ MODELS = Registry("simulator model")
 MODELS["quarter-car"] = QuarterCar
 MODELS["half-car"] = HalfCar
 
+#: Simulator backends by address prefix: ``PREFIX:ADDRESS``.
+BACKENDS = Registry("simulator backend")
+BACKENDS.register("python")(PythonSimulator)
+
 __all__ = [
     "MODELS",
+    "BACKENDS",
     "make_simulator",
     "Simulator",
     "SimResult",
@@ -57,13 +64,8 @@ def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
     settings
         Model settings (``layout``, ``road``, ``t_end``, ``dt``, ...).
     """
-    if isinstance(model, str) and model.startswith("python:"):
-        if settings:
-            from doeflow.errors import ConfigError
-
-            raise ConfigError(
-                f"simulator.{next(iter(settings))}: does not apply to a python: model"
-            )
-        return PythonSimulator(model[len("python:"):])
+    prefix, separator, address = model.partition(":") if isinstance(model, str) else ("", "", "")
+    if separator and prefix in BACKENDS:
+        return BACKENDS[prefix].from_address(address, **settings)
     cls = MODELS.lookup(model, field)
     return cls(**settings)

@@ -48,6 +48,13 @@ class PythonSimulator:
         ``package.module:function``.
     """
 
+    @classmethod
+    def from_address(cls, address: str, names: dict[str, str] | None = None, **settings: Any) -> PythonSimulator:
+        """The backend for ``python:ADDRESS``; a Python model takes no simulator settings."""
+        for key in settings:
+            raise ConfigError(f"{(names or {}).get(key, f'simulator.{key}')}: does not apply to a python: model")
+        return cls(address)
+
     def __init__(self, address: str) -> None:
         self.address = address
         self.model = f"python:{address}"

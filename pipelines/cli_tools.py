@@ -1,0 +1,260 @@
+"""The ``simulate`` and ``doe`` commands: one design, or one design of experiments, at a time."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from doeflow.errors import ConfigError
+from doeflow.pipelines.cli_common import assignments, command
+from doeflow.serialization import to_jsonable
+
+__all__ = ["simulate_parser", "doe_parser"]
+
+# ---------------------------------------------------------------------------- simulate
+
+
+def simulate_parser(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="simulate one design of a model and print its metrics and poles",
+        description="Simulate one design. MODEL is quarter-car, half-car or python:pkg.module:function; "
+        "with --study the model, layout, road and times come from a study file.",
+    )
+    p.add_argument("model", nargs="?", help="quarter-car | half-car | python:pkg.module:function")
+    p.add_argument("--study", help="take model, layout, road and times from this study file")
+    p.add_argument("--layout", help="base | parallel | series | a network expression")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE", help="parameter value")
+    p.add_argument("--road", help="road kind: half-sine, cosine, step, sine-sweep, iso8608, csv, flat")
+    p.add_argument("--road-set", dest="road_sets", action="append", default=[], metavar="NAME=VALUE", help="road setting")
+    p.add_argument("--t-end", type=float, help="simulated time, s")
+    p.add_argument("--dt", type=float, help="time step, s")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _cli_simulator(args: argparse.Namespace):
+    """The simulator and fixed parameters described by ``simulate``'s flags."""
+    from doeflow.simulators import make_simulator
+
+    road_sets = assignments(args.road_sets, "--road-set")
+    if args.study:
+        from doeflow.pipelines.config import load_study
+
+        if args.model:
+            raise ConfigError("simulate: give MODEL or --study, not both")
+        study = load_study(args.study)
+        simulator = study.simulator.build(**_flag_settings(args, road_sets))
+        fixed = dict(study.simulator.params)
+        return simulator, fixed
+    if not args.model:
+        raise ConfigError("simulate: give MODEL (quarter-car, half-car, python:pkg.module:function) or --study FILE")
+    if args.model.startswith("python:"):
+        for flag, value in (("--layout", args.layout), ("--road", args.road), ("--t-end", args.t_end), ("--dt", args.dt)):
+            if value is not None:
+                raise ConfigError(f"{flag}: does not apply to a python: model")
+        if road_sets:
+            raise ConfigError("--road-set: does not apply to a python: model")
+        return make_simulator(args.model, field="MODEL"), {}
+    names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt"}
+    return make_simulator(args.model, field="MODEL", names=names, **_flag_settings(args, road_sets)), {}
+
+
+def _flag_settings(args: argparse.Namespace, road_sets: dict[str, Any]) -> dict[str, Any]:
+    """Simulator settings given by ``--layout``, ``--t-end``, ``--dt``, ``--road`` and ``--road-set``."""
+    settings: dict[str, Any] = {}
+    for key in ("layout", "t_end", "dt"):
+        if getattr(args, key) is not None:
+            settings[key] = getattr(args, key)
+    if args.road or road_sets:
+        settings["road"] = {**({"kind": args.road} if args.road else {}), **road_sets}
+    return settings
+
+
+@command("simulate")
+def cmd_simulate(args: argparse.Namespace) -> int:
+    simulator, fixed = _cli_simulator(args)
+    params = {**fixed, **assignments(args.sets, "--set")}
+    result = simulator.simulate(params, path="--set")
+    settings = simulator.settings()
+    if "road" in settings:
+        road = settings["road"]
+    elif "road_left" in settings:
+        road = {"left": settings["road_left"], "right": settings["road_right"]}
+    else:
+        road = None
+    payload = {
+        "model": simulator.model,
+        "layout": getattr(simulator, "layout", None),
+        "params": result.params,
+        "road": road,
+        "metrics": result.metrics,
+        "poles": [p.to_dict() for p in result.poles] if result.poles is not None else [],
+        "stable": result.stable,
+        "notes": list(result.notes),
+    }
+    if args.json:
+        print(json.dumps(to_jsonable(payload, infinity="text"), indent=2, allow_nan=False))
+        return 0
+    print(_format_simulation(payload))
+    return 0
+
+
+def _format_simulation(payload: dict[str, Any]) -> str:
+    lines = [f"model   {payload['model']}"]
+    if payload["layout"]:
+        lines.append(f"layout  {payload['layout']}")
+    road = payload["road"]
+    if road:
+        if "kind" in road:
+            lines.append("road    " + _format_settings(road))
+        else:
+            for side, settings in road.items():
+                lines.append(f"road    {side}: " + _format_settings(settings))
+    lines.append("")
+    lines.append("parameters")
+    for name, value in payload["params"].items():
+        lines.append(f"  {name:<28} {value:>14.6g}")
+    lines.append("")
+    lines.append("metrics")
+    for name, value in payload["metrics"].items():
+        lines.append(f"  {name:<28} {value:>14.6g}")
+    if payload["poles"]:
+        lines.append("")
+        lines.append(f"  {'pole':<28} {'f [Hz]':>9} {'zeta':>8}")
+        for p in payload["poles"]:
+            text = f"{p['real']:.4g} {'+' if p['imag'] >= 0 else '-'} {abs(p['imag']):.4g}j"
+            lines.append(f"  {text:<28} {p['frequency_hz']:>9.3f} {p['damping_ratio']:>8.3f}")
+        lines.append(f"  stable: {'yes' if payload['stable'] else 'no'}")
+    for note in payload.get("notes", []):
+        lines.append(f"  note: {note}")
+    return "\n".join(lines)
+
+
+def _format_settings(settings: dict[str, Any]) -> str:
+    kind = settings.get("kind", "")
+    rest = ", ".join(f"{k} = {v}" for k, v in settings.items() if k != "kind")
+    return f"{kind} ({rest})" if rest else kind
+
+
+# ---------------------------------------------------------------------------- doe
+
+
+def doe_parser(sub) -> None:
+    p = sub.add_parser(
+        "doe",
+        help="generate a design of experiments as CSV",
+        description="Generate a design. KIND: L27 (or another orthogonal array), lhs, full-factorial, ccd, box-behnken.",
+    )
+    p.add_argument("kind", metavar="KIND")
+    p.add_argument("--factor", action="append", default=[], metavar="NAME=LOW:HIGH", help="a design variable (repeat)")
+    p.add_argument("--n", type=int, help="number of points (sampling kinds: lhs)")
+    p.add_argument("--seed", type=int, help="random seed (lhs)")
+    p.add_argument("--criterion", help="lhs criterion: maximin, centermaximin, correlation, lhsmu, center, random")
+    p.add_argument("--iterations", type=int, help="lhs criterion iterations")
+    p.add_argument("--levels", help="full-factorial levels: one count or one per factor (3 or 3,2,4)")
+    p.add_argument("--variant", help="ccd variant: face (default) or inscribed")
+    p.add_argument("--center", type=int, help="centre points (ccd, box-behnken)")
+    p.add_argument("--model", choices=None, help="orthogonal arrays: the model the columns must estimate "
+                   "(quadratic, interaction, linear; default quadratic)")
+    p.add_argument("--interaction-features", help="with --model interaction: the interacting factors, a,b,c")
+    p.add_argument("--columns", help="orthogonal arrays: explicit 1-based columns, 1,2,5,9")
+    p.add_argument("--coded", action="store_true", help="write coded units in [-1, 1]")
+    p.add_argument("--out", help="write the CSV here instead of printing it")
+
+
+def _parse_factor(text: str):
+    from doeflow.doe import Factor
+    from doeflow.validation import FieldError
+
+    name, sep, bounds = text.partition("=")
+    low, sep2, high = bounds.partition(":")
+    if not sep or not sep2 or not name.strip():
+        raise ConfigError(f"--factor: expected NAME=LOW:HIGH, got {text!r}")
+    name = name.strip()
+    try:
+        lo, hi = float(low), float(high)
+    except ValueError:
+        raise ConfigError(f"--factor {name}: LOW and HIGH must be numbers, got {bounds!r}") from None
+    try:
+        return Factor(name, lo, hi)
+    except FieldError as exc:
+        raise ConfigError(f"--factor {name}: {exc.detail}") from None
+
+
+def _int_list(text: str, flag: str) -> list[int] | int:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"{flag}: expected integers separated by commas, got {text!r}") from None
+    return values[0] if len(values) == 1 else values
+
+
+@command("doe")
+def cmd_doe(args: argparse.Namespace) -> int:
+    from doeflow.doe import GENERATORS, DesignSpace, PolynomialModel, make_design
+    from doeflow.doe.generators import OrthogonalArrayGenerator
+    from doeflow.doe.models import FORMS
+    from doeflow.validation import FieldError
+
+    if not args.factor:
+        raise ConfigError("--factor: give at least one NAME=LOW:HIGH")
+    try:
+        space = DesignSpace(tuple(_parse_factor(f) for f in args.factor))
+    except FieldError as exc:
+        raise ConfigError(f"--factor: {exc.detail}") from None
+    cls = GENERATORS.lookup(args.kind, "KIND")
+    is_array = issubclass(cls, OrthogonalArrayGenerator)
+    options: dict[str, Any] = {}
+    for flag, key in (("--criterion", "criterion"), ("--variant", "variant"), ("--iterations", "iterations"),
+                      ("--center", "center")):
+        value = getattr(args, key)
+        if value is not None:
+            options[key] = value
+    if args.levels is not None:
+        options["levels"] = _int_list(args.levels, "--levels")
+    if args.columns is not None:
+        if not is_array:
+            raise ConfigError(f"--columns: does not apply to {args.kind} (orthogonal arrays only)")
+        options["columns"] = tuple(_int_list(args.columns, "--columns") if "," in args.columns else [int(args.columns)])
+    if args.model is not None or args.interaction_features is not None:
+        if not is_array:
+            flag = "--model" if args.model is not None else "--interaction-features"
+            raise ConfigError(f"{flag}: does not apply to {args.kind} (it picks orthogonal-array columns)")
+        form = args.model or "quadratic"
+        if form not in FORMS:
+            raise ConfigError(f"--model: unknown value {form!r}; valid: {', '.join(FORMS)}")
+        features = None
+        if args.interaction_features is not None:
+            if form != "interaction":
+                raise ConfigError("--interaction-features: applies only with --model interaction")
+            names = [n.strip() for n in args.interaction_features.split(",") if n.strip()]
+            for n in names:
+                if n not in space.names:
+                    raise ConfigError(f"--interaction-features: {n!r} is not a factor; factors: {', '.join(space.names)}")
+            features = tuple(space.names.index(n) for n in names)
+        options["model"] = PolynomialModel(form, space.dim, features)
+    design = make_design(space, args.kind, n=args.n, seed=args.seed, field="--", **options)
+    table = (
+        __import__("pandas").DataFrame(design.coded, columns=list(space.names)) if args.coded else design.points
+    )
+    summary = design.diagnostics(options.get("model"))
+    info = f"# {args.kind}: {design.n_runs} runs"
+    if design.columns:
+        info += f", columns {', '.join(map(str, design.columns))}"
+    if summary.d_efficiency is not None:
+        info += f", D-efficiency {summary.d_efficiency:.4f} for the {summary.model} model ({summary.n_terms} terms)"
+    info += f", max |correlation| {summary.max_abs_correlation:.3g}, min distance {summary.min_distance:.3g} (coded)"
+    if args.out:
+        from pathlib import Path
+
+        out = Path(args.out)
+        tmp = out.with_name(out.name + ".tmp")
+        table.to_csv(tmp, index=False)
+        tmp.replace(out)  # never a half-written file
+        print(info + f"; wrote {out}", file=sys.stderr)
+    else:
+        print(info, file=sys.stderr)
+        sys.stdout.write(table.to_csv(index=False))
+    return 0
