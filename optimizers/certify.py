@@ -19,6 +19,22 @@ optimum a local one can be:
 
 No constraint is dropped to make a problem convex; a solver failure is reported as such,
 never as a certificate.
+
+**Scaling.** The variables are already coded (``u`` in ``[-1, 1]``); the objective is
+normalised to ``(f - f(0)) / s`` with ``s`` the sum of its non-constant coefficients' sizes
+(a bound on its variation over the box, so it cannot vanish for a non-constant objective),
+and each constraint row by the sum of its coefficients' sizes.  Interior-point solvers then
+work on numbers of order one, where their tolerances mean what they say.  The bound holds
+to ``tolerance = s * eps * (1 + |bound~|)`` in the objective's units, with ``eps`` the
+solver's (``CLARABEL`` 1e-7, ``SCS`` 1e-4, ten times more for an inaccurate solution).
+The verdict compares the local value ``f_local`` with the bound ``L``:
+
+* ``certified``: ``L >= f_local - tolerance``: the local optimum is global within the tolerance;
+* ``gap``: ``L < f_local - tolerance``: a valid bound; the local optimum is within ``gap``;
+* ``failed``: ``L > f_local + tolerance``: a bound above a value that is attained cannot be
+  right (a solver or scaling failure), reported as a failed certificate.
+
+``gap = (f_local - L) / s`` is reported unclamped (negative when the bound lies above).
 """
 
 from __future__ import annotations
@@ -47,12 +63,20 @@ class Certificate:
     message: str
     lower_bound: float | None = None
     upper_bound: float | None = None  # the local optimum being certified
-    gap: float | None = None  # (upper - lower) / |upper|
+    gap: float | None = None  # (upper - lower) / scale, unclamped
     duality_gap: float | None = None  # convex problems
     x: dict[str, float] | None = None  # convex optimum, or the relaxation's point when exact
     fun: float | None = None
     exact: bool | None = None  # relaxation rank one: the bound is attained
     solver: str | None = None
+    tolerance: float | None = None  # the accuracy the bound holds to (objective units)
+    scale: float | None = None  # the objective's normalisation s (gap = (upper - lower) / s)
+    verdict: str | None = None  # "certified", "gap" or "failed" (None without a local optimum)
+    model: str | None = None  # which surrogates were certified (set by the caller)
+
+    @property
+    def certified(self) -> bool:
+        return self.verdict == "certified"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -89,8 +113,19 @@ def _solve(prob, solver: str | None):
     return f"failed ({last})"
 
 
+_SOLVER_EPS = {"CLARABEL": 1e-7, "SCS": 1e-4}
+
+
+def _size(poly: Polynomial, constant: bool = True) -> float:
+    return float(sum(abs(c) for k, c in poly.terms.items() if constant or any(k)))
+
+
 def certify(problem: Problem, local: OptResult | None = None, solver: str | None = None) -> Certificate:
-    """A global bound for ``problem``; with ``local``, the certified gap of that optimum."""
+    """A global bound for ``problem``; with ``local``, the verdict on that optimum.
+
+    The relaxations are solved on the normalised problem (see the module docstring) and
+    every number is reported in the objective's own units.
+    """
     objective = problem.objective.polynomial()
     if objective is None:
         return Certificate(False, "none", "not-applicable",
@@ -100,10 +135,53 @@ def certify(problem: Problem, local: OptResult | None = None, solver: str | None
         return Certificate(False, "none", "not-applicable", f"the constraint on {rows!r} is not a polynomial surrogate")
     degree = max([objective.degree] + [p.degree for _, p, _ in rows])
     upper = local.fun if local is not None and local.success else None
-    if degree <= 2 and _convex(objective, rows):
-        return _convex_certificate(problem, objective, rows, upper, solver)
-    order = max(1, math.ceil(degree / 2))
-    return moment_relaxation(problem, objective, rows, order, upper, solver)
+    zero = (0,) * objective.n_vars
+    offset = float(objective.terms.get(zero, 0.0))
+    scale = _size(objective, constant=False) or 1.0  # a constant objective: any scale will do
+    normalised = objective.scale(1.0 / scale, -offset / scale)
+    rows_n = [(name, poly.scale(1.0 / (_size(poly) or 1.0)), equality) for name, poly, equality in rows]
+    upper_n = None if upper is None else (upper - offset) / scale
+    if degree <= 2 and _convex(normalised, rows_n):
+        raw = _convex_certificate(problem, normalised, rows_n, upper_n, solver)
+    else:
+        raw = moment_relaxation(problem, normalised, rows_n, max(1, math.ceil(degree / 2)), upper_n, solver)
+    return _in_objective_units(raw, offset, scale, upper)
+
+
+def _in_objective_units(raw: Certificate, offset: float, scale: float, upper: float | None) -> Certificate:
+    """The normalised certificate back in the objective's units, with its tolerance and verdict."""
+    if raw.lower_bound is None:
+        return Certificate(**{**raw.__dict__, "scale": scale, "upper_bound": upper})
+    lower = offset + scale * raw.lower_bound
+    eps = _SOLVER_EPS.get(str(raw.solver), 1e-6) * (10.0 if raw.status == "optimal_inaccurate" else 1.0)
+    tolerance = scale * eps * (1.0 + abs(raw.lower_bound))
+    fun = None if raw.fun is None else offset + scale * raw.fun
+    duality = None if raw.duality_gap is None else scale * raw.duality_gap
+    what = {"convex": "convex problem solved exactly", "shor": "Shor relaxation (with RLT box cuts)"}.get(
+        raw.method, f"order-{raw.method.removeprefix('moment-')} moment relaxation")
+    message = f"{what}: global lower bound {lower:.8g} (holds to {tolerance:.2g})"
+    if duality is not None:
+        message += f", duality gap {duality:.2g}"
+    gap = verdict = None
+    if upper is not None:
+        gap = (upper - lower) / scale
+        if lower > upper + tolerance:
+            verdict = "failed"
+            message += (f"; FAILED: the bound lies {lower - upper:.2g} above the local optimum {upper:.8g}, "
+                        f"beyond its tolerance (a solver or scaling failure, not a certificate)")
+        elif lower >= upper - tolerance:
+            verdict = "certified"
+            message += f"; the local optimum {upper:.8g} is certified global within the tolerance"
+        else:
+            verdict = "gap"
+            message += f"; the local optimum {upper:.8g} is within {upper - lower:.3g} ({100 * gap:.3g} % of the objective's scale {scale:.3g}) of the global one"
+    if raw.exact:
+        message += "; the relaxation is exact (rank one)"
+    if raw.status == "optimal_inaccurate":
+        message += "; solver reported limited accuracy"
+    return Certificate(raw.applies, raw.method, raw.status, message, lower_bound=lower, upper_bound=upper, gap=gap,
+                       duality_gap=duality, x=raw.x, fun=fun, exact=raw.exact, solver=raw.solver,
+                       tolerance=tolerance, scale=scale, verdict=verdict)
 
 
 def _min_eig(H: np.ndarray) -> float:

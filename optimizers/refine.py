@@ -32,20 +32,44 @@ from doeflow.optimizers.problem import BatchEvaluator, Problem
 from doeflow.optimizers.result import OptResult
 from doeflow.optimizers.sqp import minimize
 
-__all__ = ["Confirmation", "RefinementStep", "Refinement", "confirm", "refine", "direct_optimize", "relative_error"]
+__all__ = [
+    "Confirmation", "RefinementStep", "Refinement", "confirm", "refine", "direct_optimize", "relative_error",
+    "error_scale",
+]
 
 
-def relative_error(predicted: float, simulated: float) -> float:
-    scale = max(abs(simulated), 1e-300)
-    return abs(predicted - simulated) / scale
+def error_scale(scale: float | None, *values: float) -> float:
+    """A scale that cannot vanish: ``scale`` (a response's range) if positive, else the
+    largest magnitude among ``values``, else 1 (a constant, zero response)."""
+    if scale is not None and np.isfinite(scale) and scale > 0:
+        return float(scale)
+    magnitude = max((abs(v) for v in values if np.isfinite(v)), default=0.0)
+    return magnitude if magnitude > 0 else 1.0
+
+
+def relative_error(predicted: float, simulated: float, scale: float | None = None) -> float:
+    """``|predicted - simulated|`` on the response's scale (see :func:`error_scale`).
+
+    Values near zero are normal for responses (an optimum of 0, an active ``g >= 0``), so the
+    error is never divided by the value itself; give ``scale`` (the response's range over
+    the design) wherever it is known.
+    """
+    return abs(predicted - simulated) / error_scale(scale, simulated, predicted)
 
 
 @dataclass(frozen=True)
 class Confirmation:
+    """An optimum re-simulated: predictions, simulations and their errors per response.
+
+    ``relative_error`` is on each response's scale (``scale``); ``absolute_error`` in its units.
+    """
+
     x: dict[str, float]
     predicted: dict[str, float]
     simulated: dict[str, float]
     relative_error: dict[str, float]
+    absolute_error: dict[str, float] = field(default_factory=dict)
+    scale: dict[str, float] = field(default_factory=dict)
 
     @property
     def max_error(self) -> float:
@@ -57,8 +81,12 @@ def confirm(
     models: Mapping[str, Any],
     simulate: Callable[[pd.DataFrame], pd.DataFrame],
     responses: Sequence[str] | None = None,
+    scales: Mapping[str, float] | None = None,
 ) -> Confirmation:
-    """Simulate ``x`` and compare each surrogate's prediction with the simulation."""
+    """Simulate ``x`` and compare each surrogate's prediction with the simulation.
+
+    ``scales`` gives each response's scale (its range over the design); see :func:`relative_error`.
+    """
     point = pd.DataFrame([dict(x)])
     metrics = simulate(point).iloc[0]
     names = list(responses) if responses is not None else list(models)
@@ -67,8 +95,10 @@ def confirm(
         raise SimulationError(f"the confirmation simulation at {dict(x)} gave no value for {', '.join(missing)}")
     predicted = {r: float(models[r].predict(point)[0]) for r in names}
     simulated = {k: float(v) for k, v in metrics.items()}
-    errors = {r: relative_error(predicted[r], simulated[r]) for r in names}
-    return Confirmation(dict(x), predicted, simulated, errors)
+    scale = {r: error_scale((scales or {}).get(r), simulated[r], predicted[r]) for r in names}
+    absolute = {r: abs(predicted[r] - simulated[r]) for r in names}
+    errors = {r: absolute[r] / scale[r] for r in names}
+    return Confirmation(dict(x), predicted, simulated, errors, absolute, scale)
 
 
 @dataclass(frozen=True)
@@ -124,6 +154,7 @@ def refine(
     radius: float = 0.5,
     seed: int = 0,
     optimize_options: Mapping[str, Any] | None = None,
+    scales: Mapping[str, float] | None = None,
 ) -> Refinement:
     """Optimise on surrogates, confirm, and refine until the confirmation error is small.
 
@@ -141,6 +172,9 @@ def refine(
         Refinement iterations after the first optimum (0 = confirm only).
     radius : float
         Trust radius (coded units) of the first refinement; it halves each iteration.
+    scales : mapping, optional
+        Each checked response's scale (its range over the design): the confirmation error
+        and ``tolerance`` are measured on it, never on the value itself.
     """
     options = dict(optimize_options or {})
     X, Y = X.reset_index(drop=True), Y.reset_index(drop=True)
@@ -155,7 +189,7 @@ def refine(
         models = fit(X, Y, weights)
         problem = problem_for(models)
         result = minimize(problem, doe_points=X, seed=seed + iteration, **options)
-        confirmation = confirm(result.x, models, simulate, check)
+        confirmation = confirm(result.x, models, simulate, check, scales)
         error = confirmation.max_error
         steps.append(RefinementStep(iteration, result.x, confirmation.predicted, confirmation.simulated,
                                     error, len(X), result.success))
@@ -172,10 +206,11 @@ def refine(
         Y = pd.concat([Y, metrics[usable][Y.columns]], ignore_index=True)
     converged = steps[-1].error <= tolerance
     message = (
-        f"confirmed within {100 * tolerance:g} % after {len(steps) - 1} refinement iteration(s)"
+        f"confirmed within {100 * tolerance:g} % of each response's range after {len(steps) - 1} "
+        "refinement iteration(s)"
         if converged
-        else f"confirmation error {100 * steps[-1].error:.3g} % still above {100 * tolerance:g} % after "
-             f"{len(steps) - 1} iteration(s)"
+        else f"confirmation error {100 * steps[-1].error:.3g} % of the response's range still above "
+             f"{100 * tolerance:g} % after {len(steps) - 1} iteration(s)"
     )
     return Refinement(tuple(steps), converged, result, models, X, Y, message, confirmation)
 

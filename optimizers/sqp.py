@@ -224,9 +224,17 @@ def minimize(
         v = problem.violations(best.u[None, :])[0]
         names = problem.inequality_names()
         worst = int(np.argmax(v / scales))
+        row = 0
+        for c in problem.constraints:  # the response value behind the worst row
+            for _, sign, bound in c.parts():
+                if row == worst:
+                    value = float(c.response.values(best.u[None, :])[0])
+                    worst_bound = bound
+                row += 1
         message = (
             f"infeasible: no start reached a feasible point; most violated: {names[worst]} "
-            f"(by {v[worst]:.3g}, {100 * v[worst] / scales[worst]:.2g} % of the bound)"
+            f"(value {value:.6g}, bound {worst_bound:.6g}, scale {scales[worst]:.3g}: "
+            f"{100 * v[worst] / scales[worst]:.2g} % of the scale outside)"
         )
     g_best = problem.inequalities(best.u[None, :])[0]
     names = problem.inequality_names()

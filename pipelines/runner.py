@@ -270,7 +270,10 @@ class StudyRunner:
                         self._save(stage.name, record)
                         ran.append(stage.name)
                     records[stage.name] = record
-            results = records["results"].output.results.replace(timings=self._timings(records, timings))
+            results = records["results"].output.results
+            report = records.get("report")
+            late = tuple(report.output.warnings) if report is not None else ()
+            results = results.replace(timings=self._timings(records, timings), warnings=results.warnings + late)
             write_results(self.out_dir, results)  # the final timings include the report and tracking
             self.tracker.close(info.run_id, "FINISHED")
             status = "FINISHED"

@@ -13,6 +13,17 @@ def _f(value, fmt: str) -> str:
     return "n/a" if value is None else format(value, fmt)
 
 
+def _certificate_text(cert) -> str:
+    verdict = cert.get("verdict")
+    if verdict == "certified":
+        return f", certified global (to {cert['tolerance']:.2g})"
+    if verdict == "gap":
+        return f", global bound within {100 * cert['gap']:.2g} % of the objective's scale"
+    if verdict == "failed":
+        return ", certificate FAILED (bound above the local value)"
+    return ""
+
+
 def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path: Path | None,
               resumed_without_work: bool = False) -> str:
     """A few lines: the DOE, the simulations, the surrogates, every design, the sweep."""
@@ -47,10 +58,8 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
             if name.startswith("optimal-"):
                 err = max((opt.get("confirmation_error") or {}).values(), default=None)
                 if err is not None:
-                    status += f", confirmation error {100 * err:.2g} %"
-                gap = (opt.get("certificate") or {}).get("gap")
-                if gap is not None:
-                    status += f", certified gap {100 * max(gap, 0.0):.2g} %"
+                    status += f", confirmation error {100 * err:.2g} % of range"
+                status += _certificate_text(opt.get("certificate") or {})
             if name.startswith("direct-") and opt.get("n_simulations") is not None:
                 status += f", {opt['n_simulations']} simulations"
         lines.append(f"  {name:<28} " + "; ".join(cells) + status)

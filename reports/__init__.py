@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import pandas as pd
 
@@ -49,33 +49,48 @@ def _read(folder: Path, name: str) -> pd.DataFrame | None:
     return pd.read_csv(path) if path.exists() else None
 
 
-def render_report(record: StudyResults | Mapping[str, Any], folder: Path) -> tuple[str, list[_figures.Figure]]:
+#: The report's figures: name -> builder of ``(results, tables) -> Figure | None``.
+FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None]], Any]] = {
+    "time_histories": lambda r, t: None if t["timeseries"] is None else _figures.time_histories(
+        t["timeseries"], _window(r)),
+    "frequency_responses": lambda r, t: None if t["frequency"] is None else _figures.frequency_responses(t["frequency"]),
+    "parity": lambda r, t: _figures.parity(r.get("surrogates", {})),
+    "pareto": lambda r, t: _figures.pareto(r.get("alpha_sweep") or [], r.get("alpha_sweep_summary") or {},
+                                           r.get("designs", {})),
+    "refinement": lambda r, t: _figures.refinement(r.get("designs", {})),
+}
+
+
+def _window(results: Mapping[str, Any]) -> tuple[float, float] | None:
+    start = float((results.get("simulator", {}).get("road") or {}).get("start", 0.0) or 0.0)
+    return (max(0.0, start - 0.2), start + 2.0) if start else None
+
+
+def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
+                  problems: list[str] | None = None) -> tuple[str, list[_figures.Figure]]:
     """The HTML text and the figures, from the results record and the tables in ``folder``.
 
     ``record`` is a :class:`~doeflow.results.StudyResults` (or the content of a
     ``results.json``, read into one); the template and figures read its plain-data view.
+    A figure that fails is left out with a visible note (and appended to ``problems``);
+    a template that fails gives a plain page with the notes and the figures.
     """
     from jinja2 import Environment, FileSystemLoader, select_autoescape
 
     if not isinstance(record, StudyResults):
         record = StudyResults.from_dict(record)
     results = record.to_dict()
+    problems = problems if problems is not None else []
 
     figs: list[_figures.Figure] = []
-    timeseries = _read(folder, "timeseries.csv")
-    frequency = _read(folder, "frequency.csv")
+    tables = {name: _read(folder, f"{name}.csv") for name in ("timeseries", "frequency")}
     doe_table = _read(folder, "design.csv")
-    if timeseries is not None:
-        start = float((results.get("simulator", {}).get("road") or {}).get("start", 0.0) or 0.0)
-        window = (max(0.0, start - 0.2), start + 2.0) if start else None
-        figs.append(_figures.time_histories(timeseries, window))
-    if frequency is not None:
-        figs.append(_figures.frequency_responses(frequency))
-    for fig in (
-        _figures.parity(results.get("surrogates", {})),
-        _figures.pareto(results.get("alpha_sweep") or [], results.get("alpha_sweep_summary") or {}, results.get("designs", {})),
-        _figures.refinement(results.get("designs", {})),
-    ):
+    for name, build in FIGURES.items():
+        try:
+            fig = build(results, tables)
+        except Exception as exc:  # noqa: BLE001 - a figure never aborts a report, nor a study
+            problems.append(f"report: figure {name} left out ({type(exc).__name__}: {exc})")
+            continue
         if fig is not None:
             figs.append(fig)
     env = Environment(loader=FileSystemLoader(_TEMPLATES), autoescape=select_autoescape(["html"]))
@@ -83,24 +98,51 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path) -> tup
     env.filters["pct"] = _pct
     factor_names = list(results.get("factors", {}))
     responses = list(results.get("responses", []))
-    html = env.get_template("report.html").render(
-        r=results,
-        figures={f.name: f for f in figs},
-        factor_names=factor_names,
-        responses=responses,
-        doe_rows=[] if doe_table is None else doe_table.to_dict("records"),
-        doe_columns=[] if doe_table is None else list(doe_table.columns),
-        css=(_TEMPLATES / "report.css").read_text(encoding="utf-8"),
-    )
+    css = (_TEMPLATES / "report.css").read_text(encoding="utf-8")
+    try:
+        html = env.get_template("report.html").render(
+            r=results,
+            figures={f.name: f for f in figs},
+            factor_names=factor_names,
+            responses=responses,
+            doe_rows=[] if doe_table is None else doe_table.to_dict("records"),
+            doe_columns=[] if doe_table is None else list(doe_table.columns),
+            css=css,
+            report_notes=list(problems),
+        )
+    except Exception as exc:  # noqa: BLE001 - the study's numbers are in results.json either way
+        problems.append(f"report: the full report could not be rendered ({type(exc).__name__}: {exc}); "
+                        "a plain page with the figures was written instead")
+        html = _plain_page(results, figs, problems, css)
     return html, figs
 
 
-def write_report(results: StudyResults | Mapping[str, Any], folder: str | Path) -> Path:
-    """Write ``report.html`` and ``figures/`` into ``folder``; returns the report path."""
+def _plain_page(results: Mapping[str, Any], figs, problems: list[str], css: str) -> str:
+    from html import escape
+
+    name = escape(str(results.get("study", {}).get("name", "study")))
+    notes = "".join(f'<div class="note">{escape(p)}</div>' for p in problems)
+    figures = "".join(f'<figure><img src="{f.data_uri}" alt="{escape(f.title)}"><figcaption>{escape(f.title)}'
+                      "</figcaption></figure>" for f in figs)
+    return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{name} – doeflow report</title>'
+            f"<style>{css}</style></head><body><main><h1>{name}</h1>{notes}{figures}"
+            "<p>Every number is in results.json beside this report.</p></main></body></html>")
+
+
+def write_report(results: StudyResults | Mapping[str, Any], folder: str | Path,
+                 problems: list[str] | None = None) -> Path:
+    """Write ``report.html`` and ``figures/`` into ``folder``; returns the report path.
+
+    What had to be left out is appended to ``problems`` (and shown in the report).
+    """
     folder = Path(folder)
-    html, figs = render_report(results, folder)
+    problems = problems if problems is not None else []
+    html, figs = render_report(results, folder, problems)
     for fig in figs:
-        fig.save(folder / "figures")
+        try:
+            fig.save(folder / "figures")
+        except Exception as exc:  # noqa: BLE001
+            problems.append(f"report: figure {fig.name} could not be saved ({type(exc).__name__}: {exc})")
     path = folder / "report.html"
     tmp = folder / f".report.html.tmp{os.getpid()}"
     tmp.write_text(html, encoding="utf-8")

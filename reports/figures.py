@@ -175,6 +175,6 @@ def refinement(designs: Mapping[str, Any]) -> Figure | None:
     for name, errors in series.items():
         ax.semilogy(range(len(errors)), np.array(errors) * 100, "o-", label=name)
     ax.set_xlabel("refinement iteration")
-    ax.set_ylabel("confirmation error [%]")
+    ax.set_ylabel("confirmation error [% of range]")
     ax.legend(fontsize=7)
     return _render(fig, "refinement", "Confirmation error through the refinement")

@@ -16,6 +16,7 @@ from doeflow.optimizers import (
     Constraint,
     FunctionResponse,
     Polynomial,
+    OptResult,
     Problem,
     SurrogateResponse,
     alpha_sweep,
@@ -145,9 +146,50 @@ def test_nonconvex_box_quadratic_shor_bound_and_certified_gap():
     certificate = certify(problem, local)
     assert certificate.method == "shor"
     assert certificate.lower_bound <= global_min + 1e-7 * abs(global_min)
-    assert certificate.gap == pytest.approx((local.fun - certificate.lower_bound) / abs(local.fun))
-    assert certificate.gap >= -1e-7
+    # The gap is measured on the objective's scale (the sum of its non-constant coefficients).
+    scale = sum(abs(c) for k, c in poly.terms.items() if any(k))
+    assert certificate.scale == pytest.approx(scale)
+    assert certificate.gap == pytest.approx((local.fun - certificate.lower_bound) / scale)
+    assert certificate.gap >= -certificate.tolerance / scale
     assert local.fun >= global_min - 1e-9
+    expected = "certified" if local.fun <= certificate.lower_bound + certificate.tolerance else "gap"
+    assert certificate.verdict == expected
+
+
+def test_certificates_hold_on_badly_scaled_objectives():
+    # The flagship's responses are ~3e-3 with variations ~1e-5: a relaxation in raw units
+    # meets the solver's tolerance before it meets the optimum.  Normalised, the bound holds
+    # to its stated tolerance, which is small against the objective's variation.
+    space = DesignSpace.from_bounds({"u0": (-1, 1), "u1": (-1, 1)})
+    f = poly_response("f", Polynomial(2, {(0, 0): 2.6888e-3, (2, 0): 1e-6, (0, 2): 2e-6, (1, 1): -0.5e-6,
+                                          (1, 0): -0.3e-6, (0, 1): 0.8e-6}))
+    r = poly_response("radius2", Polynomial(2, {(2, 0): 1.0, (0, 2): 1.0}))
+    problem = Problem(space, f, (Constraint(r, lower=0.09, upper=0.81),))  # non-convex: Shor
+    local = minimize(problem, n_starts=8, seed=1)
+    certificate = certify(problem, local)
+    grid = np.array(list(itertools.product(np.linspace(-1, 1, 801), repeat=2)))
+    keep = (0.09 <= (grid**2).sum(axis=1)) & ((grid**2).sum(axis=1) <= 0.81)
+    global_min = float(np.min(f.values(grid[keep])))
+    assert certificate.tolerance < 1e-3 * certificate.scale
+    assert certificate.lower_bound <= global_min + certificate.tolerance
+    assert certificate.lower_bound <= local.fun + certificate.tolerance
+    assert certificate.verdict in ("certified", "gap")
+
+
+def test_a_bound_above_the_local_value_is_a_failed_certificate():
+    # Hand the certifier a "local optimum" below the true global minimum: the valid lower
+    # bound then lies above it, which no correct certificate can say; it must fail, not clamp.
+    space = DesignSpace.from_bounds({"u0": (-1, 1), "u1": (-1, 1)})
+    poly = Polynomial(2, {(0, 0): 1.0, (2, 0): 1.0, (0, 2): 1.0})  # global minimum 1 at 0
+    problem = Problem(space, poly_response("f", poly))
+    local = minimize(problem, n_starts=2)
+    fake = OptResult(**{**local.__dict__, "fun": 0.9})
+    certificate = certify(problem, fake)
+    assert certificate.verdict == "failed" and not certificate.certified
+    assert certificate.gap == pytest.approx((0.9 - certificate.lower_bound) / 2.0)  # negative, unclamped
+    assert certificate.gap < 0 and "FAILED" in certificate.message
+    honest = certify(problem, local)
+    assert honest.verdict == "certified" and abs(honest.lower_bound - 1.0) <= honest.tolerance
 
 
 def test_doe_range_constraint_is_kept_in_the_relaxation():

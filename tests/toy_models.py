@@ -69,3 +69,16 @@ def sluggish(params):
 
 
 sluggish.METRICS = ("branin", "distance")
+
+
+def bowl(params):
+    """A bowl whose minimum is 0 at (1, -2), where ``g = x + y + 1`` is exactly 0.
+
+    Responses near zero are normal: the optimum's value and an active ``g >= 0``.
+    """
+    x, y = params["x"], params["y"]
+    return {"f": (x - 1.0) ** 2 + (y + 2.0) ** 2, "g": x + y + 1.0}
+
+
+bowl.METRICS = ("f", "g")
+bowl.PARAMETERS = {"x": 0.0, "y": 0.0}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
@@ -19,13 +19,19 @@ __all__ = ["FitOutput", "FitStage", "fit_surrogate"]
 
 @dataclass(frozen=True)
 class FitOutput:
-    """Fitted surrogates ``models[response][kind]``, their diagnostics and the DOE ranges."""
+    """Fitted surrogates ``models[response][kind]``, their diagnostics and the DOE ranges.
+
+    ``scales`` is each response's range over the DOE and hold-out runs: the scale every
+    confirmation error and constraint violation is measured on (never the value itself,
+    which may well be zero).
+    """
 
     models: Mapping[str, Mapping[str, Any]]
     diagnostics: Mapping[str, Mapping[str, Any]]
     sparse: Mapping[str, Any]
     ranges: Mapping[str, tuple[float, float]]
     warnings: tuple[str, ...] = ()
+    scales: Mapping[str, float] = field(default_factory=dict)
 
     def use(self, kind: str) -> dict[str, Any]:
         """The surrogates of one kind, by response."""
@@ -96,4 +102,6 @@ class FitStage(Stage):
                                    ctx.bounds(), Xh, yh)
                 sparse[response] = fit.to_dict()
         ranges = {r: (float(Y[r].min()), float(Y[r].max())) for r in study.responses}
-        return FitOutput(models, diagnostics, sparse, ranges)
+        every = Y if Yh is None else pd.concat([Y, Yh], ignore_index=True)
+        scales = {r: float(np.nanmax(every[r]) - np.nanmin(every[r])) for r in study.responses}
+        return FitOutput(models, diagnostics, sparse, ranges, scales=scales)

@@ -10,6 +10,7 @@ import pandas as pd
 
 from doeflow.errors import SimulationError, StudyError
 from doeflow.optimizers import OptResult, certify, refine
+from doeflow.optimizers.refine import error_scale
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.pipelines.stages.fit import fit_surrogate
 from doeflow.results import DesignResult
@@ -37,8 +38,13 @@ class OptimiseOutput:
     warnings: tuple[str, ...] = ()
 
 
-def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float], ranges) -> list[dict[str, Any]]:
-    """Each bound of ``objective``'s constraints against simulated ``metrics``."""
+def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float], ranges,
+                     scales: Mapping[str, float], tolerance: float) -> list[dict[str, Any]]:
+    """Each bound of ``objective``'s constraints against simulated ``metrics``.
+
+    A violation is measured on the larger of the response's range and the bound's size
+    (a bound of zero is normal); a bound is satisfied within ``tolerance`` of that scale.
+    """
     out = []
     for c in objective.constraints:
         lo, hi = ctx.bounds_of(c, ranges)
@@ -47,10 +53,12 @@ def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float],
             if bound is None:
                 continue
             excess = (bound - value) if side == "lower" else (value - bound)
+            scale = error_scale(max(scales.get(c.response, 0.0), abs(bound)), value)
+            violation = max(excess, 0.0)
             out.append({
                 "constraint": f"{c.response} {'>=' if side == 'lower' else '<='} {bound:.6g}",
-                "value": value, "bound": bound, "satisfied": excess <= 0,
-                "relative": max(excess, 0.0) / max(abs(bound), 1e-300),
+                "value": value, "bound": bound, "satisfied": violation / scale <= tolerance,
+                "absolute": violation, "scale": scale, "relative": violation / scale, "tolerance": tolerance,
             })
     return out
 
@@ -73,6 +81,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
             ctx.simulate_fn("refine", strict=not ctx.skipping), check,
             tolerance=opt.refine.tolerance, max_iter=opt.refine.max_iter if opt.refine.enabled else 0,
             n_local=opt.refine.n_local, radius=opt.refine.radius, seed=study.study.seed, optimize_options=options,
+            scales=fit.scales,
         )
     except (SimulationError, StudyError) as exc:
         if not ctx.skipping:
@@ -86,17 +95,25 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
     result, final_models, confirmation = refinement.result, refinement.models, refinement.confirmation
     problem = ctx.problem(objective, final_models, ranges)
     # Certification eligibility comes from the surrogate (its as_polynomial), not its name.
-    certificate = certify(problem, result).to_dict() if opt.certify else None
+    certificate = None
+    if opt.certify:
+        # The optimum came from the final (refined, where refinement added points) fit:
+        # that is the model certified.
+        refined = refinement.n_added > 0
+        certificate = {**certify(problem, result).to_dict(),
+                       "model": "refined local fit" if refined else "global fit on the DOE"}
     simulated = dict(confirmation.simulated)
-    violations = constraint_check(ctx, objective, simulated, ranges)
+    # Feasibility on the simulator, within the confirmation tolerance of each constraint's scale.
     tolerance = opt.refine.tolerance if opt.refine.enabled else 1e-3
+    violations = constraint_check(ctx, objective, simulated, ranges, fit.scales, tolerance)
     success, message = result.success, result.message
-    infeasible = [v for v in violations if v["relative"] > tolerance]
+    infeasible = [v for v in violations if not v["satisfied"]]
     if result.success and infeasible:
         success = False
         worst = max(infeasible, key=lambda v: v["relative"])
         message = (f"infeasible after simulation: {worst['constraint']} (simulated {worst['value']:.6g}, "
-                   f"{100 * worst['relative']:.2g} % outside)")
+                   f"bound {worst['bound']:.6g}, scale {worst['scale']:.3g}: {100 * worst['relative']:.2g} % "
+                   f"of the scale outside, tolerance {100 * tolerance:g} %)")
         notes.append(f"optimal-{objective.name}: {message}")
     elif not result.success:
         notes.append(f"optimal-{objective.name}: {result.message}")
@@ -108,6 +125,8 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
         **result.to_dict(), "success": success, "message": message, "surrogate": kind,
         "certificate": certificate,
         "confirmation_error": confirmation.relative_error,
+        "confirmation_absolute_error": confirmation.absolute_error,
+        "confirmation_scale": confirmation.scale,
         "constraint_check": violations,
         "refinement": {
             "enabled": opt.refine.enabled, "converged": refinement.converged, "message": refinement.message,

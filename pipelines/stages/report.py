@@ -13,7 +13,10 @@ __all__ = ["ReportOutput", "ReportStage"]
 
 @dataclass(frozen=True)
 class ReportOutput:
-    path: Path
+    """The report's path (None if it could not be written) and what it had to leave out."""
+
+    path: Path | None
+    warnings: tuple[str, ...] = ()
 
 
 class ReportStage(Stage):
@@ -27,4 +30,10 @@ class ReportStage(Stage):
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> ReportOutput:
         from doeflow.reports import write_report  # matplotlib and Jinja2 only when a report is made
 
-        return ReportOutput(write_report(inputs["results"].results, ctx.out_dir))
+        problems: list[str] = []
+        try:
+            path = write_report(inputs["results"].results, ctx.out_dir, problems)
+        except Exception as exc:  # noqa: BLE001 - a report that fails never aborts the study
+            problems.append(f"report: not written ({type(exc).__name__}: {exc}); the results are in results.json")
+            path = None
+        return ReportOutput(path, tuple(problems))

@@ -91,13 +91,14 @@ class TrackStage(Stage):
         run = info.run_id
         t.log_params(run, run_params(ctx, results))
         t.log_metrics(run, run_metrics(results))
-        t.set_tags(run, {"doeflow.status": "ok" if not results.warnings else f"{len(results.warnings)} warning(s)"})
+        n_warnings = len(results.warnings) + (len(report.warnings) if report is not None else 0)
+        t.set_tags(run, {"doeflow.status": "ok" if not n_warnings else f"{n_warnings} warning(s)"})
         # Artifacts: the study file, tables, results, report, figures.
         out = ctx.out_dir
         t.log_artifact(run, ctx.state_dir / "study.toml")
         for name in inputs["results"].files:
             t.log_artifact(run, out / name)
-        if report is not None:
+        if report is not None and report.path is not None:
             t.log_artifact(run, report.path)
             figures = out / "figures"
             if figures.is_dir():
