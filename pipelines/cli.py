@@ -91,28 +91,21 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def _ui_parser(sub) -> None:
     p = sub.add_parser("ui", help="the MLflow UI on the default store (127.0.0.1)")
     p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback only)")
     p.add_argument("--tracking-uri", help="store to browse (default as for run)")
 
 
 @command("ui")
 def cmd_ui(args: argparse.Namespace) -> int:
-    import subprocess
-    from pathlib import Path
-
     from doeflow.pipelines.tracking import default_tracking_uri
+    from doeflow.pipelines.ui import LOOPBACK, serve
 
     if not 0 < args.port < 65536:
         raise ConfigError(f"--port: must be between 1 and 65535, got {args.port}")
-    uri = args.tracking_uri or default_tracking_uri()
-    command_line = [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(args.port),
-                    "--backend-store-uri", uri]
-    if not uri.startswith(("http://", "https://")):
-        command_line += ["--default-artifact-root", (Path.cwd() / "mlartifacts").as_uri()]
-    print(f"MLflow UI on http://127.0.0.1:{args.port} ({uri}); Ctrl-C stops it", file=sys.stderr)
-    try:
-        return subprocess.call(command_line)
-    except KeyboardInterrupt:
-        return 0
+    if args.host not in LOOPBACK:
+        print(f"doeflow: warning: --host {args.host} exposes the MLflow UI (and the study store) beyond this "
+              "machine, without authentication", file=sys.stderr)
+    return serve(args.tracking_uri or default_tracking_uri(), args.host, args.port)
 
 
 # ---------------------------------------------------------------------------- report
@@ -210,9 +203,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupt(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise KeyboardInterrupt  # SIGTERM ends a run like Ctrl-C: workers stop, the run is marked KILLED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``doeflow`` console script; returns the exit code."""
+    import signal
+    import threading
+
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -229,6 +231,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("doeflow: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
+        return 1
+    except Exception as exc:  # noqa: BLE001 - a bug or an unexpected failure: one line, exit 1
+        if os.environ.get("DOEFLOW_DEBUG"):
+            raise
+        message = " ".join(str(exc).split()) or "(no message)"
+        print(f"doeflow: internal error: {type(exc).__name__}: {message}; DOEFLOW_DEBUG=1 shows the traceback",
+              file=sys.stderr)
         return 1
 
 

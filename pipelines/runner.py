@@ -187,6 +187,7 @@ class StudyRunner:
             status = self.tracker.status(state.run_id)
             if status == "RUNNING":
                 # Left RUNNING by a hard kill: close it as FAILED before this attempt.
+                self.tracker.set_tags(state.run_id, {"doeflow.error": "killed: the run was left RUNNING; closed on resume"})
                 self.tracker.close(state.run_id, "FAILED")
                 notes.append(f"MLflow run {state.run_id} was left RUNNING (killed); closed as FAILED, resuming")
             if status is not None:
@@ -257,7 +258,7 @@ class StudyRunner:
         ctx = dataclasses.replace(ctx, service=service, run=info, notes=tuple(notes))
         records: dict[str, _Persisted] = {design_stage.name: design}
         ran: list[str] = []
-        status = "FAILED"
+        status, error = "FAILED", None
         try:
             with executor:
                 for stage in self.stages[1:]:
@@ -278,13 +279,18 @@ class StudyRunner:
             self.tracker.close(info.run_id, "FINISHED")
             status = "FINISHED"
         except KeyboardInterrupt:
-            status = "KILLED"
+            status, error = "KILLED", "interrupted (Ctrl-C or SIGTERM)"
+            raise
+        except BaseException as exc:
+            error = f"{type(exc).__name__}: {exc}"
             raise
         finally:
             state.status = status
             state.save(self.state_dir / "state.json")
             if status != "FINISHED":
                 try:
+                    # Every run that did not finish says why.
+                    self.tracker.set_tags(info.run_id, {"doeflow.error": (error or "unknown")[:5000]})
                     self.tracker.close(info.run_id, status)
                 except DoeflowError:
                     pass  # the store itself may be what failed; the state file says FAILED

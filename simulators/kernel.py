@@ -381,10 +381,29 @@ def _free_response(Phi, C, d, length):
     return out
 
 
+#: Largest state count solved in Kronecker form; above it SciPy's batched Bartels-Stewart.
+#: Measured (20,000 systems): n = 4 Kronecker 0.21 s vs SciPy 0.69 s; n = 6 1.16 s vs 0.79 s;
+#: n = 10 (2,000 systems) 0.72 s vs 0.10 s.
+KRONECKER_MAX_STATES = 4
+
+
 def _lyapunov(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Batched solution of ``A P + P A' + Q = 0`` (SciPy's Bartels-Stewart, batched since 1.16)."""
-    P = linalg.solve_continuous_lyapunov(A, -Q)
-    return 0.5 * (P + np.swapaxes(P, -1, -2))
+    """Batched solution of ``A P + P A' + Q = 0``.
+
+    Small systems (the quarter car's 4 states) as one batched linear solve of the
+    Kronecker form, which is fastest there; larger ones by SciPy's batched
+    ``solve_continuous_lyapunov`` (Bartels-Stewart, batched since SciPy 1.16).
+    """
+    n = A.shape[-1]
+    if n > KRONECKER_MAX_STATES:
+        P = linalg.solve_continuous_lyapunov(A, -Q)
+        return 0.5 * (P + np.swapaxes(P, -1, -2))
+    N = A.shape[0]
+    eye = np.eye(n)
+    L = np.einsum("nij,kl->nikjl", A, eye).reshape(N, n * n, n * n)
+    L += np.einsum("ij,nkl->nikjl", eye, A).reshape(N, n * n, n * n)
+    P = np.linalg.solve(L, -Q.reshape(N, n * n, 1)).reshape(N, n, n)
+    return 0.5 * (P + np.swapaxes(P, 1, 2))
 
 
 def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.ndarray:

@@ -124,6 +124,60 @@ n_starts = 3
 """
 
 
+def _process_table() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, state) of every process, from /proc."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        table[int(entry.name)] = (int(fields[1]), fields[0])
+    return table
+
+
+def descendants(pid: int) -> list[int]:
+    """Living (not zombie) descendants of ``pid``."""
+    table = _process_table()
+    children: dict[int, list[int]] = {}
+    for child, (parent, _) in table.items():
+        children.setdefault(parent, []).append(child)
+    out, stack = [], list(children.get(pid, []))
+    while stack:
+        p = stack.pop()
+        if table.get(p, (0, "Z"))[1] != "Z":
+            out.append(p)
+        stack.extend(children.get(p, []))
+    return out
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_outlives_the_tests():
+    """Every process a test starts ends with the tests (servers, workers, clusters)."""
+    yield
+    deadline = time.time() + 20  # processes that are already shutting down get a moment
+    left = descendants(os.getpid())
+    while left and time.time() < deadline:
+        time.sleep(0.5)
+        left = descendants(os.getpid())
+    if left:
+        described = []
+        for pid in left:
+            try:
+                command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+                described.append(f"{pid}: {command[:120]}")
+            except OSError:
+                described.append(str(pid))
+        for pid in left:
+            try:
+                os.kill(pid, 9)
+            except OSError:
+                pass
+        pytest.fail("processes started by the tests are still running: " + "; ".join(described))
+
+
 @pytest.fixture
 def workdir(tmp_path, monkeypatch):
     """Run in a fresh folder: ./mlflow.db, ./mlartifacts and ./doeflow-out land here."""
@@ -164,6 +218,7 @@ def mlflow_server(tmp_path_factory):
          "--backend-store-uri", f"sqlite:///{folder / 'server.db'}",
          "--artifacts-destination", str(folder / "artifacts"), "--workers", "1"],
         cwd=folder, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its own process group: the server and its workers end together
     )
     url = f"http://127.0.0.1:{port}"
     import urllib.request
@@ -182,8 +237,16 @@ def mlflow_server(tmp_path_factory):
         process.kill()
         raise RuntimeError("mlflow server did not start")
     yield url
-    process.terminate()
-    try:
-        process.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        process.kill()
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(process.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            process.wait(timeout=20)
+            os.killpg(process.pid, signal.SIGKILL)  # workers the leader left behind
+        except (subprocess.TimeoutExpired, ProcessLookupError):
+            continue
+        break

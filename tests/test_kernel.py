@@ -94,3 +94,21 @@ def test_constant_road_leaves_the_car_at_rest():
     y_eq = (C @ -np.linalg.solve(A, B) @ np.array([0.3]))
     np.testing.assert_allclose(response.series, np.broadcast_to(y_eq[:, None, :], response.series.shape), rtol=1e-10)
     np.testing.assert_allclose(response.peaks, np.abs(y_eq), rtol=1e-10)
+
+
+@pytest.mark.parametrize("n_states", [2, 4, 6, 9])
+def test_batched_lyapunov_matches_scipy_per_system(n_states):
+    # Both branches (Kronecker form for small systems, SciPy's batched solver above) against
+    # SciPy's solver called one system at a time.
+    from scipy import linalg
+
+    from doeflow.simulators.kernel import _lyapunov
+
+    rng = np.random.default_rng(n_states)
+    A = rng.normal(size=(7, n_states, n_states)) - 3.0 * np.eye(n_states)
+    B = rng.normal(size=(7, n_states, 2))
+    Q = B @ np.swapaxes(B, 1, 2)
+    P = _lyapunov(A, Q)
+    for i in range(7):
+        expected = linalg.solve_continuous_lyapunov(A[i], -Q[i])
+        np.testing.assert_allclose(P[i], expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())

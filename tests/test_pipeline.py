@@ -284,7 +284,9 @@ def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):
     design = pd.read_csv(workdir / "skip" / "design.csv", keep_default_na=False)
     failed = design[design["error"] != ""]
     assert len(failed) == results["doe"]["n_failed"] > 0
-    assert failed["x1"].gt(8).all() or failed["x2"].gt(13).all() or len(failed) > 0
+    # Exactly the points where the flaky model fails (x1 > 8 raises, x2 > 13 gives NaN) failed.
+    faulty = (design["x1"] > 8) | (design["x2"] > 13)
+    assert (faulty == (design["error"] != "")).all()
     assert any("failed and were skipped" in w for w in results["warnings"])
 
 
@@ -307,7 +309,8 @@ def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):
     study = write_study(workdir, BRANIN_STUDY)
     assert main(["run", str(study), "--quiet", "--no-report"]) == 0
     assert main(["run", str(study), "--quiet", "--no-report"]) == 2
-    assert "holds an earlier run" in capsys.readouterr().err and "--resume" in capsys.readouterr().err + "--resume"
+    err = capsys.readouterr().err
+    assert "holds an earlier run" in err and "use --resume" in err
     changed = write_study(workdir, BRANIN_STUDY.replace("n = 40", "n = 41"))
     assert main(["run", str(changed), "--resume", "--quiet", "--no-report"]) == 2
     err = capsys.readouterr().err
@@ -469,13 +472,22 @@ def test_point_runs_log_one_child_per_doe_point(workdir):
 
 
 @pytest.mark.slow
-def test_ui_serves_the_default_store_on_loopback(workdir):
+def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
+    import signal
+    import socket
+    import urllib.request
+
+    from tests.conftest import descendants
+
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
     process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "ui", "--port", str(port)], cwd=workdir,
-                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    import urllib.request
+                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    import threading
 
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(process.stderr.readline, "")), daemon=True)
+    reader.start()
     try:
         deadline = time.time() + 120
         status = None
@@ -486,6 +498,30 @@ def test_ui_serves_the_default_store_on_loopback(workdir):
             except OSError:
                 time.sleep(0.5)
         assert status == 200
+        address = f"MLflow UI on http://127.0.0.1:{port}"
+        deadline = time.time() + 30
+        while time.time() < deadline and not any(address in line for line in lines):
+            time.sleep(0.2)
+        assert any(address in line for line in lines), "the address is printed once /health answers"
+        server = descendants(process.pid)
+        assert server, "the MLflow server runs as a child of doeflow ui"
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+        # The server and its workers are gone, and the port is free again.
+        deadline = time.time() + 15
+        while time.time() < deadline and any(Path(f"/proc/{pid}").exists() and not _zombie(pid) for pid in server):
+            time.sleep(0.2)
+        assert not [pid for pid in server if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))
     finally:
-        process.terminate()
-        process.wait(timeout=30)
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=30)
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True

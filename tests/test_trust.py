@@ -92,3 +92,25 @@ def test_a_failing_figure_is_left_out_and_the_study_finishes(workdir, monkeypatc
 
     client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")
     assert client.get_run(state["run_id"]).info.status == "FINISHED"
+
+
+def test_an_unexpected_error_is_one_line_exit_1_and_a_failed_run_with_its_reason(workdir, monkeypatch, capsys):
+    from mlflow.tracking import MlflowClient
+
+    from doeflow.pipelines.stages.fit import FitStage
+
+    def broken(self, ctx, inputs):
+        raise RuntimeError("the lasso path gave no support\nwith a defined leave-one-out error")
+
+    monkeypatch.setattr(FitStage, "run", broken)
+    monkeypatch.delenv("DOEFLOW_DEBUG", raising=False)
+    assert main(["run", str(write_study(workdir, BOWL_STUDY)), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err
+    assert lines[0].startswith("doeflow: internal error: RuntimeError: the lasso path")
+    assert "DOEFLOW_DEBUG=1 shows the traceback" in lines[0]
+    state = json.loads((workdir / "doeflow-out" / "bowl" / ".doeflow" / "state.json").read_text())
+    run = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}").get_run(state["run_id"])
+    assert run.info.status == "FAILED" and state["status"] == "FAILED"
+    assert run.data.tags["doeflow.error"].startswith("RuntimeError: the lasso path")
