@@ -192,6 +192,15 @@ class StudyRunner:
                 notes.append(f"MLflow run {state.run_id} was left RUNNING (killed); closed as FAILED, resuming")
             if status is not None:
                 resume_id = state.run_id
+        source = self.study.simulator.build().settings().get("source_sha256")
+        if self.options.resume and state.model_source and source and source != state.model_source:
+            store = PointStore(self.state_dir / "points.jsonl")
+            message = (f"the source of {self.study.simulator.model} changed since the run started "
+                       f"({state.model_source} -> {source}): its {len(store)} stored point(s) are not reused; "
+                       "every point is simulated again with the new model")
+            notes.append(message)
+            print(f"doeflow: {message}", file=sys.stderr)
+        state.model_source = source
         info = self.tracker.open(self.study.experiment, self.study.name, tags, resume_id)
         state.run_id, state.experiment_id, state.tracking_uri = info.run_id, info.experiment_id, info.tracking_uri
         state.status = "RUNNING"

@@ -116,6 +116,7 @@ class RunState:
     experiment_id: str | None = None
     run_id: str | None = None
     attempts: list[dict[str, Any]] = field(default_factory=list)
+    model_source: str | None = None  # the model's source hash (python: backends), to detect edits
 
     @classmethod
     def load(cls, path: Path) -> RunState | None:

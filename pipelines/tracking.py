@@ -66,6 +66,8 @@ class Tracker(Protocol):
     def child(self, parent: RunInfo, name: str, params: Mapping[str, Any], metrics: Mapping[str, float],
               tags: Mapping[str, str]) -> str: ...
     def delete_children(self, parent: RunInfo) -> int: ...
+    def children(self, parent: RunInfo) -> dict[str, str]: ...
+    def delete_run(self, run_id: str) -> None: ...
     def close(self, run_id: str, status: str) -> None: ...
 
 
@@ -195,6 +197,20 @@ class MlflowTracker:
         self._call("set_terminated", self.client.set_terminated, run_id, "FINISHED")
         return run_id
 
+    def children(self, parent):
+        """Child runs of ``parent`` by name (the first of each name)."""
+        runs = self._call(
+            "search_runs", self.client.search_runs, [parent.experiment_id],
+            filter_string=f"tags.mlflow.parentRunId = '{parent.run_id}'", max_results=50000,
+        )
+        out: dict[str, str] = {}
+        for run in runs:
+            out.setdefault(run.info.run_name, run.info.run_id)
+        return out
+
+    def delete_run(self, run_id):
+        self._call("delete_run", self.client.delete_run, run_id)
+
     def delete_children(self, parent):
         runs = self._call(
             "search_runs", self.client.search_runs, [parent.experiment_id],
@@ -264,12 +280,24 @@ class MemoryTracker:
 
     def child(self, parent, name, params, metrics, tags):
         run_id = f"run{len(self.runs)}"
+        while run_id in self.runs:
+            run_id += "x"
         run = _MemoryRun(name, parent.experiment_id, parent.run_id, tags=dict(tags))
         self.runs[run_id] = run
         self.log_params(run_id, params)
         self.log_metrics(run_id, metrics)
         run.status = "FINISHED"
         return run_id
+
+    def children(self, parent):
+        out: dict[str, str] = {}
+        for k, r in self.runs.items():
+            if r.parent == parent.run_id:
+                out.setdefault(r.name, k)
+        return out
+
+    def delete_run(self, run_id):
+        self.runs.pop(run_id, None)
 
     def delete_children(self, parent):
         children = [k for k, r in self.runs.items() if r.parent == parent.run_id]

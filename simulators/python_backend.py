@@ -39,6 +39,20 @@ def load_function(address: str, field: str = "simulator.model") -> Callable[[dic
     return target
 
 
+def _source_digest(module, function) -> str:
+    """SHA-256 of the model's module file (or, without a file, of the function's source)."""
+    import hashlib
+    import inspect
+    from pathlib import Path
+
+    path = getattr(module, "__file__", None)
+    try:
+        data = Path(path).read_bytes() if path else inspect.getsource(function).encode()
+    except (OSError, TypeError):
+        data = repr(function).encode()
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
 class PythonSimulator:
     """Wrap ``function(params: dict) -> dict`` as a :class:`~simulators.base.Simulator`.
 
@@ -60,6 +74,7 @@ class PythonSimulator:
         self.model = f"python:{address}"
         self.function = load_function(address)
         module = importlib.import_module(address.partition(":")[0])
+        self.source_sha256 = _source_digest(module, self.function)
         declared = getattr(self.function, "PARAMETERS", None) or getattr(module, "PARAMETERS", None)
         self._parameters = (
             {name: ParameterSpec(name, float(default)) for name, default in dict(declared).items()}
@@ -83,7 +98,9 @@ class PythonSimulator:
         return {n: s.default for n, s in self._parameters.items() if s.default is not None}
 
     def settings(self) -> dict[str, Any]:
-        return {"model": self.model}
+        # The source's hash is part of every point's cache key: after an edit of the model,
+        # its points are simulated again instead of being mixed with the old ones.
+        return {"model": self.model, "source_sha256": self.source_sha256}
 
     def validate_params(self, params: Mapping[str, Any], path: str = "params") -> dict[str, np.ndarray]:
         if self._parameters:

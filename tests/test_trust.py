@@ -114,3 +114,101 @@ def test_an_unexpected_error_is_one_line_exit_1_and_a_failed_run_with_its_reason
     run = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}").get_run(state["run_id"])
     assert run.info.status == "FAILED" and state["status"] == "FAILED"
     assert run.data.tags["doeflow.error"].startswith("RuntimeError: the lasso path")
+
+
+MODEL_V1 = '''
+PARAMETERS = {"x": 0.0, "y": 0.0}
+
+
+def f(params):
+    return {"f": (params["x"] - 0.5) ** 2 + params["y"] ** 2, "g": params["x"] + params["y"]}
+
+
+f.METRICS = ("f", "g")
+'''
+
+EDITED_STUDY = """
+[study]
+name = "edited"
+
+[simulator]
+model = "python:edited_model:f"
+
+[factors]
+x = { low = -1, high = 1 }
+y = { low = -1, high = 1 }
+
+[doe]
+kind = "full-factorial"
+levels = 3
+
+[surrogates]
+kinds = ["quadratic"]
+
+[objectives.f]
+constraints = [{ response = "g", upper = 1.0 }]
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+def _cli(workdir, *args):
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(workdir)]), MLFLOW_DISABLE_TELEMETRY="true")
+    env.pop("MLFLOW_TRACKING_URI", None)
+    return subprocess.run([sys.executable, "-m", "doeflow.pipelines.cli", *args], cwd=workdir, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir):
+    import pandas as pd
+
+    (workdir / "edited_model.py").write_text(MODEL_V1)
+    study = write_study(workdir, EDITED_STUDY)
+    first = _cli(workdir, "run", str(study), "--quiet", "--no-report")
+    assert first.returncode == 0, first.stderr
+    out = workdir / "doeflow-out" / "edited"
+    before = pd.read_csv(out / "design.csv")
+    (workdir / "edited_model.py").write_text(MODEL_V1.replace('params["y"] ** 2,', 'params["y"] ** 2 + 1.0,'))
+    second = _cli(workdir, "run", str(study), "--quiet", "--no-report", "--resume")
+    assert second.returncode == 0, second.stderr
+    assert "changed since the run started" in second.stderr and "stored point(s) are not reused" in second.stderr
+    after = pd.read_csv(out / "design.csv")
+    # Every point comes from the edited model: f is larger by exactly 1 everywhere.
+    assert len(after) == len(before) == 9
+    assert (after["f"] - before["f"]).round(12).eq(1.0).all()
+    results = json.loads((out / "results.json").read_text())
+    assert results["simulations"]["cached"] == 0 and results["simulations"]["simulated"] >= 9
+    assert any("changed since the run started" in w for w in results["warnings"])
+
+
+@pytest.mark.slow
+def test_a_resumed_run_logs_each_child_run_once(workdir):
+    from mlflow.entities import ViewType
+    from mlflow.tracking import MlflowClient
+
+    (workdir / "edited_model.py").write_text(MODEL_V1)
+    text = EDITED_STUDY + '\n[designs.centre]\nparams = { x = 0, y = 0 }\n\n[designs.corner]\nparams = { x = 1, y = 1 }\n'
+    study = write_study(workdir, text)
+    assert _cli(workdir, "run", str(study), "--quiet", "--no-report").returncode == 0
+    state = json.loads((workdir / "doeflow-out" / "edited" / ".doeflow" / "state.json").read_text())
+    # Force the tracking stage to run again, as after a crash between logging and finishing.
+    (workdir / "doeflow-out" / "edited" / ".doeflow" / "stages" / "track.pkl").unlink()
+    resumed = _cli(workdir, "run", str(study), "--quiet", "--no-report", "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")
+    run = client.get_run(state["run_id"])
+    every = client.search_runs([run.info.experiment_id], f"tags.mlflow.parentRunId = '{run.info.run_id}'",
+                               run_view_type=ViewType.ALL)
+    names = [r.info.run_name for r in every]
+    assert sorted(names) == sorted(set(names)) == ["centre", "corner", "optimal-f"]
+    assert run.info.status == "FINISHED"

@@ -11,6 +11,7 @@ from typing import Any, Mapping
 
 import pandas as pd
 
+from doeflow.errors import TrackingError
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.pipelines.tracking import flatten
 from doeflow.results import StudyResults
@@ -36,8 +37,10 @@ def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
     for key in ("columns", "array", "criterion", "seed", "levels", "variant"):
         if key in doe:
             params[f"doe.{key}"] = doe[key]
+    # The model's source hash is a tag (it changes when a resumed run's model was edited;
+    # MLflow parameters cannot).
     params.update({f"simulator.{k}": v for k, v in flatten(
-        {k: v for k, v in results.simulator.items() if k != "parameters"}).items()})
+        {k: v for k, v in results.simulator.items() if k not in ("parameters", "source_sha256")}).items()})
     params.update({
         "surrogates.kinds": ",".join(study.surrogates.kinds), "surrogates.use": study.surrogates.use,
         "surrogates.form": study.surrogates.quadratic.form,
@@ -91,6 +94,8 @@ class TrackStage(Stage):
         run = info.run_id
         t.log_params(run, run_params(ctx, results))
         t.log_metrics(run, run_metrics(results))
+        if results.simulator.get("source_sha256"):
+            t.set_tags(run, {"doeflow.model_source_sha256": results.simulator["source_sha256"]})
         n_warnings = len(results.warnings) + (len(report.warnings) if report is not None else 0)
         t.set_tags(run, {"doeflow.status": "ok" if not n_warnings else f"{n_warnings} warning(s)"})
         # Artifacts: the study file, tables, results, report, figures.
@@ -106,29 +111,50 @@ class TrackStage(Stage):
                     t.log_artifact(run, fig, "figures")
         doe_table = pd.read_csv(out / "design.csv")
         t.log_table(run, doe_table.drop(columns=["error"]), "doe_points.json")
-        # Child runs: every compared design, optimum and sweep point (idempotent on resume).
-        t.delete_children(info)
-        n_children = 0
+        # Child runs: every compared design, optimum and sweep point, once per name per parent.
+        wanted: dict[str, tuple[dict, dict, dict]] = {}
         for name, entry in results.designs.items():
             if not entry.params:
                 continue
             kind = "optimum" if name.startswith(("optimal-", "direct-")) else "design"
             child_metrics = dict(entry.metrics or {})
             child_metrics.update({f"predicted.{k}": v for k, v in (entry.predicted or {}).items()})
-            t.child(info, name, {**entry.params, "layout": entry.layout}, child_metrics,
-                    {"doeflow.kind": kind, "doeflow.design": name})
-            n_children += 1
+            wanted[name] = ({**entry.params, "layout": entry.layout}, child_metrics,
+                            {"doeflow.kind": kind, "doeflow.design": name})
         for point in results.alpha_sweep:
             child_metrics = dict(point.metrics or {})
             child_metrics.update({f"predicted.{k}": v for k, v in point.predicted.items()})
-            t.child(info, f"alpha={point.alpha:.2f}", {**point.params, "alpha": point.alpha}, child_metrics,
-                    {"doeflow.kind": "sweep"})
-            n_children += 1
+            wanted[f"alpha={point.alpha:.2f}"] = ({**point.params, "alpha": point.alpha}, child_metrics,
+                                                  {"doeflow.kind": "sweep"})
         if study.tracking.point_runs:
             factor_names = list(ctx.space.names)
             for row in doe_table.to_dict("records"):
                 params_row = {k: row[k] for k in factor_names}
                 child_metrics = {k: v for k, v in row.items() if k not in factor_names and k not in ("run", "error")}
-                t.child(info, f"doe-{row['run']}", params_row, child_metrics, {"doeflow.kind": "doe-point"})
-                n_children += 1
-        return TrackOutput(run, n_children)
+                wanted[f"doe-{row['run']}"] = (params_row, child_metrics, {"doeflow.kind": "doe-point"})
+        _sync_children(t, info, wanted)
+        return TrackOutput(run, len(wanted))
+
+
+def _sync_children(tracker, parent, wanted: Mapping[str, tuple[dict, dict, dict]]) -> None:
+    """Make the parent's child runs exactly ``wanted``: a resumed run never logs one twice.
+
+    Children of an earlier attempt are replaced (their parameters may differ), children no
+    longer wanted are deleted.
+    """
+    existing = tracker.children(parent)
+    for name, run_id in existing.items():
+        if name not in wanted:
+            tracker.delete_run(run_id)
+    for name, (params, metrics, tags) in wanted.items():
+        run_id = existing.get(name)
+        if run_id is not None:
+            try:
+                tracker.log_params(run_id, params)  # refuses parameters that changed
+            except TrackingError:
+                tracker.delete_run(run_id)
+            else:
+                tracker.log_metrics(run_id, metrics)
+                tracker.set_tags(run_id, tags)
+                continue
+        tracker.child(parent, name, params, metrics, tags)
