@@ -107,6 +107,7 @@ class ReferenceRow:
     published: float
     doeflow: float | None
     difference: float | None
+    infeasible: bool = False  # the design (or its baseline) is an optimum that found no feasible design
 
     def to_dict(self) -> dict[str, Any]:
         return to_jsonable(dataclasses.asdict(self))
@@ -141,6 +142,7 @@ class StudyResults:
     simulations: Mapping[str, Any]
     warnings: tuple[str, ...] = ()
     timings: Mapping[str, float] = field(default_factory=dict)
+    infeasible: tuple[str, ...] = ()  # optima that found no feasible design
 
     # -- views the outputs share
 
@@ -162,6 +164,8 @@ class StudyResults:
                 value = {name: d.to_dict() for name, d in value.items()}
             elif f.name in ("alpha_sweep", "references"):
                 value = [item.to_dict() for item in value]
+            elif f.name == "infeasible":
+                value = list(value)
             elif f.name == "doe_range":
                 value = {name: list(v) for name, v in value.items()}
             out[f.name] = value
@@ -181,6 +185,7 @@ class StudyResults:
         kwargs["warnings"] = tuple(data.get("warnings") or ())
         kwargs["timings"] = dict(data.get("timings") or {})
         kwargs["sparse"] = data.get("sparse") or {}
+        kwargs["infeasible"] = tuple(data.get("infeasible") or ())
         return cls(**kwargs)
 
     @classmethod

@@ -33,6 +33,9 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
     hold = results.holdout
     lines.append(f"study {results.study['name']}: {doe['n']} {doe['kind']} runs{cols}"
                  + (f" + {hold['n']} hold-out" if hold else ""))
+    if results.infeasible:
+        lines.append(f"INFEASIBLE: {', '.join(results.infeasible)} found no design that meets the constraints "
+                     "(see each optimum's message); results that use them are marked")
     if resumed_without_work:
         lines.append("resumed: every stage had finished and nothing changed; nothing was re-run or re-logged")
     sims = results.simulations
@@ -63,6 +66,8 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
             if name.startswith("direct-") and opt.get("n_simulations") is not None:
                 status += f", {opt['n_simulations']} simulations"
         lines.append(f"  {name:<28} " + "; ".join(cells) + status)
+    if (results.alpha_sweep_summary or {}).get("skipped"):
+        lines.append(f"alpha sweep {results.alpha_sweep_summary['skipped']}")
     if results.alpha_sweep:
         s = results.alpha_sweep_summary
         lines.append(f"alpha sweep: {len(results.alpha_sweep)} points, hypervolume {s['hypervolume']:.4g} "
@@ -75,7 +80,8 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
         for r in results.references:
             unit = " %" if r.kind == "improvement" else ""
             ours = "n/a" if r.doeflow is None else f"{r.doeflow:.2f}{unit}"
-            lines.append(f"  {r.label:<42} {r.source:<10} {r.published:>8.2f}{unit} {ours:>10}")
+            flag = "  (uses an infeasible optimum)" if r.infeasible else ""
+            lines.append(f"  {r.label:<42} {r.source:<10} {r.published:>8.2f}{unit} {ours:>10}{flag}")
     for w in results.warnings:
         lines.append(f"warning: {w}")
     mlflow = results.mlflow

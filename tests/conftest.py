@@ -116,7 +116,7 @@ certify = true
 
 [optimizer.refine]
 max_iter = 2
-tolerance = 0.05
+tolerance = 0.0005  # of the range of branin over the DOE (~300): ~0.15
 
 [optimizer.direct]
 maxiter = 60
@@ -138,7 +138,19 @@ def _process_table() -> dict[int, tuple[int, str]]:
     return table
 
 
-def descendants(pid: int) -> list[int]:
+#: Helpers the interpreter itself keeps until it exits (not started by a test).
+_INTERPRETER_HELPERS = ("multiprocessing.resource_tracker", "multiprocessing.forkserver")
+
+
+def _is_helper(pid: int) -> bool:
+    try:
+        command = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return False
+    return any(helper in command for helper in _INTERPRETER_HELPERS)
+
+
+def descendants(pid: int, include_helpers: bool = True) -> list[int]:
     """Living (not zombie) descendants of ``pid``."""
     table = _process_table()
     children: dict[int, list[int]] = {}
@@ -147,7 +159,7 @@ def descendants(pid: int) -> list[int]:
     out, stack = [], list(children.get(pid, []))
     while stack:
         p = stack.pop()
-        if table.get(p, (0, "Z"))[1] != "Z":
+        if table.get(p, (0, "Z"))[1] != "Z" and (include_helpers or not _is_helper(p)):
             out.append(p)
         stack.extend(children.get(p, []))
     return out
@@ -158,10 +170,10 @@ def no_process_outlives_the_tests():
     """Every process a test starts ends with the tests (servers, workers, clusters)."""
     yield
     deadline = time.time() + 20  # processes that are already shutting down get a moment
-    left = descendants(os.getpid())
+    left = descendants(os.getpid(), include_helpers=False)
     while left and time.time() < deadline:
         time.sleep(0.5)
-        left = descendants(os.getpid())
+        left = descendants(os.getpid(), include_helpers=False)
     if left:
         described = []
         for pid in left:

@@ -212,3 +212,83 @@ def test_a_resumed_run_logs_each_child_run_once(workdir):
     names = [r.info.run_name for r in every]
     assert sorted(names) == sorted(set(names)) == ["centre", "corner", "optimal-f"]
     assert run.info.status == "FINISHED"
+
+
+INFEASIBLE_STUDY = BOWL_STUDY.replace('[objectives.f]\nconstraints = [{ response = "g", lower = 0.0 }]', '''[objectives.f]
+constraints = [{ response = "g", lower = 100.0 }]
+
+[objectives.g]
+
+[alpha_sweep]
+objectives = ["f", "g"]
+alphas = 3
+
+[designs.base]
+params = { x = 0, y = 0 }
+
+[[reference]]
+label = "f at the optimum vs base"
+metric = "f"
+design = "optimal-f"
+baseline = "base"
+published = 50.0''')
+
+
+def test_an_infeasible_study_says_so_everywhere_and_still_exits_0(workdir, capsys):
+    from mlflow.tracking import MlflowClient
+
+    assert main(["run", str(write_study(workdir, INFEASIBLE_STUDY))]) == 0
+    summary = capsys.readouterr().out
+    results = _results(workdir)
+    assert results["infeasible"] == ["optimal-f"]
+    assert results["alpha_sweep"] == []
+    assert "optimal-f" in results["alpha_sweep_summary"]["skipped"]
+    assert "do not conflict" not in json.dumps(results["alpha_sweep_summary"])
+    (row,) = results["references"]
+    assert row["infeasible"] is True
+    assert "INFEASIBLE: optimal-f" in summary and "(uses an infeasible optimum)" in summary
+    html = (workdir / "doeflow-out" / "bowl" / "report.html").read_text()
+    assert 'class="banner infeasible"' in html and "uses an infeasible optimum" in html
+    state = json.loads((workdir / "doeflow-out" / "bowl" / ".doeflow" / "state.json").read_text())
+    run = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}").get_run(state["run_id"])
+    assert run.data.tags["doeflow.infeasible"] == "optimal-f" and run.info.status == "FINISHED"
+
+
+def test_a_feasible_study_lists_no_infeasible_optimum(workdir):
+    assert main(["run", str(write_study(workdir, BOWL_STUDY)), "--quiet", "--no-report"]) == 0
+    assert _results(workdir)["infeasible"] == []
+
+
+def test_gp_q2_on_a_subset_is_computed_on_that_subset(workdir):
+    import numpy as np
+    import pandas as pd
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    from doeflow.pipelines.config import load_study
+    from doeflow.pipelines.study import RunOptions, run_study
+    from doeflow.pipelines.tracking import MemoryTracker
+    from tests.conftest import BRANIN_STUDY
+
+    text = BRANIN_STUDY.replace("[objectives.branin]", "[surrogates.gp]\nmax_points = 15\nn_restarts_optimizer = 0\n\n"
+                                "[objectives.branin]").replace("[optimizer.direct]\nmaxiter = 60\nn_starts = 3",
+                                                               "[optimizer.direct]\nenabled = false")
+    outcome = run_study(load_study(write_study(workdir, text)), RunOptions(quiet=True, report=False), MemoryTracker())
+    entry = outcome.results["surrogates"]["branin"]["gp"]
+    assert entry["n_samples"] == 15 and entry["left_out"]["n"] == 25
+    # Independent leave-one-out: refit the GP's posterior without each point (kernel fixed).
+    design = pd.read_csv(outcome.out_dir / "design.csv")
+    keep = np.sort(np.random.default_rng(5).choice(40, 15, replace=False))
+    X, y = design[["x1", "x2"]].to_numpy()[keep], design["branin"].to_numpy()[keep]
+    from doeflow.surrogates import GaussianProcessSurrogate  # rebuilt as the fit stage builds it
+
+    gp = GaussianProcessSurrogate(n_restarts_optimizer=0, input_bounds=[[-5, 10], [0, 15]], random_state=5)
+    gp.fit(pd.DataFrame(X, columns=["x1", "x2"]), y)
+    S = (X - gp.lower_) / gp.span_
+    t = (y - gp.y_mean_) / gp.y_scale_
+    loo = []
+    for i in range(15):
+        rest = np.arange(15) != i
+        g = GaussianProcessRegressor(kernel=gp.kernel_, optimizer=None, alpha=gp.alpha).fit(S[rest], t[rest])
+        loo.append(gp.y_scale_ * (t[i] - g.predict(S[i:i + 1])[0]))
+    q2 = 1.0 - np.sum(np.square(loo)) / np.sum((y - y.mean()) ** 2)
+    assert entry["q2_loo"] == pytest.approx(q2, abs=1e-6)

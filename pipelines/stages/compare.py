@@ -101,10 +101,12 @@ def _references(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple
             ours = improvement(base.get(ref.metric), value) if value is not None else None
         else:
             ours = value
+        used = [designs.get(ref.design), designs.get(ref.baseline) if ref.baseline else None]
+        infeasible = any(d is not None and (d.optimizer or {}).get("infeasible") for d in used)
         rows.append(ReferenceRow(
             label=ref.label, source=ref.source, kind=ref.kind, metric=ref.metric, design=ref.design,
             baseline=ref.baseline, published=ref.published, doeflow=ours,
-            difference=None if ours is None else ours - ref.published,
+            difference=None if ours is None else ours - ref.published, infeasible=infeasible,
         ))
     return tuple(rows)
 

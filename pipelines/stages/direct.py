@@ -61,6 +61,7 @@ def _direct(ctx: StageContext, objective, X, Y, ranges, optimum, notes: list[str
         notes.append(f"direct-{objective.name}: {result.message}")
     optimizer = {
         **result.to_dict(),
+        "infeasible": result.status == 2,
         "n_simulations": result.extra.get("n_simulations"),
         "distance_to_surrogate_optimum": None if surrogate_x is None else float(
             np.linalg.norm(np.array(result.x_coded) - surrogate_x)),

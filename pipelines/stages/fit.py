@@ -86,14 +86,24 @@ class FitStage(Stage):
             for kind in study.surrogates.kinds:
                 model = fit_surrogate(ctx, kind, X, Y[response])
                 models[response][kind] = model
-                entry = model.diagnose(X, Y[response], Xh, yh).to_dict()
+                keep = _training_subset(ctx, kind, len(X))
+                if keep is None:
+                    entry = model.diagnose(X, Y[response], Xh, yh).to_dict()
+                else:
+                    # Q^2 on the points the model was fitted on; the rest are an extra hold-out.
+                    left = np.setdiff1d(np.arange(len(X)), keep)
+                    entry = model.diagnose(X.iloc[keep], Y[response].iloc[keep], Xh, yh).to_dict()
+                    error = Y[response].iloc[left].to_numpy() - model.predict(X.iloc[left])
+                    entry["left_out"] = {"n": int(len(left)), "rmse": float(np.sqrt(np.mean(error**2))),
+                                         "max_error": float(np.max(np.abs(error)))}
                 entry["fitted"] = {"simulated": Y[response].tolist(), "predicted": model.predict(X).tolist()}
                 if Xh is not None and len(Xh):
                     entry["holdout"] = {"simulated": yh.tolist(), "predicted": model.predict(Xh).tolist()}
                 entry.update(model.describe(response))
-                if _training_subset(ctx, kind, len(X)) is not None:
-                    cap = study.surrogates.options(kind).max_points
-                    entry["notes"] = entry["notes"] + [f"fitted on a random subset of {cap} of {len(X)} points"]
+                if keep is not None:
+                    entry["notes"] = entry["notes"] + [
+                        f"fitted on a random subset of {len(keep)} of {len(X)} points; R^2 and Q^2 are on that "
+                        f"subset, the other {len(X) - len(keep)} points are an extra hold-out (left_out)"]
                 diagnostics[response][kind] = entry
             if study.surrogates.sparse:
                 q = study.surrogates.quadratic

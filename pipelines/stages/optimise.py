@@ -28,6 +28,11 @@ class Optimum:
     success: bool
 
     @property
+    def infeasible(self) -> bool:
+        """No feasible design: on the surrogates, or on the simulator at the optimum."""
+        return bool((self.design.optimizer or {}).get("infeasible"))
+
+    @property
     def confirmed(self) -> bool:
         return self.result is not None and bool(self.design.metrics)
 
@@ -123,6 +128,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
     predicted = {r: float(final_models[r].predict(point)[0]) for r in study.responses}
     optimizer = {
         **result.to_dict(), "success": success, "message": message, "surrogate": kind,
+        "infeasible": result.status == 2 or (result.success and bool(infeasible)),
         "certificate": certificate,
         "confirmation_error": confirmation.relative_error,
         "confirmation_absolute_error": confirmation.absolute_error,

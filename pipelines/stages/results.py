@@ -69,12 +69,13 @@ class ResultsStage(Stage):
             surrogates=fit.diagnostics,
             sparse=fit.sparse,
             designs=compare.designs,
-            alpha_sweep=sweep.points if sweep is not None else (),
+            alpha_sweep=sweep.points if sweep is not None else (),  # [] when the sweep was skipped
             alpha_sweep_summary=sweep.summary if sweep is not None else None,
             references=compare.references,
             simulations={**counts, "failures": failures[:50]},
             warnings=tuple(warnings),
             timings=dict(inputs.get("_timings", {})),
+            infeasible=tuple(name for name, d in compare.designs.items() if (d.optimizer or {}).get("infeasible")),
         )
         # Plain data from here on: a round trip makes the record equal to what is on disk.
         results = StudyResults.from_dict(results.to_dict())

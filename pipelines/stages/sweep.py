@@ -26,7 +26,7 @@ class SweepOutput:
 class SweepStage(Stage):
     name = "sweep"
     timer = "sweep"
-    requires = ("simulate", "fit")
+    requires = ("simulate", "fit", "optimise")
 
     def applies(self, ctx: StageContext) -> bool:
         return ctx.study.alpha_sweep is not None
@@ -36,6 +36,13 @@ class SweepStage(Stage):
         fit = inputs["fit"]
         use = fit.use(study.surrogates.use)
         a, b = (study.objective(n) for n in study.alpha_sweep.objectives)
+        optima = inputs["optimise"].optima
+        infeasible = [o.name for o in (a, b) if optima[o.name].infeasible]
+        if infeasible:
+            # A front between designs that do not exist would be a fiction.
+            reason = (f"skipped: no feasible design for {', '.join(f'optimal-{n}' for n in infeasible)}, "
+                      "so there is no front between the objectives")
+            return SweepOutput((), {"objectives": [a.response, b.response], "skipped": reason}, (f"alpha sweep {reason}",))
         constraints, seen = [], set()
         for obj in (a, b):
             for c in obj.constraints:

@@ -94,6 +94,7 @@ class TrackStage(Stage):
         run = info.run_id
         t.log_params(run, run_params(ctx, results))
         t.log_metrics(run, run_metrics(results))
+        t.set_tags(run, {"doeflow.infeasible": ",".join(results.infeasible) or "none"})
         if results.simulator.get("source_sha256"):
             t.set_tags(run, {"doeflow.model_source_sha256": results.simulator["source_sha256"]})
         n_warnings = len(results.warnings) + (len(report.warnings) if report is not None else 0)
