@@ -32,6 +32,7 @@ class LocalRun:
     nit: int
     status: int  # 0 converged, 1 iteration limit, 3 failed (OptResult.STATUS)
     message: str
+    warnings: tuple[str, ...] = ()  # what the solver warned about (recorded, never silenced)
 
 
 class Method:

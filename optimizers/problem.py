@@ -82,11 +82,33 @@ class FunctionResponse(Response):
 
 
 def _central_difference(values: Callable[[np.ndarray], np.ndarray], U: np.ndarray, step: float) -> np.ndarray:
+    """Gradients by finite differences in one batch of evaluations, respecting the box.
+
+    Central differences where ``u +/- step`` stays within ``[-1, 1]``; at a bound the
+    second-order one-sided formula ``(-3 f(u) + 4 f(u + h) - f(u + 2h)) / 2h`` into the box
+    (a central difference there would evaluate a clipped point and halve the slope).
+    """
     n, d = U.shape
-    plus = np.repeat(U, d, axis=0) + np.tile(np.eye(d) * step, (n, 1))
-    minus = np.repeat(U, d, axis=0) - np.tile(np.eye(d) * step, (n, 1))
-    both = values(np.vstack([plus, minus]))
-    return ((both[: n * d] - both[n * d:]) / (2 * step)).reshape(n, d)
+    points, plan = [], []
+    for i in range(n):
+        for j in range(d):
+            e = np.zeros(d)
+            e[j] = step
+            u = U[i]
+            if u[j] + step <= 1.0 and u[j] - step >= -1.0:
+                plan.append(((1.0, -1.0), 2 * step))
+                points += [u + e, u - e]
+            else:
+                direction = -1.0 if u[j] + step > 1.0 else 1.0
+                plan.append(((-3.0, 4.0, -1.0), 2 * step * direction))
+                points += [u, u + direction * e, u + 2 * direction * e]
+    f = values(np.array(points))
+    grad = np.empty(n * d)
+    k = 0
+    for index, (weights, denominator) in enumerate(plan):
+        grad[index] = sum(w * f[k + m] for m, w in enumerate(weights)) / denominator
+        k += len(weights)
+    return grad.reshape(n, d)
 
 
 @dataclass

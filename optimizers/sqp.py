@@ -133,8 +133,8 @@ class TrustConstr(Method):
         if problem.constraints:
             lower = np.where(eq, 0.0, -np.inf)
             constraints = [optimize.NonlinearConstraint(cons, lower, 0.0, jac=cons_jac)]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
             res = optimize.minimize(
                 fun, np.clip(u0, -1 + 1e-9, 1 - 1e-9), jac=jac, hess=optimize.BFGS(), method="trust-constr",
                 bounds=optimize.Bounds(-np.ones(problem.dim), np.ones(problem.dim)), constraints=constraints,
@@ -143,7 +143,9 @@ class TrustConstr(Method):
         u = np.clip(res.x, -1.0, 1.0)
         converged = res.status in (1, 2)
         status = 0 if converged else (1 if res.status == 0 else 3)
-        return LocalRun(u, float("nan"), float("nan"), converged, int(res.nfev), int(res.nit), status, str(res.message))
+        noted = tuple(dict.fromkeys(f"trust-constr: {w.category.__name__}: {w.message}" for w in caught))
+        return LocalRun(u, float("nan"), float("nan"), converged, int(res.nfev), int(res.nit), status, str(res.message),
+                        noted)
 
 
 def _starts(problem: Problem, x0, doe_points, n_starts: int, seed: int | None, n_doe: int) -> list[np.ndarray]:
@@ -256,6 +258,8 @@ def minimize(
         constraint_values={n: float(v) for n, v in zip(names, g_best)},
         method=method,
         spread=spread,
+        extra={"warnings": list(dict.fromkeys(w for r in runs for w in r.warnings))} if any(r.warnings for r in runs)
+        else {},
     )
 
 

@@ -386,3 +386,18 @@ def test_direct_optimisation_on_the_simulator():
     assert result.x["x"] + result.x["y"] == pytest.approx(0.0, abs=1e-6)
     assert result.extra["n_simulations"] == evaluator.n_simulations > 0
     assert result.kkt_residual < 1e-4
+
+
+@pytest.mark.parametrize("u0, expected", [(1.0, 3.0 + 2.0), (-1.0, 3.0 - 2.0), (0.3, 3.0 + 0.6)])
+def test_finite_differences_on_the_simulator_keep_the_slope_at_a_bound(u0, expected):
+    # f = 3 u0 + u0^2 + u1: the derivative in u0 is 3 + 2 u0, also at the bounds u0 = +/-1,
+    # where a central difference evaluates a clipped point and halves it.
+    space = DesignSpace.from_bounds({"a": (-1, 1), "b": (-1, 1)})
+
+    def evaluate(points):
+        return pd.DataFrame({"f": 3 * points["a"] + points["a"] ** 2 + points["b"]})
+
+    response = BatchEvaluator(evaluate, space).response("f", step=1e-4)
+    grad = response.gradients(np.array([[u0, 0.2]]))[0]
+    assert grad[0] == pytest.approx(expected, rel=1e-7)
+    assert grad[1] == pytest.approx(1.0, rel=1e-7)

@@ -292,3 +292,16 @@ def test_gp_q2_on_a_subset_is_computed_on_that_subset(workdir):
         loo.append(gp.y_scale_ * (t[i] - g.predict(S[i:i + 1])[0]))
     q2 = 1.0 - np.sum(np.square(loo)) / np.sum((y - y.mean()) ** 2)
     assert entry["q2_loo"] == pytest.approx(q2, abs=1e-6)
+
+
+def test_gp_fit_warnings_are_recorded_not_silenced(workdir):
+    text = BOWL_STUDY.replace('kinds = ["quadratic"]', 'kinds = ["quadratic", "gp"]').replace(
+        "[objectives.f]", '[surrogates.gp]\nkernel = "rbf"\n\n[objectives.f]')
+    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 0
+    results = _results(workdir)
+    recorded = [w for w in results["warnings"] if w.startswith("surrogate gp for ")]
+    # A noiseless quadratic drives the GP's signal variance to its bound: sklearn warns.
+    assert any("close to the specified upper bound" in w for w in recorded)
+    assert len(recorded) == len(set(recorded))
+    html = (workdir / "doeflow-out" / "bowl" / "report.html").read_text()
+    assert "close to the specified upper bound" in html

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -47,8 +48,12 @@ def _training_subset(ctx: StageContext, kind: str, n: int) -> np.ndarray | None:
     return np.sort(rng.choice(n, cap, replace=False))
 
 
-def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, weights=None):
-    """A fitted surrogate of ``kind`` (the registry's class, built from its study options)."""
+def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, weights=None,
+                  notes: list[str] | None = None):
+    """A fitted surrogate of ``kind`` (the registry's class, built from its study options).
+
+    What the fit warns about (a GP hyperparameter at its bound, ...) is appended to ``notes``.
+    """
     cls = SURROGATES.lookup(kind, "surrogates.kinds")
     model = cls.from_options(ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
                              random_state=ctx.study.study.seed)
@@ -57,13 +62,23 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
         X, y = X.iloc[keep], y.iloc[keep]
         weights = None if weights is None else np.asarray(weights)[keep]
     kwargs = {"sample_weight": weights} if cls.supports_sample_weight else {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # GP optimiser convergence chatter
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         try:
             model.fit(X, y, **kwargs)
         except DesignError as exc:
             raise StudyError(f"surrogate {kind} for {y.name}: {exc} (after failed points were skipped)") from None
+    if notes is not None:
+        # Recorded, not silenced: one line per distinct warning (restarts repeat them).
+        for message in dict.fromkeys(_plain(str(w.message)) for w in caught):
+            notes.append(f"surrogate {kind} for {y.name}: {message}")
     return model
+
+
+def _plain(message: str) -> str:
+    """A warning on one line, without the counts and advice that make repeats look distinct."""
+    message = " ".join(message.split()).split(" You might also want", 1)[0]
+    return re.sub(r"after \d+ iteration\(s\)", "after some iterations", message)
 
 
 class FitStage(Stage):
@@ -80,11 +95,12 @@ class FitStage(Stage):
         models: dict[str, dict[str, Any]] = {}
         diagnostics: dict[str, dict[str, Any]] = {}
         sparse: dict[str, Any] = {}
+        notes: list[str] = []
         for response in study.responses:
             models[response], diagnostics[response] = {}, {}
             yh = None if Yh is None else Yh[response]
             for kind in study.surrogates.kinds:
-                model = fit_surrogate(ctx, kind, X, Y[response])
+                model = fit_surrogate(ctx, kind, X, Y[response], notes=notes)
                 models[response][kind] = model
                 keep = _training_subset(ctx, kind, len(X))
                 if keep is None:
@@ -114,4 +130,4 @@ class FitStage(Stage):
         ranges = {r: (float(Y[r].min()), float(Y[r].max())) for r in study.responses}
         every = Y if Yh is None else pd.concat([Y, Yh], ignore_index=True)
         scales = {r: float(np.nanmax(every[r]) - np.nanmin(every[r])) for r in study.responses}
-        return FitOutput(models, diagnostics, sparse, ranges, scales=scales)
+        return FitOutput(models, diagnostics, sparse, ranges, tuple(notes), scales=scales)

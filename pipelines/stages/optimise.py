@@ -98,6 +98,8 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
             "success": False, "message": message, "refinement": {"points_added": 0}})
         return Optimum(design, None, use, False)
     result, final_models, confirmation = refinement.result, refinement.models, refinement.confirmation
+    for warning in result.extra.get("warnings", ()):
+        notes.append(f"optimal-{objective.name}: {warning}")
     problem = ctx.problem(objective, final_models, ranges)
     # Certification eligibility comes from the surrogate (its as_polynomial), not its name.
     certificate = None
