@@ -11,9 +11,14 @@ with ``f1_utopia = f1(x1*)``, ``f1_nadir = f1(x2*)`` and likewise for f2 (so bot
 seeded space-filling points.
 
 The output flags what a weighted sum cannot do well: dominated points, duplicates
-(several alphas landing on the same design) and gaps (a jump between neighbours, where
-the front is non-convex and no weight reaches it).  The 2-D hypervolume is computed
-against a stated reference point (default: the nadir plus 10 % of each range).
+(several alphas landing on the same design) and gaps (a jump between neighbours).  Both
+flags use one tolerance, ``TOLERANCE``, on the normalised objectives.  A gap is only
+called non-convex with evidence: an epsilon-constraint solve at the gap's midpoint
+(minimise f1 with f2 bounded by the midpoint of the two neighbours) that finds a point
+between them that neither dominates, on the far side of the line joining them from the
+utopia point, where no weighted sum can reach it.  (A point on the utopia's side would
+have been found by some weight: the gap is then only uneven spacing.)  The 2-D hypervolume is
+computed against a stated reference point (default: the nadir plus 10 % of each range).
 """
 
 from __future__ import annotations
@@ -27,7 +32,11 @@ from doeflow.optimizers.problem import Problem, Response, WeightedResponse
 from doeflow.optimizers.result import OptResult
 from doeflow.optimizers.sqp import minimize
 
-__all__ = ["SweepPoint", "Sweep", "alpha_sweep", "hypervolume_2d", "nondominated"]
+__all__ = ["SweepPoint", "Sweep", "alpha_sweep", "hypervolume_2d", "nondominated", "TOLERANCE"]
+
+#: The one tolerance of dominance and duplicates, on the normalised objectives (0 to 1
+#: between the two single-objective optima).
+TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -54,6 +63,9 @@ class Sweep:
     hypervolume: float
     gaps: tuple[tuple[float, float], ...]  # alpha pairs between which the front jumps
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: Points found by epsilon-constraint solves inside gaps, beyond the line joining the
+    #: neighbours (the evidence of a non-convex front): ``(alpha_a, alpha_b, f1, f2)``.
+    nonconvex: tuple[tuple[float, float, float, float], ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict:
         data = asdict(self)
@@ -149,10 +161,13 @@ def alpha_sweep(
         sub = problem.with_objective(weighted, f"alpha={alpha:.3g}")
         starts = previous_x if previous_x is not None else None
         result = minimize(sub, method, x0=starts, doe_points=doe_points, n_starts=n_starts, seed=seed)
-        # Keep the endpoints' own optima where they are better (same problem at alpha 0 / 1).
+        # Keep the endpoints' own optima where they are better (same problem at alpha 0 / 1),
+        # compared in the units of the weighted objective (not the endpoint's raw value).
         for end_alpha, end in ((0.0, opt1), (1.0, opt2)):
-            if alpha == end_alpha and end.success and (not result.success or end.fun < result.fun - 1e-12):
-                result = minimize(sub, method, x0=end.x, n_starts=0)
+            if alpha == end_alpha and end.success:
+                at_end = float(weighted.values(np.array(end.x_coded)[None, :])[0])
+                if not result.success or at_end < result.fun - TOLERANCE:
+                    result = minimize(sub, method, x0=end.x, n_starts=0)
         u = np.array(result.x_coded)[None, :]
         v1, v2 = float(f1.values(u)[0]), float(f2.values(u)[0])
         points.append([alpha, result, v1, v2])
@@ -160,16 +175,16 @@ def alpha_sweep(
             previous_x = result.x
     values = np.array([[p[2], p[3]] for p in points])
     ok = np.array([p[1].success for p in points])
+    norm = (values - np.array(utopia)) / np.array(spans)
     mask = np.zeros(len(points), dtype=bool)
     if ok.any():
-        mask[ok] = nondominated(values[ok], tol=1e-12 * np.max(np.abs(values[ok])))
-    norm = (values - np.array(utopia)) / np.array(spans)
+        mask[ok] = nondominated(norm[ok], tol=TOLERANCE)  # a duplicate never dominates its twin
     final = []
     duplicate_of: list[float | None] = []
     for i, (alpha, result, v1, v2) in enumerate(points):
         dup = None
         for j in range(i):
-            if points[j][1].success and result.success and np.max(np.abs(norm[i] - norm[j])) < 1e-6:
+            if points[j][1].success and result.success and np.max(np.abs(norm[i] - norm[j])) <= TOLERANCE:
                 dup = float(points[j][0])
                 break
         duplicate_of.append(dup)
@@ -184,12 +199,24 @@ def alpha_sweep(
         for (a, b), step in zip(zip(distinct[:-1], distinct[1:]), steps):
             if step > 3 * even:
                 gaps.append((float(final[a].alpha), float(final[b].alpha)))
-    if gaps:
-        pairs = ", ".join(f"alpha {a:g} to {b:g}" for a, b in gaps)
+    nonconvex = []
+    for a_alpha, b_alpha in gaps:
+        a = next(p for p in final if p.alpha == a_alpha)
+        b = next(p for p in final if p.alpha == b_alpha)
+        found = _epsilon_midpoint(problem, f1, f2, a, b, utopia, spans, method, seed)
+        if found is not None:
+            nonconvex.append((a_alpha, b_alpha, found[0], found[1]))
+    for a_alpha, b_alpha, v1, v2 in nonconvex:
         notes.append(
-            f"the front jumps between {pairs}: a weighted sum cannot reach the non-convex (concave) parts "
-            "of a front, so designs there are missing"
+            f"the front is non-convex between alpha {a_alpha:g} and {b_alpha:g}: an epsilon-constraint solve found "
+            f"the Pareto point ({v1:.6g}, {v2:.6g}) beyond the line joining them, where no weighted sum reaches; "
+            "designs there are missing from this sweep"
         )
+    uneven = [g for g in gaps if g not in {(a, b) for a, b, _, _ in nonconvex}]
+    if uneven:
+        pairs = ", ".join(f"alpha {a:g} to {b:g}" for a, b in uneven)
+        notes.append(f"the points are spaced unevenly between {pairs}; an epsilon-constraint solve there found no "
+                     "point that a weighted sum cannot reach")
     if any(d is not None for d in duplicate_of):
         notes.append("several alphas give the same design (flagged duplicate_of)")
     if reference is None:
@@ -197,4 +224,41 @@ def alpha_sweep(
     front = values[ok & mask] if ok.any() else np.zeros((0, 2))
     hv = hypervolume_2d(front, reference)
     return Sweep((f1.name, f2.name), tuple(final), utopia, nadir, tuple(float(r) for r in reference), hv,
-                 tuple(gaps), tuple(notes))
+                 tuple(gaps), tuple(notes), tuple(nonconvex))
+
+
+def _epsilon_midpoint(problem, f1, f2, a, b, utopia, spans, method, seed) -> tuple[float, float] | None:
+    """An epsilon-constraint Pareto point between sweep points ``a`` and ``b`` beyond their chord, or None.
+
+    Minimises f1 with ``f2 <=`` the midpoint of the neighbours' f2 values.  The point is
+    evidence of non-convexity if it lies strictly between the two in f1, is dominated by
+    neither, and lies on the far side of the straight line joining them from the utopia
+    point (by more than :data:`TOLERANCE`, normalised).
+    """
+    from doeflow.optimizers.problem import Constraint
+
+    bound = 0.5 * (a.f2 + b.f2)
+    sub = Problem(problem.space, f1, tuple(problem.constraints) + (Constraint(f2, upper=bound),),
+                  f"epsilon[{a.alpha:g},{b.alpha:g}]")
+    start = a.x if a.f2 > b.f2 else b.x
+    result = minimize(sub, method, x0=start, n_starts=3, seed=seed)
+    if not result.success:
+        return None
+    u = np.array(result.x_coded)[None, :]
+    v1, v2 = float(f1.values(u)[0]), float(f2.values(u)[0])
+    p = (np.array([v1, v2]) - np.array(utopia)) / np.array(spans)
+    pa, pb = np.array([a.f1_normalised, a.f2_normalised]), np.array([b.f1_normalised, b.f2_normalised])
+    direction = pb - pa
+    normal = np.array([direction[1], -direction[0]])  # points away from the utopia for a front a -> b
+    length = np.linalg.norm(direction)
+    if length == 0:
+        return None
+    lo, hi = sorted((a.f1_normalised, b.f1_normalised))
+    if not lo + TOLERANCE < p[0] < hi - TOLERANCE:
+        return None
+    side = float(normal @ (p - pa)) / length
+    utopia_side = float(normal @ (np.zeros(2) - pa)) / length
+    # Unreachable by any weight: on the other side of the chord from the utopia point.
+    if side * np.sign(utopia_side) < -TOLERANCE:
+        return v1, v2
+    return None

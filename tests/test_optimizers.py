@@ -19,6 +19,7 @@ from doeflow.optimizers import (
     OptResult,
     Problem,
     SurrogateResponse,
+    WeightedResponse,
     alpha_sweep,
     certify,
     direct_optimize,
@@ -303,6 +304,47 @@ def test_sweep_flags_a_concave_front():
     assert ends <= {0.0, 1.0}
     assert any(p.duplicate_of is not None for p in sweep.points)
     assert sweep.gaps and any("non-convex" in note for note in sweep.notes)
+    # The evidence: a Pareto point of the analytic front f2 = 1 - f1^2 inside the gap.
+    (a_alpha, b_alpha, v1, v2), *_ = sweep.nonconvex
+    assert 0.0 < v1 < 1.0 and v2 == pytest.approx(1 - v1**2, abs=1e-6)
+    # Duplicates are not also dominated (one tolerance for both).
+    assert not any(p.dominated and p.duplicate_of is not None for p in sweep.points)
+
+
+def test_an_unevenly_spaced_convex_front_is_not_called_non_convex():
+    # f1 = u, f2 = 1 - u + 0.02 u^2: a convex but nearly straight front.  Every weight below
+    # 0.5 gives one end and above 0.51 the other, so the sweep jumps across the whole front.
+    space = DesignSpace.from_bounds({"u": (0, 1)})
+    X = natural(space)
+    f1 = FunctionResponse("f1", lambda U: X(U)[:, 0], lambda U: np.full((len(U), 1), 0.5))
+    f2 = FunctionResponse("f2", lambda U: 1 - X(U)[:, 0] + 0.02 * X(U)[:, 0] ** 2,
+                          lambda U: ((-1 + 0.04 * X(U)[:, 0]) * 0.5)[:, None])
+    sweep = alpha_sweep(Problem(space, f1), f2, n_starts=3)
+    assert sweep.gaps  # a big jump between neighbouring alphas ...
+    assert not sweep.nonconvex and not any("non-convex" in note for note in sweep.notes)  # ... but convex
+
+
+def test_the_sweep_does_not_re_solve_a_maximised_endpoint_for_nothing(monkeypatch):
+    # With sense = "max" the objective is -f; its endpoint value is not in the weighted
+    # sum's units, and comparing the two used to re-solve every endpoint.
+    from doeflow.optimizers import sweep as sweep_module
+
+    space = DesignSpace.from_bounds({"u0": (-1, 1), "u1": (-1, 1)})
+    a, b = np.array([-0.5, 0.3]), np.array([0.6, -0.4])
+    f1 = poly_response("f1", quadratic_poly(2 * np.eye(2), -2 * a, float(a @ a) + 5.0))
+    neg = WeightedResponse("f2", ((-1.0, poly_response("g", quadratic_poly(-2 * np.eye(2), 2 * b, 3.0 - b @ b)),
+                                   0.0, 1.0),))
+    calls = []
+    original = sweep_module.minimize
+
+    def counting(problem, *args, **kwargs):
+        calls.append(kwargs.get("n_starts"))
+        return original(problem, *args, **kwargs)
+
+    monkeypatch.setattr(sweep_module, "minimize", counting)
+    sweep = alpha_sweep(Problem(space, f1), neg, alphas=[0.0, 0.5, 1.0], n_starts=2)
+    assert all(p.success for p in sweep.points)
+    assert calls.count(0) == 0  # no endpoint re-solve: the sweep's own endpoints are as good
 
 
 def test_hypervolume_2d_simple_cases():

@@ -26,6 +26,8 @@ class Optimum:
     result: OptResult | None
     models: Mapping[str, Any]
     success: bool
+    #: Every point the final fit saw (the DOE plus refinement points), natural units and metrics.
+    points: tuple[Any, Any] | None = None
 
     @property
     def infeasible(self) -> bool:
@@ -146,7 +148,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
         },
     }
     design = DesignResult(ctx.layout, ctx.full_params(result.x), simulated, predicted, optimizer)
-    return Optimum(design, result, final_models, success)
+    return Optimum(design, result, final_models, success, (refinement.X, refinement.Y))
 
 
 class OptimiseStage(Stage):

@@ -1,5 +1,11 @@
 """Stage ``sweep``: the alpha sweep between two objectives on the surrogates, every point
-confirmed by simulation."""
+confirmed by simulation.
+
+The sweep runs on surrogates refitted on every simulated point the optima saw (the DOE
+plus each optimum's refinement points), starting from the confirmed optima.  After
+simulation no sweep point may be dominated by a confirmed optimum beyond the confirmation
+tolerance: an endpoint that is gets the optimum itself, an interior point is flagged.
+"""
 
 from __future__ import annotations
 
@@ -51,10 +57,14 @@ class SweepStage(Stage):
                     seen.add(key)
                     constraints.append(c)
         merged = type(a)(a.name, a.response, a.sense, tuple(constraints))
+        use, refitted = _sweep_models(ctx, inputs, optima[a.name], optima[b.name], use)
         problem = ctx.problem(merged, use, fit.ranges)
         f2 = as_target(SurrogateResponse(b.response, use[b.response], ctx.space), b.sense)
+        ends = (optima[a.name].result, optima[b.name].result)
+        endpoints = ends if all(r is not None and r.success for r in ends) else None
         sweep = alpha_sweep(problem, f2, study.alpha_sweep.alphas, n_starts=study.alpha_sweep.n_starts,
-                            seed=study.study.seed, doe_points=inputs["simulate"].doe.X, method=study.optimizer.method)
+                            seed=study.study.seed, doe_points=inputs["simulate"].doe.X, method=study.optimizer.method,
+                            endpoints=endpoints)
 
         frame = pd.DataFrame([p.x for p in sweep.points])[list(ctx.space.names)]
         records = ctx.simulate_points(frame, "sweep")
@@ -66,10 +76,14 @@ class SweepStage(Stage):
                 predicted=predicted, success=p.success, dominated=p.dominated, duplicate_of=p.duplicate_of,
                 error=record.error,
             ))
+        tolerance = study.optimizer.refine.tolerance if study.optimizer.refine.enabled else 1e-3
+        points, notes = _not_dominated_by_optima(ctx, points, (a, b), optima, fit.scales, tolerance)
         summary: dict[str, Any] = {
             "objectives": list(sweep.objectives), "utopia": list(sweep.utopia), "nadir": list(sweep.nadir),
             "reference_point": list(sweep.reference), "hypervolume": sweep.hypervolume,
-            "gaps": [list(g) for g in sweep.gaps], "notes": list(sweep.notes),
+            "gaps": [list(g) for g in sweep.gaps], "notes": list(sweep.notes) + notes,
+            "nonconvex_evidence": [list(g) for g in sweep.nonconvex],
+            "surrogates": "refitted on the DOE and every refinement point" if refitted else "the DOE fit",
             "normalisation": "fi~ = (fi - fi(utopia)) / (fi(nadir) - fi(utopia)) from the two single-objective optima",
         }
         # Hypervolume of the simulated (confirmed) points against the same reference.
@@ -77,3 +91,53 @@ class SweepStage(Stage):
         simulated = np.array([[p.metrics[names[0]], p.metrics[names[1]]] for p in points if p.metrics])
         summary["hypervolume_simulated"] = hypervolume_2d(simulated, sweep.reference) if len(simulated) else None
         return SweepOutput(tuple(points), summary)
+
+
+def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):
+    """The sweep's surrogates: refitted on every point the optima saw, when refinement added any."""
+    from doeflow.pipelines.stages.fit import fit_surrogate
+
+    frames = [o.points for o in (opt_a, opt_b) if o.points is not None]
+    doe = inputs["simulate"].doe
+    if not frames or all(len(X) == len(doe.X) for X, _ in frames):
+        return use, False
+    names = list(ctx.space.names)
+    X = pd.concat([doe.X] + [f[0] for f in frames], ignore_index=True)
+    Y = pd.concat([doe.Y] + [f[1][doe.Y.columns] for f in frames], ignore_index=True)
+    keep = ~X[names].round(12).duplicated().to_numpy()
+    X, Y = X[keep].reset_index(drop=True), Y[keep].reset_index(drop=True)
+    kind = ctx.study.surrogates.use
+    return {r: fit_surrogate(ctx, kind, X, Y[r]) for r in ctx.study.responses}, True
+
+
+def _not_dominated_by_optima(ctx: StageContext, points: list[SweepPoint], objectives, optima, scales, tolerance):
+    """Replace endpoints a confirmed optimum dominates by that optimum; flag interior ones."""
+    import dataclasses
+
+    a, b = objectives
+    sign = {o.response: (1.0 if o.sense == "min" else -1.0) for o in objectives}
+
+    def value(metrics):
+        return None if not metrics else np.array([sign[o.response] * metrics[o.response] for o in objectives])
+
+    margin = np.array([tolerance * max(scales.get(o.response, 0.0), 1e-300) for o in objectives])
+    notes, out = [], list(points)
+    confirmed = [(f"optimal-{o.name}", optima[o.name]) for o in objectives if optima[o.name].confirmed]
+    for i, point in enumerate(out):
+        mine = value(point.metrics)
+        if mine is None:
+            continue
+        for name, optimum in confirmed:
+            theirs = value(optimum.design.metrics)
+            if np.all(theirs <= mine + margin) and np.any(theirs < mine - margin):
+                if i in (0, len(out) - 1):
+                    d = optimum.design
+                    out[i] = dataclasses.replace(point, params=dict(d.params), metrics=dict(d.metrics),
+                                                 predicted=dict(d.predicted or point.predicted), dominated=False)
+                    notes.append(f"alpha {point.alpha:g}: the confirmed {name} dominated the sweep's endpoint "
+                                 "and replaces it")
+                else:
+                    out[i] = dataclasses.replace(point, dominated=True)
+                    notes.append(f"alpha {point.alpha:g}: dominated by the confirmed {name} on the simulator")
+                break
+    return out, notes
