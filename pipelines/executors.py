@@ -12,7 +12,6 @@ import json
 import math
 import os
 import sys
-import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from functools import lru_cache
@@ -44,26 +43,49 @@ def _simulator(spec: str):
     return make_simulator(data["model"], **data["settings"])
 
 
+def _timed_child(fn: Callable[[], Any], connection) -> None:
+    try:
+        connection.send(("value", fn()))
+    except BaseException as exc:  # noqa: BLE001 - sent back and re-raised in the parent
+        try:
+            connection.send(("error", exc))
+        except Exception:  # noqa: BLE001 - an exception that does not pickle
+            connection.send(("error", RuntimeError(f"{type(exc).__name__}: {exc}")))
+    finally:
+        connection.close()
+
+
 def _run_with_timeout(fn: Callable[[], Any], timeout: float | None):
-    """Run ``fn`` with a wall-clock limit (a thread: works in any worker, cannot kill)."""
+    """Run ``fn`` with a wall-clock limit in a child process that is killed at the deadline.
+
+    The child is forked (it shares the loaded simulator, nothing is pickled on the way in),
+    so a point that hangs is stopped, not left running in a thread; the next point gets a
+    fresh child.
+    """
     if timeout is None:
         return fn()
-    box: dict[str, Any] = {}
+    import multiprocessing
 
-    def target():
+    context = multiprocessing.get_context("fork")
+    receiver, sender = context.Pipe(duplex=False)
+    child = context.Process(target=_timed_child, args=(fn, sender), daemon=True)
+    child.start()
+    sender.close()
+    try:
+        if not receiver.poll(timeout):
+            raise TimeoutError(f"no result within {timeout:g} s (its process was stopped)")
         try:
-            box["value"] = fn()
-        except BaseException as exc:  # re-raised in the caller
-            box["error"] = exc
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    thread.join(timeout)
-    if thread.is_alive():
-        raise TimeoutError(f"no result within {timeout:g} s")
-    if "error" in box:
-        raise box["error"]
-    return box["value"]
+            kind, value = receiver.recv()
+        except EOFError:
+            raise RuntimeError(f"the simulation process died (exit code {child.exitcode})") from None
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join(5)
+        receiver.close()
+    if kind == "error":
+        raise value
+    return value
 
 
 def _finite_metrics(row: pd.Series) -> dict[str, float]:
@@ -94,8 +116,13 @@ def simulate_chunk(spec: str, rows: Sequence[dict[str, float]], timeout: float |
                 except ValueError as exc:
                     out.append({"error": str(exc), "seconds": elapsed})
             return out
-        except Exception:  # noqa: BLE001 - isolate the failing points below
-            pass
+        except Exception as exc:  # noqa: BLE001 - isolate the failing points below
+            note = (f"a batch of {len(rows)} points failed as a whole ({type(exc).__name__}: {exc}); "
+                    "its points were simulated one at a time to find the failing ones (much slower)")
+        else:
+            note = None
+    else:
+        note = None
     out = []
     for row in rows:
         t0 = time.perf_counter()
@@ -105,6 +132,8 @@ def simulate_chunk(spec: str, rows: Sequence[dict[str, float]], timeout: float |
         except Exception as exc:  # noqa: BLE001 - the user's simulator: record, do not crash
             message = str(exc) if isinstance(exc, DoeflowError) else f"{type(exc).__name__}: {exc}"
             out.append({"error": message, "seconds": time.perf_counter() - t0})
+    if note and out:
+        out[0]["note"] = note  # said once by the driver, not once per point
     return out
 
 

@@ -48,6 +48,7 @@ class SimulationService:
     counts: dict[str, int] = field(default_factory=lambda: {"simulated": 0, "cached": 0, "failed": 0})
     failures: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)  # e.g. why a batch fell back to single points
 
     def run(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str) -> list[PointRecord]:
         """Simulate ``rows`` (full parameter dicts); records in the same order.
@@ -91,6 +92,9 @@ class SimulationService:
                 chunk = chunks[index]
                 records = []
                 for (key, row), result in zip(chunk, results):
+                    note = result.get("note")
+                    if note:
+                        self._note(f"{stage}: {note}")
                     error = result.get("error")
                     records.append(PointRecord(key, row, result.get("metrics"), error, float(result.get("seconds", 0.0))))
                     if error:
@@ -104,6 +108,14 @@ class SimulationService:
         finally:
             if bar is not None:
                 bar.close()
+
+    def _note(self, message: str) -> None:
+        """Say ``message`` once: on stderr now, and in the results' warnings."""
+        generic = message.split(" (", 1)[0]
+        if any(n.split(" (", 1)[0] == generic for n in self.notes):
+            return
+        self.notes.append(message)
+        print(f"doeflow: warning: {message}", file=sys.stderr)
 
     @staticmethod
     def frame(records: Sequence[PointRecord], metric_names: Sequence[str] | None = None) -> pd.DataFrame:

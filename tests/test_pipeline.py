@@ -291,6 +291,11 @@ def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):
 
 
 def test_a_point_that_hangs_times_out_and_is_recorded(workdir):
+    import threading
+
+    from tests.conftest import descendants
+
+    threads_before = threading.active_count()
     text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:sluggish")
     text = text.replace("seed = 5", 'seed = 5\non_error = "skip"\ntimeout = 0.5')
     text = text.replace("[optimizer.direct]\nmaxiter = 60", "[optimizer.direct]\nenabled = false\nmaxiter = 60")
@@ -303,6 +308,21 @@ def test_a_point_that_hangs_times_out_and_is_recorded(workdir):
     timed_out = design[design["error"].str.contains("no result within 0.5 s")]
     assert len(timed_out) == results["doe"]["n_failed"] > 0
     assert (timed_out["x1"] > 8).all() and (design[design["error"] == ""]["x1"] <= 8).all()
+    # The hung points were stopped, not left running (in a thread or a process).
+    assert threading.active_count() <= threads_before
+    assert not descendants(os.getpid(), include_helpers=False)
+
+
+def test_a_failed_batch_says_once_why_it_falls_back_to_single_points():
+    from doeflow.pipelines.executors import simulate_chunk, simulator_spec
+
+    spec = simulator_spec("python:tests.toy_models:flaky", {})
+    rows = [{"x1": 1.0, "x2": 2.0}, {"x1": 9.0, "x2": 2.0}, {"x1": 2.0, "x2": 3.0}]
+    out = simulate_chunk(spec, rows)
+    assert "error" in out[1] and "solver diverged" in out[1]["error"]
+    assert "metrics" in out[0] and "metrics" in out[2]
+    notes = [r["note"] for r in out if "note" in r]
+    assert len(notes) == 1 and "one at a time" in notes[0] and "solver diverged" in notes[0]
 
 
 def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):

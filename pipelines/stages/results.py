@@ -43,7 +43,7 @@ class ResultsStage(Stage):
         study, info = ctx.study, ctx.run
         design, holdout = inputs["design"].design, inputs["design"].holdout
         sim, fit, compare, sweep = inputs["simulate"], inputs["fit"], inputs["compare"], inputs.get("sweep")
-        warnings = list(ctx.notes)
+        warnings = list(ctx.notes) + (list(ctx.service.notes) if ctx.service is not None else [])
         for name in _WARNING_STAGES:
             if inputs.get(name) is not None:
                 warnings += list(inputs[name].warnings)
