@@ -11,7 +11,7 @@ Forms
 ``quadratic``
     ``1, x_i, x_i^2, x_i x_j`` (the full second-order model: 15 terms for 4 factors).
 ``interaction``
-    The source's form (REFERENCE.md section 4): ``1, x_i, x_i^2`` for every factor and,
+    The source's form (docs/flagship.md): ``1, x_i, x_i^2`` for every factor and,
     for each pair among the interacting factors, ``x_i x_j, x_i x_j^2, x_i^2 x_j,
     x_i^2 x_j^2`` (21 terms for 4 factors with k, c, b interacting and kt not).
 """

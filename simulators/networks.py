@@ -13,7 +13,7 @@ children to any depth.  Every network yields
 * a realisation into a :class:`~simulators.mechanics.ModelBuilder` with an internal
   coordinate for every node a series connection creates.
 
-Named layouts (REFERENCE.md section 1) are just networks in :data:`LAYOUTS`.
+Named layouts (docs/models.md) are just networks in :data:`LAYOUTS`.
 """
 
 from __future__ import annotations
@@ -190,7 +190,7 @@ class Parallel(_Composite):
 _LEAVES = {"spring": Spring, "damper": Damper, "inerter": Inerter}
 _COMPOSITES = {"series": Series, "parallel": Parallel}
 
-#: The layouts of REFERENCE.md section 1.
+#: The layouts of docs/models.md.
 LAYOUTS: dict[str, Network] = {
     "base": Parallel((Spring("k"), Damper("c"))),
     "parallel": Parallel((Spring("k"), Damper("c"), Inerter("b"))),

@@ -4,7 +4,7 @@ Both models assemble their mass, damping and stiffness matrices from the strut n
 (:mod:`simulators.networks`) through one general realisation, then share the batched
 kernel (:mod:`simulators.kernel`) for time metrics and H2 indices.
 
-Quarter-car (REFERENCE.md section 2)::
+Quarter-car (docs/models.md)::
 
     ms zs'' = F_strut,   mu zu'' = -F_strut + kt (zr - zu)
 
@@ -466,7 +466,7 @@ class HalfCar(LinearVehicle):
                 sides.append(make_road(value, name[key], Step()))
             return tuple(sides)
         if road is None:
-            return (None, Step())  # REFERENCE.md section 3: right-side step, left flat
+            return (None, Step())  # docs/models.md: right-side step, left flat
         side = "right"
         if isinstance(road, Mapping):
             data = dict(road)

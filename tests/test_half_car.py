@@ -1,4 +1,4 @@
-"""Half-car roll model against a hand-written model and REFERENCE.md section 3 and 5."""
+"""Half-car roll model against a hand-written model and docs/models.md and 5."""
 
 from __future__ import annotations
 
@@ -66,7 +66,7 @@ def test_matches_the_hand_written_model(b):
 
 
 def test_reference_roll_values_for_a_right_step():
-    # REFERENCE.md section 5: a 0.1 m right step gives 0.1405 -> 0.1327 rad (5.6 %).
+    # docs/flagship.md: a 0.1 m right step gives 0.1405 -> 0.1327 rad (5.6 %).
     base = HalfCar(layout="base").simulate({"b": 0.0}).metrics["peak_roll"]
     parallel = HalfCar(layout="parallel").simulate({}).metrics["peak_roll"]
     assert base == pytest.approx(0.1405, abs=5e-4)

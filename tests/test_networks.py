@@ -1,6 +1,6 @@
 """Strut-network algebra, passivity and realisation.
 
-Oracles: admittances derived by hand from the element laws (REFERENCE.md section 1) and
+Oracles: admittances derived by hand from the element laws (docs/models.md) and
 the source's Eq. 3-9, evaluated independently of the state-space realisation.
 """
 

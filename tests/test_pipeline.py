@@ -90,7 +90,7 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
         # the stroke constraint: within the range the L27 runs saw
         lo, hi = results["doe_range"]["rms_suspension_deflection"]
         assert lo * (1 - 0.01) <= d["metrics"]["rms_suspension_deflection"] <= hi * (1 + 0.01)
-    # The parallel inerter beats the base on ride (REFERENCE.md: about +10.6 %), the
+    # The parallel inerter beats the base on ride (docs/flagship.md: about +10.6 %), the
     # optimum beats the parallel layout; the direct optimum is at least as good.
     base = designs["base"]["metrics"]["rms_zs"]
     assert designs["parallel"]["improvement_vs_base"]["rms_zs"] == pytest.approx(10.6, abs=1.5)

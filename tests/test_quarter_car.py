@@ -4,7 +4,7 @@
   built in the test from the element laws, not from doeflow's realisation;
 * SciPy's ``lsim`` (first- and zero-order hold) and ``quad``;
 * closed-form solutions (a single mass on a spring, static equilibrium, steady-state sine);
-* the published relative results of REFERENCE.md section 5.
+* the published relative results of docs/flagship.md.
 """
 
 from __future__ import annotations
@@ -222,7 +222,7 @@ def test_h2_agrees_with_a_long_iso_random_road_simulation():
 
 
 def test_parallel_against_base_under_the_default_bump():
-    # REFERENCE.md: +10.6 % RMS(zs) and -36.1 % RMS(zt) from an independent computation
+    # docs/flagship.md: +10.6 % RMS(zs) and -36.1 % RMS(zt) from an independent computation
     # (the source reports 10.32 % and -33.06 % with its unstated bump).
     base = QuarterCar(layout="base").simulate({"b": 0.0}).metrics
     parallel = QuarterCar(layout="parallel").simulate({}).metrics
@@ -236,7 +236,7 @@ def test_parallel_against_base_under_the_default_bump():
 
 def test_parallel_car_inerter_force_and_constraint_scale():
     metrics = QuarterCar().simulate({}).metrics
-    # REFERENCE.md: the true RMS inerter force of the parallel car is about 160 N, and
+    # docs/flagship.md: the true RMS inerter force of the parallel car is about 160 N, and
     # RMS suspension deflections are about 0.004-0.007 m (not the source's 0.0223-0.0474).
     assert 140 < metrics["rms_inerter_force"] < 190
     assert 0.004 < metrics["rms_suspension_deflection"] < 0.007
@@ -246,7 +246,7 @@ def test_series_layout_is_stable_but_lightly_damped():
     result = QuarterCar(layout="series").simulate({})
     assert result.stable is True
     slowest = max(p.real for p in result.poles)
-    assert slowest == pytest.approx(-1.06, abs=0.01)  # REFERENCE.md section 5
+    assert slowest == pytest.approx(-1.06, abs=0.01)  # docs/flagship.md
     assert len(result.poles) == 6
     assert any("lightly damped" in note for note in result.notes)
     # Conjugate pairs are both listed.

@@ -28,7 +28,7 @@ def test_every_shipped_study_validates(path, capsys):
 
 
 def test_half_car_l27_reproduces_the_source_range_of_peak_body_displacement():
-    # REFERENCE.md section 3: a 0.1 m right step reproduces the source's range of peak z2
+    # docs/models.md: a 0.1 m right step reproduces the source's range of peak z2
     # over its L27 runs, 0.0641 - 0.0755 m (Eq. 6-15, 6-16; Table 6-11 bounds).
     space = DesignSpace.from_bounds({"k": (20000, 28000), "c": (1000, 1400), "b": (10, 30), "kt": (60000, 80000)})
     design = make_design(space, "L27", model=PolynomialModel("interaction", 4, (0, 1, 2)))
@@ -42,7 +42,7 @@ def test_half_car_study_end_to_end(workdir):
     assert main(["run", str(ROOT / "studies" / "half_car_roll.toml"), "--quiet", "--no-report"]) == 0
     results = json.loads((workdir / "doeflow-out" / "half_car_roll" / "results.json").read_text())
     designs = results["designs"]
-    # REFERENCE.md: parallel vs base is 0.1405 -> 0.1327 rad (5.6 %), not the source's 14 %.
+    # docs/flagship.md: parallel vs base is 0.1405 -> 0.1327 rad (5.6 %), not the source's 14 %.
     assert designs["base"]["metrics"]["peak_roll"] == pytest.approx(0.1405, abs=5e-4)
     assert designs["parallel"]["improvement_vs_base"]["peak_roll"] == pytest.approx(5.6, abs=0.2)
     optimum = designs["optimal-peak_roll"]
