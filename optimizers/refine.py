@@ -9,9 +9,16 @@ These work with callables, not with a simulator type: ``simulate(points) -> metr
   of the objective or a constraint response exceeds the tolerance, add the confirmed
   point and a few space-filling points in a box around it, refit locally, re-optimise.
   The refit is a moving least-squares one: iteration ``k`` weights each point by
-  ``exp(-d^2 / 2 r_k^2)`` (``d`` its coded distance to the last optimum, ``r_k`` halving
-  each iteration, floor ``1e-3`` so every term stays estimable), which is what makes a
-  polynomial accurate where it matters.  Every iteration is recorded with its error.
+  ``exp(-d^2 / 2 r_k^2)`` (``d`` its coded distance to the trust centre, floor ``1e-3`` so
+  every term stays estimable), which is what makes a polynomial accurate where it matters.
+  The trust radius ``r_k`` follows the ratio of actual to predicted improvement of the
+  objective, ``rho = (f(c) - f(x)) / (m(c) - m(x))`` between the centre ``c`` and the new
+  optimum ``x`` (``f`` simulated, ``m`` the local model).  ``rho < 0.25`` rejects the step (the
+  centre stays) and halves the radius.  An accepted step moves the centre; the radius
+  doubles (up to the first radius) when the model predicted the change well
+  (``|rho - 1| <= 0.25``) and halves when it did not (the refinement is after an accurate
+  model, and a model that under-predicts a gain is as inaccurate as one that over-predicts
+  it).  Every iteration is recorded with its error, ratio, radius and verdict.
 * :func:`direct_optimize`: the constrained optimum of the simulator itself (finite
   differences in one batch per gradient), the comparison users ask for, with its cost in
   simulations.
@@ -110,6 +117,9 @@ class RefinementStep:
     error: float  # largest relative error over the checked responses
     n_points: int  # design points the surrogates were fitted on
     success: bool
+    ratio: float | None = None  # actual / predicted improvement from the trust centre
+    radius: float | None = None  # trust radius the step was taken in (coded units)
+    accepted: bool = True
 
 
 @dataclass(frozen=True)
@@ -155,6 +165,7 @@ def refine(
     seed: int = 0,
     optimize_options: Mapping[str, Any] | None = None,
     scales: Mapping[str, float] | None = None,
+    objective_of: Callable[[Mapping[str, float]], float] | None = None,
 ) -> Refinement:
     """Optimise on surrogates, confirm, and refine until the confirmation error is small.
 
@@ -175,13 +186,18 @@ def refine(
     scales : mapping, optional
         Each checked response's scale (its range over the design): the confirmation error
         and ``tolerance`` are measured on it, never on the value itself.
+    objective_of : callable, optional
+        The minimised objective from simulated metrics (default ``metrics[check[0]]``; the
+        pipeline negates it for ``sense = "max"``), for the trust-region ratio.
     """
     options = dict(optimize_options or {})
+    objective_of = objective_of or (lambda metrics: float(metrics[check[0]]))
     X, Y = X.reset_index(drop=True), Y.reset_index(drop=True)
     steps: list[RefinementStep] = []
     center: np.ndarray | None = None
+    center_value = None  # the simulated objective at the trust centre
+    trust = radius
     for iteration in range(max_iter + 1):
-        trust = radius * 0.5 ** max(iteration - 1, 0)
         weights = None
         if center is not None:
             distance = np.linalg.norm(space.to_coded(X) - center, axis=1)
@@ -191,13 +207,23 @@ def refine(
         result = minimize(problem, doe_points=X, seed=seed + iteration, **options)
         confirmation = confirm(result.x, models, simulate, check, scales)
         error = confirmation.max_error
+        value = objective_of(confirmation.simulated)
+        ratio, accepted, step_radius = None, True, (trust if center is not None else None)
+        if center is not None:
+            predicted_drop = float(problem.objective.values(center[None, :])[0] - result.fun)
+            actual_drop = center_value - value
+            floor = 1e-12 * max(abs(center_value), abs(value), 1e-300)
+            ratio = actual_drop / predicted_drop if abs(predicted_drop) > floor else (1.0 if abs(actual_drop) <= floor else 0.0)
+            accepted = ratio >= 0.25
         steps.append(RefinementStep(iteration, result.x, confirmation.predicted, confirmation.simulated,
-                                    error, len(X), result.success))
+                                    error, len(X), result.success, ratio, step_radius, accepted))
         if error <= tolerance or iteration == max_iter:
             break
-        center = np.array(result.x_coded)
-        next_trust = radius * 0.5 ** iteration
-        new = pd.concat([pd.DataFrame([result.x]), _local_points(space, center, next_trust, n_local, seed + 101 * iteration)],
+        if ratio is not None:
+            trust = min(2.0 * trust, radius) if accepted and abs(ratio - 1.0) <= 0.25 else 0.5 * trust
+        if center is None or accepted:
+            center, center_value = np.array(result.x_coded), value
+        new = pd.concat([pd.DataFrame([result.x]), _local_points(space, center, trust, n_local, seed + 101 * iteration)],
                         ignore_index=True)[list(space.names)]
         metrics = pd.concat([pd.DataFrame([confirmation.simulated]),
                              simulate(new.iloc[1:].reset_index(drop=True))], ignore_index=True)
@@ -205,11 +231,11 @@ def refine(
         X = pd.concat([X, new[usable]], ignore_index=True)
         Y = pd.concat([Y, metrics[usable][Y.columns]], ignore_index=True)
     converged = steps[-1].error <= tolerance
+    of = "of each response's range" if scales else "of the simulated value's size"
     message = (
-        f"confirmed within {100 * tolerance:g} % of each response's range after {len(steps) - 1} "
-        "refinement iteration(s)"
+        f"confirmed within {100 * tolerance:g} % {of} after {len(steps) - 1} refinement iteration(s)"
         if converged
-        else f"confirmation error {100 * steps[-1].error:.3g} % of the response's range still above "
+        else f"confirmation error {100 * steps[-1].error:.3g} % ({of}) still above "
              f"{100 * tolerance:g} % after {len(steps) - 1} iteration(s)"
     )
     return Refinement(tuple(steps), converged, result, models, X, Y, message, confirmation)

@@ -338,20 +338,58 @@ def reduce_to_state_space(
     _, group_of = np.unique(keys, axis=0, return_inverse=True)
     groups = []
     for g in range(int(group_of.max()) + 1):
-        idx = np.flatnonzero(group_of == g)
-        ss = _reduce_group(model, M[idx], C[idx], K[idx], F[idx], Lx[idx], Lv[idx], La[idx], Lu[idx])
-        groups.append((idx, ss))
+        pending = np.flatnonzero(group_of == g)
+        # The split is taken from the group's first design and checked on every other:
+        # designs whose blocks do not match (a cancellation the zero pattern cannot see)
+        # form a group of their own.
+        while pending.size:
+            split = coordinate_split(M[pending[0]], C[pending[0]], K[pending[0]])
+            ok = split_holds(split, M[pending], C[pending], K[pending])
+            idx = pending[ok]
+            ss = _reduce_group(model, M[idx], C[idx], K[idx], F[idx], Lx[idx], Lv[idx], La[idx], Lu[idx], split)
+            groups.append((idx, ss))
+            pending = pending[~ok]
     return groups
 
 
-def _reduce_group(model, M, C, K, F, Lx, Lv, La, Lu) -> StateSpaceBatch:
+def coordinate_split(M: np.ndarray, C: np.ndarray, K: np.ndarray):
+    """``(Ta, Tb, Tc, Td)``: inertial, damped massless, elastic massless and disconnected coordinates."""
+    n = M.shape[0]
+    Ta, rest = _split(M, np.eye(n))
+    Tb, rest = _split(C, rest)
+    Tc, Td = _split(K, rest)
+    return Ta, Tb, Tc, Td
+
+
+def split_holds(split, M: np.ndarray, C: np.ndarray, K: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
+    """Per design, whether ``split`` (from :func:`coordinate_split`) is the design's own.
+
+    Each matrix must vanish on the coordinates below its level (M outside ``Ta``, C on
+    ``Tc`` and ``Td``, K on ``Td``) and be non-singular on its own block.
+    """
+    Ta, Tb, Tc, Td = split
+    N = M.shape[0]
+    ok = np.ones(N, dtype=bool)
+
+    def block(A, T, U=None):
+        U = T if U is None else U
+        return np.swapaxes(T, 0, 1)[None] @ A @ U[None]
+
+    for A, own, below in ((M, Ta, np.concatenate([Tb, Tc, Td], axis=1)), (C, Tb, np.concatenate([Tc, Td], axis=1)),
+                          (K, Tc, Td)):
+        scale = np.maximum(np.abs(A).reshape(N, -1).max(axis=1), 1e-300)
+        if below.shape[1]:
+            ok &= np.abs(block(A, below)).reshape(N, -1).max(axis=1) <= rtol * scale * 1e2
+        if own.shape[1]:
+            w = np.linalg.eigvalsh(0.5 * (block(A, own) + np.swapaxes(block(A, own), 1, 2)))
+            ok &= w[:, 0] > rtol * np.maximum(w[:, -1], 1e-300)
+    return ok
+
+
+def _reduce_group(model, M, C, K, F, Lx, Lv, La, Lu, split) -> StateSpaceBatch:
     N, n, _ = M.shape
     m = F.shape[2]
-    # Coordinate split from one representative design; valid for the whole group because
-    # null spaces of sums of PSD element matrices depend only on which elements are zero.
-    Ta, rest = _split(M[0], np.eye(n))
-    Tb, rest = _split(C[0], rest)
-    Tc, _dropped = _split(K[0], rest)
+    Ta, Tb, Tc, _dropped = split
     na, nb, nc = Ta.shape[1], Tb.shape[1], Tc.shape[1]
     if na == 0:
         raise SimulationError("the mechanical model has no inertia")

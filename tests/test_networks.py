@@ -182,3 +182,19 @@ def test_numeric_leaves_and_leaf_parameters_join_the_model():
         car.simulate({})  # c2 has no default
     with pytest.raises(ConfigError, match="unknown parameter"):
         car.simulate({"c2": 100.0, "c3": 1.0})
+
+
+def test_the_coordinate_split_is_checked_on_every_design_of_a_group():
+    # Two designs whose zero patterns agree but whose matrices do not: the second has mass
+    # on the coordinate the first treats as massless.  The first design's split must not be
+    # applied to it.
+    from doeflow.simulators.mechanics import coordinate_split, split_holds
+
+    M = np.array([np.diag([2.0, 0.0]), np.diag([2.0, 0.5])])
+    C = np.array([[[1.0, -1.0], [-1.0, 1.0]]] * 2)
+    K = np.array([np.diag([1.0, 3.0])] * 2)
+    split = coordinate_split(M[0], C[0], K[0])
+    assert [t.shape[1] for t in split] == [1, 1, 0, 0]
+    np.testing.assert_array_equal(split_holds(split, M, C, K), [True, False])
+    own = coordinate_split(M[1], C[1], K[1])
+    assert [t.shape[1] for t in own] == [2, 0, 0, 0] and split_holds(own, M[1:], C[1:], K[1:]).all()

@@ -443,3 +443,44 @@ def test_finite_differences_on_the_simulator_keep_the_slope_at_a_bound(u0, expec
     grad = response.gradients(np.array([[u0, 0.2]]))[0]
     assert grad[0] == pytest.approx(expected, rel=1e-7)
     assert grad[1] == pytest.approx(1.0, rel=1e-7)
+
+
+def test_refinement_rejects_a_step_the_simulator_does_not_confirm():
+    # Iteration 0's model puts the optimum at x = 0.5; iteration 1's model promises a drop
+    # of 1 by moving to x = -0.5, where the simulator is worse.  The ratio of actual to
+    # predicted improvement is -1: the step is rejected, the centre stays at 0.5 and the
+    # trust radius halves (the old rule halved it whatever happened and moved on).
+    space = DesignSpace((Factor("x", -1.0, 1.0), Factor("y", -1.0, 1.0)))
+    X = make_design(space, "full-factorial", levels=3).points
+
+    def simulate(points):
+        return pd.DataFrame({"f": (points["x"].to_numpy() - 0.5) ** 2 + 1.0})
+
+    class Model:
+        def __init__(self, fn):
+            self.fn = fn
+
+        def predict(self, frame):
+            return self.fn(np.asarray(frame["x"], dtype=float))
+
+    shapes = [lambda x: (x - 0.5) ** 2, lambda x: (x + 0.5) ** 2 - 5.0, lambda x: (x - 0.5) ** 2 + 1.0]
+    fits = []
+
+    def fit(X_, Y_, weights):
+        fits.append(len(X_))
+        return {"f": Model(shapes[min(len(fits) - 1, 2)])}
+
+    def problem_for(models):
+        m = models["f"]
+        return Problem(space, FunctionResponse("f", lambda U: m.fn(natural(space)(U)[:, 0])))
+
+    out = refine(space, X, simulate(X), fit, problem_for, simulate, ["f"], tolerance=1e-6, max_iter=2,
+                 n_local=3, radius=0.5, scales={"f": 2.25})
+    first, second, third = out.steps
+    assert first.x["x"] == pytest.approx(0.5, abs=1e-3)
+    assert second.x["x"] == pytest.approx(-0.5, abs=1e-3)
+    assert second.ratio == pytest.approx(-1.0, abs=1e-3) and not second.accepted and second.radius == 0.5
+    assert third.radius == 0.25
+    # The points added after the rejected step surround the kept centre (x = 0.5), not x = -0.5.
+    added = out.X.iloc[fits[1] + 1:fits[2]]
+    assert (added["x"] - 0.5).abs().max() <= 0.25 + 1e-9

@@ -89,6 +89,8 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
             tolerance=opt.refine.tolerance, max_iter=opt.refine.max_iter if opt.refine.enabled else 0,
             n_local=opt.refine.n_local, radius=opt.refine.radius, seed=study.study.seed, optimize_options=options,
             scales=fit.scales,
+            objective_of=(lambda m, r=objective.response, sign=(1.0 if objective.sense == "min" else -1.0):
+                          sign * float(m[r])),
         )
     except (SimulationError, StudyError) as exc:
         if not ctx.skipping:
@@ -143,7 +145,8 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
             "tolerance": opt.refine.tolerance, "points_added": refinement.n_added,
             "iterations": [
                 {"iteration": s.iteration, "x": s.x, "predicted": s.predicted, "simulated": s.simulated,
-                 "error": s.error, "n_points": s.n_points} for s in refinement.steps
+                 "error": s.error, "n_points": s.n_points, "ratio": s.ratio, "radius": s.radius,
+                 "accepted": s.accepted} for s in refinement.steps
             ],
         },
     }
