@@ -296,6 +296,7 @@ def test_a_point_that_hangs_times_out_and_is_recorded(workdir):
     from tests.conftest import descendants
 
     threads_before = threading.active_count()
+    processes_before = set(descendants(os.getpid(), include_helpers=False))
     text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:sluggish")
     text = text.replace("seed = 5", 'seed = 5\non_error = "skip"\ntimeout = 0.5')
     text = text.replace("[optimizer.direct]\nmaxiter = 60", "[optimizer.direct]\nenabled = false\nmaxiter = 60")
@@ -310,7 +311,7 @@ def test_a_point_that_hangs_times_out_and_is_recorded(workdir):
     assert (timed_out["x1"] > 8).all() and (design[design["error"] == ""]["x1"] <= 8).all()
     # The hung points were stopped, not left running (in a thread or a process).
     assert threading.active_count() <= threads_before
-    assert not descendants(os.getpid(), include_helpers=False)
+    assert not set(descendants(os.getpid(), include_helpers=False)) - processes_before
 
 
 def test_a_failed_batch_says_once_why_it_falls_back_to_single_points():

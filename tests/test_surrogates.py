@@ -261,3 +261,20 @@ def test_unknown_interaction_feature_is_refused():
     X = make_design(SPACE, "lhs", n=30, seed=19).points
     with pytest.raises(ValueError, match="unknown feature 'damping'"):
         QuadraticSurrogate(form="interaction", interaction_features=["k", "damping"]).fit(X, np.ones(30))
+
+
+def test_leverages_come_from_the_same_rank_as_the_fit():
+    # A nearly collinear model matrix (condition ~1e10): the hat matrix from pinv(X'X)
+    # squares the condition number and disagrees with the rank the fit uses; the QR core
+    # gives leverages whose sum (the trace of the hat matrix) is exactly that rank.
+    from doeflow.doe.polynomial import qr_fit
+
+    rng = np.random.default_rng(3)
+    base = rng.normal(size=(30, 4))
+    X = np.column_stack([base, base[:, 0] + 1e-10 * rng.normal(size=30)])
+    fit = qr_fit(X)
+    assert fit.rank == np.linalg.matrix_rank(X)
+    assert fit.leverage.sum() == pytest.approx(fit.rank, abs=1e-9)
+    assert np.all((fit.leverage >= -1e-12) & (fit.leverage <= 1 + 1e-12))
+    gram_hat = np.einsum("ij,jk,ik->i", X, np.linalg.pinv(X.T @ X), X)
+    assert abs(gram_hat.sum() - fit.rank) > 1e-3  # the old computation, for contrast
