@@ -317,3 +317,7 @@ class BoxBehnken(Generator):
         if isinstance(center, bool) or not isinstance(center, int) or center < 1:
             raise ConfigError(f"{self.path('center')}: must be an integer >= 1")
         return np.asarray(pyDOE3.bbdesign(self.n_factors, center=center), dtype=float)
+
+
+#: ``bbd``, the usual abbreviation, is the same generator.
+GENERATORS["bbd"] = BoxBehnken

@@ -32,6 +32,7 @@ def _run_parser(sub) -> None:
     p.add_argument("--workers", type=int, help="worker processes (process, dask)")
     p.add_argument("--dask-address", help="address of an existing Dask scheduler")
     p.add_argument("--resume", action="store_true", help="continue the run in --out, reusing finished points")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier run's output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars and no summary (only run id and paths)")
     p.add_argument("--no-report", action="store_true", help="skip the HTML report")
 
@@ -42,9 +43,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from doeflow.pipelines.config import load_study
     from doeflow.pipelines.executors import EXECUTORS
-    from doeflow.pipelines.study import RunOptions, run_study
+    from doeflow.pipelines.study import RunOptions, default_out_dir, run_study
 
     study = load_study(args.study)
+    if args.overwrite and args.resume:
+        raise ConfigError("--overwrite: cannot be combined with --resume (one continues the earlier run, "
+                          "the other replaces it)")
     if args.executor not in EXECUTORS:
         from doeflow.registry import unknown_choice
 
@@ -59,6 +63,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         report=not args.no_report,
     )
+    if args.overwrite:
+        _remove_earlier_run(options.out_dir or default_out_dir(study))
     outcome = run_study(study, options)
     if args.quiet:
         print(f"MLflow run {outcome.run.run_id}")
@@ -67,6 +73,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         print(outcome.summary)
     return 0
+
+
+def _remove_earlier_run(folder) -> None:
+    """Delete an earlier run's output folder for ``--overwrite`` (only one doeflow made)."""
+    import shutil
+    from pathlib import Path
+
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    if not ((folder / ".doeflow").is_dir() or (folder / "results.json").is_file()):
+        raise ConfigError(f"--overwrite: {folder} is not a doeflow output folder; remove it by hand or choose "
+                          "another --out")
+    shutil.rmtree(folder)
 
 
 def _validate_parser(sub) -> None:

@@ -47,6 +47,12 @@ def _cli_simulator(args: argparse.Namespace):
         study = load_study(args.study)
         simulator = study.simulator.build(**_flag_settings(args, road_sets))
         fixed = dict(study.simulator.params)
+        # Factors not given with --set take the middle of their range (said in the notes).
+        given = {item.partition("=")[0].strip() for item in args.sets}
+        for factor in study.space.factors:
+            if factor.name not in given:
+                fixed[factor.name] = factor.center
+                args.midrange = getattr(args, "midrange", []) + [f"{factor.name} = {factor.center:g}"]
         return simulator, fixed
     if not args.model:
         raise ConfigError("simulate: give MODEL (quarter-car, half-car, python:pkg.module:function) or --study FILE")
@@ -92,7 +98,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "metrics": result.metrics,
         "poles": [p.to_dict() for p in result.poles] if result.poles is not None else [],
         "stable": result.stable,
-        "notes": list(result.notes),
+        "notes": list(result.notes) + ([
+            "factors not given with --set took the middle of their study range: " + ", ".join(args.midrange)]
+            if getattr(args, "midrange", None) else []),
     }
     if args.json:
         print(json.dumps(to_jsonable(payload, infinity="text"), indent=2, allow_nan=False))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,6 +120,12 @@ def parse_study(text: str, path: str | None = None) -> Study:
     except tomllib.TOMLDecodeError as exc:
         where = f"{path}: " if path else ""
         raise ConfigError(f"{where}malformed TOML: {exc}") from None
+    if path is not None:
+        # python: models next to the study file import without PYTHONPATH (appended, so a
+        # file there never shadows an installed package); forked workers inherit it.
+        folder = str(Path(path).resolve().parent)
+        if folder not in sys.path:
+            sys.path.append(folder)
     file = from_mapping(StudyFile, data, "")
     simulator = file.simulator.build()
     specs = simulator.parameters

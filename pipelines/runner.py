@@ -252,7 +252,7 @@ class StudyRunner:
             start = time.perf_counter()
             output = design_stage.run(ctx, {})
             design = _Persisted(keys[design_stage.name], output, time.perf_counter() - start,
-                                {"simulated": 0, "cached": 0, "failed": 0}, [])
+                                {"simulated": 0, "cached": 0, "reused": 0, "failed": 0}, [])
         executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
         notes: list[str] = []
         start = time.perf_counter()

@@ -45,7 +45,9 @@ class SimulationService:
     on_error: str = "stop"
     timeout: float | None = None
     progress: bool = False
-    counts: dict[str, int] = field(default_factory=lambda: {"simulated": 0, "cached": 0, "failed": 0})
+    #: ``cached``: points finished by an earlier attempt (a resume); ``reused``: points this
+    #: run had already simulated (an optimum confirmed twice, ...).
+    counts: dict[str, int] = field(default_factory=lambda: {"simulated": 0, "cached": 0, "reused": 0, "failed": 0})
     failures: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)  # e.g. why a batch fell back to single points
@@ -63,7 +65,9 @@ class SimulationService:
         for key, row in zip(keys, rows):
             if not self.store.finished(key) and key not in todo:
                 todo[key] = row
-        self.counts["cached"] += sum(1 for k in keys if self.store.finished(k))
+        earlier = sum(1 for k in keys if self.store.finished(k) and k in self._initial)
+        self.counts["cached"] += earlier
+        self.counts["reused"] += sum(1 for k in keys if self.store.finished(k)) - earlier
         if todo:
             self._simulate(variant, todo, stage)
         self.seconds += time.perf_counter() - start
@@ -108,6 +112,9 @@ class SimulationService:
         finally:
             if bar is not None:
                 bar.close()
+
+    def __post_init__(self) -> None:
+        self._initial = set(self.store.records)  # what earlier attempts left in the store
 
     def _note(self, message: str) -> None:
         """Say ``message`` once: on stderr now, and in the results' warnings."""

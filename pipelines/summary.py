@@ -39,7 +39,8 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
     if resumed_without_work:
         lines.append("resumed: every stage had finished and nothing changed; nothing was re-run or re-logged")
     sims = results.simulations
-    lines.append(f"simulations: {sims['simulated']} new, {sims['cached']} from the store, {sims['failed']} failed")
+    stored = f", {sims['cached']} from the store" if sims["cached"] else ""
+    lines.append(f"simulations: {sims['simulated']} new{stored}, {sims['failed']} failed")
     lines.append("surrogates (R^2 / Q^2 LOO / hold-out RMSE):")
     for response, kinds in results.surrogates.items():
         parts = [f"{kind} {_f(d.get('r2'), '.4f')} / {_f(d.get('q2_loo'), '.4f')} / {_f(d.get('rmse_holdout'), '.3g')}"

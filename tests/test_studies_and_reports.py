@@ -131,3 +131,47 @@ def test_browser_renders_the_report(branin_run):
         page.screenshot(path=str(out / "screenshot.png"), full_page=True)
         browser.close()
     assert not errors, errors
+
+
+@pytest.mark.slow
+def test_the_branin_example_finds_the_known_minimum_without_pythonpath(tmp_path):
+    # Run from another folder with no PYTHONPATH: the study file's folder is on the import
+    # path for its python: model.  Known answer (Dixon and Szegő): 0.397887 at (pi, 2.275).
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MLFLOW_TRACKING_URI")}
+    env["MLFLOW_DISABLE_TELEMETRY"] = "true"
+    done = subprocess.run([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(ROOT / "studies" / "branin.toml"),
+                           "--no-report"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "from the store" not in done.stdout  # a first run has nothing in the store
+    results = json.loads((tmp_path / "doeflow-out" / "branin" / "results.json").read_text())
+    optimum, direct = results["designs"]["optimal-branin"], results["designs"]["direct-branin"]
+    assert optimum["metrics"]["branin"] == pytest.approx(0.397887, abs=1e-3)
+    assert direct["metrics"]["branin"] == pytest.approx(0.397887, abs=1e-4)
+    assert optimum["params"]["x1"] == pytest.approx(3.14159, abs=0.05)
+
+
+def test_run_overwrite_replaces_an_earlier_run(workdir, capsys):
+    study = write_study(workdir, BRANIN_STUDY.replace("[optimizer.direct]\nmaxiter = 60", "[optimizer.direct]\nenabled = false\nmaxiter = 60"))
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    first = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())["mlflow"]["run_id"]
+    assert main(["run", str(study), "--quiet", "--no-report", "--overwrite"]) == 0
+    second = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
+    assert second["mlflow"]["run_id"] != first and second["simulations"]["cached"] == 0
+    assert main(["run", str(study), "--quiet", "--overwrite", "--resume"]) == 2
+    assert "cannot be combined with --resume" in capsys.readouterr().err
+    (workdir / "elsewhere").mkdir()
+    (workdir / "elsewhere" / "notes.txt").write_text("mine")
+    assert main(["run", str(study), "--quiet", "--overwrite", "--out", "elsewhere"]) == 2
+    assert (workdir / "elsewhere" / "notes.txt").exists()  # never deletes a folder doeflow did not make
+
+
+def test_simulate_with_a_study_fills_left_out_factors_with_mid_range_values(workdir, capsys):
+    study = write_study(workdir, BRANIN_STUDY)
+    assert main(["simulate", "--study", str(study), "--set", "x1=1.0", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["params"]["x1"] == 1.0 and payload["params"]["x2"] == 7.5  # x2 in [0, 15]
+    assert any("x2 = 7.5" in note and "middle" in note for note in payload["notes"])

@@ -47,11 +47,11 @@ class ResultsStage(Stage):
         for name in _WARNING_STAGES:
             if inputs.get(name) is not None:
                 warnings += list(inputs[name].warnings)
-        counts = {"simulated": 0, "cached": 0, "failed": 0}
+        counts = {"simulated": 0, "cached": 0, "reused": 0, "failed": 0}
         failures: list[dict[str, Any]] = []
         for record in inputs.get("_simulations", ()):
             for key in counts:
-                counts[key] += record["counts"][key]
+                counts[key] += record["counts"].get(key, 0)
             failures += record["failures"]
         results = StudyResults(
             study={"name": study.name, "description": study.study.description, "seed": study.study.seed,
