@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 from doeflow import __version__
 from doeflow.errors import ConfigError, DoeflowError
 from doeflow.pipelines.cli_common import COMMANDS, Parser, command
-from doeflow.pipelines.cli_tools import doe_parser, simulate_parser
+from doeflow.pipelines.cli_tools import doe_parser, inertance_parser, simulate_parser
 
 __all__ = ["main", "build_parser"]
 
@@ -211,6 +211,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 _PARSER_BUILDERS: list[Callable[[Any], None]] = [
     _run_parser, _validate_parser, simulate_parser, doe_parser, _report_parser, _ui_parser, _schema_parser,
+    inertance_parser,
 ]
 
 

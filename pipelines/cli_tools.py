@@ -11,7 +11,7 @@ from doeflow.errors import ConfigError
 from doeflow.pipelines.cli_common import assignments, command
 from doeflow.serialization import to_jsonable
 
-__all__ = ["simulate_parser", "doe_parser"]
+__all__ = ["simulate_parser", "doe_parser", "inertance_parser"]
 
 # ---------------------------------------------------------------------------- simulate
 
@@ -265,4 +265,33 @@ def cmd_doe(args: argparse.Namespace) -> int:
     else:
         print(info, file=sys.stderr)
         sys.stdout.write(table.to_csv(index=False))
+    return 0
+
+
+
+# ---------------------------------------------------------------------------- inertance
+
+
+def inertance_parser(sub) -> None:
+    p = sub.add_parser("inertance", help="the inertance a gear train, ball screw or hydraulic motor makes",
+                       description="Inertance b [kg] of a mechanism, SI units: gear (J, r1, r2, r3), "
+                       "screw (J, P), hydraulic (J, A, D).")
+    p.add_argument("kind", metavar="KIND", help="gear | screw | hydraulic")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE", help="a parameter")
+    p.add_argument("--json", action="store_true", help="print {kind, params, b}")
+
+
+@command("inertance")
+def cmd_inertance(args: argparse.Namespace) -> int:
+    from doeflow.simulators.inertance import INERTANCE_KINDS, inertance
+
+    params = assignments(args.sets, "--set")
+    b = inertance(args.kind, params)
+    if args.json:
+        print(json.dumps({"kind": args.kind, "params": params, "b": b}))
+    else:
+        spec = INERTANCE_KINDS[args.kind]
+        for name, meaning in spec.parameters.items():
+            print(f"  {name:<3} = {params[name]:<12g} {meaning}")
+        print(f"b = {b:.6g} kg")
     return 0
