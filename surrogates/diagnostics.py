@@ -17,6 +17,7 @@ import numpy as np
 from scipy import stats
 
 from doeflow.doe.polynomial import qr_fit
+from doeflow.surrogates.anova import ANOVA_TYPE, anova_table
 
 __all__ = ["CoefficientRow", "SurrogateDiagnostics", "diagnose", "fit_statistics", "polynomial_diagnostics"]
 
@@ -50,11 +51,18 @@ class SurrogateDiagnostics:
     saturated: bool = False
     coefficients: tuple[CoefficientRow, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
+    anova: tuple[dict, ...] | None = None  # polynomial surrogates (see doeflow.surrogates.anova)
+    anova_type: str | None = None
 
     def to_dict(self) -> dict:
         data = asdict(self)
         data["coefficients"] = [asdict(row) for row in self.coefficients]
         data["notes"] = list(self.notes)
+        if self.anova is None:
+            data.pop("anova")
+            data.pop("anova_type")
+        else:
+            data["anova"] = [dict(row) for row in self.anova]
         return data
 
 
@@ -133,6 +141,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         )
         if est.rank_ < p:
             notes.append(f"rank {est.rank_} < {p} terms: minimum-norm fit, coefficients not unique")
+    table = tuple(anova_table(design, est.powers_, list(est.term_names_), y, np.asarray(X, dtype=float)))
     return SurrogateDiagnostics(
         kind=getattr(est, "name", "quadratic"),
         n_samples=n,
@@ -150,4 +159,6 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         saturated=saturated,
         coefficients=rows,
         notes=tuple(notes),
+        anova=table,
+        anova_type=ANOVA_TYPE,
     )

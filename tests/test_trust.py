@@ -63,6 +63,9 @@ def test_an_optimum_of_zero_with_an_active_constraint_is_confirmed(workdir, caps
     assert check["satisfied"] and check["relative"] <= check["tolerance"]
     assert check["scale"] >= 1.0 and check["absolute"] < 1e-9
     assert (workdir / "doeflow-out" / "bowl" / "report.html").exists()
+    anova = {row["term"]: row for row in results["surrogates"]["f"]["quadratic"]["anova"]}
+    assert {"Model", "Residual", "Total"} <= set(anova) and "Type III" in results["surrogates"]["f"]["quadratic"]["anova_type"]
+    assert anova["Model"]["sum_sq"] == pytest.approx(anova["Total"]["sum_sq"], rel=1e-9)  # f is exactly quadratic
 
 
 def test_an_infeasible_optimum_names_the_worst_constraint_with_its_scale(workdir):
