@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -103,7 +104,11 @@ def _solve(prob, solver: str | None):
         if name not in cp.installed_solvers():
             continue
         try:
-            prob.solve(solver=name)
+            with warnings.catch_warnings():
+                # "Solution may be inaccurate" is the status optimal_inaccurate, which the
+                # certificate reports (with a ten times looser tolerance); not console noise.
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                prob.solve(solver=name)
         except cp.error.SolverError as exc:
             last = exc
             continue
