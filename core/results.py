@@ -73,8 +73,20 @@ class DesignResult:
         return cls(**{f.name: data.get(f.name) for f in dataclasses.fields(cls)})
 
 
+class _Record:
+    """Plain-data round trip of a flat frozen dataclass."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]):
+        return cls(**{f.name: data.get(f.name) for f in dataclasses.fields(cls) if f.name in data or
+                      f.default is dataclasses.MISSING})
+
+
 @dataclass(frozen=True)
-class SweepPoint:
+class SweepPoint(_Record):
     """One point of the alpha sweep, predicted on the surrogates and simulated."""
 
     alpha: float
@@ -86,16 +98,9 @@ class SweepPoint:
     duplicate_of: int | None
     error: str | None = None
 
-    def to_dict(self) -> dict[str, Any]:
-        return to_jsonable(dataclasses.asdict(self))
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> SweepPoint:
-        return cls(**{f.name: data.get(f.name) for f in dataclasses.fields(cls)})
-
 
 @dataclass(frozen=True)
-class ReferenceRow:
+class ReferenceRow(_Record):
     """A published number beside doeflow's (``[[reference]]`` in the study file)."""
 
     label: str
@@ -108,13 +113,6 @@ class ReferenceRow:
     doeflow: float | None
     difference: float | None
     infeasible: bool = False  # the design (or its baseline) is an optimum that found no feasible design
-
-    def to_dict(self) -> dict[str, Any]:
-        return to_jsonable(dataclasses.asdict(self))
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> ReferenceRow:
-        return cls(**{f.name: data.get(f.name) for f in dataclasses.fields(cls)})
 
 
 @dataclass(frozen=True)
