@@ -173,9 +173,11 @@ class StudyRunner:
         return RunState(self.study.name, self.study.digest, self.study.source)
 
     def _open_run(self, state: RunState, notes: list[str]) -> RunInfo:
+        description = self.study.study.description or f"doeflow study {self.study.name}"
         tags = {
             "doeflow.version": __version__,
             "doeflow.study": self.study.name,
+            "mlflow.note.content": description,
             **{f"version.{k}": v for k, v in _versions().items()},
         }
         if self.study.path:
@@ -201,7 +203,10 @@ class StudyRunner:
             notes.append(message)
             print(f"doeflow: {message}", file=sys.stderr)
         state.model_source = source
-        info = self.tracker.open(self.study.experiment, self.study.name, tags, resume_id)
+        # A readable name that differs between runs of the same study: name and start time.
+        run_name = f"{self.study.name} {time.strftime('%Y-%m-%d %H:%M:%S')}"
+        info = self.tracker.open(self.study.experiment, run_name, tags, resume_id)
+        self.tracker.describe_experiment(info.experiment_id, self.study.study.description)
         state.run_id, state.experiment_id, state.tracking_uri = info.run_id, info.experiment_id, info.tracking_uri
         state.status = "RUNNING"
         state.attempts.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "executor": self.options.executor})

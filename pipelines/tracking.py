@@ -67,6 +67,8 @@ class Tracker(Protocol):
               tags: Mapping[str, str]) -> str: ...
     def delete_children(self, parent: RunInfo) -> int: ...
     def children(self, parent: RunInfo) -> dict[str, str]: ...
+    def describe_experiment(self, experiment_id: str, description: str) -> None: ...
+    def log_datasets(self, run_id: str, tables: Mapping[str, tuple[pd.DataFrame, str]]) -> None: ...
     def delete_run(self, run_id: str) -> None: ...
     def close(self, run_id: str, status: str) -> None: ...
 
@@ -197,6 +199,28 @@ class MlflowTracker:
         self._call("set_terminated", self.client.set_terminated, run_id, "FINISHED")
         return run_id
 
+    def describe_experiment(self, experiment_id, description):
+        """Open on the runs table (MLflow's model-development kind) with the study's description."""
+        tags = {"mlflow.experimentKind": "custom_model_development"}
+        if description:
+            tags["mlflow.note.content"] = description
+        for key, value in tags.items():
+            self._call("set_experiment_tag", self.client.set_experiment_tag, experiment_id, key, value)
+
+    def log_datasets(self, run_id, tables):
+        """Each ``name -> (table, context)`` as an MLflow dataset input of the run."""
+        import mlflow.data
+        from mlflow.entities import DatasetInput, InputTag
+
+        inputs = []
+        for name, (table, context) in tables.items():
+            # Integer columns (the run number) as floats: MLflow warns about integers otherwise.
+            table = table.astype({c: float for c in table.columns if pd.api.types.is_integer_dtype(table[c])})
+            dataset = mlflow.data.from_pandas(table, name=name)
+            inputs.append(DatasetInput(dataset._to_mlflow_entity(), tags=[InputTag("mlflow.data.context", context)]))
+        if inputs:
+            self._call("log_inputs", self.client.log_inputs, run_id, datasets=inputs)
+
     def children(self, parent):
         """Child runs of ``parent`` by name (the first of each name)."""
         runs = self._call(
@@ -234,6 +258,7 @@ class _MemoryRun:
     metrics: dict[str, float] = field(default_factory=dict)
     tags: dict[str, str] = field(default_factory=dict)
     artifacts: list[str] = field(default_factory=list)
+    datasets: list[tuple[str, str, int]] = field(default_factory=list)
 
 
 class MemoryTracker:
@@ -243,6 +268,7 @@ class MemoryTracker:
         self.tracking_uri = "memory://"
         self.runs: dict[str, _MemoryRun] = {}
         self.experiments: dict[str, str] = {}
+        self.experiment_tags: dict[str, dict[str, str]] = {}
 
     def check(self) -> None:
         pass
@@ -288,6 +314,14 @@ class MemoryTracker:
         self.log_metrics(run_id, metrics)
         run.status = "FINISHED"
         return run_id
+
+    def describe_experiment(self, experiment_id, description):
+        self.experiment_tags.setdefault(experiment_id, {}).update(
+            {"mlflow.experimentKind": "custom_model_development", **({"mlflow.note.content": description}
+                                                                     if description else {})})
+
+    def log_datasets(self, run_id, tables):
+        self.runs[run_id].datasets.extend((name, context, len(table)) for name, (table, context) in tables.items())
 
     def children(self, parent):
         out: dict[str, str] = {}

@@ -112,27 +112,33 @@ class TrackStage(Stage):
                     t.log_artifact(run, fig, "figures")
         doe_table = pd.read_csv(out / "design.csv")
         t.log_table(run, doe_table.drop(columns=["error"]), "doe_points.json")
+        datasets = {"doe": (doe_table.drop(columns=["error"]), "training")}
+        if (out / "holdout.csv").exists():
+            datasets["holdout"] = (pd.read_csv(out / "holdout.csv").drop(columns=["error"]), "evaluation")
+        t.log_datasets(run, datasets)
         # Child runs: every compared design, optimum and sweep point, once per name per parent.
         wanted: dict[str, tuple[dict, dict, dict]] = {}
         for name, entry in results.designs.items():
             if not entry.params:
                 continue
             kind = "optimum" if name.startswith(("optimal-", "direct-")) else "design"
+            role = "direct" if name.startswith("direct-") else kind
             child_metrics = dict(entry.metrics or {})
             child_metrics.update({f"predicted.{k}": v for k, v in (entry.predicted or {}).items()})
             wanted[name] = ({**entry.params, "layout": entry.layout}, child_metrics,
-                            {"doeflow.kind": kind, "doeflow.design": name})
+                            {"doeflow.kind": kind, "doeflow.role": role, "doeflow.design": name})
         for point in results.alpha_sweep:
             child_metrics = dict(point.metrics or {})
             child_metrics.update({f"predicted.{k}": v for k, v in point.predicted.items()})
             wanted[f"alpha={point.alpha:.2f}"] = ({**point.params, "alpha": point.alpha}, child_metrics,
-                                                  {"doeflow.kind": "sweep"})
+                                                  {"doeflow.kind": "sweep", "doeflow.role": "sweep"})
         if study.tracking.point_runs:
             factor_names = list(ctx.space.names)
             for row in doe_table.to_dict("records"):
                 params_row = {k: row[k] for k in factor_names}
                 child_metrics = {k: v for k, v in row.items() if k not in factor_names and k not in ("run", "error")}
-                wanted[f"doe-{row['run']}"] = (params_row, child_metrics, {"doeflow.kind": "doe-point"})
+                wanted[f"doe-{row['run']}"] = (params_row, child_metrics,
+                                               {"doeflow.kind": "doe-point", "doeflow.role": "doe-point"})
         _sync_children(t, info, wanted)
         return TrackOutput(run, len(wanted))
 
