@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import time
 
-import pytest
 
 from doeflow.pipelines.cli import main
 from tests.conftest import write_study
