@@ -24,16 +24,20 @@ __all__ = ["GaussianProcessSurrogate", "GPOptions"]
 class GPOptions:
     """The Gaussian process: kernel and fitting."""
 
-    kernel: Literal["matern", "rbf"] = setting("matern", doc="ARD kernel: matern or rbf")
-    nu: float = setting(2.5, exclusive_minimum=0.0, doc="Matern smoothness: 0.5, 1.5 or 2.5")
+    kernel: Literal["auto", "matern", "rbf"] = setting(
+        "auto", doc="ARD kernel: auto (the lowest leave-one-out error of Matern 3/2, Matern 5/2 and RBF), matern or rbf")
+    nu: float | None = setting(None, exclusive_minimum=0.0,
+                               doc="Matern smoothness: 0.5, 1.5 or 2.5 (kernel = \"matern\" only; default 2.5)")
     noise: bool = setting(False, doc="fit a white-noise term (noisy simulators)")
     n_restarts_optimizer: int = setting(3, minimum=0, doc="restarts of the marginal-likelihood optimiser")
     alpha: float = setting(1e-10, exclusive_minimum=0.0, doc="jitter added to the kernel diagonal")
     max_points: int = setting(1000, minimum=2, doc="fit on a random subset of at most this many points (cost ~ n^3)")
 
     def __post_init__(self) -> None:
-        if self.kernel == "matern" and self.nu not in (0.5, 1.5, 2.5):
+        if self.nu is not None and self.nu not in (0.5, 1.5, 2.5):
             raise FieldError("nu", "must be 0.5, 1.5 or 2.5 for the Matern kernel (or use kernel = \"rbf\")")
+        if self.nu is not None and self.kernel != "matern":
+            raise FieldError("nu", f"applies only with kernel = \"matern\" (kernel is {self.kernel!r})")
 
 _NUS = (0.5, 1.5, 2.5, math.inf)
 
@@ -47,7 +51,10 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     Parameters
     ----------
-    kernel : {"matern", "rbf"}, default="matern"
+    kernel : {"matern", "rbf", "auto"}, default="matern"
+        ``auto`` fits the ARD Matern 3/2, Matern 5/2 and RBF kernels and keeps the one with
+        the smallest exact leave-one-out RMSE (``kernel_choice_``; every candidate's in
+        ``kernel_scores_``).
     nu : float, default=2.5
         Matern smoothness: 0.5, 1.5, 2.5 or inf (inf is the RBF).
     noise : bool, default=False
@@ -103,15 +110,20 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.input_bounds = input_bounds
         self.random_state = random_state
 
-    def _kernel(self, d: int):
-        if self.kernel not in ("matern", "rbf"):
-            raise ValueError(f"kernel: unknown value {self.kernel!r}; valid: matern, rbf")
-        if self.kernel == "matern" and self.nu not in _NUS:
-            raise ValueError(f"nu: must be one of 0.5, 1.5, 2.5, inf; got {self.nu!r}")
-        if self.kernel == "rbf" or self.nu == math.inf:
+    #: The candidates of ``kernel = "auto"``: (label, kernel, nu).
+    AUTO_CANDIDATES = (("matern-1.5", "matern", 1.5), ("matern-2.5", "matern", 2.5), ("rbf", "rbf", math.inf))
+
+    def _kernel(self, d: int, kernel: str | None = None, nu: float | None = None):
+        kernel = self.kernel if kernel is None else kernel
+        nu = self.nu if nu is None else nu
+        if kernel not in ("matern", "rbf"):
+            raise ValueError(f"kernel: unknown value {kernel!r}; valid: matern, rbf, auto")
+        if kernel == "matern" and nu not in _NUS:
+            raise ValueError(f"nu: must be one of 0.5, 1.5, 2.5, inf; got {nu!r}")
+        if kernel == "rbf" or nu == math.inf:
             base = RBF(length_scale=np.full(d, 0.5), length_scale_bounds=self.length_scale_bounds)
         else:
-            base = Matern(length_scale=np.full(d, 0.5), length_scale_bounds=self.length_scale_bounds, nu=self.nu)
+            base = Matern(length_scale=np.full(d, 0.5), length_scale_bounds=self.length_scale_bounds, nu=nu)
         k = ConstantKernel(1.0, self.constant_bounds) * base
         if self.noise:
             k = k + WhiteKernel(self.noise_level, self.noise_level_bounds)
@@ -133,16 +145,36 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         scale = float(np.std(y))
         self.y_scale_ = scale if scale > 0 else 1.0
         target = (y - self.y_mean_) / self.y_scale_
-        self.gpr_ = GaussianProcessRegressor(
-            kernel=self._kernel(X.shape[1]),
-            alpha=self.alpha,
-            normalize_y=False,
-            n_restarts_optimizer=self.n_restarts_optimizer,
-            random_state=self.random_state,
-        ).fit(S, target)
-        self.kernel_ = self.gpr_.kernel_
         self.X_train_scaled_ = S
+        if self.kernel == "auto":
+            fits = {}
+            for label, kernel, nu in self.AUTO_CANDIDATES:
+                self.gpr_ = self._regressor(self._kernel(X.shape[1], kernel, nu)).fit(S, target)
+                self.kernel_ = self.gpr_.kernel_
+                fits[label] = (float(np.sqrt(np.mean(self.loo_residuals() ** 2))), self.gpr_)
+            self.kernel_scores_ = {label: score for label, (score, _) in fits.items()}
+            self.kernel_choice_ = min(self.kernel_scores_, key=self.kernel_scores_.get)
+            self.gpr_ = fits[self.kernel_choice_][1]
+        else:
+            self.gpr_ = self._regressor(self._kernel(X.shape[1])).fit(S, target)
+            self.kernel_choice_ = "rbf" if self.kernel == "rbf" or self.nu == math.inf else f"matern-{self.nu:g}"
+            self.kernel_scores_ = {}
+        self.kernel_ = self.gpr_.kernel_
+        self._alpha_vector = np.asarray(self.gpr_.alpha_).ravel()
         return self
+
+    def _regressor(self, kernel) -> GaussianProcessRegressor:
+        return GaussianProcessRegressor(kernel=kernel, alpha=self.alpha, normalize_y=False,
+                                        n_restarts_optimizer=self.n_restarts_optimizer, random_state=self.random_state)
+
+    def predict_array(self, X: np.ndarray) -> np.ndarray:
+        """Posterior mean at many points given as a plain array in the training columns' order.
+
+        The optimisers call this thousands of times with a few points each: it skips
+        scikit-learn's input validation and evaluates the fitted kernel directly.
+        """
+        S = (np.atleast_2d(np.asarray(X, dtype=float)) - self.lower_) / self.span_
+        return self.y_mean_ + self.y_scale_ * (self.kernel_(S, self.X_train_scaled_) @ self._alpha_vector)
 
     # ------------------------------------------------------------------ kernel parts
 
@@ -180,7 +212,13 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         ``3 exp(-sqrt3 r)`` (nu 1.5), ``5/3 (1 + sqrt5 r) exp(-sqrt5 r)`` (nu 2.5) and
         ``exp(-r) / r`` (nu 0.5, zero at a training point where it is not differentiable).
         """
-        S = self._scaled(X)
+        return self._gradient_scaled(self._scaled(X))
+
+    def predict_gradient_array(self, X: np.ndarray) -> np.ndarray:
+        """:meth:`predict_gradient` for a plain array, without input validation (optimisers)."""
+        return self._gradient_scaled((np.atleast_2d(np.asarray(X, dtype=float)) - self.lower_) / self.span_)
+
+    def _gradient_scaled(self, S: np.ndarray) -> np.ndarray:
         sigma2, ell, nu = self._parts()
         diff = (S[:, None, :] - self.X_train_scaled_[None, :, :]) / ell  # (n, m, d) in length scales
         r = np.sqrt(np.sum(diff**2, axis=2))
@@ -213,7 +251,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     @classmethod
     def from_options(cls, options: GPOptions, *, input_bounds, random_state=None) -> GaussianProcessSurrogate:
-        return cls(kernel=options.kernel, nu=options.nu, noise=options.noise,
+        return cls(kernel=options.kernel, nu=2.5 if options.nu is None else options.nu, noise=options.noise,
                    n_restarts_optimizer=options.n_restarts_optimizer, alpha=options.alpha,
                    input_bounds=input_bounds, random_state=random_state)
 
@@ -227,7 +265,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
                                     stats["n_holdout"], notes=notes)
 
     def describe(self, response: str) -> dict[str, Any]:
-        return {"length_scales": self.length_scales_.tolist()}
+        return {"length_scales": self.length_scales_.tolist(), "kernel_choice": self.kernel_choice_,
+                "kernel_scores_loo_rmse": dict(self.kernel_scores_)}
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()

@@ -278,3 +278,41 @@ def test_leverages_come_from_the_same_rank_as_the_fit():
     assert np.all((fit.leverage >= -1e-12) & (fit.leverage <= 1 + 1e-12))
     gram_hat = np.einsum("ij,jk,ik->i", X, np.linalg.pinv(X.T @ X), X)
     assert abs(gram_hat.sum() - fit.rank) > 1e-3  # the old computation, for contrast
+
+
+def test_gp_kernel_auto_picks_by_leave_one_out_and_that_pays_on_a_hold_out():
+    # A smooth response: the RBF's leave-one-out error is the smallest, and the RBF also
+    # predicts an independent hold-out better than the fixed Matern 5/2 did.
+    space = DesignSpace.from_bounds({"a": (0, 2), "b": (-1, 3), "c": (5, 6)})
+    X = make_design(space, "lhs", n=40, seed=1).points
+    Xh = make_design(space, "lhs", n=200, seed=9).points
+
+    def f(P):
+        return np.sin(P["a"]) + P["b"] ** 2 * P["c"]
+
+    bounds = np.column_stack([space.lows, space.highs])
+    auto = GaussianProcessSurrogate(kernel="auto", input_bounds=bounds, n_restarts_optimizer=0, random_state=0)
+    auto.fit(X, f(X))
+    fixed = GaussianProcessSurrogate(kernel="matern", nu=2.5, input_bounds=bounds, n_restarts_optimizer=0,
+                                     random_state=0).fit(X, f(X))
+    assert set(auto.kernel_scores_) == {"matern-1.5", "matern-2.5", "rbf"}
+    assert auto.kernel_choice_ == min(auto.kernel_scores_, key=auto.kernel_scores_.get) == "rbf"
+    rmse = {name: float(np.sqrt(np.mean((f(Xh) - m.predict(Xh)) ** 2))) for name, m in (("auto", auto), ("m52", fixed))}
+    assert rmse["auto"] < 0.5 * rmse["m52"]
+    assert auto.describe("y")["kernel_choice"] == "rbf"
+
+
+def test_gp_array_predictions_equal_the_validated_ones():
+    from doeflow.optimizers import SurrogateResponse
+
+    space = DesignSpace.from_bounds({"a": (0, 2), "b": (-1, 3)})
+    X = make_design(space, "lhs", n=25, seed=2).points
+    y = np.cos(X["a"]) * X["b"]
+    gp = GaussianProcessSurrogate(input_bounds=np.column_stack([space.lows, space.highs]), n_restarts_optimizer=0,
+                                  random_state=0).fit(X, y)
+    U = np.random.default_rng(0).uniform(-1, 1, size=(7, 2))
+    natural = space.to_natural(U)
+    np.testing.assert_allclose(gp.predict_array(natural.to_numpy()), gp.predict(natural), rtol=1e-12, atol=1e-12)
+    response = SurrogateResponse("y", gp, space)
+    np.testing.assert_allclose(response.values(U), gp.predict(natural), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(response.gradients(U), gp.predict_gradient(natural) * space.half_ranges, rtol=1e-10)

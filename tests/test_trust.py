@@ -284,7 +284,7 @@ def test_gp_q2_on_a_subset_is_computed_on_that_subset(workdir):
     X, y = design[["x1", "x2"]].to_numpy()[keep], design["branin"].to_numpy()[keep]
     from doeflow.surrogates import GaussianProcessSurrogate  # rebuilt as the fit stage builds it
 
-    gp = GaussianProcessSurrogate(n_restarts_optimizer=0, input_bounds=[[-5, 10], [0, 15]], random_state=5)
+    gp = GaussianProcessSurrogate(kernel="auto", n_restarts_optimizer=0, input_bounds=[[-5, 10], [0, 15]], random_state=5)
     gp.fit(pd.DataFrame(X, columns=["x1", "x2"]), y)
     S = (X - gp.lower_) / gp.span_
     t = (y - gp.y_mean_) / gp.y_scale_
