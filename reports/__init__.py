@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping
 
 import pandas as pd
 
+from doeflow.reports import analytics as _analytics
 from doeflow.reports import figures as _figures
 from doeflow.results import StudyResults
 
@@ -58,6 +59,9 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None
     "pareto": lambda r, t: _figures.pareto(r.get("alpha_sweep") or [], r.get("alpha_sweep_summary") or {},
                                            r.get("designs", {})),
     "refinement": lambda r, t: _figures.refinement(r.get("designs", {})),
+    "main_effects": lambda r, t: _analytics.main_effects(t["design"], r.get("factors", {}), r.get("responses", [])),
+    "effects_pareto": lambda r, t: _analytics.effects_pareto(r.get("surrogates", {})),
+    "residuals": lambda r, t: _analytics.residuals(r.get("surrogates", {})),
 }
 
 
@@ -83,8 +87,8 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
     problems = problems if problems is not None else []
 
     figs: list[_figures.Figure] = []
-    tables = {name: _read(folder, f"{name}.csv") for name in ("timeseries", "frequency")}
-    doe_table = _read(folder, "design.csv")
+    tables = {name: _read(folder, f"{name}.csv") for name in ("timeseries", "frequency", "design")}
+    doe_table = tables["design"]
     for name, build in FIGURES.items():
         try:
             fig = build(results, tables)

@@ -108,6 +108,24 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
         assert {"alpha", "params", "metrics", "predicted"} <= set(p)
         assert p["metrics"] is not None and "rms_zs" in p["predicted"]
     assert (folder / "report.html").exists()
+    # The report: at least 8 figures, each a non-empty image in a <figure> with a caption.
+    import re
+
+    html = (folder / "report.html").read_text()
+    figures = re.findall(r"<figure><img src=\"data:image/png;base64,([A-Za-z0-9+/=]+)\"[^>]*><figcaption>([^<]+)"
+                         r"</figcaption></figure>", html)
+    assert len(figures) >= 8 and all(len(data) > 1000 and caption.strip() for data, caption in figures)
+    assert html.count("<figure>") == len(figures)
+    # Confirmed sweep points: none dominated by a confirmed optimum beyond the tolerance.
+    tol = 0.01
+    scales = {r: results["surrogates"][r]["quadratic"]["fitted"] for r in ("rms_zs", "rms_tire_deflection")}
+    margin = {r: tol * (max(v["simulated"]) - min(v["simulated"])) for r, v in scales.items()}
+    for name in ("optimal-rms_zs", "optimal-rms_tire_deflection"):
+        o = designs[name]["metrics"]
+        for p in sweep:
+            m = p["metrics"]
+            dominated = all(o[r] <= m[r] + margin[r] for r in margin) and any(o[r] < m[r] - 2 * margin[r] for r in margin)
+            assert not dominated or p["dominated"], (name, p["alpha"])
 
     # Read everything back from the store.
     client = sqlite_client(workdir)
