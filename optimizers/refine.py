@@ -214,9 +214,17 @@ def refine(
             actual_drop = center_value - value
             floor = 1e-12 * max(abs(center_value), abs(value), 1e-300)
             ratio = actual_drop / predicted_drop if abs(predicted_drop) > floor else (1.0 if abs(actual_drop) <= floor else 0.0)
-            accepted = ratio >= 0.25
+            # Changes below what the confirmation tolerance resolves carry no signal: such a
+            # step is accepted unless it is worse by more than that resolution.
+            resolution = tolerance * confirmation.scale.get(check[0], error_scale(None, value))
+            if abs(predicted_drop) <= resolution and abs(actual_drop) <= resolution:
+                accepted = actual_drop >= -resolution
+            else:
+                accepted = ratio >= 0.25
         steps.append(RefinementStep(iteration, result.x, confirmation.predicted, confirmation.simulated,
                                     error, len(X), result.success, ratio, step_radius, accepted))
+        if accepted:
+            kept = (result, models, confirmation, steps[-1])  # the design the refinement stands on
         if error <= tolerance or iteration == max_iter:
             break
         if ratio is not None:
@@ -230,14 +238,20 @@ def refine(
         usable = metrics[list(check)].notna().all(axis=1).to_numpy()  # failed local points are dropped
         X = pd.concat([X, new[usable]], ignore_index=True)
         Y = pd.concat([Y, metrics[usable][Y.columns]], ignore_index=True)
-    converged = steps[-1].error <= tolerance
+    # A last step the simulator did not confirm is not the answer: the last accepted design
+    # is, with the models it came from and its own confirmation.
+    result, models, confirmation, final = kept
+    error = final.error
+    converged = error <= tolerance
     of = "of each response's range" if scales else "of the simulated value's size"
     message = (
         f"confirmed within {100 * tolerance:g} % {of} after {len(steps) - 1} refinement iteration(s)"
         if converged
-        else f"confirmation error {100 * steps[-1].error:.3g} % ({of}) still above "
+        else f"confirmation error {100 * error:.3g} % ({of}) still above "
              f"{100 * tolerance:g} % after {len(steps) - 1} iteration(s)"
     )
+    if final is not steps[-1]:
+        message += f"; the last step was rejected, so the optimum is that of iteration {final.iteration}"
     return Refinement(tuple(steps), converged, result, models, X, Y, message, confirmation)
 
 

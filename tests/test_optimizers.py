@@ -484,3 +484,36 @@ def test_refinement_rejects_a_step_the_simulator_does_not_confirm():
     # The points added after the rejected step surround the kept centre (x = 0.5), not x = -0.5.
     added = out.X.iloc[fits[1] + 1:fits[2]]
     assert (added["x"] - 0.5).abs().max() <= 0.25 + 1e-9
+
+
+def test_a_rejected_last_step_is_not_reported_as_the_optimum():
+    # As above, but the refinement ends on the rejected step: the optimum it reports is the
+    # last accepted design (x = 0.5, simulated 1), not the worse point it rejected.
+    space = DesignSpace((Factor("x", -1.0, 1.0), Factor("y", -1.0, 1.0)))
+    X = make_design(space, "full-factorial", levels=3).points
+
+    def simulate(points):
+        return pd.DataFrame({"f": (points["x"].to_numpy() - 0.5) ** 2 + 1.0})
+
+    class Model:
+        def __init__(self, fn):
+            self.fn = fn
+
+        def predict(self, frame):
+            return self.fn(np.asarray(frame["x"], dtype=float))
+
+    shapes = iter([lambda x: (x - 0.5) ** 2, lambda x: (x + 0.5) ** 2 - 5.0])
+
+    def fit(X_, Y_, weights):
+        return {"f": Model(next(shapes))}
+
+    def problem_for(models):
+        m = models["f"]
+        return Problem(space, FunctionResponse("f", lambda U: m.fn(natural(space)(U)[:, 0])))
+
+    out = refine(space, X, simulate(X), fit, problem_for, simulate, ["f"], tolerance=1e-6, max_iter=1,
+                 n_local=3, radius=0.5, scales={"f": 2.25})
+    assert not out.steps[-1].accepted
+    assert out.result.x["x"] == pytest.approx(0.5, abs=1e-3)
+    assert out.confirmation.simulated["f"] == pytest.approx(1.0, abs=1e-6)
+    assert "rejected" in out.message
