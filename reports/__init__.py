@@ -45,6 +45,17 @@ def _pct(value: Any) -> str:
     return f"{value:+.2f} %"
 
 
+def _units(results: Mapping[str, Any]) -> dict[str, str]:
+    """Unit by column name: factors (``[factors] unit``, else the simulator's), then metrics."""
+    simulator = results.get("simulator", {}) or {}
+    units = dict(simulator.get("parameter_units") or {})
+    units.update(simulator.get("metric_units") or {})
+    for name, factor in (results.get("factors") or {}).items():
+        if (factor or {}).get("unit"):
+            units[name] = factor["unit"]
+    return units
+
+
 def _read(folder: Path, name: str) -> pd.DataFrame | None:
     path = folder / name
     return pd.read_csv(path) if path.exists() else None
@@ -100,6 +111,8 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
     env = Environment(loader=FileSystemLoader(_TEMPLATES), autoescape=select_autoescape(["html"]))
     env.filters["fmt"] = _fmt
     env.filters["pct"] = _pct
+    units = _units(results)
+    env.filters["unit"] = lambda name: f"{name} [{units[name]}]" if units.get(name) else name
     factor_names = list(results.get("factors", {}))
     responses = list(results.get("responses", []))
     css = (_TEMPLATES / "report.css").read_text(encoding="utf-8")

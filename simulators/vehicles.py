@@ -34,6 +34,15 @@ from doeflow.simulators.roads import HalfSine, Iso8608, Road, Step, make_road
 
 __all__ = ["LinearVehicle", "QuarterCar", "HalfCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
 
+
+def output_unit(output: str) -> str:
+    """SI unit of a vehicle output by its name (``zs_acc`` m/s^2, ``roll`` rad, ``tire_load`` N, ...)."""
+    if output.startswith(("roll", "phi")):
+        return "rad/s^2" if output.endswith("_acc") else "rad"
+    if "force" in output or "load" in output:
+        return "N"
+    return "m/s^2" if output.endswith("_acc") else "m"
+
 #: Road roughness of ``Phi(n) = kappa |n|^-2`` (m^3/cycle) and speed (m/s) for the H2
 #: indices (Smith & Wang), unless the road is an ISO 8608 road, whose class sets them.
 DEFAULT_KAPPA = 5e-7
@@ -137,6 +146,11 @@ class LinearVehicle:
     @property
     def output_names(self) -> tuple[str, ...]:
         return self.mechanical_model.output_names
+
+    @property
+    def metric_units(self) -> dict[str, str]:
+        """The unit of every metric (``rms_``, ``peak_`` and ``h2_`` carry their output's)."""
+        return {m: output_unit(m.split("_", 1)[1]) for m in self.metric_names}
 
     def _parameter_specs(self) -> dict[str, ParameterSpec]:
         specs = {p.name: p for p in self.base_parameters}

@@ -116,6 +116,10 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
                          r"</figcaption></figure>", html)
     assert len(figures) >= 8 and all(len(data) > 1000 and caption.strip() for data, caption in figures)
     assert html.count("<figure>") == len(figures)
+    # Units in the comparison table's headers, and the baseline first.
+    header = re.search(r'<table id="design-table">\s*<thead>(.*?)</thead>', html, re.S).group(1)
+    assert "<th>k [N/m]</th>" in header and "<th>b [kg]</th>" in header and "<th>rms_zs [m]</th>" in header
+    assert list(designs)[0] == "base"
     # Confirmed sweep points: none dominated by a confirmed optimum beyond the tolerance.
     tol = 0.01
     scales = {r: results["surrogates"][r]["quadratic"]["fitted"] for r in ("rms_zs", "rms_tire_deflection")}

@@ -118,13 +118,13 @@ class CompareStage(Stage):
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> CompareOutput:
         models = inputs["fit"].use(ctx.study.surrogates.use)
-        designs: dict[str, DesignResult] = {
-            f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()
-        }
+        # A fixed order everywhere designs are listed: the baseline, the compared designs,
+        # the surrogate optima, the direct optima.
+        compared = sorted(ctx.study.designs, key=lambda d: d.name != "base")
+        designs: dict[str, DesignResult] = {d.name: _compare(ctx, d, models) for d in compared}
+        designs.update({f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()})
         if inputs.get("direct") is not None:
             designs.update(inputs["direct"].designs)
-        for compared in ctx.study.designs:
-            designs[compared.name] = _compare(ctx, compared, models)
         traces = _traces(ctx, designs)
         base = designs.get("base")
         if base is not None:
