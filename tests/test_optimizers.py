@@ -445,37 +445,46 @@ def test_finite_differences_on_the_simulator_keep_the_slope_at_a_bound(u0, expec
     assert grad[1] == pytest.approx(1.0, rel=1e-7)
 
 
-def test_refinement_rejects_a_step_the_simulator_does_not_confirm():
-    # Iteration 0's model puts the optimum at x = 0.5; iteration 1's model promises a drop
-    # of 1 by moving to x = -0.5, where the simulator is worse.  The ratio of actual to
-    # predicted improvement is -1: the step is rejected, the centre stays at 0.5 and the
-    # trust radius halves (the old rule halved it whatever happened and moved on).
+class _ScriptedModel:
+    """A 'surrogate' that predicts a given function of x: one per refinement iteration."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def predict(self, frame):
+        return self.fn(np.asarray(frame["x"], dtype=float))
+
+
+def _scripted_refinement(shapes, max_iter):
+    """Refinement of f = (x - 0.5)^2 + 1 with the models of ``shapes``, one per fit."""
     space = DesignSpace((Factor("x", -1.0, 1.0), Factor("y", -1.0, 1.0)))
     X = make_design(space, "full-factorial", levels=3).points
 
     def simulate(points):
         return pd.DataFrame({"f": (points["x"].to_numpy() - 0.5) ** 2 + 1.0})
 
-    class Model:
-        def __init__(self, fn):
-            self.fn = fn
-
-        def predict(self, frame):
-            return self.fn(np.asarray(frame["x"], dtype=float))
-
-    shapes = [lambda x: (x - 0.5) ** 2, lambda x: (x + 0.5) ** 2 - 5.0, lambda x: (x - 0.5) ** 2 + 1.0]
     fits = []
 
     def fit(X_, Y_, weights):
         fits.append(len(X_))
-        return {"f": Model(shapes[min(len(fits) - 1, 2)])}
+        return {"f": _ScriptedModel(shapes[min(len(fits), len(shapes)) - 1])}
 
     def problem_for(models):
         m = models["f"]
         return Problem(space, FunctionResponse("f", lambda U: m.fn(natural(space)(U)[:, 0])))
 
-    out = refine(space, X, simulate(X), fit, problem_for, simulate, ["f"], tolerance=1e-6, max_iter=2,
+    out = refine(space, X, simulate(X), fit, problem_for, simulate, ["f"], tolerance=1e-6, max_iter=max_iter,
                  n_local=3, radius=0.5, scales={"f": 2.25})
+    return out, fits
+
+
+def test_refinement_rejects_a_step_the_simulator_does_not_confirm():
+    # Iteration 0's model puts the optimum at x = 0.5; iteration 1's model promises a drop
+    # of 1 by moving to x = -0.5, where the simulator is worse.  The ratio of actual to
+    # predicted improvement is -1: the step is rejected, the centre stays at 0.5 and the
+    # trust radius halves (the old rule halved it whatever happened and moved on).
+    shapes = [lambda x: (x - 0.5) ** 2, lambda x: (x + 0.5) ** 2 - 5.0, lambda x: (x - 0.5) ** 2 + 1.0]
+    out, fits = _scripted_refinement(shapes, max_iter=2)
     first, second, third = out.steps
     assert first.x["x"] == pytest.approx(0.5, abs=1e-3)
     assert second.x["x"] == pytest.approx(-0.5, abs=1e-3)
@@ -489,30 +498,7 @@ def test_refinement_rejects_a_step_the_simulator_does_not_confirm():
 def test_a_rejected_last_step_is_not_reported_as_the_optimum():
     # As above, but the refinement ends on the rejected step: the optimum it reports is the
     # last accepted design (x = 0.5, simulated 1), not the worse point it rejected.
-    space = DesignSpace((Factor("x", -1.0, 1.0), Factor("y", -1.0, 1.0)))
-    X = make_design(space, "full-factorial", levels=3).points
-
-    def simulate(points):
-        return pd.DataFrame({"f": (points["x"].to_numpy() - 0.5) ** 2 + 1.0})
-
-    class Model:
-        def __init__(self, fn):
-            self.fn = fn
-
-        def predict(self, frame):
-            return self.fn(np.asarray(frame["x"], dtype=float))
-
-    shapes = iter([lambda x: (x - 0.5) ** 2, lambda x: (x + 0.5) ** 2 - 5.0])
-
-    def fit(X_, Y_, weights):
-        return {"f": Model(next(shapes))}
-
-    def problem_for(models):
-        m = models["f"]
-        return Problem(space, FunctionResponse("f", lambda U: m.fn(natural(space)(U)[:, 0])))
-
-    out = refine(space, X, simulate(X), fit, problem_for, simulate, ["f"], tolerance=1e-6, max_iter=1,
-                 n_local=3, radius=0.5, scales={"f": 2.25})
+    out, _ = _scripted_refinement([lambda x: (x - 0.5) ** 2, lambda x: (x + 0.5) ** 2 - 5.0], max_iter=1)
     assert not out.steps[-1].accepted
     assert out.result.x["x"] == pytest.approx(0.5, abs=1e-3)
     assert out.confirmation.simulated["f"] == pytest.approx(1.0, abs=1e-6)
