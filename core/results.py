@@ -55,11 +55,6 @@ class DesignResult:
     improvement_vs_base: Mapping[str, float | None] | None = None
     error: str | None = None
 
-    @property
-    def success(self) -> bool | None:
-        """The optimiser's verdict (None for a design that was not optimised)."""
-        return None if self.optimizer is None else bool(self.optimizer.get("success"))
-
     def to_dict(self) -> dict[str, Any]:
         out = {"layout": self.layout, "params": self.params, "metrics": self.metrics}
         for key in OPTIONAL_DESIGN_KEYS:
@@ -141,16 +136,6 @@ class StudyResults:
     warnings: tuple[str, ...] = ()
     timings: Mapping[str, float] = field(default_factory=dict)
     infeasible: tuple[str, ...] = ()  # optima that found no feasible design
-
-    # -- views the outputs share
-
-    @property
-    def base(self) -> DesignResult | None:
-        return self.designs.get("base")
-
-    def optima(self) -> dict[str, DesignResult]:
-        """The surrogate optima (``optimal-*``) and direct optima (``direct-*``)."""
-        return {n: d for n, d in self.designs.items() if n.startswith(("optimal-", "direct-"))}
 
     # -- results.json
 

@@ -35,7 +35,7 @@ def simulate_parser(sub) -> None:
 
 
 def _cli_simulator(args: argparse.Namespace):
-    """The simulator and fixed parameters described by ``simulate``'s flags."""
+    """The simulator, fixed parameters and notes described by ``simulate``'s flags."""
     from doeflow.simulators import make_simulator
 
     road_sets = assignments(args.road_sets, "--road-set")
@@ -49,11 +49,11 @@ def _cli_simulator(args: argparse.Namespace):
         fixed = dict(study.simulator.params)
         # Factors not given with --set take the middle of their range (said in the notes).
         given = {item.partition("=")[0].strip() for item in args.sets}
-        for factor in study.space.factors:
-            if factor.name not in given:
-                fixed[factor.name] = factor.center
-                args.midrange = getattr(args, "midrange", []) + [f"{factor.name} = {factor.center:g}"]
-        return simulator, fixed
+        midrange = [f for f in study.space.factors if f.name not in given]
+        fixed.update({f.name: f.center for f in midrange})
+        notes = ["factors not given with --set took the middle of their study range: "
+                 + ", ".join(f"{f.name} = {f.center:g}" for f in midrange)] if midrange else []
+        return simulator, fixed, notes
     if not args.model:
         raise ConfigError("simulate: give MODEL (quarter-car, half-car, python:pkg.module:function) or --study FILE")
     if args.model.startswith("python:"):
@@ -62,9 +62,9 @@ def _cli_simulator(args: argparse.Namespace):
                 raise ConfigError(f"{flag}: does not apply to a python: model")
         if road_sets:
             raise ConfigError("--road-set: does not apply to a python: model")
-        return make_simulator(args.model, field="MODEL"), {}
+        return make_simulator(args.model, field="MODEL"), {}, []
     names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt"}
-    return make_simulator(args.model, field="MODEL", names=names, **_flag_settings(args, road_sets)), {}
+    return make_simulator(args.model, field="MODEL", names=names, **_flag_settings(args, road_sets)), {}, []
 
 
 def _flag_settings(args: argparse.Namespace, road_sets: dict[str, Any]) -> dict[str, Any]:
@@ -80,7 +80,7 @@ def _flag_settings(args: argparse.Namespace, road_sets: dict[str, Any]) -> dict[
 
 @command("simulate")
 def cmd_simulate(args: argparse.Namespace) -> int:
-    simulator, fixed = _cli_simulator(args)
+    simulator, fixed, notes = _cli_simulator(args)
     params = {**fixed, **assignments(args.sets, "--set")}
     result = simulator.simulate(params, path="--set")
     settings = simulator.settings()
@@ -98,9 +98,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "metrics": result.metrics,
         "poles": [p.to_dict() for p in result.poles] if result.poles is not None else [],
         "stable": result.stable,
-        "notes": list(result.notes) + ([
-            "factors not given with --set took the middle of their study range: " + ", ".join(args.midrange)]
-            if getattr(args, "midrange", None) else []),
+        "notes": list(result.notes) + notes,
     }
     if args.json:
         print(json.dumps(to_jsonable(payload, infinity="text"), indent=2, allow_nan=False))

@@ -26,7 +26,7 @@ from doeflow import __version__
 from doeflow.errors import ConfigError, DoeflowError
 from doeflow.pipelines.config import Study
 from doeflow.pipelines.executors import make_executor
-from doeflow.pipelines.simulation import SimulationService
+from doeflow.pipelines.simulation import SimulationService, empty_counts
 from doeflow.pipelines.stages import STAGES, Stage, StageContext
 from doeflow.pipelines.stages.base import variant_of
 from doeflow.pipelines.stages.results import write_results
@@ -172,7 +172,7 @@ class StudyRunner:
             return state
         return RunState(self.study.name, self.study.digest, self.study.source)
 
-    def _open_run(self, state: RunState, notes: list[str]) -> RunInfo:
+    def _open_run(self, state: RunState, notes: list[str], simulator) -> RunInfo:
         description = self.study.study.description or f"doeflow study {self.study.name}"
         tags = {
             "doeflow.version": __version__,
@@ -194,7 +194,7 @@ class StudyRunner:
                 notes.append(f"MLflow run {state.run_id} was left RUNNING (killed); closed as FAILED, resuming")
             if status is not None:
                 resume_id = state.run_id
-        source = self.study.simulator.build().settings().get("source_sha256")
+        source = simulator.settings().get("source_sha256")
         if self.options.resume and state.model_source and source and source != state.model_source:
             store = PointStore(self.state_dir / "points.jsonl")
             message = (f"the source of {self.study.simulator.model} changed since the run started "
@@ -257,13 +257,13 @@ class StudyRunner:
             start = time.perf_counter()
             output = design_stage.run(ctx, {})
             design = _Persisted(keys[design_stage.name], output, time.perf_counter() - start,
-                                {"simulated": 0, "cached": 0, "reused": 0, "failed": 0}, [])
+                                empty_counts(), [])
         executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
         notes: list[str] = []
         start = time.perf_counter()
         self.tracker.check()  # an unreachable store fails here, before anything is written
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        info = self._open_run(state, notes)
+        info = self._open_run(state, notes, ctx.simulator)
         timings["track"] = time.perf_counter() - start
         self._save(design_stage.name, design)
         store = PointStore(self.state_dir / "points.jsonl")

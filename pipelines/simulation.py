@@ -20,7 +20,13 @@ from doeflow.errors import StudyError
 from doeflow.pipelines.executors import Executor, simulator_spec, simulate_chunk
 from doeflow.pipelines.store import PointRecord, PointStore, point_key
 
-__all__ = ["SimulationService", "SimulatorVariant"]
+__all__ = ["SimulationService", "SimulatorVariant", "empty_counts"]
+
+
+def empty_counts() -> dict[str, int]:
+    """Simulation counts: ``cached`` finished by an earlier attempt, ``reused`` already
+    simulated in this run."""
+    return {"simulated": 0, "cached": 0, "reused": 0, "failed": 0}
 
 
 @dataclass(frozen=True)
@@ -45,9 +51,7 @@ class SimulationService:
     on_error: str = "stop"
     timeout: float | None = None
     progress: bool = False
-    #: ``cached``: points finished by an earlier attempt (a resume); ``reused``: points this
-    #: run had already simulated (an optimum confirmed twice, ...).
-    counts: dict[str, int] = field(default_factory=lambda: {"simulated": 0, "cached": 0, "reused": 0, "failed": 0})
+    counts: dict[str, int] = field(default_factory=empty_counts)
     failures: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)  # e.g. why a batch fell back to single points

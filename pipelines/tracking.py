@@ -65,7 +65,6 @@ class Tracker(Protocol):
     def log_table(self, run_id: str, table: pd.DataFrame, artifact_file: str) -> None: ...
     def child(self, parent: RunInfo, name: str, params: Mapping[str, Any], metrics: Mapping[str, float],
               tags: Mapping[str, str]) -> str: ...
-    def delete_children(self, parent: RunInfo) -> int: ...
     def children(self, parent: RunInfo) -> dict[str, str]: ...
     def describe_experiment(self, experiment_id: str, description: str) -> None: ...
     def log_datasets(self, run_id: str, tables: Mapping[str, tuple[pd.DataFrame, str]]) -> None: ...
@@ -235,15 +234,6 @@ class MlflowTracker:
     def delete_run(self, run_id):
         self._call("delete_run", self.client.delete_run, run_id)
 
-    def delete_children(self, parent):
-        runs = self._call(
-            "search_runs", self.client.search_runs, [parent.experiment_id],
-            filter_string=f"tags.mlflow.parentRunId = '{parent.run_id}'", max_results=50000,
-        )
-        for run in runs:
-            self._call("delete_run", self.client.delete_run, run.info.run_id)
-        return len(runs)
-
     def close(self, run_id, status):
         self._call("set_terminated", self.client.set_terminated, run_id, status)
 
@@ -332,12 +322,6 @@ class MemoryTracker:
 
     def delete_run(self, run_id):
         self.runs.pop(run_id, None)
-
-    def delete_children(self, parent):
-        children = [k for k, r in self.runs.items() if r.parent == parent.run_id]
-        for k in children:
-            del self.runs[k]
-        return len(children)
 
     def close(self, run_id, status):
         self.runs[run_id].status = status

@@ -25,9 +25,12 @@ class Optimum:
     design: DesignResult
     result: OptResult | None
     models: Mapping[str, Any]
-    success: bool
     #: Every point the final fit saw (the DOE plus refinement points), natural units and metrics.
     points: tuple[Any, Any] | None = None
+
+    @property
+    def success(self) -> bool:
+        return bool((self.design.optimizer or {}).get("success"))
 
     @property
     def infeasible(self) -> bool:
@@ -100,7 +103,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
         notes.append(f"optimal-{objective.name}: {message}")
         design = DesignResult(ctx.layout, None, None, optimizer={
             "success": False, "message": message, "refinement": {"points_added": 0}})
-        return Optimum(design, None, use, False)
+        return Optimum(design, None, use)
     result, final_models, confirmation = refinement.result, refinement.models, refinement.confirmation
     for warning in result.extra.get("warnings", ()):
         notes.append(f"optimal-{objective.name}: {warning}")
@@ -151,7 +154,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
         },
     }
     design = DesignResult(ctx.layout, ctx.full_params(result.x), simulated, predicted, optimizer)
-    return Optimum(design, result, final_models, success, (refinement.X, refinement.Y))
+    return Optimum(design, result, final_models, (refinement.X, refinement.Y))
 
 
 class OptimiseStage(Stage):

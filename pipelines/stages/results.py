@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from doeflow import __version__
+from doeflow.pipelines.simulation import empty_counts
 from doeflow.pipelines.store import atomic_write
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.results import StudyResults
@@ -47,7 +48,7 @@ class ResultsStage(Stage):
         for name in _WARNING_STAGES:
             if inputs.get(name) is not None:
                 warnings += list(inputs[name].warnings)
-        counts = {"simulated": 0, "cached": 0, "reused": 0, "failed": 0}
+        counts = empty_counts()
         failures: list[dict[str, Any]] = []
         for record in inputs.get("_simulations", ()):
             for key in counts:
