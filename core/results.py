@@ -136,6 +136,18 @@ class StudyResults:
     warnings: tuple[str, ...] = ()
     timings: Mapping[str, float] = field(default_factory=dict)
     infeasible: tuple[str, ...] = ()  # optima that found no feasible design
+    #: The design the others are compared with (``improvement_vs_base``), or None.
+    baseline: str | None = None
+    #: Per response: the surrogate kind the optimisers used and how it was chosen.
+    surrogate_choice: Mapping[str, Any] = field(default_factory=dict)
+    #: Poles of each compared design (LTI models): frequency, damping ratio, verdict.
+    poles: Mapping[str, Any] = field(default_factory=dict)
+    #: Response-surface grids per objective, in natural units, for the report's contours.
+    contours: Mapping[str, Any] = field(default_factory=dict)
+    #: ``{DESIGN: {MODEL: {METRIC: value}, "difference_pct": {METRIC: %}}}`` (``[verification]``).
+    verification: Mapping[str, Any] = field(default_factory=dict)
+    #: The verification's settings, calibration and convergence study.
+    verification_summary: Mapping[str, Any] = field(default_factory=dict)
 
     # -- results.json
 
@@ -169,6 +181,8 @@ class StudyResults:
         kwargs["timings"] = dict(data.get("timings") or {})
         kwargs["sparse"] = data.get("sparse") or {}
         kwargs["infeasible"] = tuple(data.get("infeasible") or ())
+        for name in ("surrogate_choice", "poles", "contours", "verification", "verification_summary"):
+            kwargs[name] = dict(data.get(name) or {})
         return cls(**kwargs)
 
     @classmethod

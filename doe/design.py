@@ -75,7 +75,7 @@ def make_design(
     """
     cls = GENERATORS.lookup(kind, f"{field}.kind" if field != "--" else "KIND")
     generator = cls(space.dim, n=n, seed=seed, field=field, **options)
-    coded = generator.generate()
+    coded = generator.points()
     # Factors with discrete levels take those values: snap, then recode.
     coded = space.to_coded(space.to_natural(coded))
     return Design(space, coded, kind, generator.describe())

@@ -8,11 +8,15 @@ Like SciPy's ``QMCEngine``, a generator knows nothing about natural units; the
   with model-aware column assignment;
 * ``lhs``: Latin hypercube through pyDOE3 (criteria ``maximin``, ``centermaximin``,
   ``correlation``, ``lhsmu``, ``center``, ``random``), seeded;
-* ``full-factorial``, ``ccd`` (face-centred, or inscribed rotatable so every point stays
-  within the bounds) and ``box-behnken`` through pyDOE3.
+* ``full-factorial``, ``ccd`` (face-centred; inscribed rotatable, every point within the
+  bounds; circumscribed rotatable, axial points beyond them) and ``box-behnken`` through
+  pyDOE3.
 
-Simulations are deterministic, so replicated centre points carry no information: the
-composite designs default to a single centre point.
+Every generator also takes ``center`` (centre runs; the composite designs place their own)
+and ``replicates`` (the whole design repeated).  A deterministic simulator gives identical
+replicates, so the composite designs default to one centre point; a simulator with noise
+(a stochastic model, a physical test rig behind ``python:``) needs replicates for the
+ANOVA's pure error and lack-of-fit test.
 """
 
 from __future__ import annotations
@@ -42,8 +46,12 @@ __all__ = [
 GENERATORS = Registry("DOE kind")
 
 LHS_CRITERIA = ("maximin", "centermaximin", "correlation", "lhsmu", "center", "random")
-#: Central composite variants: face-centred, or inscribed (rotatable, every point within the bounds).
-CCD_VARIANTS = ("face", "inscribed")
+#: Central composite variants: face-centred; inscribed (rotatable, every point within the
+#: bounds); circumscribed (rotatable, the factorial points on the bounds and the axial
+#: points beyond them).
+CCD_VARIANTS = ("face", "inscribed", "circumscribed")
+#: Options every generator takes: added centre runs and replicates of the whole design.
+COMMON_OPTIONS = ("center", "replicates")
 
 
 class Generator:
@@ -66,6 +74,8 @@ class Generator:
     options: ClassVar[tuple[str, ...]] = ()
     #: Takes the surrogate's polynomial model (``model`` option) to choose its columns.
     model_aware: ClassVar[bool] = False
+    #: Places its own centre points (``center``); other kinds get them appended.
+    own_center: ClassVar[bool] = False
 
     def __init__(self, n_factors: int, *, n: int | None = None, seed: int | None = None, field: str = "doe", **options: Any):
         self.field = field
@@ -81,8 +91,8 @@ class Generator:
         if seed is not None and not self.seeded:
             raise ConfigError(f"{self.path('seed')}: does not apply to {self.name} (it is deterministic)")
         for key in options:
-            if key not in self.options:
-                valid = ", ".join(self.path(o) for o in self.options) or "none"
+            if key not in self.options and key not in COMMON_OPTIONS:
+                valid = ", ".join(self.path(o) for o in dict.fromkeys(self.options + COMMON_OPTIONS))
                 raise ConfigError(f"{self.path(key)}: does not apply to {self.name}; its options: {valid}")
         self.n = None if n is None else int(n)
         self.seed = seed
@@ -97,6 +107,26 @@ class Generator:
     def generate(self) -> np.ndarray:
         """Points in coded units, shape ``(n_runs, n_factors)``."""
         raise NotImplementedError
+
+    def _count(self, key: str, default: int, minimum: int) -> int:
+        value = self.settings.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+            raise ConfigError(f"{self.path(key)}: must be an integer >= {minimum}, got {value!r}")
+        return int(value)
+
+    def points(self) -> np.ndarray:
+        """The design: :meth:`generate`, then ``center`` added centre runs (kinds that do not
+        place their own) and the whole of it repeated ``replicates`` times.
+
+        Replicated runs stay separate runs (the point store keys them by replicate), so a
+        simulator with noise gives the pure error that the ANOVA's lack-of-fit test needs.
+        """
+        D = np.asarray(self.generate(), dtype=float)
+        if not self.own_center:
+            center = self._count("center", 0, 0)
+            if center:
+                D = np.vstack([D, np.zeros((center, self.n_factors))])
+        return np.tile(D, (self._count("replicates", 1, 1), 1))
 
     def describe(self) -> dict[str, Any]:
         """What was generated and how (for results and tracking)."""
@@ -268,15 +298,19 @@ class CentralComposite(Generator):
 
     Options
     -------
-    variant : {"face", "inscribed"}
+    variant : {"face", "inscribed", "circumscribed"}
         ``face`` (default): axial points on the faces (alpha = 1).  ``inscribed``: the
         rotatable design scaled so the axial points sit on the bounds and the factorial
-        points inside them; every point stays within the bounds.
+        points inside them; every point stays within the bounds.  ``circumscribed``: the
+        rotatable design with the factorial points on the bounds and the axial points at
+        ``alpha = (2^k)^(1/4)`` coded units, beyond them (the factor's model must accept
+        those values; the optimisers still search within the bounds).
     center : int
         Centre points (default 1).
     """
 
     options = ("variant", "center")
+    own_center = True
 
     def generate(self) -> np.ndarray:
         import pyDOE3
@@ -292,7 +326,7 @@ class CentralComposite(Generator):
         if variant == "face":
             D = pyDOE3.ccdesign(self.n_factors, center=(center, 0), alpha="orthogonal", face="faced")
         else:
-            D = pyDOE3.ccdesign(self.n_factors, center=(center, 0), alpha="rotatable", face="inscribed")
+            D = pyDOE3.ccdesign(self.n_factors, center=(center, 0), alpha="rotatable", face=variant)
         return np.asarray(D, dtype=float)
 
 
@@ -307,6 +341,7 @@ class BoxBehnken(Generator):
     """
 
     options = ("center",)
+    own_center = True
 
     def generate(self) -> np.ndarray:
         import pyDOE3

@@ -18,6 +18,9 @@ from doeflow.errors import ConfigError, DoeflowError
 from doeflow.pipelines.cli_common import COMMANDS, Parser, command
 from doeflow.pipelines.cli_tools import doe_parser, inertance_parser, simulate_parser
 
+#: The tables a report is drawn from besides results.json (copied with it, downloaded with it).
+REPORT_TABLES = ("design.csv", "holdout.csv", "timeseries.csv", "frequency.csv", "frequency_family.csv")
+
 __all__ = ["main", "build_parser"]
 
 # ---------------------------------------------------------------------------- run, validate, ui
@@ -157,7 +160,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else local
         if out.resolve() != local.resolve():
             out.mkdir(parents=True, exist_ok=True)
-            for name in ("design.csv", "holdout.csv", "timeseries.csv", "frequency.csv"):
+            for name in REPORT_TABLES:
                 if (local / name).exists():
                     (out / name).write_bytes((local / name).read_bytes())
         path = write_report(StudyResults.read(local / "results.json"), out)
@@ -172,11 +175,11 @@ def cmd_report(args: argparse.Namespace) -> int:
         names = {a.path for a in tracker.client.list_artifacts(args.run_id)}
         if "results.json" not in names:
             raise TrackingError(f"run {args.run_id} has no results.json artifact (not a doeflow run?)")
-        for name in ("results.json", "design.csv", "timeseries.csv", "frequency.csv"):
+        for name in ("results.json",) + REPORT_TABLES:
             if name in names:
                 tracker.client.download_artifacts(args.run_id, name, folder)
         results = StudyResults.read(Path(folder) / "results.json")
-        for name in ("design.csv", "timeseries.csv", "frequency.csv"):
+        for name in REPORT_TABLES:
             if (Path(folder) / name).exists():
                 out.mkdir(parents=True, exist_ok=True)
                 (out / name).write_bytes((Path(folder) / name).read_bytes())

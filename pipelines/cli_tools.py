@@ -160,8 +160,9 @@ def doe_parser(sub) -> None:
     p.add_argument("--criterion", help="lhs criterion: maximin, centermaximin, correlation, lhsmu, center, random")
     p.add_argument("--iterations", type=int, help="lhs criterion iterations")
     p.add_argument("--levels", help="full-factorial levels: one count or one per factor (3 or 3,2,4)")
-    p.add_argument("--variant", help="ccd variant: face (default) or inscribed")
-    p.add_argument("--center", type=int, help="centre points (ccd, box-behnken)")
+    p.add_argument("--variant", help="ccd variant: face (default), inscribed or circumscribed")
+    p.add_argument("--center", type=int, help="centre runs (ccd, box-behnken: default 1; other kinds: added)")
+    p.add_argument("--replicates", type=int, help="repeat the whole design (separate runs)")
     p.add_argument("--model", choices=None, help="orthogonal arrays: the model the columns must estimate "
                    "(quadratic, interaction, linear; default quadratic)")
     p.add_argument("--interaction-features", help="with --model interaction: the interacting factors, a,b,c")
@@ -214,7 +215,7 @@ def cmd_doe(args: argparse.Namespace) -> int:
     is_array = issubclass(cls, OrthogonalArrayGenerator)
     options: dict[str, Any] = {}
     for flag, key in (("--criterion", "criterion"), ("--variant", "variant"), ("--iterations", "iterations"),
-                      ("--center", "center")):
+                      ("--center", "center"), ("--replicates", "replicates")):
         value = getattr(args, key)
         if value is not None:
             options[key] = value

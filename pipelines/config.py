@@ -13,7 +13,7 @@ import hashlib
 import json
 import sys
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,8 @@ from doeflow.pipelines.schema import (
     ObjectiveConfig,
     OptimizerConfig,
     ReferenceValue,
+    ReportConfig,
+    VerificationConfig,
     SimulatorConfig,
     StudyFile,
     StudySection,
@@ -58,6 +60,22 @@ class Study:
     references: tuple[ReferenceValue, ...]
     source: str = ""
     path: str | None = None
+    report: ReportConfig = field(default_factory=ReportConfig)
+    verification: VerificationConfig | None = None
+
+    @property
+    def baseline(self) -> str | None:
+        """The design every other is compared with: ``[report] baseline``, else ``base`` if given."""
+        if self.report.baseline is not None:
+            return self.report.baseline
+        return "base" if any(d.name == "base" for d in self.designs) else None
+
+    @property
+    def family_factor(self) -> str | None:
+        """The factor the frequency-response family spans: ``[report] family``, else ``b``."""
+        if self.report.family is not None:
+            return self.report.family
+        return "b" if "b" in self.space.names else None
 
     @property
     def name(self) -> str:
@@ -144,7 +162,8 @@ def parse_study(text: str, path: str | None = None) -> Study:
     result = Study(
         file.study, file.simulator, space, file.doe, file.holdout, file.surrogates,
         tuple(file.objectives.values()), file.optimizer, file.alpha_sweep, tuple(file.designs.values()),
-        file.tracking, file.reference, text, path,
+        file.tracking, file.reference, text, path, report=file.report,
+        verification=file.verification,
     )
     _cross_check(result, simulator)
     return result
@@ -195,6 +214,13 @@ def _cross_check(study: Study, simulator) -> None:
             raise ConfigError(f"designs.{d.name}.layout: {exc}") from None
         built.validate_params({**study.simulator.params, **d.params}, f"designs.{d.name}.params")
     design_names = {d.name for d in study.designs} | reserved
+    _check_verification(study)
+    if study.report.baseline is not None and study.report.baseline not in design_names:
+        raise ConfigError(f"report.baseline: unknown design {study.report.baseline!r}; "
+                          f"designs: {', '.join(sorted(design_names))}")
+    if study.report.family is not None and study.report.family not in study.space.names:
+        raise ConfigError(f"report.family: {study.report.family!r} is not a factor; "
+                          f"factors: {', '.join(study.space.names)}")
     for i, r in enumerate(study.references):
         path = f"reference[{i}]"
         check_metric(r.metric, f"{path}.metric")
@@ -202,6 +228,31 @@ def _cross_check(study: Study, simulator) -> None:
             value = getattr(r, key)
             if value is not None and value not in design_names:
                 raise ConfigError(f"{path}.{key}: unknown design {value!r}; designs: {', '.join(sorted(design_names))}")
+
+
+def _check_verification(study: Study) -> None:
+    v = study.verification
+    needs = [r for r in study.references if r.verified]
+    if v is None:
+        if needs:
+            raise ConfigError(f"reference[{study.references.index(needs[0])}]: measured on a verification model; "
+                              "add a [verification] section")
+        return
+    if study.simulator.model not in ("quarter-car", "quarter-car-mechanism"):
+        raise ConfigError(f"verification: compares inerter models of the quarter car; simulator.model is "
+                          f"{study.simulator.model!r}")
+    from doeflow.simulators import QuarterCarMechanism
+
+    specs = QuarterCarMechanism().parameters
+    for name in v.params:
+        if name not in specs:
+            raise ConfigError(f"verification.params.{name}: not a mechanism parameter; valid: {', '.join(specs)}")
+    QuarterCarMechanism().validate_params(dict(v.params), "verification.params")
+    for r in needs:
+        model = r.model or "ideal"
+        if model not in v.models or (r.kind == "model-difference" and set(v.models) != {"ideal", "mechanism"}):
+            raise ConfigError(f"reference[{study.references.index(r)}].model: {model!r} is not among "
+                              f"verification.models ({', '.join(v.models)})")
 
 
 def load_study(path: str | Path) -> Study:

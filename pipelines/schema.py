@@ -40,7 +40,7 @@ __all__ = [
 DOE_RANGE = "doe-range"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 #: ``[simulator]`` keys passed to the model as settings.
-SIMULATOR_SETTINGS = ("t_end", "dt", "h2_kappa", "h2_speed")
+SIMULATOR_SETTINGS = ("t_end", "dt", "h2_kappa", "h2_speed", "rtol")
 
 
 def _generators() -> list[str]:
@@ -80,13 +80,14 @@ class StudySection:
 class SimulatorConfig:
     """``[simulator]``: the model and everything besides the design variables."""
 
-    model: str = setting(doc="quarter-car, half-car or python:pkg.module:function",
-                         required_hint="quarter-car, half-car or python:pkg.module:function")
+    model: str = setting(doc="quarter-car, half-car, quarter-car-mechanism or python:pkg.module:function",
+                         required_hint="quarter-car, half-car, quarter-car-mechanism or python:pkg.module:function")
     layout: str | None = setting(None, doc="strut layout: base, parallel, series or a network expression")
     t_end: float | None = setting(None, doc="simulated time [s]")
     dt: float | None = setting(None, doc="time step [s]")
     h2_kappa: float | None = setting(None, doc="road roughness coefficient of the H2 (random road) indices")
     h2_speed: float | None = setting(None, doc="vehicle speed of the H2 indices [m/s]")
+    rtol: float | None = setting(None, doc="relative tolerance of the implicit integrator (quarter-car-mechanism)")
     params: dict[str, float] = setting(default_factory=dict, doc="fixed values of parameters that are not factors")
     road: dict[str, Any] | None = setting(None, doc="the road: kind and its settings")
     road_left: dict[str, Any] | None = setting(None, doc="left-wheel road (half-car)")
@@ -117,7 +118,7 @@ class SimulatorConfig:
 
 
 #: Generator options, documented here and checked by the generator itself (which names the field).
-_OPTIONS = ("criterion", "iterations", "levels", "variant", "center", "columns")
+_OPTIONS = ("criterion", "iterations", "levels", "variant", "center", "replicates", "columns")
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,10 @@ class GeneratorConfig:
     levels: int | tuple[int, ...] | None = setting(None, minimum=2, check=False,
                                                    doc="full-factorial levels: one count, or one per factor")
     variant: str | None = setting(None, choices=CCD_VARIANTS, check=False, doc="CCD variant")
-    center: int | None = setting(None, minimum=0, check=False, doc="centre points (CCD, Box-Behnken)")
+    center: int | None = setting(None, minimum=0, check=False,
+                                 doc="centre runs (CCD, Box-Behnken: default 1; other kinds: added, default 0)")
+    replicates: int | None = setting(None, minimum=1, check=False,
+                                     doc="the whole design repeated (separate runs; default 1)")
     columns: tuple[int, ...] | None = setting(None, minimum=1, check=False,
                                               doc="orthogonal-array columns (1-based) in factor order")
 
@@ -159,7 +163,8 @@ class SurrogatesConfig:
 
     responses: tuple[str, ...] = setting((), doc="responses to model (default: those the objectives use)")
     kinds: tuple[str, ...] = setting(("quadratic", "gp"), choices=_surrogate_kinds, doc="surrogate kinds to fit")
-    use: str | None = setting(None, doc="the kind the optimisers use (default: the first of kinds)")
+    use: str | None = setting(None, doc='the kind the optimisers use (default: the first of kinds); "auto": per '
+                                        "response the kind with the lower hold-out RMSE (else the higher Q^2)")
     sparse: bool = setting(False, doc="also fit lasso-selected sparse polynomials")
     options_by_kind: Mapping[str, Any] = field(default_factory=dict, metadata={"internal": True})
 
@@ -179,8 +184,8 @@ class SurrogatesConfig:
             raise FieldError("kinds", "a kind is listed twice")
         if self.use is None:
             object.__setattr__(self, "use", self.kinds[0])
-        elif self.use not in self.kinds:
-            raise FieldError("use", f"unknown value {self.use!r}; valid: {', '.join(self.kinds)}")
+        elif self.use != "auto" and self.use not in self.kinds:
+            raise FieldError("use", f"unknown value {self.use!r}; valid: {', '.join(self.kinds)}, auto")
         if not self.options_by_kind:
             object.__setattr__(self, "options_by_kind", {n: t() for n, t in self.table_types().items()})
 
@@ -303,11 +308,26 @@ class TrackingConfig:
 
 
 @dataclass(frozen=True)
+class ReportConfig:
+    """``[report]``: what the report compares against and what it plots."""
+
+    baseline: str | None = setting(
+        None, doc='the design the others are compared with (default: "base" when it is one of [designs]; '
+                  'without a baseline no "vs baseline" columns are shown)')
+    family: str | None = setting(
+        None, doc='a factor whose range the frequency-response family spans (default: "b" when it is a factor)')
+    family_levels: int = setting(5, minimum=2, maximum=12, doc="curves in the frequency-response family")
+    contours: bool = setting(True, doc="response-surface contours of each objective's surrogate")
+
+
+@dataclass(frozen=True)
 class ReferenceValue:
     """``[[reference]]``: a published number to print beside doeflow's.
 
     ``kind = "improvement"``: ``100 (baseline - design) / baseline`` of ``metric`` in %;
-    ``kind = "value"``: the metric itself.
+    ``kind = "value"``: the metric itself; ``kind = "model-difference"``: ``100 (mechanism -
+    ideal) / ideal`` of ``metric`` at ``design`` (from the verification stage).  With
+    ``model = "mechanism"`` the design's value is the verification's mechanism model's.
     """
 
     label: str = setting(doc="the row's label")
@@ -315,12 +335,49 @@ class ReferenceValue:
     design: str = setting(doc="the design it is measured on")
     published: float = setting(doc="the published value")
     baseline: str | None = setting(None, doc='the baseline design (kind = "improvement")')
-    kind: Literal["improvement", "value"] = setting("improvement", doc="improvement in % or the value itself")
+    kind: Literal["improvement", "value", "model-difference"] = setting(
+        "improvement", doc="improvement in %, the value itself, or mechanism vs ideal in %")
     source: str = setting("", doc="where the number was published")
+    model: Literal["ideal", "mechanism"] | None = setting(
+        None, doc='the verification model the design is measured with (default: the study\'s simulator)')
 
     def __post_init__(self) -> None:
         if self.kind == "improvement" and self.baseline is None:
             raise FieldError("baseline", 'required for kind = "improvement"')
+
+    @property
+    def verified(self) -> bool:
+        """Measured by the verification stage (on its models) rather than on the study's simulator."""
+        return self.model is not None or self.kind == "model-difference"
+
+
+#: Models the verification stage compares.
+VERIFICATION_MODELS = ("ideal", "mechanism")
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    """``[verification]``: the compared and optimal designs simulated again with the ideal
+    inerter and with its mechanism (``quarter-car-mechanism``), side by side."""
+
+    models: tuple[str, ...] = setting(VERIFICATION_MODELS, choices=lambda: list(VERIFICATION_MODELS),
+                                      doc="the models each design is simulated with")
+    inertance: Literal["match", "params"] = setting(
+        "match", doc='"match": the flywheel inertia J gives each design\'s b; "params": J as given in params')
+    calibrate: bool = setting(False, doc="fit J by least squares so the mechanism matches the ideal model "
+                                         "at the first optimum")
+    convergence: bool = setting(True, doc="calculation verification: the mechanism's metrics against a "
+                                          "reference solution over integrator tolerances")
+    tolerances: tuple[float, ...] = setting((1e-3, 1e-4, 1e-5, 1e-6, 1e-7), exclusive_minimum=0.0,
+                                            doc="tolerances of the convergence study")
+    reference_rtol: float = setting(1e-9, exclusive_minimum=0.0, doc="tolerance of the reference solution")
+    params: dict[str, float] = setting(default_factory=dict, doc="mechanism parameters (backlash, mu_static, ...)")
+
+    def __post_init__(self) -> None:
+        if len(set(self.models)) != len(self.models) or not self.models:
+            raise FieldError("models", f"give each of {', '.join(VERIFICATION_MODELS)} at most once")
+        if self.reference_rtol >= min(self.tolerances):
+            raise FieldError("reference_rtol", f"must be below every tolerance (smallest {min(self.tolerances):g})")
 
 
 @dataclass(frozen=True)
@@ -340,6 +397,8 @@ class StudyFile:
     designs: dict[str, CompareDesign] = setting(default_factory=dict, doc="designs to compare by name")
     tracking: TrackingConfig = setting(default_factory=TrackingConfig, doc="MLflow")
     reference: tuple[ReferenceValue, ...] = setting((), doc="published numbers")
+    report: ReportConfig = setting(default_factory=ReportConfig, doc="the HTML report")
+    verification: VerificationConfig | None = setting(None, doc="ideal against mechanism inerter")
 
     def __post_init__(self) -> None:
         if not self.factors:

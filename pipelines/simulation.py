@@ -56,15 +56,26 @@ class SimulationService:
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)  # e.g. why a batch fell back to single points
 
-    def run(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str) -> list[PointRecord]:
+    def run(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str,
+            replicates: bool = False) -> list[PointRecord]:
         """Simulate ``rows`` (full parameter dicts); records in the same order.
 
+        With ``replicates=True`` (a design's runs) the n-th repeat of an identical row is a
+        run of its own, keyed by its replicate index, so replicated runs are simulated and
+        stored separately; otherwise identical rows share one simulation.
         With ``on_error = "stop"`` a failed point raises :class:`StudyError` after every
         finished point is stored; with ``"skip"`` failed points come back with their error.
         """
         start = time.perf_counter()
         rows = [{k: float(v) for k, v in row.items()} for row in rows]
         keys = [point_key(variant.cache_settings, row) for row in rows]
+        if replicates:
+            seen: dict[str, int] = {}
+            for i, key in enumerate(keys):
+                index = seen.get(key, 0)
+                seen[key] = index + 1
+                if index:  # the first run of a point is shared with every other stage
+                    keys[i] = point_key(variant.cache_settings, {**rows[i], "__replicate__": index})
         todo: dict[str, dict[str, float]] = {}
         for key, row in zip(keys, rows):
             if not self.store.finished(key) and key not in todo:

@@ -46,7 +46,11 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
         parts = [f"{kind} {_f(d.get('r2'), '.4f')} / {_f(d.get('q2_loo'), '.4f')} / {_f(d.get('rmse_holdout'), '.3g')}"
                  for kind, d in kinds.items()]
         lines.append(f"  {response:<28} " + "   ".join(parts))
-    lines.append("designs (simulated; % improvement vs base):")
+        choice = (results.surrogate_choice or {}).get(response) or {}
+        if choice.get("scores"):
+            lines.append(f"  {'':<28} optimised on {choice['kind']} ({choice['by']})")
+    baseline = results.baseline
+    lines.append(f"designs (simulated; % improvement vs {baseline}):" if baseline else "designs (simulated):")
     for name, entry in results.designs.items():
         metrics = entry.metrics or {}
         imp = entry.improvement_vs_base or {}
@@ -79,7 +83,7 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
         lines.append("beside the source's published numbers:")
         lines.append(f"  {'result':<42} {'source':<10} {'published':>10} {'doeflow':>10}")
         for r in results.references:
-            unit = " %" if r.kind == "improvement" else ""
+            unit = " %" if r.kind in ("improvement", "model-difference") else ""
             ours = "n/a" if r.doeflow is None else f"{r.doeflow:.2f}{unit}"
             flag = "  (uses an infeasible optimum)" if r.infeasible else ""
             lines.append(f"  {r.label:<42} {r.source:<10} {r.published:>8.2f}{unit} {ours:>10}{flag}")

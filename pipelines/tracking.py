@@ -188,13 +188,22 @@ class MlflowTracker:
         self._call("log_table", self.client.log_table, run_id, table, artifact_file)
 
     def child(self, parent, name, params, metrics, tags):
+        """A finished child run in three calls: create (with its tags), one batch, terminate."""
+        from mlflow.entities import Metric, Param
+
         run = self._call(
             "create_run", self.client.create_run, parent.experiment_id, run_name=name,
-            tags={"mlflow.parentRunId": parent.run_id, **dict(tags)},
+            tags={"mlflow.parentRunId": parent.run_id, **{k: str(v) for k, v in tags.items()}},
         )
         run_id = run.info.run_id
-        self.log_params(run_id, params)
-        self.log_metrics(run_id, metrics)
+        stamp = int(time.time() * 1000)
+        param_items = [Param(k, _param_value(v)) for k, v in params.items()]
+        metric_items = [Metric(k, v, stamp, 0) for k, v in _finite(metrics).items()]
+        if len(param_items) <= _MAX_PARAMS and len(metric_items) <= _MAX_METRICS:
+            self._call("log_batch", self.client.log_batch, run_id, metrics=metric_items, params=param_items)
+        else:
+            self.log_params(run_id, params)
+            self.log_metrics(run_id, metrics)
         self._call("set_terminated", self.client.set_terminated, run_id, "FINISHED")
         return run_id
 

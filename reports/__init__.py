@@ -33,9 +33,14 @@ def _fmt(value: Any, digits: int = 4) -> str:
         v = float(value)
         if not math.isfinite(v):
             return "–"
-        if v != 0 and (abs(v) >= 1e5 or abs(v) < 1e-3):
+        if v == 0:
+            return "0"
+        if abs(v) >= 1e7 or abs(v) < 1e-3:
             return f"{v:.{digits - 1}e}"
-        return f"{v:.{digits}g}"
+        # Fixed point with ``digits`` significant digits (whole numbers stay whole: 18000, not 1.8e+04).
+        decimals = max(0, digits - 1 - math.floor(math.log10(abs(v))))
+        text = f"{v:.{decimals}f}"
+        return text.rstrip("0").rstrip(".") if "." in text else text
     return str(value)
 
 
@@ -64,11 +69,14 @@ def _read(folder: Path, name: str) -> pd.DataFrame | None:
 #: The report's figures: name -> builder of ``(results, tables) -> Figure | None``.
 FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None]], Any]] = {
     "time_histories": lambda r, t: None if t["timeseries"] is None else _figures.time_histories(
-        t["timeseries"], _window(r)),
-    "frequency_responses": lambda r, t: None if t["frequency"] is None else _figures.frequency_responses(t["frequency"]),
-    "parity": lambda r, t: _figures.parity(r.get("surrogates", {})),
+        t["timeseries"], _window(r), list(r.get("designs", {}))),
+    "frequency_responses": lambda r, t: None if t["frequency"] is None else _figures.frequency_responses(
+        t["frequency"], list(r.get("designs", {})), _units(r)),
+    "frequency_family": lambda r, t: _figures.frequency_family(t["frequency_family"], _units(r)),
+    "contours": lambda r, t: _figures.contours(r.get("contours") or {}, _units(r)),
+    "parity": lambda r, t: _figures.parity(r.get("surrogates", {}), _units(r)),
     "pareto": lambda r, t: _figures.pareto(r.get("alpha_sweep") or [], r.get("alpha_sweep_summary") or {},
-                                           r.get("designs", {})),
+                                           r.get("designs", {}), _units(r)),
     "refinement": lambda r, t: _figures.refinement(r.get("designs", {})),
     "main_effects": lambda r, t: _analytics.main_effects(t["design"], r.get("factors", {}), r.get("responses", [])),
     "effects_pareto": lambda r, t: _analytics.effects_pareto(r.get("surrogates", {})),
@@ -98,7 +106,8 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
     problems = problems if problems is not None else []
 
     figs: list[_figures.Figure] = []
-    tables = {name: _read(folder, f"{name}.csv") for name in ("timeseries", "frequency", "design")}
+    tables = {name: _read(folder, f"{name}.csv")
+              for name in ("timeseries", "frequency", "design", "holdout", "frequency_family")}
     doe_table = tables["design"]
     for name, build in FIGURES.items():
         try:

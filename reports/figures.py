@@ -9,7 +9,12 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-__all__ = ["Figure", "time_histories", "frequency_responses", "parity", "pareto", "refinement"]
+__all__ = ["Figure", "time_histories", "frequency_responses", "frequency_family", "contours", "parity", "pareto",
+           "refinement", "design_styles", "PALETTE"]
+
+#: Okabe & Ito's colour-blind-safe palette (black first, for the baseline).
+PALETTE = ("#000000", "#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442")
+_DASHES = ("-", "--", "-.", ":")
 
 _LABELS = {
     "zs": "sprung displacement zs [m]",
@@ -59,59 +64,143 @@ def _render(fig, name: str, title: str) -> Figure:
     return Figure(name, title, buffer.getvalue())
 
 
-def _style(design: str) -> dict[str, Any]:
-    if design == "base":
-        return {"color": "0.2", "lw": 1.6, "ls": "-"}
-    if design == "parallel":
-        return {"color": "tab:blue", "lw": 1.4, "ls": "-"}
-    if design.startswith("optimal-"):
-        return {"lw": 1.8, "ls": "-"}
-    if design.startswith("direct-"):
-        return {"lw": 1.2, "ls": "--"}
-    return {"lw": 0.9, "ls": ":"}
+def design_styles(names) -> dict[str, dict[str, Any]]:
+    """A colour and line style per design, in the given order: no two designs share both.
+
+    Colours come from :data:`PALETTE` (colour-blind safe); after eight designs the dash
+    pattern changes, so a design stays distinguishable in grey-scale print too.
+    """
+    styles = {}
+    for i, name in enumerate(dict.fromkeys(names)):
+        styles[name] = {"color": PALETTE[i % len(PALETTE)], "ls": _DASHES[(i // len(PALETTE)) % len(_DASHES)],
+                        "lw": 1.7 if i == 0 else 1.3}
+    return styles
 
 
-def _design_order(names) -> list[str]:
-    def key(n: str):
-        rank = 0 if n == "base" else 1 if n == "parallel" else 2 if n.startswith("optimal-") else 3 if n.startswith("direct-") else 4
-        return (rank, n)
+def _gain_unit(unit: str | None) -> str:
+    """The unit of an output per metre of road input."""
+    if not unit:
+        return ""
+    if unit == "m":
+        return "m/m"
+    if unit.endswith("/m") or unit == "rad":
+        return f"{unit}/m"
+    return "1/s^2" if unit in ("m/s^2", "m/s²") else f"{unit}/m"
 
-    return sorted(set(names), key=key)
+
+def _ordered(table: pd.DataFrame, order) -> list[str]:
+    present = list(dict.fromkeys(table["design"]))
+    return [n for n in order if n in present] + [n for n in present if n not in order]
 
 
-def time_histories(table: pd.DataFrame, window: tuple[float, float] | None = None) -> Figure:
+def time_histories(table: pd.DataFrame, window: tuple[float, float] | None = None, order=()) -> Figure:
     plt = _pyplot()
     outputs = [c for c in table.columns if c not in ("design", "time")]
     fig, axes = plt.subplots(len(outputs), 1, figsize=(8, 2.3 * len(outputs)), sharex=True, squeeze=False)
+    names = _ordered(table, order)
+    styles = design_styles(names)
     for ax, out in zip(axes[:, 0], outputs):
-        for design in _design_order(table["design"]):
+        for design in names:
             part = table[table["design"] == design]
             if window:
                 part = part[(part["time"] >= window[0]) & (part["time"] <= window[1])]
-            ax.plot(part["time"], part[out], label=design, **_style(design))
+            ax.plot(part["time"], part[out], label=design, **styles[design])
         ax.set_ylabel(_LABELS.get(out, out))
     axes[-1, 0].set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=7, ncol=3, loc="upper right")
     return _render(fig, "time_histories", "Time histories of the compared designs")
 
 
-def frequency_responses(table: pd.DataFrame) -> Figure:
+def frequency_responses(table: pd.DataFrame, order=(), units: Mapping[str, str] | None = None) -> Figure:
     plt = _pyplot()
+    units = units or {}
     gains = [c for c in table.columns if c.endswith("_gain")]
     fig, axes = plt.subplots(1, len(gains), figsize=(4.0 * len(gains), 3.2), squeeze=False)
+    names = _ordered(table, order)
+    styles = design_styles(names)
     for ax, gain in zip(axes[0], gains):
-        for design in _design_order(table["design"]):
+        for design in names:
             part = table[table["design"] == design]
-            ax.semilogy(part["frequency_hz"], part[gain], label=design, **_style(design))
+            ax.loglog(part["frequency_hz"], part[gain], label=design, **styles[design])
         out = gain[: -len("_gain")]
-        ax.set_title(f"|{out} / road|", fontsize=9)
+        unit = _gain_unit(units.get(f"rms_{out}") or units.get(out))
+        ax.set_ylabel(f"|{out} / road| [{unit}]" if unit else f"|{out} / road|")
         ax.set_xlabel("frequency [Hz]")
     axes[0, 0].legend(fontsize=7)
-    return _render(fig, "frequency_responses", "Frequency responses from the road")
+    return _render(fig, "frequency_responses", "Frequency responses from the road displacement to each output "
+                   "(gain against frequency)")
 
 
-def parity(surrogates: Mapping[str, Mapping[str, Any]]) -> Figure | None:
+def frequency_family(table: pd.DataFrame, units: Mapping[str, str] | None = None) -> Figure | None:
+    """Gains with one factor stepped over its range (a colour scale from low to high)."""
+    if table is None or not len(table):
+        return None
     plt = _pyplot()
+    units = units or {}
+    factor = str(table["factor"].iloc[0])
+    gains = [c for c in table.columns if c.endswith("_gain")]
+    values = sorted(table["value"].unique())
+    cmap = plt.get_cmap("cividis")  # perceptually uniform and colour-blind safe
+    fig, axes = plt.subplots(1, len(gains), figsize=(4.0 * len(gains), 3.2), squeeze=False)
+    unit = units.get(factor, "")
+    for ax, gain in zip(axes[0], gains):
+        for i, value in enumerate(values):
+            part = table[table["value"] == value]
+            ax.loglog(part["frequency_hz"], part[gain], color=cmap(i / max(len(values) - 1, 1)), lw=1.2,
+                      label=f"{factor} = {value:.4g}" + (f" {unit}" if unit else ""))
+        out = gain[: -len("_gain")]
+        gunit = _gain_unit(units.get(f"rms_{out}") or units.get(out))
+        ax.set_ylabel(f"|{out} / road| [{gunit}]" if gunit else f"|{out} / road|")
+        ax.set_xlabel("frequency [Hz]")
+    axes[0, 0].legend(fontsize=7)
+    return _render(fig, "frequency_family", f"Frequency responses over the range of {factor}"
+                   + (f" [{unit}]" if unit else "") + " (other parameters held)")
+
+
+def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | None = None) -> Figure | None:
+    """Each objective's surrogate over its two most influential factors, with the DOE
+    points, the optimum and the constraint boundaries (infeasible side hatched)."""
+    if not grids:
+        return None
+    plt = _pyplot()
+    units = units or {}
+
+    def label(name: str) -> str:
+        return f"{name} [{units[name]}]" if units.get(name) else name
+
+    fig, axes = plt.subplots(1, len(grids), figsize=(5.0 * len(grids), 4.2), squeeze=False)
+    for ax, (objective, g) in zip(axes[0], grids.items()):
+        xs, ys, z = np.asarray(g["x_values"]), np.asarray(g["y_values"]), np.asarray(g["z"])
+        filled = ax.contourf(xs, ys, z, levels=14, cmap="cividis")
+        fig.colorbar(filled, ax=ax, label=label(g["response"]) + " (surrogate)")
+        for k, c in enumerate(g.get("constraints") or []):
+            cz = np.asarray(c["z"])
+            for side, bound in (("lower", c.get("lower")), ("upper", c.get("upper"))):
+                if bound is None or not (np.nanmin(cz) < bound < np.nanmax(cz)):
+                    continue
+                ax.contour(xs, ys, cz, levels=[bound], colors=[PALETTE[(2 + k) % len(PALETTE)]], linewidths=1.6)
+                bad = cz < bound if side == "lower" else cz > bound
+                ax.contourf(xs, ys, bad.astype(float), levels=[0.5, 1.5], colors="none", hatches=["///"])
+                ax.plot([], [], color=PALETTE[(2 + k) % len(PALETTE)],
+                        label=f"{c['response']} {'>=' if side == 'lower' else '<='} {bound:.4g}")
+        ax.scatter(g["doe"]["x"], g["doe"]["y"], s=14, c="white", edgecolors="black", lw=0.7, label="DOE runs",
+                   zorder=3)
+        if g.get("holdout"):
+            ax.scatter(g["holdout"]["x"], g["holdout"]["y"], s=14, marker="^", c="#56B4E9", edgecolors="black",
+                       lw=0.5, label="hold-out runs", zorder=3)
+        ax.plot(g["optimum"]["x"], g["optimum"]["y"], "*", ms=15, color="#D55E00", mec="black", label="optimum",
+                zorder=4)
+        ax.set_xlabel(label(g["x"]))
+        ax.set_ylabel(label(g["y"]))
+        ax.set_title(f"{objective} ({g['sense']}, {g['surrogate']})", fontsize=9)
+        ax.legend(fontsize=6, loc="upper right", framealpha=0.85)
+    return _render(fig, "contours", "Response surfaces of the objectives over their two most influential factors, "
+                   "other factors at the optimum (hatched: a constraint is violated on the surrogate)")
+
+
+def parity(surrogates: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | None = None) -> Figure | None:
+    plt = _pyplot()
+    units = units or {}
     responses = list(surrogates)
     kinds = sorted({k for r in responses for k in surrogates[r]})
     if not responses:
@@ -125,41 +214,59 @@ def parity(surrogates: Mapping[str, Mapping[str, Any]]) -> Figure | None:
             for key, marker, label in (("fitted", "o", "DOE (fitted)"), ("holdout", "^", "hold-out")):
                 data = d.get(key)
                 if data:
-                    ax.scatter(data["simulated"], data["predicted"], s=14, marker=marker, label=label, alpha=0.8)
+                    ax.scatter(data["simulated"], data["predicted"], s=14, marker=marker, label=label, alpha=0.8,
+                               color="#0072B2" if key == "fitted" else "#D55E00")
                     values += list(data["simulated"]) + list(data["predicted"])
             if values:
                 lo, hi = min(values), max(values)
                 ax.plot([lo, hi], [lo, hi], color="0.4", lw=0.8)
             ax.set_title(f"{r} - {kind}", fontsize=8)
-            ax.set_xlabel("simulated")
-            ax.set_ylabel("predicted")
+            unit = f" [{units[r]}]" if units.get(r) else ""
+            ax.set_xlabel(f"simulated{unit}")
+            ax.set_ylabel(f"predicted{unit}")
     axes[0, 0].legend(fontsize=7)
     return _render(fig, "parity", "Surrogates: predicted against simulated")
 
 
-def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: Mapping[str, Any]) -> Figure | None:
+def _spread_labels(ax, points: list[tuple[float, float, str]], min_pixels: float = 14.0) -> None:
+    """Annotate points, leaving out a label that would land on one already drawn."""
+    ax.figure.canvas.draw()  # the transforms below need the final axis limits
+    placed: list[np.ndarray] = []
+    for x, y, text in points:
+        where = ax.transData.transform((x, y))
+        if any(np.hypot(*(where - p)) < min_pixels for p in placed):
+            continue
+        placed.append(where)
+        ax.annotate(text, (x, y), fontsize=6, xytext=(4, 4), textcoords="offset points")
+
+
+def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: Mapping[str, Any],
+           units: Mapping[str, str] | None = None) -> Figure | None:
     if not sweep or not summary:
         return None
     plt = _pyplot()
+    units = units or {}
     a, b = summary["objectives"]
-    fig, ax = plt.subplots(figsize=(6, 4.4))
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
     pred = np.array([[p["predicted"][a], p["predicted"][b]] for p in sweep])
     sim = np.array([[p["metrics"][a], p["metrics"][b]] for p in sweep if p.get("metrics")])
-    ax.plot(pred[:, 0], pred[:, 1], "o--", color="tab:orange", ms=4, lw=0.8, label="alpha sweep (predicted)")
+    ax.plot(pred[:, 0], pred[:, 1], "o--", color="#E69F00", ms=4, lw=0.8, label="alpha sweep (predicted)")
     if len(sim):
-        ax.plot(sim[:, 0], sim[:, 1], "s-", color="tab:green", ms=4, lw=0.8, label="alpha sweep (simulated)")
-    for p in sweep:
-        if p.get("metrics"):
-            ax.annotate(f"{p['alpha']:.1f}", (p["metrics"][a], p["metrics"][b]), fontsize=6, xytext=(3, 3),
-                        textcoords="offset points")
-    for name, entry in designs.items():
-        metrics = entry.get("metrics") or {}
-        if a in metrics and b in metrics and not name.startswith("source-"):
-            ax.plot(metrics[a], metrics[b], "*" if name.startswith(("optimal-", "direct-")) else "D", ms=8, label=name)
-    ax.set_xlabel(a)
-    ax.set_ylabel(b)
-    ax.legend(fontsize=7)
-    return _render(fig, "pareto", "Trade-off between the two objectives")
+        ax.plot(sim[:, 0], sim[:, 1], "s-", color="#009E73", ms=4, lw=0.8, label="alpha sweep (simulated)")
+    shown = [name for name, entry in designs.items()
+             if a in (entry.get("metrics") or {}) and b in (entry.get("metrics") or {}) and not name.startswith("source-")]
+    styles = design_styles(shown)
+    markers = {"optimal-": "*", "direct-": "P"}
+    for name in shown:
+        metrics = designs[name]["metrics"]
+        marker = next((m for prefix, m in markers.items() if name.startswith(prefix)), "D")
+        ax.plot(metrics[a], metrics[b], marker, ms=9 if marker == "*" else 7, color=styles[name]["color"],
+                mec="black", mew=0.5, ls="none", label=name)
+    _spread_labels(ax, [(p["metrics"][a], p["metrics"][b], f"α={p['alpha']:.2g}") for p in sweep if p.get("metrics")])
+    ax.set_xlabel(f"{a} [{units[a]}]" if units.get(a) else a)
+    ax.set_ylabel(f"{b} [{units[b]}]" if units.get(b) else b)
+    ax.legend(fontsize=7, loc="best")
+    return _render(fig, "pareto", "Trade-off between the two objectives: the alpha sweep and the compared designs")
 
 
 def refinement(designs: Mapping[str, Any]) -> Figure | None:

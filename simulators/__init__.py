@@ -15,11 +15,13 @@ from doeflow.simulators.base import ParameterSpec, Pole, SimResult, Simulator, v
 from doeflow.simulators.networks import LAYOUTS, Damper, Inerter, Network, Parallel, Series, Spring, parse_network, resolve_layout
 from doeflow.simulators.python_backend import PythonSimulator
 from doeflow.simulators.roads import ROADS, Road, iso8608_kappa, make_road
+from doeflow.simulators.mechanism import QuarterCarMechanism
 from doeflow.simulators.vehicles import HalfCar, LinearVehicle, QuarterCar
 
 MODELS = Registry("simulator model")
 MODELS["quarter-car"] = QuarterCar
 MODELS["half-car"] = HalfCar
+MODELS["quarter-car-mechanism"] = QuarterCarMechanism
 
 #: Simulator backends by address prefix: ``PREFIX:ADDRESS``.
 BACKENDS = Registry("simulator backend")
@@ -35,6 +37,7 @@ __all__ = [
     "Pole",
     "validate_parameter_table",
     "QuarterCar",
+    "QuarterCarMechanism",
     "HalfCar",
     "LinearVehicle",
     "PythonSimulator",
@@ -60,7 +63,7 @@ def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
     Parameters
     ----------
     model : str
-        ``quarter-car``, ``half-car`` or ``python:package.module:function``.
+        ``quarter-car``, ``half-car``, ``quarter-car-mechanism`` or ``python:package.module:function``.
     settings
         Model settings (``layout``, ``road``, ``t_end``, ``dt``, ...).
     """

@@ -1,16 +1,11 @@
 """Quarter-car and half-car roll models with any passive strut network.
 
-Both models assemble their mass, damping and stiffness matrices from the strut network
-(:mod:`simulators.networks`) through one general realisation, then share the batched
-kernel (:mod:`simulators.kernel`) for time metrics and H2 indices.
+Both assemble their mass, damping and stiffness matrices from the strut network through one
+realisation, then share the batched kernel for time metrics and H2 indices.
 
-Quarter-car (docs/models.md)::
-
-    ms zs'' = F_strut,   mu zu'' = -F_strut + kt (zr - zu)
-
-Half-car roll (section 3; the body equations missing from the source)::
-
-    ms z2'' = F_L + F_R,   i_roll phi'' = a (F_R - F_L)
+Quarter-car (docs/models.md): ``ms zs'' = F_strut,  mu zu'' = -F_strut + kt (zr - zu)``.
+Half-car roll (the body equations missing from the source):
+``ms z2'' = F_L + F_R,  i_roll phi'' = a (F_R - F_L)``,
 
 with each strut between a wheel and the body point ``z2 -/+ a phi`` (Eq. 4-4 to 4-13).
 """
@@ -48,7 +43,7 @@ def output_unit(output: str) -> str:
 DEFAULT_KAPPA = 5e-7
 DEFAULT_SPEED = 25.0
 
-_SETTING_NAMES = ("layout", "road", "road_left", "road_right", "t_end", "dt", "h2_kappa", "h2_speed")
+_SETTING_NAMES = ("layout", "road", "road_left", "road_right", "t_end", "dt", "h2_kappa", "h2_speed", "rtol")
 
 #: Designs simulated per kernel call; bounds memory, not a tuning knob.
 _BATCH = 2048
@@ -106,9 +101,12 @@ class LinearVehicle:
         h2_kappa: float | None = None,
         h2_speed: float | None = None,
         names: Mapping[str, str] | None = None,
+        rtol: float | None = None,
     ) -> None:
         self.names = {key: key for key in _SETTING_NAMES} | dict(names or {})
         name = self.names
+        if rtol is not None:  # the linear models are solved exactly
+            raise ConfigError(f"{name['rtol']}: applies to quarter-car-mechanism only")
         self.network = resolve_layout(layout if layout is not None else self.default_layout, name["layout"])
         self.t_end = as_float(t_end, name["t_end"], exclusive_minimum=0.0)
         self.dt = as_float(dt, name["dt"], exclusive_minimum=0.0)

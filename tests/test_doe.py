@@ -158,6 +158,29 @@ def test_every_generator_is_deterministic_and_within_bounds(kind):
         assert not np.array_equal(first.coded, third.coded)
 
 
+@pytest.mark.parametrize("kind", sorted(GENERATORS))
+def test_every_generator_takes_added_centre_runs_and_replicates(kind):
+    cls = GENERATORS.lookup(kind)
+    dim = 3
+    space = DesignSpace(tuple(Factor(f"x{i}", 0.0, 10.0) for i in range(dim)))
+    kwargs = dict(GENERATOR_OPTIONS.get(kind, {}))
+    if issubclass(cls, OrthogonalArrayGenerator):
+        kwargs["model"] = PolynomialModel("linear", dim)
+    plain = make_design(space, kind, **kwargs)
+    more = make_design(space, kind, center=2, replicates=3, **kwargs)
+    extra = 0 if cls.own_center else 2
+    own = 0
+    if cls.own_center:
+        # The composite kinds place their own centre runs: center = 2 instead of the default 1.
+        own = int(np.all(more.coded[: len(more.coded) // 3] == 0, axis=1).sum()) - int(
+            np.all(plain.coded == 0, axis=1).sum())
+        assert own == 1
+    assert more.n_runs == 3 * (plain.n_runs + extra + own)
+    block = more.coded[: more.n_runs // 3]
+    assert np.array_equal(more.coded, np.tile(block, (3, 1)))
+    assert np.all(np.abs(block[plain.n_runs + own:]) == 0)
+
+
 def test_composite_designs():
     face = make_design(SPACE, "ccd")
     assert face.n_runs == 16 + 8 + 1
@@ -186,7 +209,7 @@ def test_d_efficiency_of_a_two_level_factorial_is_one():
         ("L27", {"n": 10}, "doe.n: does not apply to L27"),
         ("lhs", {}, "doe.n: lhs needs the number of points"),
         ("lhs", {"n": 10, "criterion": "best"}, "doe.criterion: unknown value 'best'"),
-        ("ccd", {"variant": "circumscribed"}, "doe.variant: unknown value 'circumscribed'"),
+        ("ccd", {"variant": "spherical"}, "doe.variant: unknown value 'spherical'"),
         ("ccd", {"levels": 3}, "doe.levels: does not apply to ccd"),
         ("box-behnken", {"seed": 3}, "doe.seed: does not apply to box-behnken"),
         ("full-factorial", {"levels": [2, 3]}, "doe.levels: give one count or 4 counts"),

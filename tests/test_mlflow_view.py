@@ -46,7 +46,7 @@ def test_the_mlflow_view_of_a_study(workdir):
     children = client.search_runs([experiment.experiment_id], f"tags.mlflow.parentRunId = '{ids[0]}'")
     roles = {c.info.run_name: c.data.tags.get("doeflow.role") for c in children}
     assert roles["base"] == "design" and roles["optimal-f"] == "optimum" and roles["direct-f"] == "direct"
-    assert {r for n, r in roles.items() if n.startswith("alpha=")} == {"sweep"}
+    assert {r for n, r in roles.items() if n.startswith("α=")} == {"sweep"}
     inputs = {d.dataset.name: d for d in client.get_run(ids[0]).inputs.dataset_inputs}
     assert set(inputs) == {"doe", "holdout"}
     contexts = {n: {t.key: t.value for t in d.tags}["mlflow.data.context"] for n, d in inputs.items()}

@@ -157,7 +157,7 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
     optimum = next(c for c in children if c.info.run_name == "optimal-rms_zs")
     assert float(optimum.data.params["k"]) == pytest.approx(designs["optimal-rms_zs"]["params"]["k"])
     assert optimum.data.metrics["rms_zs"] == pytest.approx(designs["optimal-rms_zs"]["metrics"]["rms_zs"])
-    assert "predicted.rms_zs" in optimum.data.metrics
+    assert float(optimum.data.tags["doeflow.predicted.rms_zs"]) == pytest.approx(designs["optimal-rms_zs"]["predicted"]["rms_zs"], rel=1e-8)
 
 
 # ---------------------------------------------------------------------------- server

@@ -16,6 +16,7 @@ DESIGNS = {
     "quarter-car": pd.DataFrame({"k": [18000.0, 24000.0, 30000.0], "b": [5.0, 20.0, 35.0]}),
     "half-car": pd.DataFrame({"k": [20000.0, 28000.0], "b": [10.0, 30.0], "kt": [60000.0, 80000.0]}),
     "python": pd.DataFrame({"x1": [-5.0, 0.0, 10.0], "x2": [0.0, 7.5, 15.0]}),
+    "quarter-car-mechanism": pd.DataFrame({"k": [20000.0, 28000.0], "J": [2e-5, 5e-5], "backlash": [0.0, 1e-4]}),
 }
 
 

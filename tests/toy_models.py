@@ -82,3 +82,17 @@ def bowl(params):
 
 bowl.METRICS = ("f", "g")
 bowl.PARAMETERS = {"x": 0.0, "y": 0.0}
+
+
+_NOISE = __import__("random").Random(11)
+
+
+def noisy_cubic(params):
+    """A cubic with measurement noise (sd 0.05): every call differs, so replicated runs give
+    pure error, and a quadratic fitted to it shows lack of fit."""
+    x, y = params["x"], params["y"]
+    return {"f": x**3 + (y - 0.5) ** 2 + 0.5 * x * y + _NOISE.gauss(0.0, 0.05)}
+
+
+noisy_cubic.METRICS = ("f",)
+noisy_cubic.PARAMETERS = {"x": 0.0, "y": 0.0}

@@ -13,12 +13,15 @@ optimise    surrogate optima: refinement, confirmation, certificates         opt
 direct      optima on the simulator itself                                   optimise
 sweep       the alpha sweep, every point simulated                           sweep
 compare     compared designs, improvements, published numbers, traces        confirm
+verification the designs with the ideal and the mechanism inerter                 confirm
+analysis    contour grids, poles, the frequency-response family              report
 results     the results record; results.json and the tables                  confirm
 report      the HTML report                                                  report
 track       MLflow: parameters, metrics, artifacts, child runs               track
 =========== ================================================================ ==========
 """
 
+from doeflow.pipelines.stages.analysis import AnalysisStage
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.pipelines.stages.compare import CompareStage
 from doeflow.pipelines.stages.design import DesignStage, plan_designs
@@ -29,12 +32,13 @@ from doeflow.pipelines.stages.report import ReportStage
 from doeflow.pipelines.stages.results import ResultsStage
 from doeflow.pipelines.stages.simulate import SimulateStage
 from doeflow.pipelines.stages.sweep import SweepStage
+from doeflow.pipelines.stages.verification import VerificationStage
 from doeflow.pipelines.stages.track import TrackStage
 
 #: The stages of every study, in the order they run.
 STAGES: tuple[type[Stage], ...] = (
     DesignStage, SimulateStage, FitStage, OptimiseStage, DirectStage, SweepStage, CompareStage,
-    ResultsStage, ReportStage, TrackStage,
+    VerificationStage, AnalysisStage, ResultsStage, ReportStage, TrackStage,
 )
 
 __all__ = ["STAGES", "Stage", "StageContext", "plan_designs"]

@@ -103,10 +103,14 @@ class StageContext:
         defaults = {n: s.default for n, s in specs.items() if s.default is not None}
         return {**defaults, **self.fixed, **{k: float(v) for k, v in x.items()}}
 
-    def simulate_points(self, points: pd.DataFrame, stage: str, variant: SimulatorVariant | None = None):
-        """Simulate design points (natural units) through the service; records in order."""
+    def simulate_points(self, points: pd.DataFrame, stage: str, variant: SimulatorVariant | None = None,
+                        replicates: bool = False):
+        """Simulate design points (natural units) through the service; records in order.
+
+        ``replicates=True`` for a design's runs: repeated points are separate runs.
+        """
         rows = [{**self.fixed, **row} for row in points.to_dict("records")]
-        return self.service.run(variant or self.variant, rows, stage)
+        return self.service.run(variant or self.variant, rows, stage, replicates=replicates)
 
     def simulate_fn(self, stage: str, strict: bool = True):
         """``points -> metrics`` for the optimisers; with ``strict=False`` failed points are NaN rows."""

@@ -1,5 +1,6 @@
-"""Stage ``compare``: the compared designs simulated, improvements against ``base``, the
-published numbers, and the time histories and frequency responses the report plots."""
+"""Stage ``compare``: the compared designs simulated, improvements against the baseline
+(``[report] baseline``, else ``base``), the published numbers, and the time histories and
+frequency responses the report plots."""
 
 from __future__ import annotations
 
@@ -93,6 +94,8 @@ def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> dict[str,
 def _references(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple[ReferenceRow, ...]:
     rows = []
     for ref in ctx.study.references:
+        if ref.verified:
+            continue  # measured by the verification stage
         design = designs.get(ref.design)
         value = ((design.metrics if design else None) or {}).get(ref.metric)
         if ref.kind == "improvement":
@@ -120,13 +123,14 @@ class CompareStage(Stage):
         models = inputs["fit"].use(ctx.study.surrogates.use)
         # A fixed order everywhere designs are listed: the baseline, the compared designs,
         # the surrogate optima, the direct optima.
-        compared = sorted(ctx.study.designs, key=lambda d: d.name != "base")
+        baseline = ctx.study.baseline
+        compared = sorted(ctx.study.designs, key=lambda d: d.name != baseline)
         designs: dict[str, DesignResult] = {d.name: _compare(ctx, d, models) for d in compared}
         designs.update({f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()})
         if inputs.get("direct") is not None:
             designs.update(inputs["direct"].designs)
         traces = _traces(ctx, designs)
-        base = designs.get("base")
+        base = designs.get(baseline) if baseline else None
         if base is not None:
             for name, entry in designs.items():
                 if entry.metrics:

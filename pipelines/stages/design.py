@@ -8,7 +8,7 @@ from typing import Any, Mapping
 from doeflow.doe import Design, make_design
 from doeflow.doe.diagnostics import d_efficiency
 from doeflow.doe.generators import GENERATORS
-from doeflow.errors import DesignError
+from doeflow.errors import ConfigError, DesignError
 from doeflow.pipelines.config import Study
 from doeflow.pipelines.stages.base import Stage, StageContext
 
@@ -62,4 +62,25 @@ class DesignStage(Stage):
     timer = "doe"
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> DesignOutput:
-        return DesignOutput(*plan_designs(ctx.study))
+        design, holdout = plan_designs(ctx.study)
+        _check_beyond_bounds(ctx, design, "doe")
+        return DesignOutput(design, holdout)
+
+
+def _check_beyond_bounds(ctx: StageContext, design: Design, field: str) -> None:
+    """Points beyond the factors' bounds (circumscribed CCD) must be values the model takes."""
+    specs = getattr(ctx.simulator, "parameters", {}) or {}
+    points = design.points
+    for factor in ctx.space.factors:
+        spec = specs.get(factor.name)
+        if spec is None:
+            continue
+        for value in points[factor.name]:
+            if factor.low <= value <= factor.high:
+                continue
+            problem = spec.problem(float(value))
+            if problem:
+                raise ConfigError(
+                    f"{field}: the {design.kind} design puts {factor.name} at {value:g}, beyond its bounds "
+                    f"[{factor.low:g}, {factor.high:g}], where the model refuses it ({problem}); narrow "
+                    f"factors.{factor.name} or use {field}.variant = \"inscribed\"")

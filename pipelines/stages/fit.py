@@ -33,10 +33,35 @@ class FitOutput:
     ranges: Mapping[str, tuple[float, float]]
     warnings: tuple[str, ...] = ()
     scales: Mapping[str, float] = field(default_factory=dict)
+    #: Per response: the kind the optimisers use, how it was chosen and the scores compared.
+    choice: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
-    def use(self, kind: str) -> dict[str, Any]:
-        """The surrogates of one kind, by response."""
+    def kind_of(self, response: str) -> str:
+        """The surrogate kind the optimisers use for ``response``."""
+        return self.choice[response]["kind"]
+
+    def use(self, kind: str | None = None) -> dict[str, Any]:
+        """The surrogates by response: of one kind, or (None, ``"auto"``) each response's chosen kind."""
+        if kind is None or kind == "auto":
+            return {response: kinds[self.kind_of(response)] for response, kinds in self.models.items()}
         return {response: kinds[kind] for response, kinds in self.models.items()}
+
+
+def choose_kind(use: str, diagnostics: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The kind one response is optimised on: ``use`` itself, or for ``"auto"`` the kind with
+    the lowest hold-out RMSE (when every kind has one), else the highest leave-one-out Q^2
+    (the same data for every kind, so the lowest PRESS)."""
+    if use != "auto":
+        return {"kind": use, "by": "surrogates.use"}
+    holdout = {k: d.get("rmse_holdout") for k, d in diagnostics.items()}
+    if all(v is not None and np.isfinite(v) for v in holdout.values()):
+        return {"kind": min(holdout, key=holdout.get), "by": "hold-out RMSE (lowest)", "scores": holdout}
+    q2 = {k: d.get("q2_loo") for k, d in diagnostics.items()}
+    usable = {k: v for k, v in q2.items() if v is not None and np.isfinite(v)}
+    if not usable:
+        first = next(iter(diagnostics))
+        return {"kind": first, "by": "first of surrogates.kinds (no hold-out and no Q^2 to compare)", "scores": {}}
+    return {"kind": max(usable, key=usable.get), "by": "leave-one-out Q^2 (highest)", "scores": q2}
 
 
 def _training_subset(ctx: StageContext, kind: str, n: int) -> np.ndarray | None:
@@ -127,7 +152,8 @@ class FitStage(Stage):
                                    list(q.interaction_features) if q.interaction_features else None,
                                    ctx.bounds(), Xh, yh)
                 sparse[response] = fit.to_dict()
+        choice = {r: choose_kind(study.surrogates.use, diagnostics[r]) for r in study.responses}
         ranges = {r: (float(Y[r].min()), float(Y[r].max())) for r in study.responses}
         every = Y if Yh is None else pd.concat([Y, Yh], ignore_index=True)
         scales = {r: float(np.nanmax(every[r]) - np.nanmin(every[r])) for r in study.responses}
-        return FitOutput(models, diagnostics, sparse, ranges, tuple(notes), scales=scales)
+        return FitOutput(models, diagnostics, sparse, ranges, tuple(notes), scales=scales, choice=choice)

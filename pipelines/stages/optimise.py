@@ -75,15 +75,16 @@ def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float],
 
 def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optimum:
     study = ctx.study
-    kind = study.surrogates.use
-    use = fit.use(kind)
+    kind = fit.kind_of(objective.response)
+    use = fit.use(study.surrogates.use)
     X, Y, ranges = sim.doe.X, sim.doe.Y, fit.ranges
     check = [objective.response] + [c.response for c in objective.constraints]
     opt = study.optimizer
     options = {"method": opt.method, "n_starts": opt.n_starts}
 
     def refit(X_, Y_, weights):
-        return {r: (fit_surrogate(ctx, kind, X_, Y_[r], weights) if r in check else use[r]) for r in study.responses}
+        return {r: (fit_surrogate(ctx, fit.kind_of(r), X_, Y_[r], weights) if r in check else use[r])
+                for r in study.responses}
 
     try:
         refinement = refine(

@@ -16,7 +16,7 @@ from doeflow.results import StudyResults
 __all__ = ["ResultsOutput", "ResultsStage", "write_results"]
 
 #: Stages whose outputs carry warnings, in the order they are reported.
-_WARNING_STAGES = ("simulate", "fit", "optimise", "direct", "sweep", "compare")
+_WARNING_STAGES = ("simulate", "fit", "optimise", "direct", "sweep", "compare", "verification", "analysis")
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ def write_results(out_dir: Path, results: StudyResults) -> Path:
 class ResultsStage(Stage):
     name = "results"
     timer = "confirm"
-    requires = ("design", "simulate", "fit", "sweep", "compare", "optimise", "direct")
+    requires = ("design", "simulate", "fit", "sweep", "compare", "optimise", "direct", "verification", "analysis")
 
     def key_data(self, ctx: StageContext) -> Mapping[str, Any]:
         return {"run": None if ctx.run is None else ctx.run.run_id}
@@ -44,6 +44,10 @@ class ResultsStage(Stage):
         study, info = ctx.study, ctx.run
         design, holdout = inputs["design"].design, inputs["design"].holdout
         sim, fit, compare, sweep = inputs["simulate"], inputs["fit"], inputs["compare"], inputs.get("sweep")
+        analysis, verification = inputs.get("analysis"), inputs.get("verification")
+        references = list(compare.references) + (list(verification.references) if verification is not None else [])
+        order = {ref.label: i for i, ref in enumerate(study.references)}
+        references.sort(key=lambda row: order.get(row.label, len(order)))
         warnings = list(ctx.notes) + (list(ctx.service.notes) if ctx.service is not None else [])
         for name in _WARNING_STAGES:
             if inputs.get(name) is not None:
@@ -74,11 +78,17 @@ class ResultsStage(Stage):
             designs=compare.designs,
             alpha_sweep=sweep.points if sweep is not None else (),  # [] when the sweep was skipped
             alpha_sweep_summary=sweep.summary if sweep is not None else None,
-            references=compare.references,
+            references=tuple(references),
             simulations={**counts, "failures": failures[:50]},
             warnings=tuple(warnings),
             timings=dict(inputs.get("_timings", {})),
             infeasible=tuple(name for name, d in compare.designs.items() if (d.optimizer or {}).get("infeasible")),
+            baseline=study.baseline if study.baseline in compare.designs else None,
+            surrogate_choice=dict(fit.choice),
+            poles=dict(analysis.poles) if analysis is not None else {},
+            contours=dict(analysis.contours) if analysis is not None else {},
+            verification=dict(verification.designs) if verification is not None else {},
+            verification_summary=dict(verification.summary) if verification is not None else {},
         )
         # Plain data from here on: a round trip makes the record equal to what is on disk.
         results = StudyResults.from_dict(results.to_dict())
@@ -88,7 +98,10 @@ class ResultsStage(Stage):
         if sim.holdout is not None:
             atomic_write(out / "holdout.csv", sim.holdout.table().to_csv(index=False))
             files.append("holdout.csv")
-        for name, frame in (compare.traces or {}).items():
+        tables = dict(compare.traces or {})
+        if analysis is not None and analysis.family is not None:
+            tables["frequency_family"] = analysis.family
+        for name, frame in tables.items():
             atomic_write(out / f"{name}.csv", frame.to_csv(index=False))
             files.append(f"{name}.csv")
         write_results(out, results)

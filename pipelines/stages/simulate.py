@@ -66,8 +66,8 @@ class SimulateStage(Stage):
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> SimulateOutput:
         design, holdout = inputs["design"].design, inputs["design"].holdout
-        doe_records = ctx.simulate_points(design.points, "doe")
-        hold_records = ctx.simulate_points(holdout.points, "holdout") if holdout is not None else []
+        doe_records = ctx.simulate_points(design.points, "doe", replicates=True)
+        hold_records = ctx.simulate_points(holdout.points, "holdout", replicates=True) if holdout is not None else []
         names = tuple(ctx.variant.metric_names) or tuple(sorted({k for r in doe_records if r.ok for k in r.metrics}))
 
         def simulated(points, records) -> SimulatedDesign:

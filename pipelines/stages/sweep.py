@@ -106,8 +106,8 @@ def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):
     Y = pd.concat([doe.Y] + [f[1][doe.Y.columns] for f in frames], ignore_index=True)
     keep = ~X[names].round(12).duplicated().to_numpy()
     X, Y = X[keep].reset_index(drop=True), Y[keep].reset_index(drop=True)
-    kind = ctx.study.surrogates.use
-    return {r: fit_surrogate(ctx, kind, X, Y[r]) for r in ctx.study.responses}, True
+    fit = inputs["fit"]
+    return {r: fit_surrogate(ctx, fit.kind_of(r), X, Y[r]) for r in ctx.study.responses}, True
 
 
 def _not_dominated_by_optima(ctx: StageContext, points: list[SweepPoint], objectives, optima, scales, tolerance):

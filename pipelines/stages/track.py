@@ -12,7 +12,7 @@ from typing import Any, Mapping
 import pandas as pd
 
 from doeflow.errors import TrackingError
-from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.pipelines.stages.base import Stage, StageContext, improvement
 from doeflow.pipelines.tracking import flatten
 from doeflow.results import StudyResults
 
@@ -117,43 +117,79 @@ class TrackStage(Stage):
             datasets["holdout"] = (pd.read_csv(out / "holdout.csv").drop(columns=["error"]), "evaluation")
         t.log_datasets(run, datasets)
         # Child runs: every compared design, optimum and sweep point, once per name per parent.
-        wanted: dict[str, tuple[dict, dict, dict]] = {}
-        for name, entry in results.designs.items():
-            if not entry.params:
-                continue
-            kind = "optimum" if name.startswith(("optimal-", "direct-")) else "design"
-            role = "direct" if name.startswith("direct-") else kind
-            child_metrics = dict(entry.metrics or {})
-            child_metrics.update({f"predicted.{k}": v for k, v in (entry.predicted or {}).items()})
-            wanted[name] = ({**entry.params, "layout": entry.layout}, child_metrics,
-                            {"doeflow.kind": kind, "doeflow.role": role, "doeflow.design": name})
-        for point in results.alpha_sweep:
-            child_metrics = dict(point.metrics or {})
-            child_metrics.update({f"predicted.{k}": v for k, v in point.predicted.items()})
-            wanted[f"alpha={point.alpha:.2f}"] = ({**point.params, "alpha": point.alpha}, child_metrics,
-                                                  {"doeflow.kind": "sweep", "doeflow.role": "sweep"})
+        children = _children(results)
         if study.tracking.point_runs:
-            factor_names = list(ctx.space.names)
-            for row in doe_table.to_dict("records"):
-                params_row = {k: row[k] for k in factor_names}
-                child_metrics = {k: v for k, v in row.items() if k not in factor_names and k not in ("run", "error")}
-                wanted[f"doe-{row['run']}"] = (params_row, child_metrics,
-                                               {"doeflow.kind": "doe-point", "doeflow.role": "doe-point"})
-        _sync_children(t, info, wanted)
-        return TrackOutput(run, len(wanted))
+            children.update(_point_runs(ctx, doe_table))
+        _sync_children(t, info, children)
+        return TrackOutput(run, len(children))
+
+
+def _children(results: StudyResults) -> dict[str, tuple[dict, dict, dict]]:
+    """``name -> (params, metrics, tags)`` in display order: the baseline, compared designs,
+    optima and direct optima, then the sweep points (named ``α=...``, so they also sort
+    after every design by name).
+
+    Every child has the same metric names (the simulator's metrics and, with a baseline,
+    ``improvement_pct.RESPONSE``), so MLflow's chart and compare views show all of them;
+    surrogate predictions, which not every design has, are tags.
+    """
+    names = sorted({m for d in results.designs.values() for m in (d.metrics or {})}
+                   | {m for p in results.alpha_sweep for m in (p.metrics or {})})
+    base = (results.designs.get(results.baseline).metrics or {}) if results.baseline in results.designs else None
+
+    def metrics_of(metrics: Mapping[str, float] | None) -> dict[str, float]:
+        metrics = metrics or {}
+        out = {m: metrics[m] for m in names if metrics.get(m) is not None}
+        if base is not None:
+            for r in results.responses:
+                value = improvement(base.get(r), metrics.get(r))
+                if value is not None:
+                    out[f"improvement_pct.{r}"] = value
+        return out
+
+    def predicted_tags(predicted: Mapping[str, float] | None) -> dict[str, str]:
+        return {f"doeflow.predicted.{k}": f"{v:.9g}" for k, v in (predicted or {}).items()}
+
+    wanted: dict[str, tuple[dict, dict, dict]] = {}
+    for name, entry in results.designs.items():
+        if not entry.params:
+            continue
+        kind = "optimum" if name.startswith(("optimal-", "direct-")) else "design"
+        role = "direct" if name.startswith("direct-") else kind
+        wanted[name] = ({**entry.params, "layout": entry.layout}, metrics_of(entry.metrics),
+                        {"doeflow.kind": kind, "doeflow.role": role, "doeflow.design": name,
+                         **predicted_tags(entry.predicted)})
+    for point in results.alpha_sweep:
+        wanted[f"α={point.alpha:.2f}"] = ({**point.params, "alpha": point.alpha}, metrics_of(point.metrics),
+                                          {"doeflow.kind": "sweep", "doeflow.role": "sweep",
+                                           **predicted_tags(point.predicted)})
+    return wanted
+
+
+def _point_runs(ctx: StageContext, doe_table: pd.DataFrame) -> dict[str, tuple[dict, dict, dict]]:
+    """One child per DOE point (``[tracking] point_runs``)."""
+    factor_names = list(ctx.space.names)
+    wanted = {}
+    for row in doe_table.to_dict("records"):
+        params_row = {k: row[k] for k in factor_names}
+        child_metrics = {k: v for k, v in row.items() if k not in factor_names and k not in ("run", "error")}
+        wanted[f"doe-{row['run']}"] = (params_row, child_metrics,
+                                       {"doeflow.kind": "doe-point", "doeflow.role": "doe-point"})
+    return wanted
 
 
 def _sync_children(tracker, parent, wanted: Mapping[str, tuple[dict, dict, dict]]) -> None:
     """Make the parent's child runs exactly ``wanted``: a resumed run never logs one twice.
 
     Children of an earlier attempt are replaced (their parameters may differ), children no
-    longer wanted are deleted.
+    longer wanted are deleted.  New children are created last first, so MLflow's default
+    newest-first order lists them in ``wanted``'s order.
     """
     existing = tracker.children(parent)
     for name, run_id in existing.items():
         if name not in wanted:
             tracker.delete_run(run_id)
-    for name, (params, metrics, tags) in wanted.items():
+    for name, (params, metrics, tags) in reversed(list(wanted.items())):
         run_id = existing.get(name)
         if run_id is not None:
             try:

@@ -1,0 +1,183 @@
+"""Stage ``verification``: the baseline, compared and optimal designs simulated with the
+ideal inerter and with its mechanism (``quarter-car-mechanism``), side by side; the
+mechanism's flywheel calibrated against the ideal model; a tolerance convergence study.
+
+Design parameters map between the models through the inertance: a design of the ideal
+model (``b``) gets the flywheel inertia ``J`` whose train gives that ``b`` (``inertance =
+"match"``; clamped at 0 where the gear train's own inertia already exceeds it), and a
+mechanism design gets ``b`` = its train's inertance.  Every simulation goes through the
+point store, so a resumed study does not repeat them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from doeflow.pipelines.stages.base import Stage, StageContext, improvement, variant_of
+from doeflow.results import ReferenceRow
+
+__all__ = ["VerificationOutput", "VerificationStage", "mechanism_params"]
+
+#: Metrics shown side by side (the source's Tables 5-4, 5-5, 6-8 to 6-10).
+SIDE_BY_SIDE = ("rms_inerter_force", "rms_zs", "rms_tire_deflection")
+_CAR = ("ms", "mu", "k", "c", "kt")
+
+
+@dataclass(frozen=True)
+class VerificationOutput:
+    designs: Mapping[str, Mapping[str, Any]]
+    summary: Mapping[str, Any]
+    references: tuple[ReferenceRow, ...]
+    warnings: tuple[str, ...] = ()
+
+
+def _simulator(ctx: StageContext, model: str, layout: str | None = None):
+    from doeflow.simulators import make_simulator
+
+    kwargs = ctx.study.simulator.kwargs()
+    kwargs.pop("layout", None)
+    if model == "quarter-car":
+        kwargs.pop("rtol", None)
+        kwargs["layout"] = layout or "parallel"
+    names = {k: f"simulator.{k}" for k in kwargs}
+    return make_simulator(model, names=names, **kwargs), kwargs
+
+
+def mechanism_params(design: Mapping[str, float], overrides: Mapping[str, float], match: bool,
+                     defaults: Mapping[str, float]) -> tuple[dict[str, float], str | None]:
+    """The mechanism's parameters for a design of the ideal model, and a note if ``b`` cannot be met."""
+    from doeflow.simulators.mechanism import train_inertance
+
+    p = {**defaults, **{n: design[n] for n in _CAR if n in design}, **overrides}
+    if match and "b" in design:
+        parasitic = p["J_pinion"] + p["J_gear"]
+        needed = design["b"] * p["r1"] ** 2
+        p["J"] = max(needed - parasitic, 0.0) * (p["r3"] / p["r2"]) ** 2
+        if needed < parasitic:
+            return p, (f"b = {design['b']:.4g} kg is below the gear train's own {train_inertance({**p, 'J': 0.0}):.4g} kg"
+                       "; the mechanism runs with J = 0")
+    return p, None
+
+
+class VerificationStage(Stage):
+    name = "verification"
+    timer = "confirm"
+    requires = ("compare",)
+
+    def applies(self, ctx: StageContext) -> bool:
+        return ctx.study.verification is not None
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> VerificationOutput:
+        from doeflow.simulators.mechanism import train_inertance
+
+        v = ctx.study.verification
+        notes: list[str] = []
+        designs = inputs["compare"].designs
+        mech_sim, mech_kwargs = _simulator(ctx, "quarter-car-mechanism")
+        mech_variant = variant_of(mech_sim, mech_kwargs)
+        defaults = mech_sim.defaults()
+        out: dict[str, dict[str, Any]] = {}
+        mech_inputs: dict[str, dict[str, float]] = {}
+        for name, entry in designs.items():
+            if not entry.params or name.startswith("direct-"):
+                continue
+            params = dict(entry.params)
+            record: dict[str, Any] = {}
+            is_mechanism = "J" in params and "b" not in params
+            layout = entry.layout if not is_mechanism else "parallel"
+            if "ideal" in v.models:
+                ideal_sim, kwargs = _simulator(ctx, "quarter-car", layout)
+                ideal = {n: params[n] for n in ideal_sim.parameters if n in params}
+                if is_mechanism:
+                    ideal = {**{n: params[n] for n in _CAR}, "b": train_inertance(params)}
+                result = ctx.service.run(variant_of(ideal_sim, kwargs), [ideal], f"verification {name} ideal")[0]
+                record["ideal"] = dict(result.metrics) if result.ok else None
+            if "mechanism" in v.models and layout == "parallel":
+                if is_mechanism:
+                    mech = {**params, **v.params}
+                else:
+                    mech, note = mechanism_params(params, v.params, v.inertance == "match", defaults)
+                    if note:
+                        notes.append(f"verification {name}: {note}")
+                mech_inputs[name] = mech
+                result = ctx.service.run(mech_variant, [mech], f"verification {name} mechanism")[0]
+                record["mechanism"] = dict(result.metrics) if result.ok else None
+                record["mechanism_J"] = mech["J"]
+                record["mechanism_inertance"] = train_inertance(mech)
+            if record.get("ideal") and record.get("mechanism"):
+                record["difference_pct"] = {
+                    m: 100.0 * (record["mechanism"][m] - record["ideal"][m]) / abs(record["ideal"][m])
+                    for m in SIDE_BY_SIDE if record["ideal"].get(m)}
+            out[name] = record
+        summary: dict[str, Any] = {"models": list(v.models), "inertance": v.inertance,
+                                   "mechanism_params": dict(v.params), "metrics": list(SIDE_BY_SIDE),
+                                   "mechanism_settings": mech_sim.settings()}
+        target = next((n for n in out if n.startswith("optimal-") and n in mech_inputs), None) \
+            or next(iter(mech_inputs), None)
+        if v.calibrate and target is not None and "ideal" in v.models:
+            summary["calibration"] = self._calibrate(ctx, mech_sim, mech_inputs[target], designs[target], target)
+        if v.convergence and target is not None:
+            study = mech_sim.convergence(mech_inputs[target], tuple(v.tolerances), v.reference_rtol)
+            study["design"] = target
+            summary["convergence"] = study
+        return VerificationOutput(out, summary, self._references(ctx, out, designs), tuple(notes))
+
+    @staticmethod
+    def _calibrate(ctx: StageContext, mech_sim, mech: Mapping[str, float], entry, name: str) -> dict[str, Any]:
+        """``J`` by least squares on the sprung-mass displacement and tyre deflection histories."""
+        from scipy.optimize import minimize_scalar
+
+        from doeflow.simulators.mechanism import train_inertance
+
+        ideal_sim, _ = _simulator(ctx, "quarter-car", entry.layout or "parallel")
+        ideal = ideal_sim.simulate({n: entry.params[n] for n in ideal_sim.parameters if n in entry.params})
+        channels = ("zs", "tire_deflection")
+        scales = {c: float(np.sqrt(np.mean(ideal.outputs[c] ** 2))) for c in channels}
+
+        def misfit(J: float) -> float:
+            result = mech_sim.simulate({**mech, "J": float(J)})
+            return float(sum(np.mean(((result.outputs[c] - ideal.outputs[c]) / scales[c]) ** 2) for c in channels))
+
+        start = max(mech["J"], 1e-6)
+        fitted = minimize_scalar(misfit, bounds=(0.0, 4.0 * start), method="bounded",
+                                 options={"xatol": 1e-3 * start, "maxiter": 30})
+        best = {**mech, "J": float(fitted.x)}
+        final = mech_sim.simulate(best)
+        before = mech_sim.simulate(dict(mech))
+        return {
+            "design": name, "J_start": float(mech["J"]), "J_fitted": float(fitted.x),
+            "inertance_fitted": train_inertance(best),
+            "rms_misfit": float(np.sqrt(fitted.fun / len(channels))), "n_simulations": int(fitted.nfev) + 2,
+            "difference_pct": {m: 100.0 * (final.metrics[m] - ideal.metrics[m]) / abs(ideal.metrics[m])
+                               for m in SIDE_BY_SIDE},
+            "difference_pct_before": {m: 100.0 * (before.metrics[m] - ideal.metrics[m]) / abs(ideal.metrics[m])
+                                      for m in SIDE_BY_SIDE},
+        }
+
+    @staticmethod
+    def _references(ctx: StageContext, out, designs) -> tuple[ReferenceRow, ...]:
+        rows = []
+        for ref in ctx.study.references:
+            if not ref.verified:
+                continue
+            model = ref.model or "ideal"
+            record = out.get(ref.design) or {}
+            value = (record.get(model) or {}).get(ref.metric)
+            if ref.kind == "model-difference":
+                ours = (record.get("difference_pct") or {}).get(ref.metric)
+            elif ref.kind == "improvement":
+                base_record = out.get(ref.baseline) or {}
+                base = (base_record.get("ideal") or (designs[ref.baseline].metrics if ref.baseline in designs else None)
+                        or {}).get(ref.metric)
+                ours = improvement(base, value)
+            else:
+                ours = value
+            rows.append(ReferenceRow(
+                label=ref.label, source=ref.source, kind=ref.kind, metric=ref.metric, design=ref.design,
+                baseline=ref.baseline, published=ref.published, doeflow=ours,
+                difference=None if ours is None else ours - ref.published,
+            ))
+        return tuple(rows)

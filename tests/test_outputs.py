@@ -1,0 +1,271 @@
+"""What an engineer reads: replicated runs and lack of fit, the composite designs, poles,
+response-surface contours, the frequency-response family, the baseline, the surrogate
+chosen per response, the MLflow children, and the report in a browser."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from doeflow.doe import DesignSpace, make_design
+from doeflow.doe.space import Factor
+from doeflow.pipelines.cli import main
+from doeflow.pipelines.stages.analysis import pole_summary
+from doeflow.simulators import QuarterCar
+from tests.conftest import SMALL_STUDY, write_study
+
+NOISY_STUDY = """
+[study]
+name = "noisy"
+seed = 2
+
+[simulator]
+model = "python:tests.toy_models:noisy_cubic"
+
+[factors]
+x = { low = -1, high = 1 }
+y = { low = -1, high = 1 }
+
+[doe]
+kind = "ccd"
+variant = "circumscribed"  # five levels per factor: x^3 is not a quadratic on them
+center = 4
+replicates = 2
+
+[surrogates]
+kinds = ["quadratic"]
+[surrogates.quadratic]
+form = "quadratic"
+
+[objectives.f]
+
+[optimizer]
+n_starts = 2
+[optimizer.refine]
+enabled = false
+[optimizer.direct]
+enabled = false
+"""
+
+
+def test_replicated_runs_are_simulated_separately_and_give_lack_of_fit(workdir):
+    study = write_study(workdir, NOISY_STUDY)
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "noisy"
+    results = json.loads((folder / "results.json").read_text())
+    design = pd.read_csv(folder / "design.csv")
+    # CCD in 2 factors: 4 corners + 4 axial + 4 centre runs, twice; every run simulated
+    # (merged replicates would be counted as reused), plus the optimum's confirmation.
+    assert len(design) == 24 and results["simulations"]["simulated"] == 24 + 1
+    groups = design.groupby(["x", "y"])["f"]
+    assert groups.size().max() == 8  # the centre: 4 runs in each replicate
+    assert (groups.nunique() == groups.size()).all(), "replicates must be separate runs with their own noise"
+    rows = {row["term"]: row for row in results["surrogates"]["f"]["quadratic"]["anova"]}
+    # Pure error by hand: within-group sums of squares, (n_g - 1) degrees of freedom each.
+    pure = float(((design["f"] - groups.transform("mean")) ** 2).sum())
+    assert rows["Pure error"]["df"] == 24 - 9 == 15
+    assert rows["Pure error"]["sum_sq"] == pytest.approx(pure, rel=1e-9)
+    # 9 distinct points, 6 terms: 3 df of lack of fit; the cubic term shows (x^3 is far above the noise).
+    assert rows["Lack of fit"]["df"] == 3
+    assert rows["Lack of fit"]["F"] == pytest.approx(
+        (rows["Lack of fit"]["sum_sq"] / 3) / (pure / 15), rel=1e-9)
+    assert rows["Lack of fit"]["p"] < 1e-6
+
+
+@pytest.mark.parametrize("n_factors", [2, 3, 4])
+def test_circumscribed_ccd_is_rotatable(n_factors):
+    space = DesignSpace(tuple(Factor(f"x{i}", -1.0, 1.0) for i in range(n_factors)))
+    design = make_design(space, "ccd", variant="circumscribed", center=3)
+    coded = design.coded
+    alpha = (2 ** n_factors) ** 0.25  # Box & Hunter's rotatable axial distance
+    radii = np.linalg.norm(coded, axis=1)
+    assert np.sort(np.unique(radii.round(9)))[-1] == pytest.approx(max(alpha, math.sqrt(n_factors)))
+    assert np.sum(np.isclose(np.abs(coded).max(axis=1), alpha)) == 2 * n_factors
+    # Rotatable: the prediction variance of the full quadratic depends on the radius only.
+    def features(x):
+        cols = [np.ones(len(x))] + [x[:, i] for i in range(n_factors)]
+        cols += [x[:, i] * x[:, j] for i in range(n_factors) for j in range(i, n_factors)]
+        return np.column_stack(cols)
+
+    inverse = np.linalg.inv(features(coded).T @ features(coded))
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(20, n_factors))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    for radius in (0.5, 1.0, 1.3):
+        F = features(radius * directions)
+        variance = np.einsum("ij,jk,ik->i", F, inverse, F)
+        assert np.ptp(variance) <= 1e-9 * variance.max()
+
+
+def test_circumscribed_axial_points_the_model_refuses_exit_2(workdir, capsys):
+    text = SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', 'kind = "ccd"\nvariant = "circumscribed"')
+    text = text.replace("c = { low = 600, high = 1800 }", "c = { low = 100, high = 1800 }")
+    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "doe:" in err and "beyond its bounds" in err and "c at" in err
+    assert not (workdir / "doeflow-out" / "small" / "results.json").exists()
+
+
+def test_poles_match_the_characteristic_polynomial():
+    car = QuarterCar(layout="base")
+    p = {"ms": 60.0, "mu": 11.0, "k": 22000.0, "c": 900.0, "kt": 70000.0}
+    A = car.state_space(p)[0]
+    summary = pole_summary([complex(v) for v in np.linalg.eigvals(A)])
+    # det(M s^2 + C s + K) of the two-mass model, multiplied out by hand.
+    ms, mu, k, c, kt = (p[n] for n in ("ms", "mu", "k", "c", "kt"))
+    poly = np.polysub(np.polymul([ms, c, k], [mu, c, k + kt]), np.polymul([c, k], [c, k]))
+    roots = np.roots(poly)
+    expected = sorted(abs(r) / (2 * np.pi) for r in roots if r.imag >= 0)
+    assert [m["frequency_hz"] for m in summary["poles"]] == pytest.approx(expected, rel=1e-9)
+    zeta = sorted(-r.real / abs(r) for r in roots if r.imag >= 0)
+    assert sorted(m["damping_ratio"] for m in summary["poles"]) == pytest.approx(zeta, rel=1e-9)
+    assert summary["stable"] and summary["verdict"].startswith("stable")
+    light = pole_summary([complex(-0.05, 10.0), complex(-0.05, -10.0), complex(-3.0, 0.0)])
+    assert "lightly damped" in light["verdict"] and light["least_damping_ratio"] == pytest.approx(0.005, rel=1e-3)
+    assert pole_summary([complex(0.1, 2.0), complex(0.1, -2.0)])["verdict"] == "unstable"
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    import os
+
+    folder = tmp_path_factory.mktemp("outputs")
+    text = SMALL_STUDY.replace('use = "quadratic"', 'use = "auto"')
+    text += '\n[report]\nbaseline = "parallel"\nfamily_levels = 4\n'
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        assert main(["run", str(write_study(folder, text)), "--quiet"]) == 0
+    finally:
+        os.chdir(cwd)
+    out = folder / "doeflow-out" / "small"
+    return folder, out, json.loads((out / "results.json").read_text())
+
+
+def test_auto_surrogate_choice_and_the_named_baseline(small_run):
+    _, out, results = small_run
+    for response, choice in results["surrogate_choice"].items():
+        rmse = {k: d["rmse_holdout"] for k, d in results["surrogates"][response].items()}
+        assert choice["kind"] == min(rmse, key=rmse.get) and choice["scores"] == pytest.approx(rmse)
+    for name in ("rms_zs", "rms_tire_deflection"):
+        used = results["designs"][f"optimal-{name}"]["optimizer"]["surrogate"]
+        assert used == results["surrogate_choice"][name]["kind"]
+    assert results["baseline"] == "parallel" and list(results["designs"])[0] == "parallel"
+    ref = results["designs"]["parallel"]["metrics"]
+    for name, d in results["designs"].items():
+        for m, value in (d.get("improvement_vs_base") or {}).items():
+            assert value == pytest.approx(100 * (ref[m] - d["metrics"][m]) / abs(ref[m]), rel=1e-12)
+    html = (out / "report.html").read_text()
+    assert "<th>vs parallel</th>" in html and "<th>vs base</th>" not in html
+
+
+def test_contours_show_the_optimum_as_the_best_feasible_point_of_the_slice(small_run):
+    _, _, results = small_run
+    for objective, g in results["contours"].items():
+        spans = g["spans"]
+        assert {g["x"], g["y"]} == set(sorted(spans, key=spans.get)[-2:])
+        z = np.asarray(g["z"])
+        assert z.shape == (len(g["y_values"]), len(g["x_values"]))
+        feasible = np.ones_like(z, dtype=bool)
+        for c in g["constraints"]:
+            cz = np.asarray(c["z"])
+            if c["lower"] is not None:
+                feasible &= cz >= c["lower"]
+            if c["upper"] is not None:
+                feasible &= cz <= c["upper"]
+        predicted = results["designs"][f"optimal-{objective}"]["predicted"][g["response"]]
+        scale = np.ptp(z)
+        assert feasible.any() and z[feasible].min() >= predicted - 1e-6 * scale
+        # The grid passes through the optimum: the nearest node is close to its value.
+        i = int(np.argmin(np.abs(np.asarray(g["x_values"]) - g["optimum"]["x"])))
+        j = int(np.argmin(np.abs(np.asarray(g["y_values"]) - g["optimum"]["y"])))
+        assert abs(z[j, i] - predicted) <= 0.05 * scale
+
+
+def test_frequency_family_matches_python_control(small_run):
+    import control
+
+    from tests.test_quarter_car import source_transfer_functions
+
+    _, out, results = small_run
+    family = pd.read_csv(out / "frequency_family.csv")
+    assert set(family["factor"]) == {"b"}
+    assert np.allclose(sorted(family["value"].unique()), np.linspace(5, 35, 4))
+    held = {**results["simulator"]["parameters"], **results["designs"]["parallel"]["params"]}
+    for value, part in family.groupby("value"):
+        tfs = source_transfer_functions({**held, "b": value}, "parallel")
+        omega = 2 * np.pi * part["frequency_hz"].to_numpy()
+        gain = np.abs(control.frequency_response(tfs["zs"], omega).complex).ravel()
+        assert part["zs_gain"].to_numpy() == pytest.approx(gain, rel=1e-8)
+
+
+def test_mlflow_children_share_metric_names_and_sort_designs_first(small_run):
+    from mlflow.tracking import MlflowClient
+
+    folder, _, results = small_run
+    client = MlflowClient(tracking_uri=f"sqlite:///{folder / 'mlflow.db'}")
+    run_id = results["mlflow"]["run_id"]
+    children = client.search_runs([results["mlflow"]["experiment_id"]],
+                                  filter_string=f"tags.mlflow.parentRunId = '{run_id}'")
+    names = sorted(c.info.run_name for c in children)
+    designs = [n for n in names if not n.startswith("α=")]
+    assert names[: len(designs)] == designs and len(names) - len(designs) == len(results["alpha_sweep"])
+    keys = {frozenset(c.data.metrics) for c in children}
+    assert len(keys) == 1, "every child run has the same metric names"
+    assert {f"improvement_pct.{r}" for r in results["responses"]} <= next(iter(keys))
+    # MLflow's default order (newest first) lists the baseline first and the sweep last.
+    newest_first = [c.info.run_name for c in sorted(children, key=lambda c: -c.info.start_time)]
+    assert newest_first[0] == "parallel" and newest_first[-1].startswith("α=")
+
+
+def test_a_child_run_costs_three_tracking_calls(tmp_path):
+    from doeflow.pipelines.tracking import MlflowTracker
+
+    tracker = MlflowTracker(f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "artifacts")
+    tracker.check()
+    parent = tracker.open("calls", "parent", {})
+    calls = []
+    original = tracker._call
+    tracker._call = lambda what, fn, *a, **k: (calls.append(what), original(what, fn, *a, **k))[1]
+    child = tracker.child(parent, "one", {f"p{i}": i for i in range(8)}, {f"m{i}": i / 3 for i in range(12)},
+                          {"doeflow.role": "design"})
+    assert calls == ["create_run", "log_batch", "set_terminated"]
+    run = tracker.client.get_run(child)
+    assert len(run.data.params) == 8 and len(run.data.metrics) == 12 and run.data.tags["doeflow.role"] == "design"
+    tracker.close(parent.run_id, "FINISHED")
+
+
+def test_browser_counts_the_figures_and_reads_units_in_the_headers(small_run):
+    from playwright.sync_api import sync_playwright  # a test extra: always installed
+
+    _, out, results = small_run
+    chromium = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(chromium).exists():
+        pytest.fail("Debian's chromium is required for browser tests (.ci/run installs it)")
+    errors = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-gpu"])
+        page = browser.new_page(viewport={"width": 900, "height": 800})
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto((out / "report.html").as_uri())
+        figures = page.locator("figure")
+        assert figures.count() >= 10  # + contours, frequency family over the flagship's 8
+        for i in range(figures.count()):
+            figure = figures.nth(i)
+            assert figure.locator("figcaption").inner_text().strip()
+            assert figure.locator("img").evaluate("e => e.naturalWidth * e.naturalHeight") > 100 * 100
+        headers = page.locator("#design-table thead th").all_inner_texts()
+        assert {"k [N/m]", "c [N s/m]", "b [kg]", "rms_zs [m]"} <= set(headers)
+        assert "vs parallel" in headers
+        assert page.locator("#poles-table tbody tr").count() == len(results["poles"]) >= 4
+        # Wide tables scroll inside their box; the page itself does not widen.
+        assert page.evaluate("document.documentElement.scrollWidth") <= 900
+        browser.close()
+    assert not errors, errors
