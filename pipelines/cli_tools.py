@@ -20,10 +20,10 @@ def simulate_parser(sub) -> None:
     p = sub.add_parser(
         "simulate",
         help="simulate one design of a model and print its metrics and poles",
-        description="Simulate one design. MODEL is quarter-car, half-car or python:pkg.module:function; "
+        description="Simulate one design. MODEL is quarter-car, half-car, quarter-car-mechanism, python:pkg.module:function or fmu:FILE; "
         "with --study the model, layout, road and times come from a study file.",
     )
-    p.add_argument("model", nargs="?", help="quarter-car | half-car | python:pkg.module:function")
+    p.add_argument("model", nargs="?", help="quarter-car | half-car | quarter-car-mechanism | python:pkg.module:function | fmu:FILE")
     p.add_argument("--study", help="take model, layout, road and times from this study file")
     p.add_argument("--layout", help="base | parallel | series | a network expression")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="NAME=VALUE", help="parameter value")
@@ -55,7 +55,7 @@ def _cli_simulator(args: argparse.Namespace):
                  + ", ".join(f"{f.name} = {f.center:g}" for f in midrange)] if midrange else []
         return simulator, fixed, notes
     if not args.model:
-        raise ConfigError("simulate: give MODEL (quarter-car, half-car, python:pkg.module:function) or --study FILE")
+        raise ConfigError("simulate: give MODEL (quarter-car, half-car, quarter-car-mechanism, python:pkg.module:function, fmu:FILE) or --study FILE")
     if args.model.startswith("python:"):
         for flag, value in (("--layout", args.layout), ("--road", args.road), ("--t-end", args.t_end), ("--dt", args.dt)):
             if value is not None:

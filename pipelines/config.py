@@ -145,6 +145,14 @@ def parse_study(text: str, path: str | None = None) -> Study:
         if folder not in sys.path:
             sys.path.append(folder)
     file = from_mapping(StudyFile, data, "")
+    if path is not None and file.simulator.model.startswith("fmu:"):
+        # An FMU path is relative to the study file (workers get the absolute path).
+        fmu = Path(file.simulator.model[4:])
+        beside = Path(path).resolve().parent / fmu
+        if not fmu.is_absolute() and beside.is_file():
+            import dataclasses
+
+            file = dataclasses.replace(file, simulator=dataclasses.replace(file.simulator, model=f"fmu:{beside}"))
     simulator = file.simulator.build()
     specs = simulator.parameters
     for name, factor in file.factors.items():

@@ -140,6 +140,11 @@ def simulate_chunk(spec: str, rows: Sequence[dict[str, float]], timeout: float |
 # ---------------------------------------------------------------------------- executors
 
 
+def _warm_up() -> None:
+    """Import what every task needs (run on each new worker)."""
+    import doeflow.simulators  # noqa: F401
+
+
 class Executor:
     """Runs tasks ``(fn, *args)`` and yields ``(index, result)`` as they complete."""
 
@@ -220,9 +225,11 @@ class DaskExecutor(Executor):
                     host="127.0.0.1", dashboard_address=None, silence_logs=40,
                 )
                 self._client = Client(self._cluster)
-            # Workers import the simulator's modules the way the driver does.
+            # Workers import the simulator's modules the way the driver does, and import
+            # doeflow's simulators now, once, rather than inside the first timed task.
             path = list(sys.path)
             self._client.run(lambda: sys.path.extend(p for p in path if p not in sys.path))
+            self._client.run(_warm_up)
         return self._client
 
     def map(self, fn, tasks):

@@ -80,8 +80,9 @@ class StudySection:
 class SimulatorConfig:
     """``[simulator]``: the model and everything besides the design variables."""
 
-    model: str = setting(doc="quarter-car, half-car, quarter-car-mechanism or python:pkg.module:function",
-                         required_hint="quarter-car, half-car, quarter-car-mechanism or python:pkg.module:function")
+    model: str = setting(doc="quarter-car, half-car, quarter-car-mechanism, python:pkg.module:function or fmu:FILE",
+                         required_hint="quarter-car, half-car, quarter-car-mechanism, python:pkg.module:function "
+                                       "or fmu:FILE")
     layout: str | None = setting(None, doc="strut layout: base, parallel, series or a network expression")
     t_end: float | None = setting(None, doc="simulated time [s]")
     dt: float | None = setting(None, doc="time step [s]")
@@ -92,6 +93,8 @@ class SimulatorConfig:
     road: dict[str, Any] | None = setting(None, doc="the road: kind and its settings")
     road_left: dict[str, Any] | None = setting(None, doc="left-wheel road (half-car)")
     road_right: dict[str, Any] | None = setting(None, doc="right-wheel road (half-car)")
+    fmu: dict[str, Any] | None = setting(
+        None, doc='fmu: models: parameters = { study name = "FMU variable" }, outputs = ["FMU variable", ...]')
 
     @property
     def settings(self) -> dict[str, float]:
@@ -102,7 +105,7 @@ class SimulatorConfig:
         out: dict[str, Any] = dict(self.settings)
         if self.layout is not None:
             out["layout"] = self.layout
-        for key in ("road", "road_left", "road_right"):
+        for key in ("road", "road_left", "road_right", "fmu"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         out.update(overrides)
@@ -113,7 +116,7 @@ class SimulatorConfig:
         from doeflow.simulators import make_simulator
 
         kwargs = self.kwargs(**overrides)
-        names = {k: f"simulator.{k}" for k in ("layout", "road", "road_left", "road_right") + SIMULATOR_SETTINGS}
+        names = {k: f"simulator.{k}" for k in ("layout", "road", "road_left", "road_right", "fmu") + SIMULATOR_SETTINGS}
         return make_simulator(self.model, field="simulator.model", names=names, **kwargs)
 
 

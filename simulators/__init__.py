@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from doeflow.errors import ConfigError
 from doeflow.registry import Registry
 from doeflow.simulators.base import ParameterSpec, Pole, SimResult, Simulator, validate_parameter_table
 from doeflow.simulators.networks import LAYOUTS, Damper, Inerter, Network, Parallel, Series, Spring, parse_network, resolve_layout
 from doeflow.simulators.python_backend import PythonSimulator
 from doeflow.simulators.roads import ROADS, Road, iso8608_kappa, make_road
+from doeflow.simulators.fmu_backend import FmuSimulator
 from doeflow.simulators.mechanism import QuarterCarMechanism
 from doeflow.simulators.vehicles import HalfCar, LinearVehicle, QuarterCar
 
@@ -26,6 +28,7 @@ MODELS["quarter-car-mechanism"] = QuarterCarMechanism
 #: Simulator backends by address prefix: ``PREFIX:ADDRESS``.
 BACKENDS = Registry("simulator backend")
 BACKENDS.register("python")(PythonSimulator)
+BACKENDS.register("fmu")(FmuSimulator)
 
 __all__ = [
     "MODELS",
@@ -41,6 +44,7 @@ __all__ = [
     "HalfCar",
     "LinearVehicle",
     "PythonSimulator",
+    "FmuSimulator",
     "Network",
     "Spring",
     "Damper",
@@ -71,4 +75,6 @@ def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
     if separator and prefix in BACKENDS:
         return BACKENDS[prefix].from_address(address, **settings)
     cls = MODELS.lookup(model, field)
+    if "fmu" in settings:
+        raise ConfigError(f"{(settings.get('names') or {}).get('fmu', 'simulator.fmu')}: applies to fmu: models only")
     return cls(**settings)

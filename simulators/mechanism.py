@@ -237,8 +237,14 @@ class QuarterCarMechanism:
 
         scale = 0.05  # m, the bump's order of magnitude: absolute tolerances per state
         atol = rtol * np.array([scale, scale * 10, scale, scale * 10, scale, scale * 10]) * 1e-2
-        solution = solve_ivp(rhs, (0.0, float(t[-1])), np.zeros(6), method="Radau", t_eval=t, rtol=rtol,
-                             atol=atol, max_step=max(10 * self.grid.dt, 1e-4), vectorized=True)
+        # One BLAS thread: the 6 x 6 factorisations gain nothing from more, and a thread count
+        # that differs between processes (Dask workers run single-threaded) changes the
+        # round-off, hence the adaptive steps: results must not depend on where they ran.
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            solution = solve_ivp(rhs, (0.0, float(t[-1])), np.zeros(6), method="Radau", t_eval=t, rtol=rtol,
+                                 atol=atol, max_step=max(10 * self.grid.dt, 1e-4), vectorized=True)
         if not solution.success:
             raise SimulationError(f"quarter-car-mechanism: the integrator failed ({solution.message})")
         y = solution.y

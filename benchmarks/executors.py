@@ -1,0 +1,79 @@
+"""Scale-out on an expensive simulator: the mechanism quarter car over an L27 DOE, serial
+against a Dask cluster of two workers, timed in the same run.
+
+Each point is one task (as the pipeline sends points of a simulator without a batched
+kernel), through the same :func:`~doeflow.pipelines.executors.simulate_chunk` the pipeline
+uses.  The cluster is started before the clock runs (its start-up, paid once per study, is
+printed as ``dask_startup_s``); the results of both must agree to 1e-12.
+
+``--json`` prints ``{"points", "workers", "serial_s", "dask_s", "speedup", "dask_startup_s",
+"max_rel_difference", "seconds_per_point"}``.  Target: ``speedup`` >= 1.7 on 2 cores.
+
+Usage: ``python benchmarks/executors.py --json [--t-end 5.0]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--t-end", type=float, default=5.0, help="simulated seconds per point (default 5)")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+
+    import numpy as np
+
+    from doeflow.doe import DesignSpace, make_design
+    from doeflow.doe.models import PolynomialModel
+    from doeflow.doe.space import Factor
+    from doeflow.pipelines.executors import make_executor, simulate_chunk, simulator_spec
+    from doeflow.simulators import QuarterCarMechanism
+
+    space = DesignSpace((Factor("k", 18000, 30000), Factor("c", 600, 1800), Factor("J", 2e-5, 1.2e-4),
+                         Factor("kt", 50000, 90000)))
+    design = make_design(space, "L27", model=PolynomialModel("linear", 4))
+    settings = {"t_end": args.t_end, "dt": 0.001}
+    QuarterCarMechanism(**settings)  # fails here, not in a worker, on bad settings
+    spec = simulator_spec("quarter-car-mechanism", settings)
+    tasks = [(spec, [row], None) for row in design.points.to_dict("records")]
+
+    def run(name: str, executor) -> tuple[float, list]:
+        start = time.perf_counter()
+        results = [None] * len(tasks)
+        for index, result in executor.map(simulate_chunk, tasks):
+            results[index] = result[0]
+        return time.perf_counter() - start, results
+
+    with make_executor("serial") as serial:
+        serial_s, serial_results = run("serial", serial)
+    with make_executor("dask", workers=args.workers) as dask:
+        start = time.perf_counter()
+        dask._ensure()  # the cluster: started once per study, before any point
+        startup = time.perf_counter() - start
+        dask_s, dask_results = run("dask", dask)
+
+    worst = 0.0
+    for a, b in zip(serial_results, dask_results):
+        if "error" in a or "error" in b:
+            raise SystemExit(f"a point failed: {a.get('error') or b.get('error')}")
+        for name, value in a["metrics"].items():
+            worst = max(worst, abs(value - b["metrics"][name]) / max(abs(value), 1e-300))
+    out = {"points": len(tasks), "workers": args.workers, "serial_s": round(serial_s, 3), "dask_s": round(dask_s, 3),
+           "speedup": round(serial_s / dask_s, 3), "dask_startup_s": round(startup, 3),
+           "max_rel_difference": worst, "seconds_per_point": round(serial_s / len(tasks), 3)}
+    if worst > 1e-12:
+        raise SystemExit(f"dask and serial differ by {worst:.3g} (relative): {json.dumps(out)}")
+    print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+    return 0 if np.isfinite(out["speedup"]) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
