@@ -12,7 +12,7 @@ import pandas as pd
 from doeflow.errors import ConfigError
 from doeflow.validation import join_path
 
-__all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table"]
+__all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table", "pole_notes"]
 
 
 @dataclass(frozen=True)
@@ -177,3 +177,26 @@ def validate_parameter_table(
             raise ConfigError(f"{join_path(path, name)}: {spec.problem(float(values[i]))}{where}")
         full[name] = values
     return full
+
+
+def pole_notes(pole_list: tuple[Pole, ...]) -> list[str]:
+    """Stable, lightly damped or unstable, in words, from an LTI model's poles."""
+    if not pole_list:
+        return []
+    scale = max(abs(complex(p.real, p.imag)) for p in pole_list)
+    if not all(p.real < -1e-9 * scale for p in pole_list):
+        return ["unstable: a pole has a non-negative real part"]
+    slowest = max(pole_list, key=lambda p: p.real)
+    least = min(pole_list, key=lambda p: p.damping_ratio)
+    notes = []
+    if least.damping_ratio < 0.1:
+        notes.append(
+            f"stable but lightly damped: damping ratio {least.damping_ratio:.3f} at "
+            f"{least.frequency_hz:.2f} Hz, slowest decay rate {-slowest.real:.3g} 1/s "
+            "(a passive strut cannot destabilise the car)"
+        )
+    else:
+        notes.append(
+            f"stable: least damping ratio {least.damping_ratio:.3f} at {least.frequency_hz:.2f} Hz"
+        )
+    return notes

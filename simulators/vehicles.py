@@ -21,7 +21,7 @@ import pandas as pd
 
 from doeflow.errors import ConfigError
 from doeflow.validation import as_choice, as_float, join_path
-from doeflow.simulators.base import ParameterSpec, Pole, SimResult, validate_parameter_table
+from doeflow.simulators.base import ParameterSpec, Pole, SimResult, pole_notes, validate_parameter_table
 from doeflow.simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
 from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
 from doeflow.simulators.networks import Network, layout_name, resolve_layout
@@ -297,7 +297,7 @@ class LinearVehicle:
             time=self.grid.times,
             outputs=outputs,
             poles=pole_list,
-            notes=tuple(_pole_notes(pole_list)),
+            notes=tuple(pole_notes(pole_list)),
         )
 
     def state_space(self, params: Mapping[str, float] | None = None):
@@ -316,28 +316,6 @@ class LinearVehicle:
         C, D = ss.select(names)
         H = frequency_response(ss.A, ss.B, C, D, frequencies_hz)[0]
         return {name: H[:, i, :] for i, name in enumerate(names)}
-
-
-def _pole_notes(pole_list: tuple[Pole, ...]) -> list[str]:
-    if not pole_list:
-        return []
-    scale = max(abs(complex(p.real, p.imag)) for p in pole_list)
-    if not all(p.real < -1e-9 * scale for p in pole_list):
-        return ["unstable: a pole has a non-negative real part"]
-    slowest = max(pole_list, key=lambda p: p.real)
-    least = min(pole_list, key=lambda p: p.damping_ratio)
-    notes = []
-    if least.damping_ratio < 0.1:
-        notes.append(
-            f"stable but lightly damped: damping ratio {least.damping_ratio:.3f} at "
-            f"{least.frequency_hz:.2f} Hz, slowest decay rate {-slowest.real:.3g} 1/s "
-            "(a passive strut cannot destabilise the car)"
-        )
-    else:
-        notes.append(
-            f"stable: least damping ratio {least.damping_ratio:.3f} at {least.frequency_hz:.2f} Hz"
-        )
-    return notes
 
 
 class QuarterCar(LinearVehicle):
@@ -431,7 +409,15 @@ class HalfCar(LinearVehicle):
         "rms_suspension_deflection_right": "suspension_deflection_right",
     }
     peak_metrics = {"peak_roll": "roll", "peak_z2": "z2"}
-    h2_metrics: ClassVar[dict[str, str]] = {}
+    # Random road under both wheels: two independent tracks of the same roughness.
+    h2_metrics = {
+        "h2_z2_acc": "z2_acc",
+        "h2_roll_acc": "roll_acc",
+        "h2_suspension_deflection_left": "suspension_deflection_left",
+        "h2_suspension_deflection_right": "suspension_deflection_right",
+        "h2_tire_load_left": "tire_load_left",
+        "h2_tire_load_right": "tire_load_right",
+    }
 
     def _build(self, network):
         b = ModelBuilder()
@@ -458,6 +444,8 @@ class HalfCar(LinearVehicle):
             inerters = [i for i in range(first_element, len(b.elements)) if b.elements[i].kind == "inerter"]
             b.add_output(f"inerter_force_{side}", *b.element_force_terms(inerters[:1]), unit="N")
             b.add_output(f"strut_force_{side}", *b.element_force_terms(forces), unit="N")
+            b.add_output(f"tire_load_{side}", OutputTerm("u", input=road, param="kt"),
+                         OutputTerm("x", wheel, scale=-1.0, param="kt"), unit="N")
         return b.build()
 
     def _resolve_roads(self, road, road_left, road_right):

@@ -102,7 +102,37 @@ def test_metric_keys():
         "peak_roll", "peak_z2", "rms_roll", "rms_z2",
         "rms_tire_deflection_left", "rms_tire_deflection_right",
         "rms_suspension_deflection_left", "rms_suspension_deflection_right",
+        "h2_z2_acc", "h2_roll_acc", "h2_suspension_deflection_left", "h2_suspension_deflection_right",
+        "h2_tire_load_left", "h2_tire_load_right",
     }
+
+
+@pytest.mark.parametrize("b", [20.0, 0.0])
+def test_h2_indices_on_two_independent_random_tracks(b):
+    """Against a frequency integral of the hand-written model: road velocity w on each wheel a
+    white noise of intensity (2 pi)^2 kappa v, the two tracks independent, so
+    H2^2 = (2 pi)^2 kappa v / pi * sum over wheels of the integral over w > 0 of |H(jw) / jw|^2."""
+    from scipy.integrate import quad
+
+    params = dict(P, b=b)
+    car = HalfCar(layout="parallel")
+    metrics = car.simulate(params).metrics
+    A, B, C, D = hand_written_half_car(params)
+    acc = A[4:6]  # z2'' and phi'' rows
+    outputs = {
+        "h2_z2_acc": (acc[0], B[4]), "h2_roll_acc": (acc[1], B[5]),
+        "h2_suspension_deflection_left": (C[4], D[4]), "h2_suspension_deflection_right": (C[5], D[5]),
+        "h2_tire_load_left": (-params["kt"] * np.eye(8)[2], params["kt"] * np.array([1.0, 0.0])),
+        "h2_tire_load_right": (-params["kt"] * np.eye(8)[3], params["kt"] * np.array([0.0, 1.0])),
+    }
+    intensity = (2 * math.pi) ** 2 * car.kappa * car.speed
+    for name, (c, d) in outputs.items():
+        def power(w):
+            H = c @ np.linalg.solve(1j * w * np.eye(8) - A, B) + d
+            return float(np.sum(np.abs(H / (1j * w)) ** 2))
+
+        total = sum(quad(power, lo, hi, limit=400)[0] for lo, hi in ((1e-6, 1.0), (1.0, 200.0), (200.0, np.inf)))
+        assert metrics[name] == pytest.approx(math.sqrt(intensity * total / math.pi), rel=1e-5), name
 
 
 @pytest.mark.parametrize(

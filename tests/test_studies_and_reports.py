@@ -175,3 +175,18 @@ def test_simulate_with_a_study_fills_left_out_factors_with_mid_range_values(work
     payload = json.loads(capsys.readouterr().out)
     assert payload["params"]["x1"] == 1.0 and payload["params"]["x2"] == 7.5  # x2 in [0, 15]
     assert any("x2 = 7.5" in note and "middle" in note for note in payload["notes"])
+
+
+@pytest.mark.slow
+def test_random_road_study_h2_indices_agree_with_the_time_domain(workdir):
+    assert main(["run", str(ROOT / "studies" / "quarter_car_random_road.toml"), "--quiet", "--no-report"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "quarter_car_random_road" / "results.json").read_text())
+    designs = results["designs"]
+    for name, d in designs.items():
+        # One 20 s realisation of the ISO road against the exact index of its spectrum.
+        assert d["metrics"]["rms_zs_acc"] == pytest.approx(d["metrics"]["h2_zs_acc"], rel=0.05), name
+    assert designs["optimal-h2_zs_acc"]["improvement_vs_base"]["h2_zs_acc"] > 20
+    assert designs["optimal-h2_tire_load"]["improvement_vs_base"]["h2_tire_load"] > 15
+    stroke = results["doe_range"]["h2_suspension_deflection"][1]
+    for name in ("optimal-h2_zs_acc", "optimal-h2_tire_load"):
+        assert designs[name]["metrics"]["h2_suspension_deflection"] <= stroke * 1.01
