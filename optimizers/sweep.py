@@ -74,6 +74,10 @@ class Sweep:
         return data
 
 
+#: How the two objectives are combined: weighted sums, or the epsilon-constraint method.
+SCALARISATIONS = ("weighted", "epsilon")
+
+
 def nondominated(f: np.ndarray, tol: float = 1e-12) -> np.ndarray:
     """Mask of the points of ``f`` (n, 2) that no other point dominates (minimisation)."""
     n = len(f)
@@ -114,8 +118,14 @@ def alpha_sweep(
     reference: Sequence[float] | None = None,
     method: str = "slsqp",
     endpoints: tuple[OptResult, OptResult] | None = None,
+    scalarisation: str = "weighted",
 ) -> Sweep:
-    """Sweep ``(1 - alpha) f1~ + alpha f2~`` with ``f1 = problem.objective``.
+    """Sweep ``(1 - alpha) f1~ + alpha f2~`` with ``f1 = problem.objective``, or (``scalarisation =
+    "epsilon"``) minimise ``f1`` subject to ``f2 <= f2(opt1) - alpha (f2(opt1) - f2(opt2))``.
+
+    The epsilon-constraint method spreads its bounds over the payoff range of ``f2``, so it
+    reaches the non-convex parts of a front that no weighted sum can; ``alpha`` is then the
+    position of the bound along that range (0: the optimum of f1, 1: the optimum of f2).
 
     Parameters
     ----------
@@ -133,6 +143,8 @@ def alpha_sweep(
     alphas = np.linspace(0.0, 1.0, 11) if alphas is None else np.asarray(alphas, dtype=float)
     if np.any(alphas < 0) or np.any(alphas > 1):
         raise ValueError("alphas must lie in [0, 1]")
+    if scalarisation not in SCALARISATIONS:
+        raise ValueError(f"scalarisation: unknown value {scalarisation!r}; valid: {', '.join(SCALARISATIONS)}")
     f1, f2 = problem.objective, objective2
     p2 = problem.with_objective(f2, problem.name)
     if endpoints is None:
@@ -154,6 +166,14 @@ def alpha_sweep(
     points = []
     previous_x = None
     for alpha in alphas:
+        if scalarisation == "epsilon":
+            result = _epsilon_point(problem, f2, float(alpha), opt1, opt2, nadir[1], spans[1], method, previous_x,
+                                    doe_points, n_starts, seed)
+            u = np.array(result.x_coded)[None, :]
+            points.append([alpha, result, float(f1.values(u)[0]), float(f2.values(u)[0])])
+            if result.success:
+                previous_x = result.x
+            continue
         weighted = WeightedResponse(
             f"sweep[{alpha:.3g}]",
             ((1.0 - alpha, f1, utopia[0], spans[0]), (alpha, f2, utopia[1], spans[1])),
@@ -200,7 +220,7 @@ def alpha_sweep(
             if step > 3 * even:
                 gaps.append((float(final[a].alpha), float(final[b].alpha)))
     nonconvex = []
-    for a_alpha, b_alpha in gaps:
+    for a_alpha, b_alpha in (gaps if scalarisation == "weighted" else ()):
         a = next(p for p in final if p.alpha == a_alpha)
         b = next(p for p in final if p.alpha == b_alpha)
         found = _epsilon_midpoint(problem, f1, f2, a, b, utopia, spans, method, seed)
@@ -213,7 +233,7 @@ def alpha_sweep(
             "designs there are missing from this sweep"
         )
     uneven = [g for g in gaps if g not in {(a, b) for a, b, _, _ in nonconvex}]
-    if uneven:
+    if uneven and scalarisation == "weighted":
         pairs = ", ".join(f"alpha {a:g} to {b:g}" for a, b in uneven)
         notes.append(f"the points are spaced unevenly between {pairs}; an epsilon-constraint solve there found no "
                      "point that a weighted sum cannot reach")
@@ -225,6 +245,26 @@ def alpha_sweep(
     hv = hypervolume_2d(front, reference)
     return Sweep((f1.name, f2.name), tuple(final), utopia, nadir, tuple(float(r) for r in reference), hv,
                  tuple(gaps), tuple(notes), tuple(nonconvex))
+
+
+def _epsilon_point(problem, f2, alpha, opt1, opt2, f2_at_opt1, span2, method, previous_x, doe_points,
+                   n_starts, seed) -> OptResult:
+    """``min f1`` subject to ``f2 <= f2(opt1) - alpha span2`` (the ends are the two optima)."""
+    from doeflow.optimizers.problem import Constraint
+
+    if alpha == 0.0 and opt1.success:
+        return opt1
+    if alpha == 1.0 and opt2.success:
+        return opt2
+    bound = f2_at_opt1 - alpha * span2
+    sub = Problem(problem.space, problem.objective, tuple(problem.constraints) + (Constraint(f2, upper=bound),),
+                  f"epsilon={alpha:.3g}")
+    # Warm start from the previous bound's design, and from the f2 optimum (always feasible).
+    starts = previous_x if previous_x is not None else opt2.x
+    result = minimize(sub, method, x0=starts, doe_points=doe_points, n_starts=n_starts, seed=seed)
+    if not result.success and opt2.success:
+        result = minimize(sub, method, x0=opt2.x, n_starts=0)
+    return result
 
 
 def _epsilon_midpoint(problem, f1, f2, a, b, utopia, spans, method, seed) -> tuple[float, float] | None:

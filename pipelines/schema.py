@@ -274,6 +274,9 @@ class SweepConfig:
     objectives: tuple[str, str] = setting(doc="two objective names", required_hint="two objective names")
     alphas: int | tuple[float, ...] = setting(11, doc="number of weights from 0 to 1, or the weights")
     n_starts: int = setting(3, minimum=0, doc="random starts per weight")
+    method: Literal["weighted", "epsilon"] = setting(
+        "weighted", doc='"weighted": (1 - alpha) f1~ + alpha f2~; "epsilon": min f1 with f2 bounded, the bounds '
+                        "spread over f2's payoff range (reaches non-convex parts of the front)")
 
     def __post_init__(self) -> None:
         if self.objectives[0] == self.objectives[1]:

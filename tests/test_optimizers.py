@@ -311,6 +311,26 @@ def test_sweep_flags_a_concave_front():
     assert not any(p.dominated and p.duplicate_of is not None for p in sweep.points)
 
 
+def test_epsilon_constraint_finds_the_concave_part_that_weighted_sums_miss():
+    # The same concave front f2 = 1 - f1^2: the weighted sum only finds its two ends; the
+    # epsilon-constraint sweep puts a point at every bound, on the analytic front.
+    space = DesignSpace.from_bounds({"u": (0, 1)})
+    X = natural(space)
+    f1 = FunctionResponse("f1", lambda U: X(U)[:, 0], lambda U: np.full((len(U), 1), 0.5))
+    f2 = FunctionResponse("f2", lambda U: 1 - X(U)[:, 0] ** 2, lambda U: (-2 * X(U)[:, 0] * 0.5)[:, None])
+    weighted = alpha_sweep(Problem(space, f1), f2, n_starts=3)
+    epsilon = alpha_sweep(Problem(space, f1), f2, n_starts=3, scalarisation="epsilon")
+    assert {round(p.f1, 6) for p in weighted.points if p.success} <= {0.0, 1.0}
+    interior = [p for p in epsilon.points if p.success and 1e-6 < p.f1 < 1 - 1e-6]
+    assert len(interior) == 9
+    for p in epsilon.points:
+        assert p.success and p.f2 == pytest.approx(1 - p.f1**2, abs=1e-6)
+        assert p.f2 <= 1 - p.alpha + 1e-6  # the bound: f2(opt1) = 1, range 1
+    assert not any(p.dominated or p.duplicate_of is not None for p in epsilon.points)
+    assert epsilon.hypervolume > weighted.hypervolume
+    assert not any("non-convex" in note for note in epsilon.notes)
+
+
 def test_an_unevenly_spaced_convex_front_is_not_called_non_convex():
     # f1 = u, f2 = 1 - u + 0.02 u^2: a convex but nearly straight front.  Every weight below
     # 0.5 gives one end and above 0.51 the other, so the sweep jumps across the whole front.

@@ -136,7 +136,7 @@ def small_run(tmp_path_factory):
     import os
 
     folder = tmp_path_factory.mktemp("outputs")
-    text = SMALL_STUDY.replace('use = "quadratic"', 'use = "auto"')
+    text = SMALL_STUDY.replace('use = "quadratic"', 'use = "auto"').replace("alphas = 5", 'alphas = 5\nmethod = "epsilon"')
     text += '\n[report]\nbaseline = "parallel"\nfamily_levels = 4\n'
     cwd = os.getcwd()
     os.chdir(folder)
@@ -163,6 +163,18 @@ def test_auto_surrogate_choice_and_the_named_baseline(small_run):
             assert value == pytest.approx(100 * (ref[m] - d["metrics"][m]) / abs(ref[m]), rel=1e-12)
     html = (out / "report.html").read_text()
     assert "<th>vs parallel</th>" in html and "<th>vs base</th>" not in html
+
+
+def test_an_epsilon_sweep_bounds_the_second_objective(small_run):
+    _, _, results = small_run
+    summary = results["alpha_sweep_summary"]
+    assert summary["method"] == "epsilon"
+    f1, f2 = summary["objectives"]
+    top, bottom = summary["nadir"][1], summary["utopia"][1]
+    for p in results["alpha_sweep"]:
+        if 0 < p["alpha"] < 1:
+            # The bound on the surrogate the sweep ran on: f2 <= f2(opt1) - alpha (range).
+            assert p["predicted"][f2] <= top - p["alpha"] * (top - bottom) + 1e-6 * (top - bottom)
 
 
 def test_contours_show_the_optimum_as_the_best_feasible_point_of_the_slice(small_run):

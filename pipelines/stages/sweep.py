@@ -64,7 +64,7 @@ class SweepStage(Stage):
         endpoints = ends if all(r is not None and r.success for r in ends) else None
         sweep = alpha_sweep(problem, f2, study.alpha_sweep.alphas, n_starts=study.alpha_sweep.n_starts,
                             seed=study.study.seed, doe_points=inputs["simulate"].doe.X, method=study.optimizer.method,
-                            endpoints=endpoints)
+                            endpoints=endpoints, scalarisation=study.alpha_sweep.method)
 
         frame = pd.DataFrame([p.x for p in sweep.points])[list(ctx.space.names)]
         records = ctx.simulate_points(frame, "sweep")
@@ -79,7 +79,8 @@ class SweepStage(Stage):
         tolerance = study.optimizer.refine.tolerance if study.optimizer.refine.enabled else 1e-3
         points, notes = _not_dominated_by_optima(ctx, points, (a, b), optima, fit.scales, tolerance)
         summary: dict[str, Any] = {
-            "objectives": list(sweep.objectives), "utopia": list(sweep.utopia), "nadir": list(sweep.nadir),
+            "objectives": list(sweep.objectives), "method": study.alpha_sweep.method,
+            "utopia": list(sweep.utopia), "nadir": list(sweep.nadir),
             "reference_point": list(sweep.reference), "hypervolume": sweep.hypervolume,
             "gaps": [list(g) for g in sweep.gaps], "notes": list(sweep.notes) + notes,
             "nonconvex_evidence": [list(g) for g in sweep.nonconvex],
