@@ -148,6 +148,9 @@ class StudyResults:
     verification: Mapping[str, Any] = field(default_factory=dict)
     #: The verification's settings, calibration and convergence study.
     verification_summary: Mapping[str, Any] = field(default_factory=dict)
+    #: ``[optimizer.adaptive]``: ``history`` (per objective, the best feasible value after
+    #: each infill simulation) and ``objectives`` (per objective, how the loop ran).
+    adaptive: Mapping[str, Any] = field(default_factory=dict)
 
     # -- results.json
 
@@ -181,7 +184,7 @@ class StudyResults:
         kwargs["timings"] = dict(data.get("timings") or {})
         kwargs["sparse"] = data.get("sparse") or {}
         kwargs["infeasible"] = tuple(data.get("infeasible") or ())
-        for name in ("surrogate_choice", "poles", "contours", "verification", "verification_summary"):
+        for name in ("surrogate_choice", "poles", "contours", "verification", "verification_summary", "adaptive"):
             kwargs[name] = dict(data.get(name) or {})
         return cls(**kwargs)
 

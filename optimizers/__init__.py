@@ -1,8 +1,10 @@
-"""Optimisers: SQP, alpha-sweep Pareto fronts, cvxpy certificates and sparse fits, refinement.
+"""Optimisers: SQP, alpha-sweep Pareto fronts, cvxpy certificates and sparse fits, refinement,
+adaptive infill.
 
 Every optimiser returns :class:`OptResult`.  Registry: :data:`METHODS`.
 """
 
+from doeflow.optimizers.adaptive import ACQUISITIONS, AdaptiveResult, adaptive_infill
 from doeflow.optimizers.certify import Certificate, certify, moment_relaxation
 from doeflow.optimizers.polynomial import Polynomial
 from doeflow.optimizers.problem import (
@@ -23,6 +25,9 @@ from doeflow.optimizers.sqp import METHODS, kkt, minimize
 from doeflow.optimizers.sweep import Sweep, SweepPoint, alpha_sweep, hypervolume_2d, nondominated
 
 __all__ = [
+    "ACQUISITIONS",
+    "AdaptiveResult",
+    "adaptive_infill",
     "METHODS",
     "Method",
     "LocalRun",

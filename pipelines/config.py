@@ -212,7 +212,7 @@ def _cross_check(study: Study, simulator) -> None:
         for i, name in enumerate(study.alpha_sweep.objectives):
             if name not in names:
                 raise ConfigError(f"alpha_sweep.objectives[{i}]: unknown objective {name!r}; defined: {', '.join(names) or 'none'}")
-    reserved = {f"optimal-{o.name}" for o in study.objectives} | {f"direct-{o.name}" for o in study.objectives}
+    reserved = {f"{prefix}-{o.name}" for o in study.objectives for prefix in ("optimal", "direct", "adaptive")}
     for d in study.designs:
         if d.name in reserved:
             raise ConfigError(f"designs.{d.name}: the name is reserved for an optimum")

@@ -257,6 +257,21 @@ class DirectConfig:
 
 
 @dataclass(frozen=True)
+class AdaptiveConfig:
+    """``[optimizer.adaptive]``: sequential infill on Gaussian processes after the DOE."""
+
+    enabled: bool = setting(False, doc="run the adaptive infill loop for each objective")
+    budget: int = setting(20, minimum=1, doc="simulations the loop may spend per objective")
+    batch: int = setting(1, minimum=1, doc="points per round (chosen by local penalisation, simulated together)")
+    acquisition: Literal["ei", "lcb", "trust-region"] = setting(
+        "ei", doc="ei: expected improvement x probability of feasibility; lcb: lower confidence bound; "
+                  "trust-region: ei within a box around the best point")
+    tolerance: float = setting(1e-3, exclusive_minimum=0.0,
+                               doc="stop when the best expected improvement, over the objective's range, is below")
+    kappa: float = setting(2.0, exclusive_minimum=0.0, doc="lcb: mu - kappa sigma")
+
+
+@dataclass(frozen=True)
 class OptimizerConfig:
     """``[optimizer]``: the constrained optimiser on the surrogates."""
 
@@ -265,6 +280,7 @@ class OptimizerConfig:
     certify: bool = setting(True, doc="global certificates where the surrogates are polynomials")
     refine: RefineConfig = setting(default_factory=RefineConfig, doc="refinement")
     direct: DirectConfig = setting(default_factory=DirectConfig, doc="direct optimisation")
+    adaptive: AdaptiveConfig = setting(default_factory=AdaptiveConfig, doc="adaptive infill")
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,7 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
                 if err is not None:
                     status += f", confirmation error {100 * err:.2g} % of range"
                 status += _certificate_text(opt.get("certificate") or {})
-            if name.startswith("direct-") and opt.get("n_simulations") is not None:
+            if name.startswith(("direct-", "adaptive-")) and opt.get("n_simulations") is not None:
                 status += f", {opt['n_simulations']} simulations"
         lines.append(f"  {name:<28} " + "; ".join(cells) + status)
     if (results.alpha_sweep_summary or {}).get("skipped"):

@@ -78,6 +78,7 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None
     "pareto": lambda r, t: _figures.pareto(r.get("alpha_sweep") or [], r.get("alpha_sweep_summary") or {},
                                            r.get("designs", {}), _units(r)),
     "refinement": lambda r, t: _figures.refinement(r.get("designs", {})),
+    "adaptive_history": lambda r, t: _figures.adaptive_history(r, _units(r)),
     "main_effects": lambda r, t: _analytics.main_effects(t["design"], r.get("factors", {}), r.get("responses", [])),
     "effects_pareto": lambda r, t: _analytics.effects_pareto(r.get("surrogates", {})),
     "residuals": lambda r, t: _analytics.residuals(r.get("surrogates", {})),

@@ -10,6 +10,7 @@ design      the DOE and hold-out designs                                     doe
 simulate    every DOE and hold-out point                                     simulate
 fit         surrogates per response and kind, diagnostics, sparse fits       fit
 optimise    surrogate optima: refinement, confirmation, certificates         optimise
+adaptive    infill on Gaussian processes, every point simulated              optimise
 direct      optima on the simulator itself                                   optimise
 sweep       the alpha sweep, every point simulated                           sweep
 compare     compared designs, improvements, published numbers, traces        confirm
@@ -21,6 +22,7 @@ track       MLflow: parameters, metrics, artifacts, child runs               tra
 =========== ================================================================ ==========
 """
 
+from doeflow.pipelines.stages.adaptive import AdaptiveStage
 from doeflow.pipelines.stages.analysis import AnalysisStage
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.pipelines.stages.compare import CompareStage
@@ -37,7 +39,7 @@ from doeflow.pipelines.stages.track import TrackStage
 
 #: The stages of every study, in the order they run.
 STAGES: tuple[type[Stage], ...] = (
-    DesignStage, SimulateStage, FitStage, OptimiseStage, DirectStage, SweepStage, CompareStage,
+    DesignStage, SimulateStage, FitStage, OptimiseStage, AdaptiveStage, DirectStage, SweepStage, CompareStage,
     VerificationStage, AnalysisStage, ResultsStage, ReportStage, TrackStage,
 )
 

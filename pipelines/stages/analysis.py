@@ -83,7 +83,7 @@ def _family(ctx: StageContext, designs) -> pd.DataFrame | None:
     # Held values: the first compared design of the study's own model that sets the factor
     # (the parallel strut of the flagship), else the defaults with every factor mid-range.
     held = next((d.params for n, d in designs.items() if d.params and d.layout == ctx.layout
-                 and not n.startswith(("optimal-", "direct-")) and factor in d.params), None)
+                 and not n.startswith(("optimal-", "direct-", "adaptive-")) and factor in d.params), None)
     if held is None:
         held = ctx.full_params({f.name: f.center for f in ctx.space.factors})
     spec = ctx.space.factors[ctx.space.names.index(factor)]

@@ -117,16 +117,18 @@ def _references(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple
 class CompareStage(Stage):
     name = "compare"
     timer = "confirm"
-    requires = ("fit", "optimise", "direct")
+    requires = ("fit", "optimise", "adaptive", "direct")
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> CompareOutput:
         models = inputs["fit"].use(ctx.study.surrogates.use)
         # A fixed order everywhere designs are listed: the baseline, the compared designs,
-        # the surrogate optima, the direct optima.
+        # the surrogate optima, the adaptive optima, the direct optima.
         baseline = ctx.study.baseline
         compared = sorted(ctx.study.designs, key=lambda d: d.name != baseline)
         designs: dict[str, DesignResult] = {d.name: _compare(ctx, d, models) for d in compared}
         designs.update({f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()})
+        if inputs.get("adaptive") is not None:
+            designs.update(inputs["adaptive"].designs)
         if inputs.get("direct") is not None:
             designs.update(inputs["direct"].designs)
         traces = _traces(ctx, designs)

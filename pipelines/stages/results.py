@@ -16,7 +16,7 @@ from doeflow.results import StudyResults
 __all__ = ["ResultsOutput", "ResultsStage", "write_results"]
 
 #: Stages whose outputs carry warnings, in the order they are reported.
-_WARNING_STAGES = ("simulate", "fit", "optimise", "direct", "sweep", "compare", "verification", "analysis")
+_WARNING_STAGES = ("simulate", "fit", "optimise", "adaptive", "direct", "sweep", "compare", "verification", "analysis")
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,8 @@ def write_results(out_dir: Path, results: StudyResults) -> Path:
 class ResultsStage(Stage):
     name = "results"
     timer = "confirm"
-    requires = ("design", "simulate", "fit", "sweep", "compare", "optimise", "direct", "verification", "analysis")
+    requires = ("design", "simulate", "fit", "sweep", "compare", "optimise", "adaptive", "direct", "verification",
+                "analysis")
 
     def key_data(self, ctx: StageContext) -> Mapping[str, Any]:
         return {"run": None if ctx.run is None else ctx.run.run_id}
@@ -88,6 +89,7 @@ class ResultsStage(Stage):
             poles=dict(analysis.poles) if analysis is not None else {},
             contours=dict(analysis.contours) if analysis is not None else {},
             verification=dict(verification.designs) if verification is not None else {},
+            adaptive=dict(inputs["adaptive"].record) if inputs.get("adaptive") is not None else {},
             verification_summary=dict(verification.summary) if verification is not None else {},
         )
         # Plain data from here on: a round trip makes the record equal to what is on disk.

@@ -154,8 +154,8 @@ def _children(results: StudyResults) -> dict[str, tuple[dict, dict, dict]]:
     for name, entry in results.designs.items():
         if not entry.params:
             continue
-        kind = "optimum" if name.startswith(("optimal-", "direct-")) else "design"
-        role = "direct" if name.startswith("direct-") else kind
+        kind = "optimum" if name.startswith(("optimal-", "direct-", "adaptive-")) else "design"
+        role = "direct" if name.startswith("direct-") else "adaptive" if name.startswith("adaptive-") else kind
         wanted[name] = ({**entry.params, "layout": entry.layout}, metrics_of(entry.metrics),
                         {"doeflow.kind": kind, "doeflow.role": role, "doeflow.design": name,
                          **predicted_tags(entry.predicted)})

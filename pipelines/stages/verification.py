@@ -82,7 +82,7 @@ class VerificationStage(Stage):
         out: dict[str, dict[str, Any]] = {}
         mech_inputs: dict[str, dict[str, float]] = {}
         for name, entry in designs.items():
-            if not entry.params or name.startswith("direct-"):
+            if not entry.params or name.startswith(("direct-", "adaptive-")):
                 continue
             params = dict(entry.params)
             record: dict[str, Any] = {}

@@ -1,0 +1,236 @@
+"""Adaptive infill: simulations placed where the Gaussian processes expect them to pay.
+
+After the initial design, each round refits the surrogates on every simulated point,
+chooses ``batch`` new points by an acquisition function, simulates them and records the
+best feasible value.  Acquisitions (all on the constraint-aware, scale-aware terms of the
+rest of doeflow):
+
+* ``"ei"``: expected improvement over the best feasible simulated value, times the
+  probability that every constraint holds (``lower <= g <= upper`` under each GP);
+* ``"lcb"``: the lower confidence bound ``mu - kappa sigma`` among points whose probability
+  of feasibility is at least one half;
+* ``"trust-region"``: expected improvement x feasibility inside a box around the best point
+  (side ``L`` in coded units, doubled after two successes in a row and halved after two
+  failures, down to 1/32 of the range), which keeps the search local in higher dimensions.
+
+A batch is chosen by **local penalisation**: after each pick the acquisition is multiplied
+by ``1 - exp(-|x - x_k|^2 / (2 r^2))``, ``r`` the objective GP's shortest length scale (coded),
+so the points of one batch spread out and several workers stay busy.  The loop stops when the
+budget is spent or when the best expected improvement, relative to the objective's range,
+falls below ``tolerance``.  The acquisition is maximised over 2048 scrambled Sobol points and
+polished from the best three with L-BFGS-B.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+from scipy.optimize import minimize as scipy_minimize
+
+from doeflow.doe import DesignSpace
+
+__all__ = ["AdaptiveResult", "adaptive_infill", "ACQUISITIONS"]
+
+ACQUISITIONS = ("ei", "lcb", "trust-region")
+#: The acquisition of a point that must not be chosen (finite, so the polish's finite
+#: differences stay defined).
+_EXCLUDED = -1e30
+
+
+@dataclass(frozen=True)
+class AdaptiveResult:
+    """The best feasible simulated design and how the loop got there.
+
+    ``history[i]`` is the best feasible objective value (in its own sense) after the
+    ``i``-th simulation of the loop (None while none is feasible); ``initial_best`` the
+    value before the loop.
+    """
+
+    x: Mapping[str, float] | None
+    value: float | None
+    metrics: Mapping[str, float] | None
+    history: tuple[float | None, ...]
+    initial_best: float | None
+    n_initial: int
+    n_infill: int
+    stopped: str
+    rounds: tuple[Mapping[str, Any], ...] = field(default_factory=tuple)
+    X: pd.DataFrame | None = None
+    Y: pd.DataFrame | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"x": None if self.x is None else dict(self.x), "value": self.value, "history": list(self.history),
+                "initial_best": self.initial_best, "n_initial": self.n_initial, "n_infill": self.n_infill,
+                "stopped": self.stopped, "rounds": [dict(r) for r in self.rounds]}
+
+
+def _feasible(Y: pd.DataFrame, constraints, scales: Mapping[str, float], tolerance: float) -> np.ndarray:
+    ok = np.all(np.isfinite(Y.to_numpy(dtype=float)), axis=1)
+    for response, lo, hi in constraints:
+        g = Y[response].to_numpy(dtype=float)
+        size = max(abs(lo) if lo is not None else 0.0, abs(hi) if hi is not None else 0.0)
+        scale = max(scales.get(response, 0.0), size, 1e-300)
+        if lo is not None:
+            ok &= (lo - g) / scale <= tolerance
+        if hi is not None:
+            ok &= (g - hi) / scale <= tolerance
+    return ok
+
+
+def adaptive_infill(
+    space: DesignSpace,
+    X0: pd.DataFrame,
+    Y0: pd.DataFrame,
+    objective: str,
+    constraints: Sequence[tuple[str, float | None, float | None]],
+    fit: Callable[[pd.DataFrame, pd.DataFrame], Mapping[str, Any]],
+    simulate: Callable[[pd.DataFrame], pd.DataFrame],
+    *,
+    sense: str = "min",
+    budget: int = 20,
+    batch: int = 1,
+    acquisition: str = "ei",
+    tolerance: float = 1e-3,
+    feasibility_tolerance: float = 1e-3,
+    scales: Mapping[str, float] | None = None,
+    kappa: float = 2.0,
+    seed: int | None = 0,
+) -> AdaptiveResult:
+    """Run the infill loop from the simulated points ``(X0, Y0)`` (natural units).
+
+    Parameters
+    ----------
+    fit : callable
+        ``(X, Y) -> {response: model}`` with ``model.predict(X, return_std=True)``; called
+        every round on every point simulated so far.
+    simulate : callable
+        ``points -> metrics`` (NaN rows for failed points).
+    constraints : sequence of (response, lower, upper)
+        Bounds in the responses' units (None for a missing side).
+    scales : mapping
+        Each response's range: the scale of feasibility and of the stopping rule.
+    """
+    if acquisition not in ACQUISITIONS:
+        raise ValueError(f"acquisition: unknown value {acquisition!r}; valid: {', '.join(ACQUISITIONS)}")
+    names = list(space.names)
+    sign = 1.0 if sense == "min" else -1.0
+    scales = dict(scales or {})
+    X, Y = X0[names].reset_index(drop=True), Y0.reset_index(drop=True)
+    rng = np.random.default_rng(seed)
+    f_scale = scales.get(objective) or float(np.nanmax(Y[objective]) - np.nanmin(Y[objective])) or 1.0
+
+    def best_of(X_, Y_):
+        ok = _feasible(Y_, constraints, scales, feasibility_tolerance)
+        if not ok.any():
+            return None, None
+        values = sign * Y_[objective].to_numpy(dtype=float)
+        values = np.where(ok, values, np.inf)
+        i = int(np.argmin(values))
+        return i, float(values[i])
+
+    _, initial = best_of(X, Y)
+    history: list[float | None] = []
+    rounds: list[dict[str, Any]] = []
+    length, successes, failures = 0.8, 0, 0
+    stopped = "budget spent"
+    used = 0
+    while used < budget:
+        models = fit(X, Y)
+        i_best, f_best = best_of(X, Y)
+        U = space.to_coded(X)
+        lows, highs = -np.ones(len(names)), np.ones(len(names))
+        if acquisition == "trust-region" and i_best is not None:
+            lows = np.maximum(U[i_best] - length / 2, -1.0)
+            highs = np.minimum(U[i_best] + length / 2, 1.0)
+
+        def terms(Uc: np.ndarray):
+            frame = space.to_natural(np.clip(Uc, -1, 1))
+            mu, sd = models[objective].predict(frame, return_std=True)
+            mu, sd = sign * np.asarray(mu, dtype=float), np.maximum(np.asarray(sd, dtype=float), 1e-12 * f_scale)
+            pof = np.ones(len(Uc))
+            for response, lo, hi in constraints:
+                m, s = models[response].predict(frame, return_std=True)
+                s = np.maximum(np.asarray(s, dtype=float), 1e-12 * max(scales.get(response, 1.0), 1e-300))
+                upper = stats.norm.cdf((hi - m) / s) if hi is not None else 1.0
+                lower = stats.norm.cdf((lo - m) / s) if lo is not None else 0.0
+                pof = pof * np.clip(upper - lower, 0.0, 1.0)
+            return mu, sd, pof
+
+        def score(Uc: np.ndarray) -> np.ndarray:
+            mu, sd, pof = terms(Uc)
+            if f_best is None:
+                return pof  # nothing feasible yet: look for feasibility first
+            if acquisition == "lcb":
+                gain = f_best - (mu - kappa * sd)
+                return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * pof
+            z = (f_best - mu) / sd
+            return ((f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)) * pof
+
+        radius = 0.2
+        ls = getattr(models[objective], "length_scales_", None)
+        if ls is not None:
+            radius = float(np.clip(2.0 * np.min(np.atleast_1d(ls)), 0.05, 0.5))  # [0, 1] units -> coded
+        chosen: list[np.ndarray] = []
+        best_scores = []
+        sobol = stats.qmc.Sobol(len(names), scramble=True, seed=rng)
+        for _ in range(min(batch, budget - used)):
+            def penalised(Uc, chosen=tuple(chosen)):
+                s = score(Uc)
+                for x in chosen:
+                    s = s * (1.0 - np.exp(-np.sum((Uc - x) ** 2, axis=1) / (2 * radius**2)))
+                # Never a point already simulated.
+                near = np.min(np.sum((Uc[:, None, :] - U[None, :, :]) ** 2, axis=2), axis=1) < 1e-12
+                return np.where(near, _EXCLUDED, s)
+
+            candidates = lows + (highs - lows) * sobol.random(2048)
+            values = penalised(candidates)
+            order = np.argsort(values)[::-1][:3]
+            best_u, best_value = candidates[order[0]], float(values[order[0]])
+            for start in candidates[order]:
+                if penalised(start[None])[0] <= _EXCLUDED:
+                    continue
+                res = scipy_minimize(lambda u: -float(penalised(u[None])[0]), start, method="L-BFGS-B",
+                                     bounds=list(zip(lows, highs)), options={"maxiter": 60})
+                if np.isfinite(res.fun) and -res.fun > best_value:
+                    best_u, best_value = res.x, float(-res.fun)
+            chosen.append(np.clip(best_u, -1, 1))
+            best_scores.append(best_value)
+        if f_best is not None and acquisition != "lcb" and best_scores and best_scores[0] / f_scale < tolerance:
+            stopped = f"expected improvement below {tolerance:g} of the objective's range"
+            break
+        if f_best is not None and acquisition == "lcb" and best_scores and best_scores[0] / f_scale < tolerance:
+            stopped = f"lower confidence bound within {tolerance:g} of the objective's range of the best value"
+            break
+        points = space.to_natural(np.array(chosen))
+        metrics = simulate(points)
+        X = pd.concat([X, points[names]], ignore_index=True)
+        Y = pd.concat([Y, metrics[Y.columns] if set(Y.columns) <= set(metrics.columns) else metrics],
+                      ignore_index=True)
+        for k in range(len(points)):
+            history.append(best_of(X.iloc[: len(X) - len(points) + k + 1], Y.iloc[: len(Y) - len(points) + k + 1])[1])
+        used += len(points)
+        _, f_new = best_of(X, Y)
+        improved = f_new is not None and (f_best is None or f_new < f_best - 1e-12 * f_scale)
+        successes, failures = (successes + 1, 0) if improved else (0, failures + 1)
+        if acquisition == "trust-region":
+            if successes >= 2:
+                length, successes = min(2 * length, 2.0), 0
+            elif failures >= 2:
+                length, failures = length / 2, 0
+        rounds.append({"points": len(points), "acquisition": best_scores[0], "best": f_new,
+                       "trust_length": length if acquisition == "trust-region" else None})
+        if acquisition == "trust-region" and length < 2.0 / 32:
+            stopped = "trust region shrank below 1/32 of the range"
+            break
+    i_best, f_best = best_of(X, Y)
+    if i_best is None:
+        return AdaptiveResult(None, None, None, tuple(history), initial, len(X0), used, stopped + "; no feasible point",
+                              tuple(rounds), X, Y)
+    x = {n: float(X.iloc[i_best][n]) for n in names}
+    metrics = {k: float(v) for k, v in Y.iloc[i_best].items()}
+    return AdaptiveResult(x, sign * f_best, metrics, tuple(None if h is None else sign * h for h in history),
+                          None if initial is None else sign * initial, len(X0), used, stopped, tuple(rounds), X, Y)

@@ -1,0 +1,83 @@
+"""Stage ``adaptive``: per objective, the infill loop on Gaussian processes
+(``[optimizer.adaptive]``), every infill point simulated and stored as it is chosen.
+
+The loop starts from the DOE and hold-out runs (everything already simulated) and refits a
+GP (the study's ``[surrogates.gp]`` options) per response it needs every round.  Its points
+go through the point store, and the loop is deterministic given the points, so a study
+killed mid-loop replays the finished rounds from the store on ``--resume`` and goes on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import pandas as pd
+
+from doeflow.optimizers import adaptive_infill
+from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.results import DesignResult
+
+__all__ = ["AdaptiveOutput", "AdaptiveStage"]
+
+
+@dataclass(frozen=True)
+class AdaptiveOutput:
+    designs: Mapping[str, DesignResult]
+    record: Mapping[str, Any]
+    warnings: tuple[str, ...] = ()
+
+
+class AdaptiveStage(Stage):
+    name = "adaptive"
+    timer = "optimise"
+    requires = ("simulate", "fit")
+
+    def applies(self, ctx: StageContext) -> bool:
+        return ctx.study.optimizer.adaptive.enabled
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> AdaptiveOutput:
+        from doeflow.pipelines.stages.fit import fit_surrogate
+
+        options = ctx.study.optimizer.adaptive
+        sim, fit = inputs["simulate"], inputs["fit"]
+        X, Y = sim.doe.X, sim.doe.Y
+        if sim.holdout is not None and len(sim.holdout.X):
+            X, Y = pd.concat([X, sim.holdout.X], ignore_index=True), pd.concat([Y, sim.holdout.Y], ignore_index=True)
+        ok = Y.notna().all(axis=1).to_numpy()
+        X, Y = X[ok].reset_index(drop=True), Y[ok].reset_index(drop=True)
+        tolerance = ctx.study.optimizer.refine.tolerance if ctx.study.optimizer.refine.enabled else 1e-3
+        notes: list[str] = []
+        designs: dict[str, DesignResult] = {}
+        history: dict[str, list] = {}
+        details: dict[str, Any] = {}
+        for objective in ctx.study.objectives:
+            needed = [objective.response] + [c.response for c in objective.constraints]
+            constraints = [(c.response, *ctx.bounds_of(c, fit.ranges)) for c in objective.constraints]
+
+            def refit(X_, Y_, needed=tuple(dict.fromkeys(needed))):
+                return {r: fit_surrogate(ctx, "gp", X_, Y_[r], notes=notes) for r in needed}
+
+            simulate = ctx.simulate_fn(f"adaptive {objective.name}", strict=not ctx.skipping)
+            result = adaptive_infill(
+                ctx.space, X, Y, objective.response, constraints, refit,
+                lambda points: simulate(points)[list(Y.columns)],
+                sense=objective.sense, budget=options.budget, batch=options.batch,
+                acquisition=options.acquisition, tolerance=options.tolerance, feasibility_tolerance=tolerance,
+                scales=fit.scales, kappa=options.kappa, seed=ctx.study.study.seed,
+            )
+            name = f"adaptive-{objective.name}"
+            record = {**result.to_dict(), "response": objective.response, "sense": objective.sense,
+                      "acquisition": options.acquisition, "batch": options.batch,
+                      "budget": options.budget, "success": result.x is not None,
+                      "message": result.stopped if result.x is not None else f"no feasible point: {result.stopped}",
+                      "n_simulations": result.n_infill}
+            if result.x is None:
+                notes.append(f"{name}: {record['message']}")
+                designs[name] = DesignResult(ctx.layout, None, None, optimizer=record)
+            else:
+                designs[name] = DesignResult(ctx.layout, ctx.full_params(result.x), dict(result.metrics),
+                                             optimizer=record)
+            history[objective.name] = list(result.history)
+            details[objective.name] = {k: v for k, v in record.items() if k not in ("history", "x")}
+        return AdaptiveOutput(designs, {"history": history, "objectives": details}, tuple(dict.fromkeys(notes)))

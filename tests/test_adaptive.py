@@ -1,0 +1,105 @@
+"""Adaptive infill: fewer simulations to the optimum, feasibility, batches, and a resume
+that goes on mid-loop."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from doeflow.doe import DesignSpace, make_design
+from doeflow.optimizers import adaptive_infill
+from doeflow.pipelines.cli import main
+from doeflow.surrogates import GaussianProcessSurrogate
+from tests.conftest import BRANIN_STUDY, write_study
+from tests.toy_models import branin
+
+SPACE = DesignSpace.from_bounds({"x1": (-5, 10), "x2": (0, 15)})
+BOUNDS = np.array([[-5.0, 10.0], [0.0, 15.0]])
+BRANIN_MIN = 0.397887  # Dixon & Szego's Branin-Hoo function: three global minima
+BRANIN_RANGE = 308.0  # over the box, about max - min
+
+
+def simulate(points: pd.DataFrame) -> pd.DataFrame:
+    return pd.DataFrame([branin(row) for row in points.to_dict("records")])
+
+
+def fit(X, Y):
+    return {r: GaussianProcessSurrogate(n_restarts_optimizer=2, input_bounds=BOUNDS, random_state=0).fit(X, Y[r])
+            for r in Y.columns}
+
+
+@pytest.fixture(scope="module")
+def start():
+    X0 = make_design(SPACE, "lhs", n=8, seed=1).points
+    return X0, simulate(X0)
+
+
+@pytest.mark.parametrize("acquisition", ["ei", "trust-region"])
+def test_reaches_the_branin_minimum_in_few_simulations(start, acquisition):
+    X0, Y0 = start
+    result = adaptive_infill(SPACE, X0, Y0, "branin", [], fit, simulate, budget=25, acquisition=acquisition,
+                             tolerance=1e-6, scales={"branin": BRANIN_RANGE})
+    target = BRANIN_MIN + 0.005 * BRANIN_RANGE
+    history = np.array(result.history, dtype=float)
+    assert len(history) == result.n_infill <= 25
+    assert np.all(np.diff(history) <= 0)  # the best so far never gets worse
+    reached = int(np.argmax(history <= target)) + 1 if np.any(history <= target) else None
+    assert reached is not None and reached <= 20, history
+    assert result.value == pytest.approx(branin(result.x)["branin"], rel=1e-12)  # a simulated value
+    assert result.initial_best == pytest.approx(Y0["branin"].min())
+
+
+def test_constraints_are_met_on_the_simulator(start):
+    X0, Y0 = start
+    result = adaptive_infill(SPACE, X0, Y0, "branin", [("distance", None, 4.0)], fit, simulate, budget=24, batch=3,
+                             tolerance=1e-6, scales={"branin": BRANIN_RANGE, "distance": 10.0},
+                             feasibility_tolerance=0.0)
+    assert branin(result.x)["distance"] <= 4.0
+    # The constrained optimum by brute force on a fine grid of the true function.
+    g1, g2 = np.meshgrid(np.linspace(-5, 10, 601), np.linspace(0, 15, 601))
+    values = np.array([[branin({"x1": a, "x2": b})["branin"] for a, b in zip(r1, r2)] for r1, r2 in zip(g1, g2)])
+    distance = np.hypot(g1 - 2.5, g2 - 7.5)
+    best = values[distance <= 4.0].min()
+    assert result.value <= best + 0.01 * BRANIN_RANGE
+    # Batches of three: every round's points apart, none repeated.
+    assert all(r["points"] == 3 for r in result.rounds[:-1])
+    U = SPACE.to_coded(result.X)
+    gaps = np.sqrt(((U[:, None, :] - U[None, :, :]) ** 2).sum(axis=2)) + np.eye(len(U)) * 9
+    assert gaps.min() > 1e-6
+
+
+ADAPTIVE_STUDY = BRANIN_STUDY.replace("tests.toy_models:branin", "tests.toy_models:counting_branin").replace(
+    'n = 40\ncriterion = "maximin"', 'n = 10\ncriterion = "maximin"').replace(
+    "[optimizer.direct]\nmaxiter = 60\nn_starts = 3", "[optimizer.adaptive]\nenabled = true\nbudget = 8\nbatch = 2\n"
+    "tolerance = 1e-9\n\n[optimizer.direct]\nenabled = false").replace("max_iter = 2", "max_iter = 0")
+
+
+def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir, monkeypatch, capsys):
+    log = workdir / "calls.jsonl"
+    monkeypatch.setenv("DOEFLOW_TEST_LOG", str(log))
+    study = write_study(workdir, ADAPTIVE_STUDY)
+    # 10 DOE + 10 hold-out runs, the optimum's confirmation, then crash inside the loop.
+    monkeypatch.setenv("DOEFLOW_TEST_CRASH_AFTER", "25")
+    assert main(["run", str(study), "--quiet", "--no-report"]) != 0
+    before = log.read_text().splitlines()
+    assert len(before) == 25
+    monkeypatch.delenv("DOEFLOW_TEST_CRASH_AFTER")
+    assert main(["run", str(study), "--quiet", "--no-report", "--resume"]) == 0
+    calls = log.read_text().splitlines()
+    # Only the point the crash interrupted runs again; every finished one came from the store.
+    repeated = [c for c in set(calls) if calls.count(c) > 1]
+    assert repeated == [before[-1]] and calls.count(before[-1]) == 2
+    results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
+    design = results["designs"]["adaptive-branin"]
+    history = results["adaptive"]["history"]["branin"]
+    assert len(history) == design["optimizer"]["n_simulations"] == 8
+    assert design["metrics"]["branin"] == pytest.approx(min(h for h in history if h is not None))
+    assert design["metrics"]["branin"] == pytest.approx(branin(design["params"])["branin"], rel=1e-12)
+    assert len(set(calls)) == 10 + 10 + 1 + 8  # every infill point simulated once, across both attempts
+    assert math.isfinite(results["adaptive"]["objectives"]["branin"]["value"])
+    os.environ.pop("DOEFLOW_TEST_LOG", None)
