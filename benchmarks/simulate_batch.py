@@ -3,7 +3,14 @@
 Both paths compute every quarter-car metric (time RMS and peaks, H2 indices) for the same
 designs, timed in the same run so the ratio is meaningful on a noisy machine.
 
-Usage: ``python benchmarks/simulate_batch.py --json [--designs 1000]``.
+``--designs N`` also times the pipeline's simulation service (point store, chunks, the
+executor; what the ``simulate`` stage runs) against the bare kernel on the same N designs,
+each in a fresh process so that each one's peak memory is its own:
+``kernel_designs_per_s``, ``service_designs_per_s``, ``service_ratio`` (service over kernel)
+and ``service_peak_rss_mb`` / ``kernel_peak_rss_mb``.  Targets at N = 1e6: ratio >= 0.67,
+service peak <= 1 GB.  The lsim baseline always uses ``--lsim-designs`` (default 1000).
+
+Usage: ``python benchmarks/simulate_batch.py --json [--designs 1000000] [--lsim-designs 1000]``.
 """
 
 from __future__ import annotations
@@ -11,6 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -38,16 +47,54 @@ def lsim_metrics(car: QuarterCar, row: dict, t: np.ndarray, u: np.ndarray) -> di
     return out
 
 
+_CHILD = r"""
+import json, resource, sys, tempfile, time
+from pathlib import Path
+import numpy as np, pandas as pd
+from doeflow.simulators import QuarterCar
+mode, n, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+rng = np.random.default_rng(seed)
+table = pd.DataFrame({"k": rng.uniform(18000, 30000, n), "c": rng.uniform(600, 1800, n),
+                      "b": rng.uniform(5, 35, n), "kt": rng.uniform(50000, 90000, n)})
+car = QuarterCar(layout="parallel", t_end=5.0, dt=0.001)
+car.simulate_many(table.iloc[:8])
+start = time.perf_counter()
+if mode == "kernel":
+    for i in range(0, n, 65536):
+        car.simulate_many(table.iloc[i:i + 65536])
+else:
+    from doeflow.pipelines.executors import make_executor
+    from doeflow.pipelines.simulation import SimulationService
+    from doeflow.pipelines.stages.base import variant_of
+    from doeflow.pipelines.store import PointStore
+    with tempfile.TemporaryDirectory() as folder, make_executor("serial") as executor:
+        service = SimulationService(PointStore(Path(folder) / "points.jsonl"), executor)
+        variant = variant_of(car, {"layout": "parallel", "t_end": 5.0, "dt": 0.001})
+        metrics, errors = service.run_table(variant, table, {"ms": 63.0, "mu": 12.0}, "benchmark")
+        assert len(metrics) == n and not any(errors)
+seconds = time.perf_counter() - start
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB on Linux
+print(json.dumps({"seconds": seconds, "peak_rss_mb": peak}))
+"""
+
+
+def _child(mode: str, n: int, seed: int) -> dict:
+    out = subprocess.run([sys.executable, "-c", _CHILD, mode, str(n), str(seed)], check=True,
+                         capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--designs", type=int, default=1000)
+    parser.add_argument("--designs", type=int, default=None, help="also time the service on N designs")
+    parser.add_argument("--lsim-designs", type=int, default=1000)
     parser.add_argument("--h2-designs", type=int, default=20000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
     rng = np.random.default_rng(args.seed)
-    n = args.designs
+    n = args.lsim_designs
     # Table 6-1 bounds of the flagship study.
     table = pd.DataFrame({
         "k": rng.uniform(18000, 30000, n), "c": rng.uniform(600, 1800, n),
@@ -92,6 +139,17 @@ def main() -> None:
         "max_rel_error": max_rel_error,
         "h2_designs_per_s": round(h2_rate),
     }
+    if args.designs:
+        kernel = _child("kernel", args.designs, args.seed)
+        service = _child("service", args.designs, args.seed)
+        result.update({
+            "service_designs": args.designs,
+            "kernel_designs_per_s": round(args.designs / kernel["seconds"]),
+            "service_designs_per_s": round(args.designs / service["seconds"]),
+            "service_ratio": round(kernel["seconds"] / service["seconds"], 3),
+            "kernel_peak_rss_mb": round(kernel["peak_rss_mb"]),
+            "service_peak_rss_mb": round(service["peak_rss_mb"]),
+        })
     if args.json:
         print(json.dumps(result))
     else:

@@ -6,7 +6,9 @@ best feasible value.  Acquisitions (all on the constraint-aware, scale-aware ter
 rest of doeflow):
 
 * ``"ei"``: expected improvement over the best feasible simulated value, times the
-  probability that every constraint holds (``lower <= g <= upper`` under each GP);
+  probability that every constraint holds (``lower <= g <= upper`` under each GP); every
+  second round starts instead with the GP mean's minimum among points feasible with
+  probability >= 1/2 (an exploitation step, which closes the last gap to the optimum);
 * ``"lcb"``: the lower confidence bound ``mu - kappa sigma`` among points whose probability
   of feasibility is at least one half;
 * ``"trust-region"``: expected improvement x feasibility inside a box around the best point
@@ -79,6 +81,26 @@ def _feasible(Y: pd.DataFrame, constraints, scales: Mapping[str, float], toleran
         if hi is not None:
             ok &= (g - hi) / scale <= tolerance
     return ok
+
+
+def _mean_minimum(terms, lows, highs, sobol, U) -> np.ndarray | None:
+    """The GP mean's minimum among points that are feasible with probability >= 1/2 (coded)."""
+    candidates = lows + (highs - lows) * sobol.random(1024)
+    mu, _, _ = terms(candidates)
+    scale = max(float(np.ptp(mu)), 1e-300)  # the mean's spread over the box: penalty and polish units
+
+    def merit(Uc):
+        mu, _, pof = terms(Uc)
+        return mu + 1e3 * scale * np.maximum(0.5 - pof, 0.0)
+
+    values = merit(candidates)
+    start = candidates[int(np.argmin(values))]
+    res = scipy_minimize(lambda u: float(merit(u[None])[0]) / scale, start, method="L-BFGS-B",
+                         bounds=list(zip(lows, highs)), options={"maxiter": 100})
+    x = np.clip(res.x, -1, 1)
+    if terms(x[None])[2][0] < 0.5 or np.min(np.sum((U - x) ** 2, axis=1)) < 1e-8:
+        return None  # not feasible on the models, or already simulated
+    return x
 
 
 def adaptive_infill(
@@ -177,7 +199,15 @@ def adaptive_infill(
         chosen: list[np.ndarray] = []
         best_scores = []
         sobol = stats.qmc.Sobol(len(names), scramble=True, seed=rng)
-        for _ in range(min(batch, budget - used)):
+        exploit = acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
+        if exploit:
+            # Every second round starts with the GP mean's feasible minimum (pure exploitation):
+            # once the model is good near the optimum this closes the last gap far faster than
+            # expected improvement alone, which keeps spreading points while sigma is not small.
+            x_mean = _mean_minimum(terms, lows, highs, sobol, U)
+            if x_mean is not None:
+                chosen.append(x_mean)
+        for _ in range(min(batch, budget - used) - len(chosen)):
             def penalised(Uc, chosen=tuple(chosen)):
                 s = score(Uc)
                 for x in chosen:
@@ -199,7 +229,8 @@ def adaptive_infill(
                     best_u, best_value = res.x, float(-res.fun)
             chosen.append(np.clip(best_u, -1, 1))
             best_scores.append(best_value)
-        if f_best is not None and acquisition != "lcb" and best_scores and best_scores[0] / f_scale < tolerance:
+        if f_best is not None and acquisition != "lcb" and best_scores and not exploit \
+                and best_scores[0] / f_scale < tolerance:
             stopped = f"expected improvement below {tolerance:g} of the objective's range"
             break
         if f_best is not None and acquisition == "lcb" and best_scores and best_scores[0] / f_scale < tolerance:
@@ -221,7 +252,9 @@ def adaptive_infill(
                 length, successes = min(2 * length, 2.0), 0
             elif failures >= 2:
                 length, failures = length / 2, 0
-        rounds.append({"points": len(points), "acquisition": best_scores[0], "best": f_new,
+        rounds.append({"points": len(points), "acquisition": best_scores[0] if best_scores else None,
+                       "exploit": bool(exploit),
+                       "best": f_new,
                        "trust_length": length if acquisition == "trust-region" else None})
         if acquisition == "trust-region" and length < 2.0 / 32:
             stopped = "trust region shrank below 1/32 of the range"

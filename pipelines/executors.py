@@ -17,6 +17,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from functools import lru_cache
 from typing import Any, Callable, Iterator, Sequence
 
+import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError, DoeflowError
@@ -109,12 +110,16 @@ def simulate_chunk(spec: str, rows: Sequence[dict[str, float]], timeout: float |
         try:
             result = simulator.simulate_many(frame)
             elapsed = (time.perf_counter() - start) / len(rows)
+            names = [str(c) for c in result.columns]
+            values = result.to_numpy(dtype=float)
+            finite = np.isfinite(values).all(axis=1)
             out = []
-            for _, row in result.iterrows():
-                try:
-                    out.append({"metrics": _finite_metrics(row), "seconds": elapsed})
-                except ValueError as exc:
-                    out.append({"error": str(exc), "seconds": elapsed})
+            for ok, row in zip(finite.tolist(), values.tolist()):
+                if ok:  # the common case, without a Series per row
+                    out.append({"metrics": dict(zip(names, row)), "seconds": elapsed})
+                else:
+                    bad = next(i for i, v in enumerate(row) if not math.isfinite(v))
+                    out.append({"error": f"non-finite metric {names[bad]} = {row[bad]}", "seconds": elapsed})
             return out
         except Exception as exc:  # noqa: BLE001 - isolate the failing points below
             note = (f"a batch of {len(rows)} points failed as a whole ({type(exc).__name__}: {exc}); "

@@ -18,7 +18,7 @@ import pandas as pd
 
 from doeflow.errors import StudyError
 from doeflow.pipelines.executors import Executor, simulator_spec, simulate_chunk
-from doeflow.pipelines.store import PointRecord, PointStore, point_key
+from doeflow.pipelines.store import PointRecord, PointStore, point_key, point_keys
 
 __all__ = ["SimulationService", "SimulatorVariant", "empty_counts"]
 
@@ -60,6 +60,14 @@ class SimulationService:
             replicates: bool = False) -> list[PointRecord]:
         """Simulate ``rows`` (full parameter dicts); records in the same order.
 
+        See :meth:`run_keys`.
+        """
+        return [self.store.get(k) for k in self.run_keys(variant, rows, stage, replicates)]  # type: ignore[misc]
+
+    def run_keys(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str,
+                 replicates: bool = False, _seen: dict[str, int] | None = None) -> list[str]:
+        """Simulate ``rows`` (full parameter dicts) that the store does not hold; their keys in order.
+
         With ``replicates=True`` (a design's runs) the n-th repeat of an identical row is a
         run of its own, keyed by its replicate index, so replicated runs are simulated and
         stored separately; otherwise identical rows share one simulation.
@@ -68,33 +76,68 @@ class SimulationService:
         """
         start = time.perf_counter()
         rows = [{k: float(v) for k, v in row.items()} for row in rows]
-        keys = [point_key(variant.cache_settings, row) for row in rows]
+        texts: list[str] = []
+        keys = point_keys(variant.cache_settings, rows, texts)
         if replicates:
-            seen: dict[str, int] = {}
+            seen: dict[str, int] = {} if _seen is None else _seen
             for i, key in enumerate(keys):
                 index = seen.get(key, 0)
                 seen[key] = index + 1
                 if index:  # the first run of a point is shared with every other stage
                     keys[i] = point_key(variant.cache_settings, {**rows[i], "__replicate__": index})
         todo: dict[str, dict[str, float]] = {}
-        for key, row in zip(keys, rows):
+        self._texts = {}
+        for key, row, text in zip(keys, rows, texts):
             if not self.store.finished(key) and key not in todo:
                 todo[key] = row
+                self._texts[key] = text
         earlier = sum(1 for k in keys if self.store.finished(k) and k in self._initial)
         self.counts["cached"] += earlier
         self.counts["reused"] += sum(1 for k in keys if self.store.finished(k)) - earlier
         if todo:
             self._simulate(variant, todo, stage)
         self.seconds += time.perf_counter() - start
-        records = [self.store.get(k) for k in keys]
-        failed = [r for r in records if r is not None and not r.ok]
+        failed = [self.store.get(k) for k in keys if not self.store.finished(k)]
+        failed = [r for r in failed if r is not None]
         if failed and self.on_error == "stop":
             first = failed[0]
             raise StudyError(
                 f"{stage}: {len(set(r.key for r in failed))} point(s) failed; first {first.params}: {first.error} "
                 "(finished points are kept; set study.on_error = \"skip\" to go on without them, or fix and --resume)"
             )
-        return records  # type: ignore[return-value]
+        return keys
+
+    def run_table(self, variant: SimulatorVariant, points: pd.DataFrame, fixed: Mapping[str, float], stage: str,
+                  replicates: bool = False, chunk: int = 32768) -> tuple[pd.DataFrame, tuple[str | None, ...]]:
+        """Every row of ``points`` (plus ``fixed``), streamed in chunks: metrics (NaN rows where
+        a point failed) and each row's error.
+
+        Only one chunk's rows and records are alive at a time, so a million-point design
+        costs its metric matrix, not a million records; each chunk is on disk before the next
+        is simulated.
+        """
+        names = list(variant.metric_names) or None
+        seen: dict[str, int] = {}
+        frames, errors = [], []
+        fixed = {k: float(v) for k, v in fixed.items()}
+        columns = list(points.columns)
+        values = points.to_numpy(dtype=float)
+        for start in range(0, len(points), chunk):
+            block = values[start:start + chunk]
+            rows = [{**fixed, **dict(zip(columns, row))} for row in block.tolist()]
+            keys = self.run_keys(variant, rows, stage, replicates=replicates, _seen=seen)
+            if names is None:
+                first = next((self.store.get(k) for k in keys if self.store.finished(k)), None)
+                names = list(first.metrics) if first is not None else []
+            frames.append(pd.DataFrame(self.store.metrics(keys, names), columns=names))
+            for key in keys:
+                if self.store.finished(key):
+                    errors.append(None)
+                else:
+                    record = self.store.get(key)
+                    errors.append((record.error if record is not None else None) or "failed")
+        metrics = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=names or [])
+        return metrics, tuple(errors)
 
     def _simulate(self, variant: SimulatorVariant, todo: dict[str, dict[str, float]], stage: str) -> None:
         items = list(todo.items())
@@ -115,7 +158,8 @@ class SimulationService:
                     if note:
                         self._note(f"{stage}: {note}")
                     error = result.get("error")
-                    records.append(PointRecord(key, row, result.get("metrics"), error, float(result.get("seconds", 0.0))))
+                    records.append(PointRecord(key, row, result.get("metrics"), error, float(result.get("seconds", 0.0)),
+                                               params_json=self._texts.get(key)))
                     if error:
                         self.counts["failed"] += 1
                         self.failures.append({"stage": stage, "params": row, "error": error})
@@ -129,7 +173,7 @@ class SimulationService:
                 bar.close()
 
     def __post_init__(self) -> None:
-        self._initial = set(self.store.records)  # what earlier attempts left in the store
+        self._initial = self.store.keys()  # what earlier attempts left in the store
 
     def _note(self, message: str) -> None:
         """Say ``message`` once: on stderr now, and in the results' warnings."""

@@ -19,7 +19,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-__all__ = ["PointRecord", "PointStore", "RunState", "point_key", "atomic_write"]
+import numpy as np
+
+__all__ = ["PointRecord", "PointStore", "RunState", "point_key", "point_keys", "atomic_write"]
 
 
 def _canonical(value: Any) -> Any:
@@ -38,6 +40,26 @@ def point_key(settings: Mapping[str, Any], params: Mapping[str, float]) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:32]
 
 
+def point_keys(settings: Mapping[str, Any], rows: Iterable[Mapping[str, float]],
+               texts: list[str] | None = None) -> list[str]:
+    """:func:`point_key` of many rows of floats, with the settings encoded once (same keys).
+
+    ``texts``, if given, receives each row's canonical JSON (the store writes it as is).
+    """
+    encoded = json.dumps(_canonical(settings), sort_keys=True)
+    sha256, dumps, isfinite = hashlib.sha256, json.dumps, math.isfinite
+    keys = []
+    for params in rows:
+        if all(type(v) is float and isfinite(v) for v in params.values()):
+            text = dumps(params, sort_keys=True)  # floats round-trip through repr: canonical already
+        else:
+            text = dumps(_canonical(params), sort_keys=True)
+        if texts is not None:
+            texts.append(text)
+        keys.append(sha256(f'{{"params": {text}, "settings": {encoded}}}'.encode()).hexdigest()[:32])
+    return keys
+
+
 def atomic_write(path: Path, text: str) -> None:
     """Write a file so that readers see the old or the new content, never half of it."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -53,6 +75,8 @@ class PointRecord:
     metrics: dict[str, float] | None
     error: str | None = None
     seconds: float = 0.0
+    #: ``params`` as canonical JSON when already encoded (for the key): written as is.
+    params_json: str | None = field(default=None, repr=False, compare=False)
 
     @property
     def ok(self) -> bool:
@@ -60,11 +84,20 @@ class PointRecord:
 
 
 class PointStore:
-    """Append-only store of simulated points."""
+    """Append-only store of simulated points.
+
+    In memory the finished points are kept compact: their metrics as rows of one float
+    matrix per set of metric names, indexed by key (about 250 bytes a point, so a million
+    points fit in a few hundred MB); their parameters stay in the file.  Failed points are
+    kept whole (their parameters go into error messages).
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.records: dict[str, PointRecord] = {}
+        self._index: dict[str, int] = {}  # key -> table id << 40 | row
+        self._tables: list[_Table] = []
+        self._table_of: dict[tuple[str, ...], int] = {}
+        self._failed: dict[str, PointRecord] = {}
         if path.exists():
             self._load()
 
@@ -76,17 +109,57 @@ class PointStore:
                     continue
                 try:
                     data = json.loads(line)
+                    data.pop("params_json", None)
                     record = PointRecord(**data)
                 except (json.JSONDecodeError, TypeError):
                     continue  # a line torn by a kill mid-write
-                self.records[record.key] = record
+                self._keep(record)
+
+    def _keep(self, record: PointRecord) -> None:
+        if not record.ok:
+            self._failed[record.key] = record
+            self._index.pop(record.key, None)
+            return
+        self._failed.pop(record.key, None)
+        names = tuple(record.metrics)
+        table = self._table_of.get(names)
+        if table is None:
+            table = self._table_of[names] = len(self._tables)
+            self._tables.append(_Table(names))
+        row = self._tables[table].append([record.metrics[n] for n in names], record.seconds)
+        self._index[record.key] = (table << 40) | row
+
+    def keys(self) -> set[str]:
+        """Every key with a record (finished or failed)."""
+        return set(self._index) | set(self._failed)
 
     def get(self, key: str) -> PointRecord | None:
-        return self.records.get(key)
+        """The record of ``key`` (a finished point's parameters are not kept in memory: ``{}``)."""
+        packed = self._index.get(key)
+        if packed is None:
+            return self._failed.get(key)
+        table = self._tables[packed >> 40]
+        row = packed & ((1 << 40) - 1)
+        return PointRecord(key, {}, dict(zip(table.names, table.data[row].tolist())), None, float(table.seconds[row]))
 
     def finished(self, key: str) -> bool:
-        record = self.records.get(key)
-        return record is not None and record.ok
+        return key in self._index
+
+    def metrics(self, keys: list[str], names: list[str]) -> np.ndarray:
+        """Metrics ``names`` of finished ``keys`` as a float matrix (NaN where a key is not finished)."""
+        out = np.full((len(keys), len(names)), np.nan)
+        packed = np.array([self._index.get(k, -1) for k in keys], dtype=np.int64)
+        found = packed >= 0
+        tables = packed >> 40
+        rows = packed & ((1 << 40) - 1)
+        for t in np.unique(tables[found]):
+            table = self._tables[int(t)]
+            where = found & (tables == t)
+            for j, name in enumerate(names):
+                column = table.column(name)
+                if column is not None:
+                    out[where, j] = table.data[rows[where], column]
+        return out
 
     def add(self, records: Iterable[PointRecord]) -> None:
         records = list(records)
@@ -94,14 +167,75 @@ class PointStore:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with self.path.open("a", encoding="utf-8") as fh:
-            for record in records:
-                fh.write(json.dumps(asdict(record), allow_nan=True) + "\n")
-                self.records[record.key] = record
+            fh.write("".join(_line(r) for r in records))
             fh.flush()
             os.fsync(fh.fileno())
+        ok = [r for r in records if r.ok]
+        names = tuple(ok[0].metrics) if ok else ()
+        if len(ok) > 1 and all(tuple(r.metrics) == names for r in ok):
+            # A batch of one model: one block of rows instead of a row at a time.
+            table = self._table_of.get(names)
+            if table is None:
+                table = self._table_of[names] = len(self._tables)
+                self._tables.append(_Table(names))
+            first = self._tables[table].extend(np.array([list(r.metrics.values()) for r in ok], dtype=float),
+                                                np.array([r.seconds for r in ok], dtype=float))
+            for i, r in enumerate(ok):
+                self._failed.pop(r.key, None)
+                self._index[r.key] = (table << 40) | (first + i)
+            for r in records:
+                if not r.ok:
+                    self._keep(r)
+            return
+        for record in records:
+            self._keep(record)
 
     def __len__(self) -> int:
-        return len(self.records)
+        return len(self._index) + len(self._failed)
+
+
+def _line(record: PointRecord) -> str:
+    """One JSON line; the parameters' JSON is reused when the key's encoding made it."""
+    metrics = record.metrics
+    if record.params_json is not None and record.error is None and metrics is not None:
+        return (f'{{"key": "{record.key}", "params": {record.params_json}, "metrics": '
+                f'{json.dumps(metrics, allow_nan=True)}, "error": null, "seconds": {float(record.seconds)!r}}}\n')
+    return json.dumps({"key": record.key, "params": record.params, "metrics": metrics, "error": record.error,
+                       "seconds": record.seconds}, allow_nan=True) + "\n"
+
+
+class _Table:
+    """Rows of metrics with the same names, in a matrix grown by doubling."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        self.names = names
+        self._columns = {n: i for i, n in enumerate(names)}
+        self.data = np.empty((64, len(names)))
+        self.seconds = np.empty(64)
+        self.n = 0
+
+    def column(self, name: str) -> int | None:
+        return self._columns.get(name)
+
+    def extend(self, values: np.ndarray, seconds: np.ndarray) -> int:
+        """Rows ``values``; the index of the first."""
+        while self.n + len(values) > len(self.data):
+            self.data = np.concatenate([self.data, np.empty_like(self.data)])
+            self.seconds = np.concatenate([self.seconds, np.empty_like(self.seconds)])
+        first = self.n
+        self.data[first:first + len(values)] = values
+        self.seconds[first:first + len(values)] = seconds
+        self.n += len(values)
+        return first
+
+    def append(self, values, seconds: float) -> int:
+        if self.n == len(self.data):
+            self.data = np.concatenate([self.data, np.empty_like(self.data)])
+            self.seconds = np.concatenate([self.seconds, np.empty_like(self.seconds)])
+        self.data[self.n] = values
+        self.seconds[self.n] = seconds
+        self.n += 1
+        return self.n - 1
 
 
 @dataclass

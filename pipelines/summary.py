@@ -80,7 +80,7 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
         for note in s["notes"]:
             lines.append(f"  note: {note}")
     if results.references:
-        lines.append("beside the source's published numbers:")
+        lines.append("beside the published numbers:")
         lines.append(f"  {'result':<42} {'source':<10} {'published':>10} {'doeflow':>10}")
         for r in results.references:
             unit = " %" if r.kind in ("improvement", "model-difference") else ""

@@ -9,7 +9,6 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import StudyError
-from doeflow.pipelines.simulation import SimulationService
 from doeflow.pipelines.stages.base import Stage, StageContext
 
 __all__ = ["SimulatedDesign", "SimulateOutput", "SimulateStage"]
@@ -66,18 +65,21 @@ class SimulateStage(Stage):
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> SimulateOutput:
         design, holdout = inputs["design"].design, inputs["design"].holdout
-        doe_records = ctx.simulate_points(design.points, "doe", replicates=True)
-        hold_records = ctx.simulate_points(holdout.points, "holdout", replicates=True) if holdout is not None else []
-        names = tuple(ctx.variant.metric_names) or tuple(sorted({k for r in doe_records if r.ok for k in r.metrics}))
+        service, variant = ctx.service, ctx.variant
 
-        def simulated(points, records) -> SimulatedDesign:
-            errors = tuple(None if r.ok else (r.error or "failed") for r in records)
-            return SimulatedDesign(points, SimulationService.frame(records, list(names)), errors)
+        def simulated(points, stage) -> SimulatedDesign:
+            # Streamed in chunks: a million-point design never holds a million records.
+            metrics, errors = service.run_table(variant, points, ctx.fixed, stage, replicates=True)
+            return SimulatedDesign(points, metrics, errors)
 
-        doe = simulated(design.points, doe_records)
+        doe = simulated(design.points, "doe")
+        names = tuple(doe.metrics.columns)
         for name in ctx.study.responses:
             if name not in doe.metrics.columns:
                 raise StudyError(f"the simulator returned no metric {name!r}; it returned {', '.join(names)}")
         warnings = (f"{doe.n_failed} DOE point(s) failed and were skipped",) if doe.n_failed else ()
-        hold = simulated(holdout.points, hold_records) if holdout is not None else None
+        hold = None
+        if holdout is not None:
+            hold = simulated(holdout.points, "holdout")
+            hold = SimulatedDesign(hold.points, hold.metrics.reindex(columns=list(names)), hold.errors)
         return SimulateOutput(doe, hold, names, warnings)

@@ -1,0 +1,72 @@
+"""The point store: compact in memory, JSON lines on disk, the same keys as ever, and the
+streamed simulation of a large design."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from doeflow.pipelines.executors import make_executor
+from doeflow.pipelines.simulation import SimulationService
+from doeflow.pipelines.stages.base import variant_of
+from doeflow.pipelines.store import PointRecord, PointStore, point_key, point_keys
+from doeflow.simulators import QuarterCar
+
+
+def test_many_keys_equal_one_key_at_a_time():
+    settings = {"model": "quarter-car", "road": {"kind": "half-sine", "height": 0.05}, "t_end": 5.0}
+    rng = np.random.default_rng(0)
+    rows = [{"k": float(v), "c": float(w), "b": -0.0} for v, w in rng.uniform(-1e6, 1e6, (50, 2))]
+    rows.append({"k": float("inf"), "c": 1.0, "b": 2.0})  # the slow path
+    texts: list[str] = []
+    assert point_keys(settings, rows, texts) == [point_key(settings, r) for r in rows]
+    assert [json.loads(t) for t in texts[:-1]] == rows[:-1]
+
+
+def test_the_store_round_trips_through_its_file(tmp_path):
+    path = tmp_path / "points.jsonl"
+    store = PointStore(path)
+    ok = [PointRecord(f"k{i}", {"x": float(i)}, {"f": i / 3, "g": -float(i)}, None, 0.5,
+                      params_json=json.dumps({"x": float(i)})) for i in range(5)]
+    other = PointRecord("odd", {"x": 9.0}, {"h": 1.25}, None, 0.1)  # another set of metric names
+    failed = PointRecord("bad", {"x": 7.0}, None, "diverged", 0.2)
+    store.add(ok + [other, failed])
+    # An old line (written field by field, parameters unsorted) still loads.
+    with path.open("a") as fh:
+        fh.write(json.dumps({"key": "old", "params": {"y": 1.0, "x": 2.0}, "metrics": {"f": 4.0, "g": 5.0},
+                             "error": None, "seconds": 0.0}) + "\n")
+        fh.write('{"key": "torn", "par')  # a kill mid-write
+    again = PointStore(path)
+    assert len(again) == 8 and again.keys() == {f"k{i}" for i in range(5)} | {"odd", "bad", "old"}
+    for record in ok:
+        got = again.get(record.key)
+        assert got.ok and got.metrics == record.metrics and got.seconds == 0.5
+    assert again.get("odd").metrics == {"h": 1.25}
+    assert not again.finished("bad") and again.get("bad").params == {"x": 7.0}
+    assert again.get("bad").error == "diverged"
+    matrix = again.metrics(["k3", "bad", "odd", "old"], ["g", "f"])
+    np.testing.assert_array_equal(matrix[0], [-3.0, 1.0])
+    assert np.isnan(matrix[1]).all() and np.isnan(matrix[2]).all()
+    np.testing.assert_array_equal(matrix[3], [5.0, 4.0])
+
+
+def test_streamed_simulation_equals_the_simulator_and_resumes_from_the_store(tmp_path):
+    car = QuarterCar(layout="parallel", t_end=2.0, dt=0.002)
+    rng = np.random.default_rng(3)
+    n = 5000
+    table = pd.DataFrame({"k": rng.uniform(18000, 30000, n), "c": rng.uniform(600, 1800, n),
+                          "b": rng.uniform(5, 35, n)})
+    variant = variant_of(car, {"layout": "parallel", "t_end": 2.0, "dt": 0.002})
+    with make_executor("serial") as executor:
+        service = SimulationService(PointStore(tmp_path / "points.jsonl"), executor)
+        metrics, errors = service.run_table(variant, table, {"kt": 70000.0}, "test", chunk=1500)
+        assert not any(errors) and service.counts["simulated"] == n
+        expected = car.simulate_many(table.assign(kt=70000.0))
+        np.testing.assert_allclose(metrics[expected.columns].to_numpy(), expected.to_numpy(), rtol=1e-12)
+        again = SimulationService(PointStore(tmp_path / "points.jsonl"), executor)
+        second, _ = again.run_table(variant, table, {"kt": 70000.0}, "test")
+        assert again.counts["simulated"] == 0 and again.counts["cached"] == n
+        np.testing.assert_array_equal(second.to_numpy(), metrics.to_numpy())
+    assert sum(1 for _ in (tmp_path / "points.jsonl").open()) == n
