@@ -80,6 +80,7 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None
     "refinement": lambda r, t: _figures.refinement(r.get("designs", {})),
     "adaptive_history": lambda r, t: _figures.adaptive_history(r, _units(r)),
     "main_effects": lambda r, t: _analytics.main_effects(t["design"], r.get("factors", {}), r.get("responses", [])),
+    "interactions": lambda r, t: _analytics.interactions(t["design"], r.get("factors", {}), r.get("responses", [])),
     "effects_pareto": lambda r, t: _analytics.effects_pareto(r.get("surrogates", {})),
     "residuals": lambda r, t: _analytics.residuals(r.get("surrogates", {})),
 }

@@ -14,7 +14,7 @@ from scipy import stats
 
 from doeflow.reports.figures import Figure, _pyplot, _render
 
-__all__ = ["main_effects", "effects_pareto", "residuals"]
+__all__ = ["main_effects", "interactions", "effects_pareto", "residuals"]
 
 
 def _levels(values: pd.Series, n_bins: int = 3) -> pd.Series:
@@ -53,6 +53,46 @@ def main_effects(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses
                 ax.set_ylabel(response, fontsize=7)
     return _render(fig, "main_effects", "Main effects: the mean of each response per factor level over the DOE runs "
                    "(dashed: the grand mean)")
+
+
+def _plain(value: float) -> str:
+    """A level as written in a study: 50000, not 5e+04."""
+    return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.4g}"
+
+
+def interactions(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses: Sequence[str]) -> Figure | None:
+    """Interaction plots: the mean response per level of one factor, a line per level of another
+    (parallel lines: no interaction), for every pair of factors, one row per response."""
+    if doe is None or not factors or not responses:
+        return None
+    ok = doe[doe["error"].fillna("") == ""] if "error" in doe else doe
+    names = [f for f in factors if f in ok]
+    responses = [r for r in responses if r in ok][:3]
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]][:6]
+    if not pairs or not responses or len(ok) < 4:
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(responses), len(pairs), figsize=(2.4 * len(pairs), 2.0 * len(responses)),
+                             squeeze=False, sharey="row")
+    colours = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00")
+    for i, response in enumerate(responses):
+        for j, (a, b) in enumerate(pairs):
+            ax = axes[i, j]
+            levels_a, levels_b = _levels(ok[a]), _levels(ok[b])
+            means = ok.groupby([levels_b, levels_a])[response].mean()
+            for k, level in enumerate(sorted(levels_b.unique())):
+                line = means.loc[level]
+                ax.plot(line.index, line.to_numpy(), "o-", ms=3, lw=1.1, color=colours[k % len(colours)],
+                        label=f"{b} = {_plain(level)}")
+            unit = (factors[a] or {}).get("unit")
+            if i == len(responses) - 1:
+                ax.set_xlabel(f"{a} [{unit}]" if unit else a, fontsize=7)
+            if j == 0:
+                ax.set_ylabel(response, fontsize=7)
+            if i == 0:
+                ax.legend(fontsize=5, loc="best")
+    return _render(fig, "interactions", "Interaction plots: the mean of each response per level of one factor, "
+                   "one line per level of another (parallel lines mean no interaction)")
 
 
 def effects_pareto(surrogates: Mapping[str, Mapping[str, Any]]) -> Figure | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -262,3 +263,30 @@ def mlflow_server(tmp_path_factory):
         except (subprocess.TimeoutExpired, ProcessLookupError):
             continue
         break
+
+
+@contextlib.contextmanager
+def report_page(path: Path, viewport: dict | None = None):
+    """A page of Debian's Chromium (driven by Playwright) on ``path``, and the console errors it logs."""
+    import shutil
+
+    from playwright.sync_api import sync_playwright  # a test extra: always installed
+
+    chromium = shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(chromium).exists():
+        pytest.fail("Debian's chromium is required for browser tests (.ci/run installs it)")
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=chromium,
+            args=["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync"],
+        )
+        try:
+            page = browser.new_page(**({"viewport": viewport} if viewport else {}))
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(path.as_uri())
+            yield page, errors
+        finally:
+            browser.close()

@@ -292,14 +292,18 @@ def test_sweep_points_lie_on_the_analytic_front():
     assert sweep.hypervolume == pytest.approx(covered.mean() * ref[0] * ref[1], rel=0.01)
 
 
-def test_sweep_flags_a_concave_front():
-    # f1 = u, f2 = 1 - u^2 on [0, 1]: every point is Pareto optimal but the front is
-    # concave, so weighted sums only reach its ends.
+def concave_front():
+    """f1 = u, f2 = 1 - u^2 on [0, 1]: every point is Pareto optimal but the front is concave,
+    so weighted sums only reach its ends."""
     space = DesignSpace.from_bounds({"u": (0, 1)})
     X = natural(space)
     f1 = FunctionResponse("f1", lambda U: X(U)[:, 0], lambda U: np.full((len(U), 1), 0.5))
     f2 = FunctionResponse("f2", lambda U: 1 - X(U)[:, 0] ** 2, lambda U: (-2 * X(U)[:, 0] * 0.5)[:, None])
-    sweep = alpha_sweep(Problem(space, f1), f2, n_starts=3)
+    return Problem(space, f1), f2
+
+
+def test_sweep_flags_a_concave_front():
+    sweep = alpha_sweep(*concave_front(), n_starts=3)
     ends = {round(p.f1, 6) for p in sweep.points if p.success}
     assert ends <= {0.0, 1.0}
     assert any(p.duplicate_of is not None for p in sweep.points)
@@ -314,12 +318,8 @@ def test_sweep_flags_a_concave_front():
 def test_epsilon_constraint_finds_the_concave_part_that_weighted_sums_miss():
     # The same concave front f2 = 1 - f1^2: the weighted sum only finds its two ends; the
     # epsilon-constraint sweep puts a point at every bound, on the analytic front.
-    space = DesignSpace.from_bounds({"u": (0, 1)})
-    X = natural(space)
-    f1 = FunctionResponse("f1", lambda U: X(U)[:, 0], lambda U: np.full((len(U), 1), 0.5))
-    f2 = FunctionResponse("f2", lambda U: 1 - X(U)[:, 0] ** 2, lambda U: (-2 * X(U)[:, 0] * 0.5)[:, None])
-    weighted = alpha_sweep(Problem(space, f1), f2, n_starts=3)
-    epsilon = alpha_sweep(Problem(space, f1), f2, n_starts=3, scalarisation="epsilon")
+    weighted = alpha_sweep(*concave_front(), n_starts=3)
+    epsilon = alpha_sweep(*concave_front(), n_starts=3, scalarisation="epsilon")
     assert {round(p.f1, 6) for p in weighted.points if p.success} <= {0.0, 1.0}
     interior = [p for p in epsilon.points if p.success and 1e-6 < p.f1 < 1 - 1e-6]
     assert len(interior) == 9

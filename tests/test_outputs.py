@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -18,7 +16,7 @@ from doeflow.doe.space import Factor
 from doeflow.pipelines.cli import main
 from doeflow.pipelines.stages.analysis import pole_summary
 from doeflow.simulators import QuarterCar
-from tests.conftest import SMALL_STUDY, write_study
+from tests.conftest import SMALL_STUDY, report_page, write_study
 
 NOISY_STUDY = """
 [study]
@@ -254,19 +252,8 @@ def test_a_child_run_costs_three_tracking_calls(tmp_path):
 
 
 def test_browser_counts_the_figures_and_reads_units_in_the_headers(small_run):
-    from playwright.sync_api import sync_playwright  # a test extra: always installed
-
     _, out, results = small_run
-    chromium = shutil.which("chromium") or "/usr/bin/chromium"
-    if not Path(chromium).exists():
-        pytest.fail("Debian's chromium is required for browser tests (.ci/run installs it)")
-    errors = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-gpu"])
-        page = browser.new_page(viewport={"width": 900, "height": 800})
-        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto((out / "report.html").as_uri())
+    with report_page(out / "report.html", viewport={"width": 900, "height": 800}) as (page, errors):
         figures = page.locator("figure")
         assert figures.count() >= 10  # + contours, frequency family over the flagship's 8
         for i in range(figures.count()):
@@ -279,5 +266,4 @@ def test_browser_counts_the_figures_and_reads_units_in_the_headers(small_run):
         assert page.locator("#poles-table tbody tr").count() == len(results["poles"]) >= 4
         # Wide tables scroll inside their box; the page itself does not widen.
         assert page.evaluate("document.documentElement.scrollWidth") <= 900
-        browser.close()
     assert not errors, errors

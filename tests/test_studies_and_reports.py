@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
-from pathlib import Path
 
 import pytest
 
@@ -14,7 +12,7 @@ from doeflow.pipelines.cli import main
 from doeflow.pipelines.config import load_study
 from doeflow.pipelines.study import plan_designs
 from doeflow.simulators import HalfCar
-from tests.conftest import BRANIN_STUDY, ROOT, write_study
+from tests.conftest import report_page, BRANIN_STUDY, ROOT, write_study
 
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 
@@ -100,23 +98,8 @@ def test_report_rebuilds_from_mlflow_artifacts_alone(branin_run, monkeypatch, ca
 
 
 def test_browser_renders_the_report(branin_run):
-    from playwright.sync_api import sync_playwright  # a test extra: always installed
-
     _, out, results = branin_run
-    chromium = shutil.which("chromium") or "/usr/bin/chromium"
-    if not Path(chromium).exists():
-        pytest.fail("Debian's chromium is required for browser tests (.ci/run installs it)")
-    errors = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=chromium,
-            args=["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync"],
-        )
-        page = browser.new_page()
-        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto((out / "report.html").as_uri())
+    with report_page(out / "report.html") as (page, errors):
         assert page.title().startswith("branin")
         assert page.inner_text("#run-id") == results["mlflow"]["run_id"]
         rows = page.locator("#design-table tbody tr")
@@ -129,7 +112,6 @@ def test_browser_renders_the_report(branin_run):
         page.click("#doe-runs > summary")
         assert page.locator("#doe-table").is_visible()
         page.screenshot(path=str(out / "screenshot.png"), full_page=True)
-        browser.close()
     assert not errors, errors
 
 

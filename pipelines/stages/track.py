@@ -76,6 +76,16 @@ def run_metrics(results: StudyResults) -> dict[str, float]:
         metrics[f"sparse.{response}.n_terms"] = fit["n_terms"]
         if fit.get("rmse_holdout") is not None:
             metrics[f"sparse.{response}.rmse_holdout"] = fit["rmse_holdout"]
+    for design, record in (results.verification or {}).items():
+        for model in ("ideal", "mechanism"):
+            for m, v in (record.get(model) or {}).items():
+                if m in ("rms_inerter_force", "rms_zs", "rms_tire_deflection") and v is not None:
+                    metrics[f"verification.{design}.{model}.{m}"] = v
+        for m, v in (record.get("difference_pct") or {}).items():
+            metrics[f"verification.{design}.difference_pct.{m}"] = v
+    for objective, info in ((results.adaptive or {}).get("objectives") or {}).items():
+        if info.get("value") is not None:
+            metrics[f"adaptive.{objective}.n_simulations"] = info.get("n_infill", 0)
     summary = results.alpha_sweep_summary or {}
     if summary.get("hypervolume") is not None:
         metrics["alpha_sweep.hypervolume"] = summary["hypervolume"]
