@@ -20,7 +20,8 @@ done here.  The target is that value plus 0.5 % of the objective's range over th
 4096 Sobol points), reached by a point that is feasible on the function.
 
 Methods (several seeds each): doeflow's adaptive infill (EI x probability of feasibility,
-from a 2d+1-point LHS); doeflow's DOE + quadratic response surface + trust-region
+from a 2d+1-point LHS; and with the exploitation step every second round as
+``doeflow-adaptive-exploit``); doeflow's DOE + quadratic response surface + trust-region
 refinement (a face-centred CCD); SciPy SLSQP from random starts with finite differences on
 the function; Optuna's TPE and GP samplers with their constraint handling.  Every call of
 the function is one simulation.
@@ -158,7 +159,7 @@ def _frame_function(problem, counter):
     return simulate
 
 
-def doeflow_adaptive(problem: Problem, seed: int, counter: Counter) -> None:
+def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: bool = False) -> None:
     from doeflow.doe import make_design
     from doeflow.optimizers import adaptive_infill
     from doeflow.surrogates import GaussianProcessSurrogate
@@ -176,7 +177,8 @@ def doeflow_adaptive(problem: Problem, seed: int, counter: Counter) -> None:
     constraints = [(c, None, 0.0) for c in Y0.columns if c != "f"]
     scales = {c: max(float(np.ptp(Y0[c])), 1e-12) for c in Y0.columns}
     adaptive_infill(space, X0, Y0, "f", constraints, fit, simulate, budget=problem.budget - len(X0),
-                    acquisition="ei", tolerance=0.0, feasibility_tolerance=0.0, scales=scales, seed=seed)
+                    acquisition="ei", tolerance=0.0, feasibility_tolerance=0.0, scales=scales, seed=seed,
+                    exploit=exploit)
 
 
 def doeflow_rsm(problem: Problem, seed: int, counter: Counter) -> None:
@@ -257,6 +259,7 @@ def _optuna(problem: Problem, seed: int, counter: Counter, sampler_name: str) ->
 
 METHODS = {
     "doeflow-adaptive": doeflow_adaptive,
+    "doeflow-adaptive-exploit": lambda p, s, c: doeflow_adaptive(p, s, c, exploit=True),
     "doeflow-rsm": doeflow_rsm,
     "scipy-slsqp": scipy_slsqp,
     "optuna-tpe": lambda p, s, c: _optuna(p, s, c, "tpe"),

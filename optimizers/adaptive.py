@@ -6,9 +6,10 @@ best feasible value.  Acquisitions (all on the constraint-aware, scale-aware ter
 rest of doeflow):
 
 * ``"ei"``: expected improvement over the best feasible simulated value, times the
-  probability that every constraint holds (``lower <= g <= upper`` under each GP); every
-  second round starts instead with the GP mean's minimum among points feasible with
-  probability >= 1/2 (an exploitation step, which closes the last gap to the optimum);
+  probability that every constraint holds (``lower <= g <= upper`` under each GP); with
+  ``exploit``, every second round starts instead with the GP mean's minimum among points
+  feasible with probability >= 1/2 (an exploitation step; in the sample-efficiency
+  benchmark it helped on one problem in five and cost 2 to 7 simulations on three);
 * ``"lcb"``: the lower confidence bound ``mu - kappa sigma`` among points whose probability
   of feasibility is at least one half;
 * ``"trust-region"``: expected improvement x feasibility inside a box around the best point
@@ -120,6 +121,7 @@ def adaptive_infill(
     feasibility_tolerance: float = 1e-3,
     scales: Mapping[str, float] | None = None,
     kappa: float = 2.0,
+    exploit: bool = False,
     seed: int | None = 0,
 ) -> AdaptiveResult:
     """Run the infill loop from the simulated points ``(X0, Y0)`` (natural units).
@@ -135,6 +137,8 @@ def adaptive_infill(
         Bounds in the responses' units (None for a missing side).
     scales : mapping
         Each response's range: the scale of feasibility and of the stopping rule.
+    exploit : bool
+        ``"ei"`` only: every second round starts with the GP mean's feasible minimum.
     """
     if acquisition not in ACQUISITIONS:
         raise ValueError(f"acquisition: unknown value {acquisition!r}; valid: {', '.join(ACQUISITIONS)}")
@@ -199,11 +203,9 @@ def adaptive_infill(
         chosen: list[np.ndarray] = []
         best_scores = []
         sobol = stats.qmc.Sobol(len(names), scramble=True, seed=rng)
-        exploit = acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
-        if exploit:
-            # Every second round starts with the GP mean's feasible minimum (pure exploitation):
-            # once the model is good near the optimum this closes the last gap far faster than
-            # expected improvement alone, which keeps spreading points while sigma is not small.
+        exploiting = exploit and acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
+        if exploiting:
+            # Every second round starts with the GP mean's feasible minimum (pure exploitation).
             x_mean = _mean_minimum(terms, lows, highs, sobol, U)
             if x_mean is not None:
                 chosen.append(x_mean)
@@ -229,7 +231,7 @@ def adaptive_infill(
                     best_u, best_value = res.x, float(-res.fun)
             chosen.append(np.clip(best_u, -1, 1))
             best_scores.append(best_value)
-        if f_best is not None and acquisition != "lcb" and best_scores and not exploit \
+        if f_best is not None and acquisition != "lcb" and best_scores and not exploiting \
                 and best_scores[0] / f_scale < tolerance:
             stopped = f"expected improvement below {tolerance:g} of the objective's range"
             break
@@ -253,7 +255,7 @@ def adaptive_infill(
             elif failures >= 2:
                 length, failures = length / 2, 0
         rounds.append({"points": len(points), "acquisition": best_scores[0] if best_scores else None,
-                       "exploit": bool(exploit),
+                       "exploit": bool(exploiting),
                        "best": f_new,
                        "trust_length": length if acquisition == "trust-region" else None})
         if acquisition == "trust-region" and length < 2.0 / 32:

@@ -269,6 +269,7 @@ class AdaptiveConfig:
     tolerance: float = setting(1e-3, exclusive_minimum=0.0,
                                doc="stop when the best expected improvement, over the objective's range, is below")
     kappa: float = setting(2.0, exclusive_minimum=0.0, doc="lcb: mu - kappa sigma")
+    exploit: bool = setting(False, doc="ei: every second round starts with the GP mean's feasible minimum")
 
 
 @dataclass(frozen=True)
