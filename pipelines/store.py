@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import os
+from functools import lru_cache
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -40,6 +41,17 @@ def point_key(settings: Mapping[str, Any], params: Mapping[str, float]) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:32]
 
 
+def _template(names: tuple[str, ...]) -> str:
+    """``json.dumps`` of a dict of finite floats with these keys, as a %-format (repr is JSON)."""
+    return "{" + ", ".join(f"{json.dumps(n)}: %r" for n in names) + "}"
+
+
+@lru_cache(maxsize=64)
+def _sorted_template(names: frozenset) -> tuple[tuple[str, ...], str]:
+    ordered = tuple(sorted(names))
+    return ordered, _template(ordered)
+
+
 def point_keys(settings: Mapping[str, Any], rows: Iterable[Mapping[str, float]],
                texts: list[str] | None = None) -> list[str]:
     """:func:`point_key` of many rows of floats, with the settings encoded once (same keys).
@@ -50,8 +62,10 @@ def point_keys(settings: Mapping[str, Any], rows: Iterable[Mapping[str, float]],
     sha256, dumps, isfinite = hashlib.sha256, json.dumps, math.isfinite
     keys = []
     for params in rows:
-        if all(type(v) is float and isfinite(v) for v in params.values()):
-            text = dumps(params, sort_keys=True)  # floats round-trip through repr: canonical already
+        values = params.values()
+        if all(type(v) is float and isfinite(v) for v in values):
+            names, template = _sorted_template(frozenset(params))
+            text = template % tuple(params[n] for n in names)  # == json.dumps(params, sort_keys=True)
         else:
             text = dumps(_canonical(params), sort_keys=True)
         if texts is not None:
@@ -162,27 +176,42 @@ class PointStore:
         return out
 
     def add(self, records: Iterable[PointRecord]) -> None:
+        """Append ``records`` to the file (fsynced: on disk when this returns), then keep them."""
         records = list(records)
         if not records:
             return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        with self.path.open("a", encoding="utf-8") as fh:
-            fh.write("".join(_line(r) for r in records))
-            fh.flush()
-            os.fsync(fh.fileno())
         ok = [r for r in records if r.ok]
         names = tuple(ok[0].metrics) if ok else ()
-        if len(ok) > 1 and all(tuple(r.metrics) == names for r in ok):
-            # A batch of one model: one block of rows instead of a row at a time.
+        uniform = len(ok) > 1 and all(tuple(r.metrics) == names for r in ok)
+        values = np.array([tuple(r.metrics.values()) for r in ok], dtype=float) if uniform else None
+        if uniform:
+            # A batch of one model: finite rows are formatted with one template, no encoder pass.
+            template = _metrics_template(names)
+            finite = np.isfinite(values).all(axis=1).tolist()
+            lines = [f'{{"key": "{r.key}", "params": {r.params_json}, "metrics": {template % tuple(row)}, '
+                     f'"error": null, "seconds": {float(r.seconds)!r}}}\n'
+                     if good and r.params_json is not None else _line(r)
+                     for r, row, good in zip(ok, values.tolist(), finite)]
+            lines += [_line(r) for r in records if not r.ok]
+        else:
+            lines = [_line(r) for r in records]
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a", encoding="utf-8") as fh:
+            fh.write("".join(lines))
+            fh.flush()
+            os.fsync(fh.fileno())
+        if uniform:
+            # One block of rows instead of a row at a time.
             table = self._table_of.get(names)
             if table is None:
                 table = self._table_of[names] = len(self._tables)
                 self._tables.append(_Table(names))
-            first = self._tables[table].extend(np.array([list(r.metrics.values()) for r in ok], dtype=float),
-                                                np.array([r.seconds for r in ok], dtype=float))
-            for i, r in enumerate(ok):
-                self._failed.pop(r.key, None)
-                self._index[r.key] = (table << 40) | (first + i)
+            first = self._tables[table].extend(values, np.array([r.seconds for r in ok], dtype=float))
+            base = (table << 40) | first
+            self._index.update(zip([r.key for r in ok], range(base, base + len(ok))))
+            if self._failed:  # a point that failed before and now finished
+                for r in ok:
+                    self._failed.pop(r.key, None)
             for r in records:
                 if not r.ok:
                     self._keep(r)
@@ -194,12 +223,23 @@ class PointStore:
         return len(self._index) + len(self._failed)
 
 
+@lru_cache(maxsize=64)
+def _metrics_template(names: tuple[str, ...]) -> str:
+    return _template(names)
+
+
 def _line(record: PointRecord) -> str:
-    """One JSON line; the parameters' JSON is reused when the key's encoding made it."""
+    """One JSON line; the parameters' JSON is reused when the key's encoding made it, and
+    finite metrics are formatted without an encoder pass (``repr`` of a float is its JSON)."""
     metrics = record.metrics
     if record.params_json is not None and record.error is None and metrics is not None:
-        return (f'{{"key": "{record.key}", "params": {record.params_json}, "metrics": '
-                f'{json.dumps(metrics, allow_nan=True)}, "error": null, "seconds": {float(record.seconds)!r}}}\n')
+        values = tuple(metrics.values())
+        if all(type(v) is float and math.isfinite(v) for v in values):
+            body = _metrics_template(tuple(metrics)) % values
+        else:
+            body = json.dumps(metrics, allow_nan=True)
+        return (f'{{"key": "{record.key}", "params": {record.params_json}, "metrics": {body}, '
+                f'"error": null, "seconds": {float(record.seconds)!r}}}\n')
     return json.dumps({"key": record.key, "params": record.params, "metrics": metrics, "error": record.error,
                        "seconds": record.seconds}, allow_nan=True) + "\n"
 

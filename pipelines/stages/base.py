@@ -27,8 +27,8 @@ __all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target"]
 
 
 def variant_of(simulator: Any, settings: Mapping[str, Any]) -> SimulatorVariant:
-    """How workers rebuild ``simulator`` (LTI vehicle models batch 1024 designs per task)."""
-    batch = 1024 if hasattr(simulator, "mechanical_model") else 1
+    """How workers rebuild ``simulator`` (LTI vehicle models batch 2048 designs per task, the kernel's own batch)."""
+    batch = 2048 if hasattr(simulator, "mechanical_model") else 1
     return SimulatorVariant(simulator.model, dict(settings), batch, tuple(simulator.metric_names), simulator.settings())
 
 
