@@ -7,7 +7,9 @@ uses.  The cluster is started before the clock runs (its start-up, paid once per
 printed as ``dask_startup_s``); the results of both must agree to 1e-12.
 
 ``--json`` prints ``{"points", "workers", "serial_s", "dask_s", "speedup", "dask_startup_s",
-"max_rel_difference", "seconds_per_point"}``.  Target: ``speedup`` >= 1.7 on 2 cores.
+"max_rel_difference", "seconds_per_point", "process_s", "process_speedup"}`` (a local
+process pool of the same size, for what the machine itself allows).  Target: ``speedup``
+>= 1.7 on 2 cores; 27 points on 2 workers cannot exceed 27/14 = 1.93.
 
 Usage: ``python benchmarks/executors.py --json [--t-end 5.0]``.
 """
@@ -60,6 +62,10 @@ def main() -> int:
         startup = time.perf_counter() - start
         dask_s, dask_results = run("dask", dask)
 
+    with make_executor("process", workers=args.workers) as pool:
+        list(pool.map(simulate_chunk, tasks[: args.workers]))  # start the pool's processes
+        process_s, _ = run("process", pool)
+
     worst = 0.0
     for a, b in zip(serial_results, dask_results):
         if "error" in a or "error" in b:
@@ -68,7 +74,8 @@ def main() -> int:
             worst = max(worst, abs(value - b["metrics"][name]) / max(abs(value), 1e-300))
     out = {"points": len(tasks), "workers": args.workers, "serial_s": round(serial_s, 3), "dask_s": round(dask_s, 3),
            "speedup": round(serial_s / dask_s, 3), "dask_startup_s": round(startup, 3),
-           "max_rel_difference": worst, "seconds_per_point": round(serial_s / len(tasks), 3)}
+           "max_rel_difference": worst, "seconds_per_point": round(serial_s / len(tasks), 3),
+           "process_s": round(process_s, 3), "process_speedup": round(serial_s / process_s, 3)}
     if worst > 1e-12:
         raise SystemExit(f"dask and serial differ by {worst:.3g} (relative): {json.dumps(out)}")
     print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
