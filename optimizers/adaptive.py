@@ -231,20 +231,23 @@ def adaptive_infill(
                     best_u, best_value = res.x, float(-res.fun)
             chosen.append(np.clip(best_u, -1, 1))
             best_scores.append(best_value)
-        if f_best is not None and acquisition != "lcb" and best_scores and not exploiting \
-                and best_scores[0] / f_scale < tolerance:
-            stopped = f"expected improvement below {tolerance:g} of the objective's range"
-            break
-        if f_best is not None and acquisition == "lcb" and best_scores and best_scores[0] / f_scale < tolerance:
-            stopped = f"lower confidence bound within {tolerance:g} of the objective's range of the best value"
+        if f_best is not None and best_scores and not exploiting and best_scores[0] / f_scale < tolerance:
+            stopped = (f"lower confidence bound within {tolerance:g} of the objective's range of the best value"
+                       if acquisition == "lcb" else f"expected improvement below {tolerance:g} of the objective's range")
             break
         points = space.to_natural(np.array(chosen))
         metrics = simulate(points)
         X = pd.concat([X, points[names]], ignore_index=True)
         Y = pd.concat([Y, metrics[Y.columns] if set(Y.columns) <= set(metrics.columns) else metrics],
                       ignore_index=True)
-        for k in range(len(points)):
-            history.append(best_of(X.iloc[: len(X) - len(points) + k + 1], Y.iloc[: len(Y) - len(points) + k + 1])[1])
+        # The best feasible value after each new simulation: a running minimum from f_best.
+        new = Y.iloc[len(Y) - len(points):]
+        running = f_best
+        for feasible, value in zip(_feasible(new, constraints, scales, feasibility_tolerance),
+                                   sign * new[objective].to_numpy(dtype=float)):
+            if feasible and (running is None or value < running):
+                running = float(value)
+            history.append(running)
         used += len(points)
         _, f_new = best_of(X, Y)
         improved = f_new is not None and (f_best is None or f_new < f_best - 1e-12 * f_scale)

@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from doeflow import __version__
@@ -159,10 +160,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         # unless --out says otherwise.
         out = Path(args.out) if args.out else local
         if out.resolve() != local.resolve():
-            out.mkdir(parents=True, exist_ok=True)
-            for name in REPORT_TABLES:
-                if (local / name).exists():
-                    (out / name).write_bytes((local / name).read_bytes())
+            _copy_tables(local, out)
         path = write_report(StudyResults.read(local / "results.json"), out)
         print(f"report: {path}")
         return 0
@@ -179,13 +177,18 @@ def cmd_report(args: argparse.Namespace) -> int:
             if name in names:
                 tracker.client.download_artifacts(args.run_id, name, folder)
         results = StudyResults.read(Path(folder) / "results.json")
-        for name in REPORT_TABLES:
-            if (Path(folder) / name).exists():
-                out.mkdir(parents=True, exist_ok=True)
-                (out / name).write_bytes((Path(folder) / name).read_bytes())
+        _copy_tables(Path(folder), out)
         path = write_report(results, out)
     print(f"report: {path}")
     return 0
+
+
+def _copy_tables(source: Path, out: Path) -> None:
+    """The tables a report is drawn from, from ``source`` into ``out`` (those that exist)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in REPORT_TABLES:
+        if (source / name).exists():
+            (out / name).write_bytes((source / name).read_bytes())
 
 
 # ---------------------------------------------------------------------------- schema

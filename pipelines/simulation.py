@@ -85,12 +85,10 @@ class SimulationService:
                 seen[key] = index + 1
                 if index:  # the first run of a point is shared with every other stage
                     keys[i] = point_key(variant.cache_settings, {**rows[i], "__replicate__": index})
-        todo: dict[str, dict[str, float]] = {}
-        self._texts = {}
+        todo: dict[str, tuple[dict[str, float], str]] = {}  # key -> (row, its JSON for the store)
         for key, row, text in zip(keys, rows, texts):
             if not self.store.finished(key) and key not in todo:
-                todo[key] = row
-                self._texts[key] = text
+                todo[key] = (row, text)
         earlier = sum(1 for k in keys if self.store.finished(k) and k in self._initial)
         self.counts["cached"] += earlier
         self.counts["reused"] += sum(1 for k in keys if self.store.finished(k)) - earlier
@@ -139,11 +137,11 @@ class SimulationService:
         metrics = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=names or [])
         return metrics, tuple(errors)
 
-    def _simulate(self, variant: SimulatorVariant, todo: dict[str, dict[str, float]], stage: str) -> None:
+    def _simulate(self, variant: SimulatorVariant, todo: dict[str, tuple[dict[str, float], str]], stage: str) -> None:
         items = list(todo.items())
         size = max(1, variant.batch_size)
         chunks = [items[i:i + size] for i in range(0, len(items), size)]
-        tasks = [(variant.spec, [row for _, row in chunk], self.timeout) for chunk in chunks]
+        tasks = [(variant.spec, [row for _, (row, _) in chunk], self.timeout) for chunk in chunks]
         bar = None
         if self.progress and len(items) > 1:
             from tqdm import tqdm
@@ -153,13 +151,13 @@ class SimulationService:
             for index, results in self.executor.map(simulate_chunk, tasks):
                 chunk = chunks[index]
                 records = []
-                for (key, row), result in zip(chunk, results):
+                for (key, (row, text)), result in zip(chunk, results):
                     note = result.get("note")
                     if note:
                         self._note(f"{stage}: {note}")
                     error = result.get("error")
                     records.append(PointRecord(key, row, result.get("metrics"), error, float(result.get("seconds", 0.0)),
-                                               params_json=self._texts.get(key)))
+                                               params_json=text))
                     if error:
                         self.counts["failed"] += 1
                         self.failures.append({"stage": stage, "params": row, "error": error})

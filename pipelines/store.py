@@ -41,6 +41,7 @@ def point_key(settings: Mapping[str, Any], params: Mapping[str, float]) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:32]
 
 
+@lru_cache(maxsize=64)
 def _template(names: tuple[str, ...]) -> str:
     """``json.dumps`` of a dict of finite floats with these keys, as a %-format (repr is JSON)."""
     return "{" + ", ".join(f"{json.dumps(n)}: %r" for n in names) + "}"
@@ -122,9 +123,7 @@ class PointStore:
                 if not line:
                     continue
                 try:
-                    data = json.loads(line)
-                    data.pop("params_json", None)
-                    record = PointRecord(**data)
+                    record = PointRecord(**json.loads(line))
                 except (json.JSONDecodeError, TypeError):
                     continue  # a line torn by a kill mid-write
                 self._keep(record)
@@ -136,12 +135,17 @@ class PointStore:
             return
         self._failed.pop(record.key, None)
         names = tuple(record.metrics)
+        table = self._table_id(names)
+        row = self._tables[table].append([record.metrics[n] for n in names], record.seconds)
+        self._index[record.key] = (table << 40) | row
+
+    def _table_id(self, names: tuple[str, ...]) -> int:
+        """The matrix of the metrics ``names`` (made on first use)."""
         table = self._table_of.get(names)
         if table is None:
             table = self._table_of[names] = len(self._tables)
             self._tables.append(_Table(names))
-        row = self._tables[table].append([record.metrics[n] for n in names], record.seconds)
-        self._index[record.key] = (table << 40) | row
+        return table
 
     def keys(self) -> set[str]:
         """Every key with a record (finished or failed)."""
@@ -186,11 +190,9 @@ class PointStore:
         values = np.array([tuple(r.metrics.values()) for r in ok], dtype=float) if uniform else None
         if uniform:
             # A batch of one model: finite rows are formatted with one template, no encoder pass.
-            template = _metrics_template(names)
+            template = _template(names)
             finite = np.isfinite(values).all(axis=1).tolist()
-            lines = [f'{{"key": "{r.key}", "params": {r.params_json}, "metrics": {template % tuple(row)}, '
-                     f'"error": null, "seconds": {float(r.seconds)!r}}}\n'
-                     if good and r.params_json is not None else _line(r)
+            lines = [_encoded_line(r, template % tuple(row)) if good and r.params_json is not None else _line(r)
                      for r, row, good in zip(ok, values.tolist(), finite)]
             lines += [_line(r) for r in records if not r.ok]
         else:
@@ -202,10 +204,7 @@ class PointStore:
             os.fsync(fh.fileno())
         if uniform:
             # One block of rows instead of a row at a time.
-            table = self._table_of.get(names)
-            if table is None:
-                table = self._table_of[names] = len(self._tables)
-                self._tables.append(_Table(names))
+            table = self._table_id(names)
             first = self._tables[table].extend(values, np.array([r.seconds for r in ok], dtype=float))
             base = (table << 40) | first
             self._index.update(zip([r.key for r in ok], range(base, base + len(ok))))
@@ -223,9 +222,10 @@ class PointStore:
         return len(self._index) + len(self._failed)
 
 
-@lru_cache(maxsize=64)
-def _metrics_template(names: tuple[str, ...]) -> str:
-    return _template(names)
+def _encoded_line(record: PointRecord, metrics_json: str) -> str:
+    """The JSON line of a finished point from its parameters' and metrics' JSON."""
+    return (f'{{"key": "{record.key}", "params": {record.params_json}, "metrics": {metrics_json}, '
+            f'"error": null, "seconds": {float(record.seconds)!r}}}\n')
 
 
 def _line(record: PointRecord) -> str:
@@ -235,11 +235,8 @@ def _line(record: PointRecord) -> str:
     if record.params_json is not None and record.error is None and metrics is not None:
         values = tuple(metrics.values())
         if all(type(v) is float and math.isfinite(v) for v in values):
-            body = _metrics_template(tuple(metrics)) % values
-        else:
-            body = json.dumps(metrics, allow_nan=True)
-        return (f'{{"key": "{record.key}", "params": {record.params_json}, "metrics": {body}, '
-                f'"error": null, "seconds": {float(record.seconds)!r}}}\n')
+            return _encoded_line(record, _template(tuple(metrics)) % values)
+        return _encoded_line(record, json.dumps(metrics, allow_nan=True))
     return json.dumps({"key": record.key, "params": record.params, "metrics": metrics, "error": record.error,
                        "seconds": record.seconds}, allow_nan=True) + "\n"
 

@@ -81,10 +81,6 @@ def _gain_unit(unit: str | None) -> str:
     """The unit of an output per metre of road input."""
     if not unit:
         return ""
-    if unit == "m":
-        return "m/m"
-    if unit.endswith("/m") or unit == "rad":
-        return f"{unit}/m"
     return "1/s^2" if unit in ("m/s^2", "m/s²") else f"{unit}/m"
 
 

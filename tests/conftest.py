@@ -290,3 +290,20 @@ def report_page(path: Path, viewport: dict | None = None):
             yield page, errors
         finally:
             browser.close()
+
+
+def run_study_in(folder: Path, text: str, name: str) -> tuple[Path, Path, dict]:
+    """Run the study ``text`` from inside ``folder`` (its default store and output folder);
+    ``(folder, output folder, results)``.  For module-scoped fixtures, which cannot use ``workdir``."""
+    import json
+
+    from doeflow.pipelines.cli import main
+
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        assert main(["run", str(write_study(folder, text)), "--quiet"]) == 0
+    finally:
+        os.chdir(cwd)
+    out = folder / "doeflow-out" / name
+    return folder, out, json.loads((out / "results.json").read_text())

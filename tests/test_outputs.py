@@ -16,7 +16,7 @@ from doeflow.doe.space import Factor
 from doeflow.pipelines.cli import main
 from doeflow.pipelines.stages.analysis import pole_summary
 from doeflow.simulators import QuarterCar
-from tests.conftest import SMALL_STUDY, report_page, write_study
+from tests.conftest import SMALL_STUDY, report_page, run_study_in, write_study
 
 NOISY_STUDY = """
 [study]
@@ -131,19 +131,9 @@ def test_poles_match_the_characteristic_polynomial():
 
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
-    import os
-
-    folder = tmp_path_factory.mktemp("outputs")
     text = SMALL_STUDY.replace('use = "quadratic"', 'use = "auto"').replace("alphas = 5", 'alphas = 5\nmethod = "epsilon"')
     text += '\n[report]\nbaseline = "parallel"\nfamily_levels = 4\n'
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
-        assert main(["run", str(write_study(folder, text)), "--quiet"]) == 0
-    finally:
-        os.chdir(cwd)
-    out = folder / "doeflow-out" / "small"
-    return folder, out, json.loads((out / "results.json").read_text())
+    return run_study_in(tmp_path_factory.mktemp("outputs"), text, "small")
 
 
 def test_auto_surrogate_choice_and_the_named_baseline(small_run):

@@ -12,7 +12,7 @@ from doeflow.pipelines.cli import main
 from doeflow.pipelines.config import load_study
 from doeflow.pipelines.study import plan_designs
 from doeflow.simulators import HalfCar
-from tests.conftest import report_page, BRANIN_STUDY, ROOT, write_study
+from tests.conftest import report_page, run_study_in, BRANIN_STUDY, ROOT, write_study
 
 STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 
@@ -52,18 +52,9 @@ def test_half_car_study_end_to_end(workdir):
 
 @pytest.fixture(scope="module")
 def branin_run(tmp_path_factory):
-    import os
-
-    folder = tmp_path_factory.mktemp("report")
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
-        study = write_study(folder, BRANIN_STUDY.replace('[optimizer]', '[alpha_sweep]\nobjectives = ["branin", "distance"]\nalphas = 5\n\n[objectives.distance]\n\n[optimizer]'))
-        assert main(["run", str(study), "--quiet"]) == 0
-    finally:
-        os.chdir(cwd)
-    out = folder / "doeflow-out" / "branin"
-    return folder, out, json.loads((out / "results.json").read_text())
+    text = BRANIN_STUDY.replace('[optimizer]', '[alpha_sweep]\nobjectives = ["branin", "distance"]\nalphas = 5\n\n'
+                                '[objectives.distance]\n\n[optimizer]')
+    return run_study_in(tmp_path_factory.mktemp("report"), text, "branin")
 
 
 def test_report_holds_every_design_and_the_run(branin_run):

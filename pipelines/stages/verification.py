@@ -118,7 +118,8 @@ class VerificationStage(Stage):
         target = next((n for n in out if n.startswith("optimal-") and n in mech_inputs), None) \
             or next(iter(mech_inputs), None)
         if v.calibrate and target is not None and "ideal" in v.models:
-            summary["calibration"] = self._calibrate(ctx, mech_sim, mech_inputs[target], designs[target], target)
+            summary["calibration"] = self._calibrate(ctx, mech_sim, mech_inputs[target], designs[target], target,
+                                                     out[target].get("difference_pct") or {})
         if v.convergence and target is not None:
             study = mech_sim.convergence(mech_inputs[target], tuple(v.tolerances), v.reference_rtol)
             study["design"] = target
@@ -126,8 +127,10 @@ class VerificationStage(Stage):
         return VerificationOutput(out, summary, self._references(ctx, out, designs), tuple(notes))
 
     @staticmethod
-    def _calibrate(ctx: StageContext, mech_sim, mech: Mapping[str, float], entry, name: str) -> dict[str, Any]:
-        """``J`` by least squares on the sprung-mass displacement and tyre deflection histories."""
+    def _calibrate(ctx: StageContext, mech_sim, mech: Mapping[str, float], entry, name: str,
+                   before: Mapping[str, float]) -> dict[str, Any]:
+        """``J`` by least squares on the sprung-mass displacement and tyre deflection histories;
+        ``before`` is the design's mechanism-against-ideal difference at the starting ``J``."""
         from scipy.optimize import minimize_scalar
 
         from doeflow.simulators.mechanism import train_inertance
@@ -137,24 +140,29 @@ class VerificationStage(Stage):
         channels = ("zs", "tire_deflection")
         scales = {c: float(np.sqrt(np.mean(ideal.outputs[c] ** 2))) for c in channels}
 
+        runs: dict[float, Any] = {}  # J -> simulation, so the fitted J is not simulated again
+
+        def simulate(J: float):
+            if J not in runs:
+                runs[J] = mech_sim.simulate({**mech, "J": J})
+            return runs[J]
+
         def misfit(J: float) -> float:
-            result = mech_sim.simulate({**mech, "J": float(J)})
+            result = simulate(float(J))
             return float(sum(np.mean(((result.outputs[c] - ideal.outputs[c]) / scales[c]) ** 2) for c in channels))
 
         start = max(mech["J"], 1e-6)
         fitted = minimize_scalar(misfit, bounds=(0.0, 4.0 * start), method="bounded",
                                  options={"xatol": 1e-3 * start, "maxiter": 30})
         best = {**mech, "J": float(fitted.x)}
-        final = mech_sim.simulate(best)
-        before = mech_sim.simulate(dict(mech))
+        final = simulate(float(fitted.x))
         return {
             "design": name, "J_start": float(mech["J"]), "J_fitted": float(fitted.x),
             "inertance_fitted": train_inertance(best),
-            "rms_misfit": float(np.sqrt(fitted.fun / len(channels))), "n_simulations": int(fitted.nfev) + 2,
+            "rms_misfit": float(np.sqrt(fitted.fun / len(channels))), "n_simulations": len(runs),
             "difference_pct": {m: 100.0 * (final.metrics[m] - ideal.metrics[m]) / abs(ideal.metrics[m])
                                for m in SIDE_BY_SIDE},
-            "difference_pct_before": {m: 100.0 * (before.metrics[m] - ideal.metrics[m]) / abs(ideal.metrics[m])
-                                      for m in SIDE_BY_SIDE},
+            "difference_pct_before": dict(before),
         }
 
     @staticmethod
