@@ -556,7 +556,11 @@ def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
             time.sleep(0.2)
         assert not [pid for pid in server if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
         with socket.socket() as s:
+            # SO_REUSEADDR: connections of the /health probe may linger in TIME_WAIT on this
+            # port for a minute; a server still listening on it makes the bind fail all the same.
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind(("127.0.0.1", port))
+            s.listen()
     finally:
         if process.poll() is None:
             process.kill()
