@@ -1,9 +1,14 @@
 """Whole studies, cold: a fresh process, a fresh folder and a fresh MLflow store.
 
 ``--json`` prints ``{"total_s", "stages": {NAME: seconds}}`` for the flagship study (stages:
-import, doe, simulate, fit, optimise, sweep, confirm, track, report), and the same for the
+import (what ``doeflow run`` imports before it starts; MLflow, cvxpy and matplotlib are
+imported by the stages that use them and counted there), doe, simulate, fit, optimise, sweep, confirm, track, report), and the same for the
 10,000-point LHS study under ``"lhs_10000"`` (quadratic surrogate; the GP on a random
-subset of 600 points).  Targets: flagship <= 20 s, 10,000 points <= 60 s on 2 cores.
+subset of 600 points).  Each study runs in a new process, folder and MLflow store.
+``first_on_machine_s`` is the flagship with an empty doeflow cache, as on a machine's first
+study: MLflow migrates its new store (``first_on_machine_track_s``) and doeflow keeps an
+empty copy that ``total_s`` and every later new store start from.
+Targets: flagship <= 5 s, 10,000 points <= 60 s on 2 cores.
 
 Usage: ``python benchmarks/study_end_to_end.py --json [--skip-large]``.
 """
@@ -26,7 +31,6 @@ import json, sys, time
 t0 = time.perf_counter()
 from doeflow.pipelines.config import load_study
 from doeflow.pipelines.study import RunOptions, run_study
-import mlflow, sklearn, cvxpy, matplotlib  # the heavy imports a run needs, counted here
 imported = time.perf_counter() - t0
 outcome = run_study(load_study(sys.argv[1]), RunOptions(quiet=True))
 stages = {"import": imported, **outcome.timings}
@@ -34,9 +38,9 @@ print(json.dumps({"stages": stages, "n_doe": outcome.results["doe"]["n"]}))
 """
 
 
-def run_cold(study: Path) -> dict:
+def run_cold(study: Path, cache: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="doeflow-bench-") as folder:
-        env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true")
+        env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_CACHE_DIR=cache)
         env.pop("MLFLOW_TRACKING_URI", None)
         start = time.perf_counter()
         done = subprocess.run([sys.executable, "-c", _CHILD, str(study)], cwd=folder, env=env,
@@ -55,10 +59,16 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--skip-large", action="store_true", help="only the flagship study")
     args = parser.parse_args()
-    flagship = run_cold(ROOT / "studies" / "quarter_car_inerter.toml")
-    result = {"total_s": flagship["total_s"], "stages": flagship["stages"]}
-    if not args.skip_large:
-        large = run_cold(ROOT / "studies" / "quarter_car_lhs_10000.toml")
+    flagship_file = ROOT / "studies" / "quarter_car_inerter.toml"
+    with tempfile.TemporaryDirectory(prefix="doeflow-bench-cache-") as cache:
+        # The first study on a machine migrates a new MLflow store and keeps an empty copy in
+        # doeflow's cache; every later new store (another folder, another study) is that copy.
+        first = run_cold(flagship_file, cache)
+        flagship = run_cold(flagship_file, cache)
+        large = None if args.skip_large else run_cold(ROOT / "studies" / "quarter_car_lhs_10000.toml", cache)
+    result = {"total_s": flagship["total_s"], "stages": flagship["stages"],
+              "first_on_machine_s": first["total_s"], "first_on_machine_track_s": first["stages"]["track"]}
+    if large is not None:
         result["lhs_10000"] = {**large, "gp": "fitted on a random subset of 600 points (surrogates.gp.max_points)"}
     if args.json:
         print(json.dumps(result))

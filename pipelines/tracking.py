@@ -24,6 +24,7 @@ from typing import Any, Mapping, Protocol
 import pandas as pd
 
 from doeflow.errors import TrackingError
+from doeflow.pipelines import store_template
 
 __all__ = ["Tracker", "MlflowTracker", "MemoryTracker", "default_tracking_uri", "RunInfo", "flatten"]
 
@@ -115,10 +116,19 @@ class MlflowTracker:
             for name in ("mlflow", "alembic"):
                 logging.getLogger(name).setLevel(logging.WARNING)
 
+            new_store = store_template.new_store_path(self.tracking_uri)
+            copied = new_store is not None and store_template.copy_template(new_store)
             try:
                 self._client = MlflowClient(tracking_uri=self.tracking_uri)
+                self._client.search_experiments(max_results=1)  # opens (or migrates) the store now
             except Exception as exc:  # noqa: BLE001 - any store error is a tracking error
-                raise TrackingError(f"cannot open the tracking store {self.tracking_uri}: {exc}") from None
+                hint = ""
+                if copied:  # not seen: the template is checked against MLflow's head first
+                    store_template.discard(new_store)
+                    hint = " (it was copied from doeflow's cached empty store, now removed: run again)"
+                raise TrackingError(f"cannot open the tracking store {self.tracking_uri}: {exc}{hint}") from None
+            if new_store is not None and not copied:
+                store_template.keep_template(new_store)
         return self._client
 
     def _call(self, what: str, fn, *args, **kwargs):
@@ -218,13 +228,17 @@ class MlflowTracker:
     def log_datasets(self, run_id, tables):
         """Each ``name -> (table, context)`` as an MLflow dataset input of the run."""
         import mlflow.data
+        from mlflow.data.code_dataset_source import CodeDatasetSource
         from mlflow.entities import DatasetInput, InputTag
 
+        # An explicit source: without one MLflow inspects the caller's context, which
+        # imports IPython to ask whether this is a notebook (0.4 s).
+        source = CodeDatasetSource(tags={"mlflow.source.name": "doeflow", "mlflow.source.type": "LOCAL"})
         inputs = []
         for name, (table, context) in tables.items():
             # Integer columns (the run number) as floats: MLflow warns about integers otherwise.
             table = table.astype({c: float for c in table.columns if pd.api.types.is_integer_dtype(table[c])})
-            dataset = mlflow.data.from_pandas(table, name=name)
+            dataset = mlflow.data.from_pandas(table, name=name, source=source)
             inputs.append(DatasetInput(dataset._to_mlflow_entity(), tags=[InputTag("mlflow.data.context", context)]))
         if inputs:
             self._call("log_inputs", self.client.log_inputs, run_id, datasets=inputs)

@@ -86,19 +86,26 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None
 }
 
 
+def _build_figures(results, tables, problems: list[str], workers: int | None) -> list[_figures.Figure]:
+    from doeflow.reports.parallel import build_figures
+
+    return build_figures(FIGURES, results, tables, problems, workers)
+
+
 def _window(results: Mapping[str, Any]) -> tuple[float, float] | None:
     start = float((results.get("simulator", {}).get("road") or {}).get("start", 0.0) or 0.0)
     return (max(0.0, start - 0.2), start + 2.0) if start else None
 
 
 def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
-                  problems: list[str] | None = None) -> tuple[str, list[_figures.Figure]]:
+                  problems: list[str] | None = None, workers: int | None = None) -> tuple[str, list[_figures.Figure]]:
     """The HTML text and the figures, from the results record and the tables in ``folder``.
 
     ``record`` is a :class:`~doeflow.results.StudyResults` (or the content of a
     ``results.json``, read into one); the template and figures read its plain-data view.
     A figure that fails is left out with a visible note (and appended to ``problems``);
-    a template that fails gives a plain page with the notes and the figures.
+    a template that fails gives a plain page with the notes and the figures.  The figures
+    are drawn by ``workers`` processes (see :func:`doeflow.reports.parallel.build_figures`).
     """
     from jinja2 import Environment, FileSystemLoader, select_autoescape
 
@@ -107,18 +114,10 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
     results = record.to_dict()
     problems = problems if problems is not None else []
 
-    figs: list[_figures.Figure] = []
     tables = {name: _read(folder, f"{name}.csv")
               for name in ("timeseries", "frequency", "design", "holdout", "frequency_family")}
     doe_table = tables["design"]
-    for name, build in FIGURES.items():
-        try:
-            fig = build(results, tables)
-        except Exception as exc:  # noqa: BLE001 - a figure never aborts a report, nor a study
-            problems.append(f"report: figure {name} left out ({type(exc).__name__}: {exc})")
-            continue
-        if fig is not None:
-            figs.append(fig)
+    figs = _build_figures(results, tables, problems, workers)
     env = Environment(loader=FileSystemLoader(_TEMPLATES), autoescape=select_autoescape(["html"]))
     env.filters["fmt"] = _fmt
     env.filters["pct"] = _pct
@@ -158,14 +157,14 @@ def _plain_page(results: Mapping[str, Any], figs, problems: list[str], css: str)
 
 
 def write_report(results: StudyResults | Mapping[str, Any], folder: str | Path,
-                 problems: list[str] | None = None) -> Path:
+                 problems: list[str] | None = None, workers: int | None = None) -> Path:
     """Write ``report.html`` and ``figures/`` into ``folder``; returns the report path.
 
     What had to be left out is appended to ``problems`` (and shown in the report).
     """
     folder = Path(folder)
     problems = problems if problems is not None else []
-    html, figs = render_report(results, folder, problems)
+    html, figs = render_report(results, folder, problems, workers)
     for fig in figs:
         try:
             fig.save(folder / "figures")

@@ -191,6 +191,19 @@ def no_process_outlives_the_tests():
         pytest.fail("processes started by the tests are still running: " + "; ".join(described))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def doeflow_cache(tmp_path_factory):
+    """One cache folder for the session (the empty MLflow store template), not the user's."""
+    folder = tmp_path_factory.mktemp("doeflow-cache")
+    previous = os.environ.get("DOEFLOW_CACHE_DIR")
+    os.environ["DOEFLOW_CACHE_DIR"] = str(folder)  # inherited by the CLI subprocesses too
+    yield folder
+    if previous is None:
+        os.environ.pop("DOEFLOW_CACHE_DIR", None)
+    else:
+        os.environ["DOEFLOW_CACHE_DIR"] = previous
+
+
 @pytest.fixture
 def workdir(tmp_path, monkeypatch):
     """Run in a fresh folder: ./mlflow.db, ./mlartifacts and ./doeflow-out land here."""

@@ -1,0 +1,99 @@
+"""Shortcuts that must not change what is produced: the empty MLflow store template and
+the report's figures drawn on several cores."""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+
+import pytest
+
+from doeflow.pipelines import store_template
+from doeflow.pipelines.tracking import MlflowTracker
+from doeflow.reports.figures import _pyplot, _render
+from doeflow.reports.parallel import build_figures
+
+
+def _schema(path) -> list[tuple[str, str]]:
+    with sqlite3.connect(path) as db:
+        rows = db.execute("SELECT name, sql FROM sqlite_master WHERE sql IS NOT NULL ORDER BY name").fetchall()
+    db.close()
+    return rows
+
+
+def _open(folder):
+    folder.mkdir()
+    tracker = MlflowTracker(f"sqlite:///{folder / 'mlflow.db'}", artifact_root=folder / "mlartifacts")
+    info = tracker.open("exp", "run", {"k": "v"})
+    tracker.log_metrics(info.run_id, {"m": 1.5})
+    tracker.close(info.run_id, "FINISHED")
+    return tracker, info
+
+
+def test_a_store_from_the_template_is_the_store_mlflow_migrates(tmp_path, monkeypatch):
+    monkeypatch.setenv("DOEFLOW_CACHE_DIR", str(tmp_path / "cache"))
+    migrated, _ = _open(tmp_path / "a")  # no template yet: MLflow migrates, doeflow keeps it
+    assert list((tmp_path / "cache").glob("mlflow-*-empty-store.sqlite"))
+    copied, info = _open(tmp_path / "b")  # from the template
+    assert _schema(tmp_path / "b" / "mlflow.db") == _schema(tmp_path / "a" / "mlflow.db")
+    run = copied.client.get_run(info.run_id)
+    assert run.data.metrics == {"m": 1.5} and run.info.status == "FINISHED"
+    # MLflow's Default experiment is made for the new store, not copied from the first one.
+    default = copied.client.get_experiment("0")
+    assert default.name == "Default" and str(tmp_path / "a") not in default.artifact_location
+    assert [e.name for e in copied.client.search_experiments()] == ["exp", "Default"]
+
+
+def test_a_template_mlflow_refuses_is_replaced_by_a_migrated_store(tmp_path, monkeypatch):
+    monkeypatch.setenv("DOEFLOW_CACHE_DIR", str(tmp_path / "cache"))
+    _open(tmp_path / "a")
+    (template,) = (tmp_path / "cache").glob("mlflow-*-empty-store.sqlite")
+    with sqlite3.connect(template) as db:
+        db.execute("UPDATE alembic_version SET version_num = '0123456789ab'")  # not a revision MLflow knows
+    db.close()
+    _, info = _open(tmp_path / "b")
+    assert info.run_id
+    assert _schema(tmp_path / "b" / "mlflow.db") == _schema(tmp_path / "a" / "mlflow.db")
+    with sqlite3.connect(template) as db:  # the template was made again from the migrated store
+        assert db.execute("SELECT version_num FROM alembic_version").fetchone()[0] != "0123456789ab"
+    db.close()
+
+
+@pytest.mark.parametrize("uri", ["sqlite://", "http://127.0.0.1:5000", "sqlite:///x.db?mode=ro", "file:///tmp/x"])
+def test_only_a_new_sqlite_file_uses_the_template(uri):
+    assert store_template.new_store_path(uri) is None
+
+
+def _line_figure(slope: float):
+    def build(results, tables):
+        plt = _pyplot()
+        fig, ax = plt.subplots(figsize=(3, 2))
+        ax.plot([0, 1, 2], [0, slope, 2 * slope])
+        return _render(fig, f"line{slope:g}", f"slope {slope:g} drawn by {os.getpid()}")
+    return build
+
+
+def _failing(results, tables):
+    raise ValueError("no data for this figure")
+
+
+def test_figures_drawn_by_forked_workers_equal_those_drawn_here():
+    builders = {"one": _line_figure(1.0), "broken": _failing, "none": lambda r, t: None, "two": _line_figure(2.0)}
+    here_problems, pool_problems = [], []
+    here = build_figures(builders, {}, {}, here_problems, workers=1)
+    pooled = build_figures(builders, {}, {}, pool_problems, workers=2)
+    assert [f.name for f in pooled] == [f.name for f in here] == ["line1", "line2"]
+    assert [f.png for f in pooled] == [f.png for f in here]
+    assert all(f.title.endswith(str(os.getpid())) for f in here)
+    assert not any(f.title.endswith(str(os.getpid())) for f in pooled)  # drawn in other processes
+    assert here_problems == pool_problems == ["report: figure broken left out (ValueError: no data for this figure)"]
+
+
+def test_the_head_read_from_the_migration_files_is_alembics():
+    from pathlib import Path
+
+    import mlflow.store.db_migrations as migrations
+    from alembic.script import ScriptDirectory
+
+    heads = ScriptDirectory(str(Path(migrations.__file__).parent)).get_heads()
+    assert store_template.mlflow_head() == set(heads) and len(heads) == 1
