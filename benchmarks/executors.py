@@ -51,7 +51,7 @@ def main() -> int:
         start = time.perf_counter()
         results = [None] * len(tasks)
         for index, result in executor.map(simulate_chunk, tasks):
-            results[index] = result[0]
+            results[index] = result
         return time.perf_counter() - start, results
 
     with make_executor("serial") as serial:
@@ -68,10 +68,10 @@ def main() -> int:
 
     worst = 0.0
     for a, b in zip(serial_results, dask_results):
-        if "error" in a or "error" in b:
-            raise SystemExit(f"a point failed: {a.get('error') or b.get('error')}")
-        for name, value in a["metrics"].items():
-            worst = max(worst, abs(value - b["metrics"][name]) / max(abs(value), 1e-300))
+        if a.errors[0] or b.errors[0]:
+            raise SystemExit(f"a point failed: {a.errors[0] or b.errors[0]}")
+        for name, value in a.metrics(0).items():
+            worst = max(worst, abs(value - b.metrics(0)[name]) / max(abs(value), 1e-300))
     out = {"points": len(tasks), "workers": args.workers, "serial_s": round(serial_s, 3), "dask_s": round(dask_s, 3),
            "speedup": round(serial_s / dask_s, 3), "dask_startup_s": round(startup, 3),
            "max_rel_difference": worst, "seconds_per_point": round(serial_s / len(tasks), 3),

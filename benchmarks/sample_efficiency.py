@@ -159,7 +159,8 @@ def _frame_function(problem, counter):
     return simulate
 
 
-def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: bool = False) -> None:
+def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: bool = False,
+                     acquisition: str = "ei") -> None:
     from doeflow.doe import make_design
     from doeflow.optimizers import adaptive_infill
     from doeflow.surrogates import GaussianProcessSurrogate
@@ -170,14 +171,19 @@ def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: boo
     Y0 = simulate(X0)
     bounds = np.array(list(problem.bounds.values()))
 
-    def fit(X, Y):
-        return {r: GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=bounds, random_state=seed).fit(X, Y[r])
-                for r in Y.columns}
+    models: dict[str, GaussianProcessSurrogate] = {}
+
+    def fit(X, Y):  # refitted every round, from the previous round's hyperparameters
+        for r in Y.columns:
+            model = models.get(r) or GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=bounds,
+                                                              random_state=seed, warm_start=True)
+            models[r] = model.fit(X, Y[r])
+        return dict(models)
 
     constraints = [(c, None, 0.0) for c in Y0.columns if c != "f"]
     scales = {c: max(float(np.ptp(Y0[c])), 1e-12) for c in Y0.columns}
     adaptive_infill(space, X0, Y0, "f", constraints, fit, simulate, budget=problem.budget - len(X0),
-                    acquisition="ei", tolerance=0.0, feasibility_tolerance=0.0, scales=scales, seed=seed,
+                    acquisition=acquisition, tolerance=0.0, feasibility_tolerance=0.0, scales=scales, seed=seed,
                     exploit=exploit)
 
 
@@ -260,6 +266,7 @@ def _optuna(problem: Problem, seed: int, counter: Counter, sampler_name: str) ->
 METHODS = {
     "doeflow-adaptive": doeflow_adaptive,
     "doeflow-adaptive-exploit": lambda p, s, c: doeflow_adaptive(p, s, c, exploit=True),
+    "doeflow-adaptive-sego": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="sego"),
     "doeflow-rsm": doeflow_rsm,
     "scipy-slsqp": scipy_slsqp,
     "optuna-tpe": lambda p, s, c: _optuna(p, s, c, "tpe"),

@@ -14,7 +14,12 @@ rest of doeflow):
   of feasibility is at least one half;
 * ``"trust-region"``: expected improvement x feasibility inside a box around the best point
   (side ``L`` in coded units, doubled after two successes in a row and halved after two
-  failures, down to 1/32 of the range), which keeps the search local in higher dimensions.
+  failures, down to 1/32 of the range), which keeps the search local in higher dimensions;
+* ``"sego"``: expected improvement maximised subject to every constraint's GP *mean*
+  (Sasena, Papalambros & Goovaerts 2002, "super-efficient global optimisation"; Bartoli et
+  al. 2019).  The product with a probability of feasibility halves EI on a constraint's
+  predicted boundary, where constrained optima sit; SEGO lets the infill land on it, and
+  the polish is SLSQP with the mean constraints.
 
 A batch is chosen by **local penalisation**: after each pick the acquisition is multiplied
 by ``1 - exp(-|x - x_k|^2 / (2 r^2))``, ``r`` the objective GP's shortest length scale (coded),
@@ -38,7 +43,7 @@ from doeflow.doe import DesignSpace
 
 __all__ = ["AdaptiveResult", "adaptive_infill", "ACQUISITIONS"]
 
-ACQUISITIONS = ("ei", "lcb", "trust-region")
+ACQUISITIONS = ("ei", "lcb", "trust-region", "sego")
 #: The acquisition of a point that must not be chosen (finite, so the polish's finite
 #: differences stay defined).
 _EXCLUDED = -1e30
@@ -186,7 +191,21 @@ def adaptive_infill(
                 pof = pof * np.clip(upper - lower, 0.0, 1.0)
             return mu, sd, pof
 
-        def score(Uc: np.ndarray) -> np.ndarray:
+        def margins(Uc: np.ndarray) -> np.ndarray:
+            """Each bound's slack under the constraint GPs' means, on the response's scale
+            (>= 0 where the mean satisfies it); shape (n, n_bounds)."""
+            frame = space.to_natural(np.clip(Uc, -1, 1))
+            out = []
+            for response, lo, hi in constraints:
+                m = np.asarray(models[response].predict(frame), dtype=float)
+                scale = max(scales.get(response, 0.0), 1e-300)
+                if hi is not None:
+                    out.append((hi - m) / scale)
+                if lo is not None:
+                    out.append((m - lo) / scale)
+            return np.column_stack(out) if out else np.zeros((len(Uc), 0))
+
+        def score(Uc: np.ndarray, gate: bool = True, sego: bool = acquisition == "sego") -> np.ndarray:
             mu, sd, pof = terms(Uc)
             if f_best is None:
                 return pof  # nothing feasible yet: look for feasibility first
@@ -194,7 +213,13 @@ def adaptive_infill(
                 gain = f_best - (mu - kappa * sd)
                 return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * pof
             z = (f_best - mu) / sd
-            return ((f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)) * pof
+            ei = (f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)
+            if sego:
+                if not gate:
+                    return ei
+                slack = margins(Uc)  # 1e-9: SLSQP ends on the boundary to round-off
+                return np.where(slack.min(axis=1, initial=np.inf) >= -1e-9, ei, _EXCLUDED)
+            return ei * pof
 
         radius = 0.2
         ls = getattr(models[objective], "length_scales_", None)
@@ -209,9 +234,10 @@ def adaptive_infill(
             x_mean = _mean_minimum(terms, lows, highs, sobol, U)
             if x_mean is not None:
                 chosen.append(x_mean)
+        sego = acquisition == "sego" and f_best is not None and bool(constraints)
         for _ in range(min(batch, budget - used) - len(chosen)):
-            def penalised(Uc, chosen=tuple(chosen)):
-                s = score(Uc)
+            def penalised(Uc, chosen=tuple(chosen), gate=True):
+                s = score(Uc, gate, sego)
                 for x in chosen:
                     s = s * (1.0 - np.exp(-np.sum((Uc - x) ** 2, axis=1) / (2 * radius**2)))
                 # Never a point already simulated.
@@ -220,15 +246,28 @@ def adaptive_infill(
 
             candidates = lows + (highs - lows) * sobol.random(2048)
             values = penalised(candidates)
+            if sego and values.max() <= _EXCLUDED:
+                sego = False  # no candidate satisfies the mean constraints: EI x feasibility
+                values = penalised(candidates)
             order = np.argsort(values)[::-1][:3]
             best_u, best_value = candidates[order[0]], float(values[order[0]])
             for start in candidates[order]:
                 if penalised(start[None])[0] <= _EXCLUDED:
                     continue
-                res = scipy_minimize(lambda u: -float(penalised(u[None])[0]), start, method="L-BFGS-B",
-                                     bounds=list(zip(lows, highs)), options={"maxiter": 60})
-                if np.isfinite(res.fun) and -res.fun > best_value:
-                    best_u, best_value = res.x, float(-res.fun)
+                if sego:
+                    # EI scaled by the objective's range (SLSQP's tolerances are absolute).
+                    res = scipy_minimize(lambda u: -float(penalised(u[None], gate=False)[0]) / f_scale, start,
+                                         method="SLSQP", bounds=list(zip(lows, highs)),
+                                         constraints=[{"type": "ineq", "fun": lambda u: margins(u[None])[0]}],
+                                         options={"maxiter": 60, "ftol": 1e-12})
+                    u = np.clip(res.x, lows, highs)
+                    value = float(penalised(u[None])[0])  # gated again: feasible on the means
+                else:
+                    res = scipy_minimize(lambda u: -float(penalised(u[None])[0]), start, method="L-BFGS-B",
+                                         bounds=list(zip(lows, highs)), options={"maxiter": 60})
+                    u, value = res.x, float(-res.fun) if np.isfinite(res.fun) else _EXCLUDED
+                if value > best_value:
+                    best_u, best_value = u, value
             chosen.append(np.clip(best_u, -1, 1))
             best_scores.append(best_value)
         if f_best is not None and best_scores and not exploiting and best_scores[0] / f_scale < tolerance:

@@ -2,8 +2,8 @@
 
 Workers only simulate; the driver stores results and logs.  A task is a chunk of points:
 many for the batched LTI models (one kernel call), one for expensive simulators.  Each
-task returns, per point, its metrics or its error, so one bad point never costs the rest
-of its chunk.
+task returns, per point, its metrics or its error (as matrices: :class:`ChunkResult`),
+so one bad point never costs the rest of its chunk.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import os
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Callable, Iterator, Sequence
 
@@ -23,7 +24,7 @@ import pandas as pd
 from doeflow.errors import ConfigError, DoeflowError
 from doeflow.registry import Registry
 
-__all__ = ["EXECUTORS", "simulator_spec", "simulate_chunk", "make_executor"]
+__all__ = ["EXECUTORS", "ChunkResult", "simulator_spec", "simulate_chunk", "make_executor"]
 
 EXECUTORS = Registry("executor")
 
@@ -97,49 +98,80 @@ def _finite_metrics(row: pd.Series) -> dict[str, float]:
     return metrics
 
 
-def simulate_chunk(spec: str, rows: Sequence[dict[str, float]], timeout: float | None = None) -> list[dict[str, Any]]:
-    """Simulate a chunk of points; per point ``{"metrics"}`` or ``{"error"}`` and ``seconds``.
+@dataclass(frozen=True)
+class ChunkResult:
+    """What a task returns: one row per point of its chunk, as matrices (cheap to pickle
+    and to store), not one dict per point.
+
+    ``values[i]`` holds point ``i``'s metrics ``names`` (NaN where the point failed, or
+    where its model did not report that metric); ``errors[i]`` is None or why it failed;
+    ``seconds[i]`` its share of the wall time; ``note`` is said once by the driver.
+    """
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    errors: tuple[str | None, ...]
+    seconds: np.ndarray
+    note: str | None = None
+
+    def __len__(self) -> int:
+        return len(self.errors)
+
+    def metrics(self, i: int) -> dict[str, float] | None:
+        """Point ``i``'s metrics as a dict (None if it failed)."""
+        if self.errors[i] is not None:
+            return None
+        return {n: v for n, v in zip(self.names, self.values[i].tolist()) if not math.isnan(v)}
+
+
+def _frame(rows: pd.DataFrame | Sequence[dict[str, float]]) -> pd.DataFrame:
+    return rows if isinstance(rows, pd.DataFrame) else pd.DataFrame(list(rows))
+
+
+def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
+                   timeout: float | None = None) -> ChunkResult:
+    """Simulate a chunk of points (a frame, or dicts of parameters): a :class:`ChunkResult`.
 
     The whole chunk goes to ``simulate_many`` at once (the batched kernel); if that fails
     the points are retried one by one so the failure is pinned to the points that cause it.
     """
     simulator = _simulator(spec)
-    frame = pd.DataFrame(list(rows))
+    frame = _frame(rows)
+    n = len(frame)
     start = time.perf_counter()
-    if len(rows) > 1 and timeout is None:
+    note = None
+    if n > 1 and timeout is None:
         try:
             result = simulator.simulate_many(frame)
-            elapsed = (time.perf_counter() - start) / len(rows)
-            names = [str(c) for c in result.columns]
-            values = result.to_numpy(dtype=float)
-            finite = np.isfinite(values).all(axis=1)
-            out = []
-            for ok, row in zip(finite.tolist(), values.tolist()):
-                if ok:  # the common case, without a Series per row
-                    out.append({"metrics": dict(zip(names, row)), "seconds": elapsed})
-                else:
-                    bad = next(i for i, v in enumerate(row) if not math.isfinite(v))
-                    out.append({"error": f"non-finite metric {names[bad]} = {row[bad]}", "seconds": elapsed})
-            return out
         except Exception as exc:  # noqa: BLE001 - isolate the failing points below
-            note = (f"a batch of {len(rows)} points failed as a whole ({type(exc).__name__}: {exc}); "
+            note = (f"a batch of {n} points failed as a whole ({type(exc).__name__}: {exc}); "
                     "its points were simulated one at a time to find the failing ones (much slower)")
         else:
-            note = None
-    else:
-        note = None
-    out = []
-    for row in rows:
+            names = tuple(str(c) for c in result.columns)
+            values = result.to_numpy(dtype=float)
+            finite = np.isfinite(values).all(axis=1)
+            errors: list[str | None] = [None] * n
+            for i in np.flatnonzero(~finite).tolist():
+                bad = int(np.flatnonzero(~np.isfinite(values[i]))[0])
+                errors[i] = f"non-finite metric {names[bad]} = {values[i, bad]}"
+                values[i] = np.nan
+            return ChunkResult(names, values, tuple(errors), np.full(n, (time.perf_counter() - start) / n))
+    points: list[dict[str, float] | None] = []
+    errors, seconds = [], []
+    for row in frame.to_dict("records"):
         t0 = time.perf_counter()
         try:
             result = _run_with_timeout(lambda: simulator.simulate_many(pd.DataFrame([row])), timeout)
-            out.append({"metrics": _finite_metrics(result.iloc[0]), "seconds": time.perf_counter() - t0})
+            points.append(_finite_metrics(result.iloc[0]))
+            errors.append(None)
         except Exception as exc:  # noqa: BLE001 - the user's simulator: record, do not crash
-            message = str(exc) if isinstance(exc, DoeflowError) else f"{type(exc).__name__}: {exc}"
-            out.append({"error": message, "seconds": time.perf_counter() - t0})
-    if note and out:
-        out[0]["note"] = note  # said once by the driver, not once per point
-    return out
+            points.append(None)
+            errors.append(str(exc) if isinstance(exc, DoeflowError) else f"{type(exc).__name__}: {exc}")
+        seconds.append(time.perf_counter() - t0)
+    names = tuple(dict.fromkeys(name for point in points if point for name in point))
+    values = np.array([[(point or {}).get(name, np.nan) for name in names] for point in points],
+                      dtype=float).reshape(n, len(names))
+    return ChunkResult(names, values, tuple(errors), np.array(seconds, dtype=float), note)
 
 
 # ---------------------------------------------------------------------------- executors

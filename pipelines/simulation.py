@@ -11,14 +11,14 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
 from doeflow.errors import StudyError
 from doeflow.pipelines.executors import Executor, simulator_spec, simulate_chunk
-from doeflow.pipelines.store import PointRecord, PointStore, point_key, point_keys
+from doeflow.pipelines.store import PointRecord, PointStore, matrix_keys, point_key, point_keys
 
 __all__ = ["SimulationService", "SimulatorVariant", "empty_counts"]
 
@@ -65,7 +65,7 @@ class SimulationService:
         return [self.store.get(k) for k in self.run_keys(variant, rows, stage, replicates)]  # type: ignore[misc]
 
     def run_keys(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str,
-                 replicates: bool = False, _seen: dict[str, int] | None = None) -> list[str]:
+                 replicates: bool = False) -> list[str]:
         """Simulate ``rows`` (full parameter dicts) that the store does not hold; their keys in order.
 
         With ``replicates=True`` (a design's runs) the n-th repeat of an identical row is a
@@ -74,56 +74,38 @@ class SimulationService:
         With ``on_error = "stop"`` a failed point raises :class:`StudyError` after every
         finished point is stored; with ``"skip"`` failed points come back with their error.
         """
-        start = time.perf_counter()
         rows = [{k: float(v) for k, v in row.items()} for row in rows]
         texts: list[str] = []
         keys = point_keys(variant.cache_settings, rows, texts)
-        if replicates:
-            seen: dict[str, int] = {} if _seen is None else _seen
-            for i, key in enumerate(keys):
-                index = seen.get(key, 0)
-                seen[key] = index + 1
-                if index:  # the first run of a point is shared with every other stage
-                    keys[i] = point_key(variant.cache_settings, {**rows[i], "__replicate__": index})
-        todo: dict[str, tuple[dict[str, float], str]] = {}  # key -> (row, its JSON for the store)
-        for key, row, text in zip(keys, rows, texts):
-            if not self.store.finished(key) and key not in todo:
-                todo[key] = (row, text)
-        earlier = sum(1 for k in keys if self.store.finished(k) and k in self._initial)
-        self.counts["cached"] += earlier
-        self.counts["reused"] += sum(1 for k in keys if self.store.finished(k)) - earlier
-        if todo:
-            self._simulate(variant, todo, stage)
-        self.seconds += time.perf_counter() - start
-        failed = [self.store.get(k) for k in keys if not self.store.finished(k)]
-        failed = [r for r in failed if r is not None]
-        if failed and self.on_error == "stop":
-            first = failed[0]
-            raise StudyError(
-                f"{stage}: {len(set(r.key for r in failed))} point(s) failed; first {first.params}: {first.error} "
-                "(finished points are kept; set study.on_error = \"skip\" to go on without them, or fix and --resume)"
-            )
-        return keys
+        return self._run(variant, keys, texts, lambda index: [rows[i] for i in index], rows.__getitem__,
+                         stage, {} if replicates else None)
 
     def run_table(self, variant: SimulatorVariant, points: pd.DataFrame, fixed: Mapping[str, float], stage: str,
                   replicates: bool = False, chunk: int = 32768) -> tuple[pd.DataFrame, tuple[str | None, ...]]:
         """Every row of ``points`` (plus ``fixed``), streamed in chunks: metrics (NaN rows where
         a point failed) and each row's error.
 
-        Only one chunk's rows and records are alive at a time, so a million-point design
-        costs its metric matrix, not a million records; each chunk is on disk before the next
-        is simulated.
+        Rows stay rows of a float matrix from the design to the store (keys, tasks and
+        results included): a million-point design costs its metric matrix, not a million
+        dicts; each chunk is on disk before the next is simulated.
         """
         names = list(variant.metric_names) or None
-        seen: dict[str, int] = {}
+        seen: dict[str, int] | None = {} if replicates else None
         frames, errors = [], []
-        fixed = {k: float(v) for k, v in fixed.items()}
-        columns = list(points.columns)
+        fixed = {k: float(v) for k, v in fixed.items() if k not in points.columns}
+        columns = [str(c) for c in points.columns] + list(fixed)
         values = points.to_numpy(dtype=float)
         for start in range(0, len(points), chunk):
-            block = values[start:start + chunk]
-            rows = [{**fixed, **dict(zip(columns, row))} for row in block.tolist()]
-            keys = self.run_keys(variant, rows, stage, replicates=replicates, _seen=seen)
+            block = np.empty((min(chunk, len(points) - start), len(columns)))
+            block[:, :values.shape[1]] = values[start:start + chunk]
+            block[:, values.shape[1]:] = list(fixed.values())
+            if np.isfinite(block).all():
+                keys, texts = matrix_keys(variant.cache_settings, columns, block)
+            else:  # non-finite parameters have their own canonical form
+                texts = []
+                keys = point_keys(variant.cache_settings, [dict(zip(columns, row)) for row in block.tolist()], texts)
+            keys = self._run(variant, keys, texts, lambda index, b=block: pd.DataFrame(b[index], columns=columns),
+                             lambda i, b=block: dict(zip(columns, b[i].tolist())), stage, seen)
             if names is None:
                 first = next((self.store.get(k) for k in keys if self.store.finished(k)), None)
                 names = list(first.metrics) if first is not None else []
@@ -137,35 +119,66 @@ class SimulationService:
         metrics = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=names or [])
         return metrics, tuple(errors)
 
-    def _simulate(self, variant: SimulatorVariant, todo: dict[str, tuple[dict[str, float], str]], stage: str) -> None:
-        items = list(todo.items())
+    def _run(self, variant: SimulatorVariant, keys: list[str], texts: list[str], payload: Callable[[list[int]], Any],
+             row_of: Callable[[int], dict[str, float]], stage: str, seen: dict[str, int] | None) -> list[str]:
+        """Simulate the points ``keys`` the store does not hold; ``payload(indices)`` is a task's
+        parameters, ``row_of(i)`` point ``i``'s; ``seen`` counts replicates (None: no replicates)."""
+        start = time.perf_counter()
+        if seen is not None:
+            for i, key in enumerate(keys):
+                index = seen.get(key, 0)
+                seen[key] = index + 1
+                if index:  # the first run of a point is shared with every other stage
+                    keys[i] = point_key(variant.cache_settings, {**row_of(i), "__replicate__": index})
+        finished = self.store.finished
+        todo: dict[str, int] = {}  # key -> its first row
+        for i, key in enumerate(keys):
+            if key not in todo and not finished(key):
+                todo[key] = i
+        done = [k for k in keys if finished(k)]
+        earlier = sum(1 for k in done if k in self._initial)
+        self.counts["cached"] += earlier
+        self.counts["reused"] += len(done) - earlier
+        if todo:
+            self._simulate(variant, list(todo), [texts[i] for i in todo.values()], list(todo.values()),
+                           payload, row_of, stage)
+        self.seconds += time.perf_counter() - start
+        failed = [self.store.get(k) for k in keys if not finished(k)]
+        failed = [r for r in failed if r is not None]
+        if failed and self.on_error == "stop":
+            first = failed[0]
+            raise StudyError(
+                f"{stage}: {len(set(r.key for r in failed))} point(s) failed; first {first.params}: {first.error} "
+                "(finished points are kept; set study.on_error = \"skip\" to go on without them, or fix and --resume)"
+            )
+        return keys
+
+    def _simulate(self, variant: SimulatorVariant, keys: list[str], texts: list[str], rows: list[int],
+                  payload: Callable[[list[int]], Any], row_of: Callable[[int], dict[str, float]], stage: str) -> None:
         size = max(1, variant.batch_size)
-        chunks = [items[i:i + size] for i in range(0, len(items), size)]
-        tasks = [(variant.spec, [row for _, (row, _) in chunk], self.timeout) for chunk in chunks]
+        chunks = [range(i, min(i + size, len(keys))) for i in range(0, len(keys), size)]
+        tasks = [(variant.spec, payload([rows[j] for j in chunk]), self.timeout) for chunk in chunks]
         bar = None
-        if self.progress and len(items) > 1:
+        if self.progress and len(keys) > 1:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(items), desc=f"simulate {stage}", unit="pt", file=sys.stderr, leave=False)
+            bar = tqdm(total=len(keys), desc=f"simulate {stage}", unit="pt", file=sys.stderr, leave=False)
         try:
-            for index, results in self.executor.map(simulate_chunk, tasks):
+            for index, result in self.executor.map(simulate_chunk, tasks):
                 chunk = chunks[index]
-                records = []
-                for (key, (row, text)), result in zip(chunk, results):
-                    note = result.get("note")
-                    if note:
-                        self._note(f"{stage}: {note}")
-                    error = result.get("error")
-                    records.append(PointRecord(key, row, result.get("metrics"), error, float(result.get("seconds", 0.0)),
-                                               params_json=text))
-                    if error:
-                        self.counts["failed"] += 1
-                        self.failures.append({"stage": stage, "params": row, "error": error})
-                    else:
-                        self.counts["simulated"] += 1
-                self.store.add(records)  # on disk before the next batch
+                if result.note:
+                    self._note(f"{stage}: {result.note}")
+                params_of = lambda i, c=chunk: row_of(rows[c[i]])  # noqa: E731
+                self.store.add_chunk([keys[j] for j in chunk], [texts[j] for j in chunk], result, params_of)
+                n_failed = 0
+                for i, error in enumerate(result.errors):
+                    if error is not None:
+                        n_failed += 1
+                        self.failures.append({"stage": stage, "params": params_of(i), "error": error})
+                self.counts["failed"] += n_failed
+                self.counts["simulated"] += len(result) - n_failed
                 if bar is not None:
-                    bar.update(len(records))
+                    bar.update(len(result))
         finally:
             if bar is not None:
                 bar.close()

@@ -18,11 +18,14 @@ import os
 from functools import lru_cache
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["PointRecord", "PointStore", "RunState", "point_key", "point_keys", "atomic_write"]
+if TYPE_CHECKING:
+    from doeflow.pipelines.executors import ChunkResult
+
+__all__ = ["PointRecord", "PointStore", "RunState", "point_key", "point_keys", "matrix_keys", "atomic_write"]
 
 
 def _canonical(value: Any) -> Any:
@@ -45,6 +48,13 @@ def point_key(settings: Mapping[str, Any], params: Mapping[str, float]) -> str:
 def _template(names: tuple[str, ...]) -> str:
     """``json.dumps`` of a dict of finite floats with these keys, as a %-format (repr is JSON)."""
     return "{" + ", ".join(f"{json.dumps(n)}: %r" for n in names) + "}"
+
+
+@lru_cache(maxsize=64)
+def _metrics_template(names: tuple[str, ...]) -> str:
+    """A JSON object of finite floats with these keys, as a %-format: 17 significant digits
+    read back to the same float, and format faster than the shortest repr."""
+    return "{" + ", ".join(f"{json.dumps(n)}: %.17g" for n in names) + "}"
 
 
 @lru_cache(maxsize=64)
@@ -73,6 +83,18 @@ def point_keys(settings: Mapping[str, Any], rows: Iterable[Mapping[str, float]],
             texts.append(text)
         keys.append(sha256(f'{{"params": {text}, "settings": {encoded}}}'.encode()).hexdigest()[:32])
     return keys
+
+
+def matrix_keys(settings: Mapping[str, Any], names: Sequence[str], values: np.ndarray) -> tuple[list[str], list[str]]:
+    """:func:`point_keys` of the rows of a finite float matrix with columns ``names``
+    (the same keys), and each row's canonical JSON, without a dict per row."""
+    order = sorted(range(len(names)), key=lambda j: names[j])
+    template = _template(tuple(names[j] for j in order))
+    encoded = json.dumps(_canonical(settings), sort_keys=True)
+    texts = [template % tuple(row) for row in values[:, order].tolist()]
+    sha256 = hashlib.sha256
+    keys = [sha256(f'{{"params": {text}, "settings": {encoded}}}'.encode()).hexdigest()[:32] for text in texts]
+    return keys, texts
 
 
 def atomic_write(path: Path, text: str) -> None:
@@ -184,48 +206,62 @@ class PointStore:
         records = list(records)
         if not records:
             return
-        ok = [r for r in records if r.ok]
-        names = tuple(ok[0].metrics) if ok else ()
-        uniform = len(ok) > 1 and all(tuple(r.metrics) == names for r in ok)
-        values = np.array([tuple(r.metrics.values()) for r in ok], dtype=float) if uniform else None
-        if uniform:
-            # A batch of one model: finite rows are formatted with one template, no encoder pass.
-            template = _template(names)
-            finite = np.isfinite(values).all(axis=1).tolist()
-            lines = [_encoded_line(r, template % tuple(row)) if good and r.params_json is not None else _line(r)
-                     for r, row, good in zip(ok, values.tolist(), finite)]
-            lines += [_line(r) for r in records if not r.ok]
-        else:
-            lines = [_line(r) for r in records]
+        self._write([_line(r) for r in records])
+        for record in records:
+            self._keep(record)
+
+    def _write(self, lines: list[str]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with self.path.open("a", encoding="utf-8") as fh:
             fh.write("".join(lines))
             fh.flush()
             os.fsync(fh.fileno())
-        if uniform:
-            # One block of rows instead of a row at a time.
-            table = self._table_id(names)
-            first = self._tables[table].extend(values, np.array([r.seconds for r in ok], dtype=float))
-            base = (table << 40) | first
-            self._index.update(zip([r.key for r in ok], range(base, base + len(ok))))
-            if self._failed:  # a point that failed before and now finished
-                for r in ok:
-                    self._failed.pop(r.key, None)
-            for r in records:
-                if not r.ok:
-                    self._keep(r)
+
+    def add_chunk(self, keys: Sequence[str], texts: Sequence[str], result: ChunkResult,
+                  params_of: Callable[[int], dict[str, float]]) -> None:
+        """Append a task's :class:`ChunkResult` (point ``i`` is ``keys[i]``, its parameters'
+        JSON ``texts[i]``), fsynced, then keep it; ``params_of(i)`` gives the parameters of
+        the points kept whole (failed ones)."""
+        finished = np.array([e is None for e in result.errors], dtype=bool)
+        if result.names:
+            regular = finished & np.isfinite(result.values).all(axis=1)
+        else:
+            regular = np.zeros(len(keys), dtype=bool)
+        rows = np.flatnonzero(regular)
+        template = _metrics_template(result.names)
+        values = result.values[rows]
+        seconds = result.seconds[rows]
+        lines = [_finished_line(keys[i], texts[i], template % tuple(row), s)
+                 for i, row, s in zip(rows.tolist(), values.tolist(), seconds.tolist())]
+        others = [PointRecord(keys[i], params_of(i), result.metrics(i), result.errors[i], float(result.seconds[i]),
+                              params_json=texts[i]) for i in np.flatnonzero(~regular).tolist()]
+        lines += [_line(r) for r in others]
+        if not lines:
             return
-        for record in records:
+        self._write(lines)
+        if len(rows):
+            table = self._table_id(result.names)
+            base = (table << 40) | self._tables[table].extend(values, seconds)
+            ok_keys = [keys[i] for i in rows.tolist()]
+            self._index.update(zip(ok_keys, range(base, base + len(rows))))
+            if self._failed:  # a point that failed before and now finished
+                for key in ok_keys:
+                    self._failed.pop(key, None)
+        for record in others:
             self._keep(record)
 
     def __len__(self) -> int:
         return len(self._index) + len(self._failed)
 
 
-def _encoded_line(record: PointRecord, metrics_json: str) -> str:
+def _finished_line(key: str, params_json: str, metrics_json: str, seconds: float) -> str:
     """The JSON line of a finished point from its parameters' and metrics' JSON."""
-    return (f'{{"key": "{record.key}", "params": {record.params_json}, "metrics": {metrics_json}, '
-            f'"error": null, "seconds": {float(record.seconds)!r}}}\n')
+    return (f'{{"key": "{key}", "params": {params_json}, "metrics": {metrics_json}, '
+            f'"error": null, "seconds": {float(seconds)!r}}}\n')
+
+
+def _encoded_line(record: PointRecord, metrics_json: str) -> str:
+    return _finished_line(record.key, record.params_json, metrics_json, record.seconds)
 
 
 def _line(record: PointRecord) -> str:

@@ -70,6 +70,11 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         Jitter added to the kernel diagonal.
     input_bounds : array-like of shape (n_features, 2), default=None
     random_state : int, default=None
+    warm_start : bool, default=False
+        Start the marginal-likelihood optimiser from the hyperparameters of the previous
+        call to ``fit`` (of each ``auto`` candidate), as in scikit-learn's other
+        ``warm_start`` estimators; the random restarts still run.  For refits on growing
+        data (adaptive infill), where the optimum moves little.
 
     Attributes
     ----------
@@ -77,6 +82,9 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
     kernel_ : kernel with the fitted hyperparameters
     length_scales_ : ndarray of shape (n_features_in_,)
         In fractions of each factor's range.
+    candidate_kernels_ : dict
+        The fitted kernel of each candidate (one unless ``kernel="auto"``): where a warm
+        start begins.
     y_mean_, y_scale_ : float
     lower_, span_ : ndarray
         Input scaling ``s = (x - lower_) / span_``.
@@ -97,6 +105,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         alpha: float = 1e-10,
         input_bounds=None,
         random_state=None,
+        warm_start: bool = False,
     ):
         self.kernel = kernel
         self.nu = nu
@@ -109,6 +118,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.alpha = alpha
         self.input_bounds = input_bounds
         self.random_state = random_state
+        self.warm_start = warm_start
 
     #: The candidates of ``kernel = "auto"``: (label, kernel, nu).
     AUTO_CANDIDATES = (("matern-1.5", "matern", 1.5), ("matern-2.5", "matern", 2.5), ("rbf", "rbf", math.inf))
@@ -131,7 +141,11 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     def fit(self, X, y):
         """Fit the hyperparameters by maximum marginal likelihood.  Returns ``self``."""
+        previous = getattr(self, "candidate_kernels_", {}) if self.warm_start else {}
+        previous_features = getattr(self, "n_features_in_", None)
         X, y = validate_data(self, X, y, y_numeric=True)
+        if previous_features != X.shape[1]:
+            previous = {}
         if self.input_bounds is not None:
             b = np.asarray(self.input_bounds, dtype=float)
             if b.shape != (X.shape[1], 2) or not np.all(b[:, 1] > b[:, 0]):
@@ -146,19 +160,26 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.y_scale_ = scale if scale > 0 else 1.0
         target = (y - self.y_mean_) / self.y_scale_
         self.X_train_scaled_ = S
+        def start(label: str, kernel: str | None = None, nu: float | None = None):
+            # A fitted kernel keeps the bounds; its hyperparameters are the optimiser's first start.
+            fitted = previous.get(label)
+            return fitted if fitted is not None else self._kernel(X.shape[1], kernel, nu)
+
         if self.kernel == "auto":
             fits = {}
             for label, kernel, nu in self.AUTO_CANDIDATES:
-                self.gpr_ = self._regressor(self._kernel(X.shape[1], kernel, nu)).fit(S, target)
+                self.gpr_ = self._regressor(start(label, kernel, nu)).fit(S, target)
                 self.kernel_ = self.gpr_.kernel_
                 fits[label] = (float(np.sqrt(np.mean(self.loo_residuals() ** 2))), self.gpr_)
             self.kernel_scores_ = {label: score for label, (score, _) in fits.items()}
             self.kernel_choice_ = min(self.kernel_scores_, key=self.kernel_scores_.get)
             self.gpr_ = fits[self.kernel_choice_][1]
+            self.candidate_kernels_ = {label: gpr.kernel_ for label, (_, gpr) in fits.items()}
         else:
-            self.gpr_ = self._regressor(self._kernel(X.shape[1])).fit(S, target)
             self.kernel_choice_ = "rbf" if self.kernel == "rbf" or self.nu == math.inf else f"matern-{self.nu:g}"
+            self.gpr_ = self._regressor(start(self.kernel_choice_)).fit(S, target)
             self.kernel_scores_ = {}
+            self.candidate_kernels_ = {self.kernel_choice_: self.gpr_.kernel_}
         self.kernel_ = self.gpr_.kernel_
         self._alpha_vector = np.asarray(self.gpr_.alpha_).ravel()
         return self

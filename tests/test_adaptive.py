@@ -54,11 +54,12 @@ def test_reaches_the_branin_minimum_in_few_simulations(start, acquisition):
     assert result.initial_best == pytest.approx(Y0["branin"].min())
 
 
-def test_constraints_are_met_on_the_simulator(start):
+@pytest.mark.parametrize("acquisition", ["ei", "sego"])
+def test_constraints_are_met_on_the_simulator(start, acquisition):
     X0, Y0 = start
     result = adaptive_infill(SPACE, X0, Y0, "branin", [("distance", None, 4.0)], fit, simulate, budget=24, batch=3,
                              tolerance=1e-6, scales={"branin": BRANIN_RANGE, "distance": 10.0},
-                             feasibility_tolerance=0.0)
+                             feasibility_tolerance=0.0, acquisition=acquisition)
     assert branin(result.x)["distance"] <= 4.0
     # The constrained optimum by brute force on a fine grid of the true function.
     g1, g2 = np.meshgrid(np.linspace(-5, 10, 601), np.linspace(0, 15, 601))

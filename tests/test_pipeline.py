@@ -342,10 +342,13 @@ def test_a_failed_batch_says_once_why_it_falls_back_to_single_points():
     spec = simulator_spec("python:tests.toy_models:flaky", {})
     rows = [{"x1": 1.0, "x2": 2.0}, {"x1": 9.0, "x2": 2.0}, {"x1": 2.0, "x2": 3.0}]
     out = simulate_chunk(spec, rows)
-    assert "error" in out[1] and "solver diverged" in out[1]["error"]
-    assert "metrics" in out[0] and "metrics" in out[2]
-    notes = [r["note"] for r in out if "note" in r]
-    assert len(notes) == 1 and "one at a time" in notes[0] and "solver diverged" in notes[0]
+    assert out.errors[1] is not None and "solver diverged" in out.errors[1] and out.metrics(1) is None
+    assert out.errors[0] is None and out.errors[2] is None
+    from tests.toy_models import flaky
+
+    for i in (0, 2):  # the points that did not fail keep their own values
+        assert out.metrics(i) == pytest.approx({k: float(v) for k, v in flaky(dict(rows[i])).items()}, rel=1e-12)
+    assert "one at a time" in out.note and "solver diverged" in out.note
 
 
 def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):

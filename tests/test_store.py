@@ -7,11 +7,12 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from doeflow.pipelines.executors import make_executor
 from doeflow.pipelines.simulation import SimulationService
 from doeflow.pipelines.stages.base import variant_of
-from doeflow.pipelines.store import PointRecord, PointStore, point_key, point_keys
+from doeflow.pipelines.store import PointRecord, PointStore, matrix_keys, point_key, point_keys
 from doeflow.simulators import QuarterCar
 
 
@@ -23,6 +24,10 @@ def test_many_keys_equal_one_key_at_a_time():
     texts: list[str] = []
     assert point_keys(settings, rows, texts) == [point_key(settings, r) for r in rows]
     assert [json.loads(t) for t in texts[:-1]] == rows[:-1]
+    # A matrix's rows (columns in any order) have the keys of the same rows as dicts.
+    matrix = np.array([[r["c"], r["b"], r["k"]] for r in rows[:-1]])
+    keys, matrix_texts = matrix_keys(settings, ["c", "b", "k"], matrix)
+    assert keys == [point_key(settings, r) for r in rows[:-1]] and matrix_texts == texts[:-1]
 
 
 def test_the_store_round_trips_through_its_file(tmp_path):
@@ -68,5 +73,8 @@ def test_streamed_simulation_equals_the_simulator_and_resumes_from_the_store(tmp
         again = SimulationService(PointStore(tmp_path / "points.jsonl"), executor)
         second, _ = again.run_table(variant, table, {"kt": 70000.0}, "test")
         assert again.counts["simulated"] == 0 and again.counts["cached"] == n
-        np.testing.assert_array_equal(second.to_numpy(), metrics.to_numpy())
+        np.testing.assert_array_equal(second.to_numpy(), metrics.to_numpy())  # the file keeps every bit
+        # A point streamed as a matrix row is the same point as its dict elsewhere in a study.
+        (record,) = again.run(variant, [{**table.iloc[7].to_dict(), "kt": 70000.0}], "test")
+        assert again.counts["simulated"] == 0 and record.metrics == pytest.approx(metrics.iloc[7].to_dict(), rel=0)
     assert sum(1 for _ in (tmp_path / "points.jsonl").open()) == n

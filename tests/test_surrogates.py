@@ -316,3 +316,27 @@ def test_gp_array_predictions_equal_the_validated_ones():
     response = SurrogateResponse("y", gp, space)
     np.testing.assert_allclose(response.values(U), gp.predict(natural), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(response.gradients(U), gp.predict_gradient(natural) * space.half_ranges, rtol=1e-10)
+
+
+@pytest.mark.parametrize("kernel", ["matern", "auto"])
+def test_gp_warm_start_begins_at_the_previous_optimum(kernel):
+    """A warm start with no restarts lands on the optimum a restarted fit found (the
+    optimiser starts there); a cold start with no restarts does not always."""
+    rng = np.random.default_rng(1)
+    worse_cold = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # length scales at their bounds on some draws
+        for _ in range(6):
+            X = rng.uniform(0, 1, (14, 2))
+            y = np.sin(9 * X[:, 0]) * np.cos(7 * X[:, 1]) + 0.3 * X[:, 0]
+            restarted = GaussianProcessSurrogate(kernel=kernel, n_restarts_optimizer=8, random_state=0).fit(X, y)
+            warm = clone(restarted).set_params(warm_start=True).fit(X, y)
+            warm.set_params(n_restarts_optimizer=0).fit(X, y)
+            cold = GaussianProcessSurrogate(kernel=kernel, n_restarts_optimizer=0, random_state=0).fit(X, y)
+            best = restarted.gpr_.log_marginal_likelihood_value_
+            assert warm.gpr_.log_marginal_likelihood_value_ == pytest.approx(best, abs=1e-9)
+            np.testing.assert_allclose(warm.kernel_.theta, restarted.kernel_.theta, atol=1e-6)
+            worse_cold += cold.gpr_.log_marginal_likelihood_value_ < best - 1e-3
+            # New data of another width starts cold instead of failing.
+            assert warm.set_params(warm_start=True).fit(X[:, :1], y).n_features_in_ == 1
+    assert worse_cold >= 1

@@ -55,8 +55,13 @@ class AdaptiveStage(Stage):
             needed = [objective.response] + [c.response for c in objective.constraints]
             constraints = [(c.response, *ctx.bounds_of(c, fit.ranges)) for c in objective.constraints]
 
-            def refit(X_, Y_, needed=tuple(dict.fromkeys(needed))):
-                return {r: fit_surrogate(ctx, "gp", X_, Y_[r], notes=notes) for r in needed}
+            fitted: dict[str, Any] = {}
+
+            def refit(X_, Y_, needed=tuple(dict.fromkeys(needed)), fitted=fitted):
+                # Each round's GP starts from the previous round's hyperparameters.
+                for r in needed:
+                    fitted[r] = fit_surrogate(ctx, "gp", X_, Y_[r], notes=notes, previous=fitted.get(r))
+                return dict(fitted)
 
             simulate = ctx.simulate_fn(f"adaptive {objective.name}", strict=not ctx.skipping)
             result = adaptive_infill(

@@ -74,14 +74,19 @@ def _training_subset(ctx: StageContext, kind: str, n: int) -> np.ndarray | None:
 
 
 def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, weights=None,
-                  notes: list[str] | None = None):
+                  notes: list[str] | None = None, previous=None):
     """A fitted surrogate of ``kind`` (the registry's class, built from its study options).
 
     What the fit warns about (a GP hyperparameter at its bound, ...) is appended to ``notes``.
+    ``previous``, a model of the same kind fitted on fewer points, is refitted with a warm
+    start where the model has one (``warm_start``: the GP's hyperparameters).
     """
     cls = SURROGATES.lookup(kind, "surrogates.kinds")
-    model = cls.from_options(ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
-                             random_state=ctx.study.study.seed)
+    if previous is not None and "warm_start" in previous.get_params():
+        model = previous.set_params(warm_start=True)
+    else:
+        model = cls.from_options(ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
+                                 random_state=ctx.study.study.seed)
     keep = _training_subset(ctx, kind, len(X))
     if keep is not None:
         X, y = X.iloc[keep], y.iloc[keep]
