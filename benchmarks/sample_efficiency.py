@@ -267,6 +267,7 @@ METHODS = {
     "doeflow-adaptive": doeflow_adaptive,
     "doeflow-adaptive-exploit": lambda p, s, c: doeflow_adaptive(p, s, c, exploit=True),
     "doeflow-adaptive-sego": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="sego"),
+    "doeflow-adaptive-trust-region": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="trust-region"),
     "doeflow-rsm": doeflow_rsm,
     "scipy-slsqp": scipy_slsqp,
     "optuna-tpe": lambda p, s, c: _optuna(p, s, c, "tpe"),

@@ -143,6 +143,8 @@ def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
     if n > 1 and timeout is None:
         try:
             result = simulator.simulate_many(frame)
+            if len(result) != n:
+                raise ValueError(f"{len(result)} rows of metrics for {n} points")
         except Exception as exc:  # noqa: BLE001 - isolate the failing points below
             note = (f"a batch of {n} points failed as a whole ({type(exc).__name__}: {exc}); "
                     "its points were simulated one at a time to find the failing ones (much slower)")

@@ -53,8 +53,9 @@ def _template(names: tuple[str, ...]) -> str:
 @lru_cache(maxsize=64)
 def _metrics_template(names: tuple[str, ...]) -> str:
     """A JSON object of finite floats with these keys, as a %-format: 17 significant digits
-    read back to the same float, and format faster than the shortest repr."""
-    return "{" + ", ".join(f"{json.dumps(n)}: %.17g" for n in names) + "}"
+    in exponent form read back to the same float (signed zeros too), and format faster
+    than the shortest repr."""
+    return "{" + ", ".join(f"{json.dumps(n)}: %.16e" for n in names) + "}"
 
 
 @lru_cache(maxsize=64)

@@ -4,6 +4,7 @@ streamed simulation of a large design."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pandas as pd
@@ -78,3 +79,21 @@ def test_streamed_simulation_equals_the_simulator_and_resumes_from_the_store(tmp
         (record,) = again.run(variant, [{**table.iloc[7].to_dict(), "kt": 70000.0}], "test")
         assert again.counts["simulated"] == 0 and record.metrics == pytest.approx(metrics.iloc[7].to_dict(), rel=0)
     assert sum(1 for _ in (tmp_path / "points.jsonl").open()) == n
+
+
+def test_a_chunk_result_is_stored_row_by_row_as_records_would_be(tmp_path):
+    from doeflow.pipelines.executors import ChunkResult
+
+    nan = float("nan")
+    result = ChunkResult(("f", "g"), np.array([[0.1, 1e-300], [nan, nan], [2.5, nan], [-0.0, 3.0]]),
+                         (None, "diverged", None, None), np.array([0.5, 0.25, 0.125, 1.0]))
+    keys, texts = ["a", "b", "c", "d"], [json.dumps({"x": float(i)}) for i in range(4)]
+    store = PointStore(tmp_path / "points.jsonl")
+    store.add_chunk(keys, texts, result, lambda i: {"x": float(i)})
+    for again in (store, PointStore(tmp_path / "points.jsonl")):  # in memory, and read back from the file
+        assert again.get("a").metrics == {"f": 0.1, "g": 1e-300} and again.get("a").seconds == 0.5
+        assert not again.finished("b") and again.get("b").error == "diverged" and again.get("b").params == {"x": 1.0}
+        assert again.get("c").metrics == {"f": 2.5}  # a model that did not report g for this point
+        d = again.get("d").metrics
+        assert d == {"f": 0.0, "g": 3.0} and math.copysign(1.0, d["f"]) == -1.0
+    assert [json.loads(line)["key"] for line in (tmp_path / "points.jsonl").open()] == ["a", "d", "b", "c"]
