@@ -19,9 +19,10 @@ the others found) by a dense grid (2-D) or a 40-start SLSQP on the function itse
 done here.  The target is that value plus 0.5 % of the objective's range over the box (from
 4096 Sobol points), reached by a point that is feasible on the function.
 
-Methods (several seeds each): doeflow's adaptive infill (EI x probability of feasibility,
-from a 2d+1-point LHS; and with the exploitation step every second round as
-``doeflow-adaptive-exploit``); doeflow's DOE + quadratic response surface + trust-region
+Methods (several seeds each): doeflow's adaptive infill (its default acquisition, EI x
+probability of feasibility, from a 2d+1-point LHS; and its other acquisitions as
+``doeflow-adaptive-exploit`` (the exploitation step every second round),
+``doeflow-adaptive-sego``, ``doeflow-adaptive-trust-region`` and ``doeflow-adaptive-hybrid``); doeflow's DOE + quadratic response surface + trust-region
 refinement (a face-centred CCD); SciPy SLSQP from random starts with finite differences on
 the function; Optuna's TPE and GP samplers with their constraint handling.  Every call of
 the function is one simulation.
@@ -29,7 +30,8 @@ the function is one simulation.
 ``--json`` prints ``{"problems": {NAME: {METHOD: {"median_sims_to_target", "best_feasible",
 "target"}}}, "ratio_vs_best_peer": {NAME: value}}``; ``median_sims_to_target`` is null when
 fewer than half the seeds reach the target within the budget; ``ratio_vs_best_peer`` is
-doeflow adaptive's median over the best non-doeflow method's (lower is better).
+doeflow adaptive's median over the best non-doeflow method's (lower is better);
+``ratio_vs_best_peer_variants`` gives the same for each other acquisition that ran.
 
 Usage: ``python benchmarks/sample_efficiency.py --json [--seeds 3] [--problems a,b]``.
 Needs ``pip install optuna torch`` (benchmark-only; torch for Optuna's GP sampler).
@@ -268,6 +270,7 @@ METHODS = {
     "doeflow-adaptive-exploit": lambda p, s, c: doeflow_adaptive(p, s, c, exploit=True),
     "doeflow-adaptive-sego": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="sego"),
     "doeflow-adaptive-trust-region": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="trust-region"),
+    "doeflow-adaptive-hybrid": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="hybrid"),
     "doeflow-rsm": doeflow_rsm,
     "scipy-slsqp": scipy_slsqp,
     "optuna-tpe": lambda p, s, c: _optuna(p, s, c, "tpe"),
@@ -373,6 +376,11 @@ def main() -> int:
                  and r["median_sims_to_target"] is not None]
         ours = rows.get("doeflow-adaptive", {}).get("median_sims_to_target")
         out["ratio_vs_best_peer"][name] = (None if ours is None or not peers else round(ours / min(peers), 3))
+        # The same ratio for doeflow's other acquisitions (doeflow-adaptive is the default, "ei").
+        for method, row in rows.items():
+            if method.startswith("doeflow-adaptive-") and row["median_sims_to_target"] is not None and peers:
+                out.setdefault("ratio_vs_best_peer_variants", {}).setdefault(method, {})[name] = round(
+                    row["median_sims_to_target"] / min(peers), 3)
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
     return 0
 

@@ -15,6 +15,12 @@ rest of doeflow):
 * ``"trust-region"``: expected improvement x feasibility inside a box around the best point
   (side ``L`` in coded units, doubled after two successes in a row and halved after two
   failures, down to 1/32 of the range), which keeps the search local in higher dimensions;
+* ``"hybrid"``: rounds alternate between ``"ei"`` over the whole box and ``"trust-region"``
+  around the best point; the box is sized as in ``"trust-region"`` but starts again at its
+  initial side when it shrinks below 1/32 instead of stopping the loop.  Global rounds find
+  the basin, local rounds refine within it (in the sample-efficiency benchmark: about as
+  good as ``"ei"`` in two dimensions, and half the simulations of ``"ei"`` on the flagship's
+  road-holding objective, whose optimum sits in a narrow valley at two bounds);
 * ``"sego"``: expected improvement maximised subject to every constraint's GP *mean*
   (Sasena, Papalambros & Goovaerts 2002, "super-efficient global optimisation"; Bartoli et
   al. 2019).  The product with a probability of feasibility halves EI on a constraint's
@@ -43,7 +49,7 @@ from doeflow.doe import DesignSpace
 
 __all__ = ["AdaptiveResult", "adaptive_infill", "ACQUISITIONS"]
 
-ACQUISITIONS = ("ei", "lcb", "trust-region", "sego")
+ACQUISITIONS = ("ei", "lcb", "trust-region", "sego", "hybrid")
 #: The acquisition of a point that must not be chosen (finite, so the polish's finite
 #: differences stay defined).
 _EXCLUDED = -1e30
@@ -174,7 +180,8 @@ def adaptive_infill(
         i_best, f_best = best_of(X, Y)
         U = space.to_coded(X)
         lows, highs = -np.ones(len(names)), np.ones(len(names))
-        if acquisition == "trust-region" and i_best is not None:
+        local = acquisition == "trust-region" or (acquisition == "hybrid" and len(rounds) % 2 == 1)
+        if local and i_best is not None:
             lows = np.maximum(U[i_best] - length / 2, -1.0)
             highs = np.minimum(U[i_best] + length / 2, 1.0)
 
@@ -291,18 +298,21 @@ def adaptive_infill(
         _, f_new = best_of(X, Y)
         improved = f_new is not None and (f_best is None or f_new < f_best - 1e-12 * f_scale)
         successes, failures = (successes + 1, 0) if improved else (0, failures + 1)
-        if acquisition == "trust-region":
+        boxed = acquisition in ("trust-region", "hybrid")
+        if boxed:
             if successes >= 2:
                 length, successes = min(2 * length, 2.0), 0
             elif failures >= 2:
                 length, failures = length / 2, 0
         rounds.append({"points": len(points), "acquisition": best_scores[0] if best_scores else None,
-                       "exploit": bool(exploiting),
+                       "exploit": bool(exploiting), "local": bool(local and i_best is not None),
                        "best": f_new,
-                       "trust_length": length if acquisition == "trust-region" else None})
-        if acquisition == "trust-region" and length < 2.0 / 32:
-            stopped = "trust region shrank below 1/32 of the range"
-            break
+                       "trust_length": length if boxed else None})
+        if boxed and length < 2.0 / 32:
+            if acquisition == "trust-region":
+                stopped = "trust region shrank below 1/32 of the range"
+                break
+            length, successes, failures = 0.8, 0, 0  # hybrid: the global rounds go on; the box starts again
     i_best, f_best = best_of(X, Y)
     if i_best is None:
         return AdaptiveResult(None, None, None, tuple(history), initial, len(X0), used, stopped + "; no feasible point",

@@ -263,10 +263,10 @@ class AdaptiveConfig:
     enabled: bool = setting(False, doc="run the adaptive infill loop for each objective")
     budget: int = setting(20, minimum=1, doc="simulations the loop may spend per objective")
     batch: int = setting(1, minimum=1, doc="points per round (chosen by local penalisation, simulated together)")
-    acquisition: Literal["ei", "lcb", "trust-region", "sego"] = setting(
+    acquisition: Literal["ei", "lcb", "trust-region", "sego", "hybrid"] = setting(
         "ei", doc="ei: expected improvement x probability of feasibility; lcb: lower confidence bound; "
                   "trust-region: ei within a box around the best point; sego: ei subject to the constraints' "
-                  "GP means")
+                  "GP means; hybrid: ei rounds alternating with trust-region rounds")
     tolerance: float = setting(1e-3, exclusive_minimum=0.0,
                                doc="stop when the best expected improvement, over the objective's range, is below")
     kappa: float = setting(2.0, exclusive_minimum=0.0, doc="lcb: mu - kappa sigma")

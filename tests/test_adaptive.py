@@ -39,7 +39,7 @@ def start():
     return X0, simulate(X0)
 
 
-@pytest.mark.parametrize("acquisition", ["ei", "trust-region"])
+@pytest.mark.parametrize("acquisition", ["ei", "trust-region", "hybrid"])
 def test_reaches_the_branin_minimum_in_few_simulations(start, acquisition):
     X0, Y0 = start
     result = adaptive_infill(SPACE, X0, Y0, "branin", [], fit, simulate, budget=25, acquisition=acquisition,
@@ -52,6 +52,9 @@ def test_reaches_the_branin_minimum_in_few_simulations(start, acquisition):
     assert reached is not None and reached <= 20, history
     assert result.value == pytest.approx(branin(result.x)["branin"], rel=1e-12)  # a simulated value
     assert result.initial_best == pytest.approx(Y0["branin"].min())
+    if acquisition == "hybrid":  # global and local rounds alternate, and the loop never stops on the box
+        assert [r["local"] for r in result.rounds] == [i % 2 == 1 for i in range(len(result.rounds))]
+        assert result.n_infill == 25 or "expected improvement" in result.stopped
 
 
 @pytest.mark.parametrize("acquisition", ["ei", "sego"])
