@@ -27,14 +27,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
-import json, sys, time
+import gc, json, sys, time, tomllib
+from pathlib import Path
 t0 = time.perf_counter()
-from doeflow.pipelines.config import load_study
-from doeflow.pipelines.study import RunOptions, run_study
+from doeflow.pipelines.cli import main
+import doeflow.pipelines.config, doeflow.pipelines.study  # what `doeflow run` imports first
 imported = time.perf_counter() - t0
-outcome = run_study(load_study(sys.argv[1]), RunOptions(quiet=True))
-stages = {"import": imported, **outcome.timings}
-print(json.dumps({"stages": stages, "n_doe": outcome.results["doe"]["n"]}))
+if main(["run", sys.argv[1], "--quiet"]) != 0:
+    raise SystemExit(1)
+name = tomllib.loads(Path(sys.argv[1]).read_text())["study"]["name"]
+results = json.loads((Path("doeflow-out") / name / "results.json").read_text())
+print(json.dumps({"stages": {"import": imported, **results["timings"]}, "n_doe": results["doe"]["n"]}))
+sys.stdout.flush()
+gc.freeze()  # as the doeflow console script exits
 """
 
 

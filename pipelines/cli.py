@@ -268,5 +268,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
 
 
+def console() -> int:
+    """The ``doeflow`` console script (and ``python -m doeflow.pipelines.cli``): :func:`main`,
+    then a quick exit.
+
+    A study leaves a few hundred thousand objects of the scientific stack behind, and the
+    interpreter's last garbage collection over them takes about a second.  Every command has
+    closed (or atomically replaced) what it wrote before it returns, so the collector's
+    objects are frozen out of that collection; atexit handlers still run and standard
+    streams are flushed as usual.
+    """
+    import gc
+
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    gc.freeze()
+    return code
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(console())
