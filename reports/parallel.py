@@ -69,7 +69,8 @@ def build_figures(builders: Mapping[str, Callable], results: Mapping[str, Any], 
     if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
         try:
             drawn = _draw_in_pool(builders, results, tables, workers)
-        except (BrokenProcessPool, OSError):
+        except (BrokenProcessPool, OSError, AssertionError):
+            # The pool is only a speed-up (AssertionError: a daemonic process may not fork).
             drawn = {}  # drawn here instead, below
     figures = []
     for name in builders:

@@ -97,3 +97,18 @@ def test_the_head_read_from_the_migration_files_is_alembics():
 
     heads = ScriptDirectory(str(Path(migrations.__file__).parent)).get_heads()
     assert store_template.mlflow_head() == set(heads) and len(heads) == 1
+
+
+def test_a_worker_that_dies_costs_no_figure():
+    parent = os.getpid()
+
+    def dies_in_a_worker(results, tables):
+        if os.getpid() != parent:
+            os._exit(3)  # a worker killed mid-figure (out of memory, a signal)
+        return _line_figure(3.0)(results, tables)
+
+    builders = {"one": _line_figure(1.0), "dies": dies_in_a_worker}
+    problems = []
+    figures = build_figures(builders, {}, {}, problems, workers=2)
+    assert [f.name for f in figures] == ["line1", "line3"] and problems == []
+    assert all(f.title.endswith(str(parent)) for f in figures)  # drawn again here
