@@ -212,7 +212,7 @@ def adaptive_infill(
                     out.append((m - lo) / scale)
             return np.column_stack(out) if out else np.zeros((len(Uc), 0))
 
-        def score(Uc: np.ndarray, gate: bool = True, sego: bool = acquisition == "sego") -> np.ndarray:
+        def score(Uc: np.ndarray, gate: bool, sego: bool) -> np.ndarray:
             mu, sd, pof = terms(Uc)
             if f_best is None:
                 return pof  # nothing feasible yet: look for feasibility first

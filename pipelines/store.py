@@ -71,7 +71,7 @@ def point_keys(settings: Mapping[str, Any], rows: Iterable[Mapping[str, float]],
     ``texts``, if given, receives each row's canonical JSON (the store writes it as is).
     """
     encoded = json.dumps(_canonical(settings), sort_keys=True)
-    sha256, dumps, isfinite = hashlib.sha256, json.dumps, math.isfinite
+    dumps, isfinite = json.dumps, math.isfinite
     keys = []
     for params in rows:
         values = params.values()
@@ -82,8 +82,13 @@ def point_keys(settings: Mapping[str, Any], rows: Iterable[Mapping[str, float]],
             text = dumps(_canonical(params), sort_keys=True)
         if texts is not None:
             texts.append(text)
-        keys.append(sha256(f'{{"params": {text}, "settings": {encoded}}}'.encode()).hexdigest()[:32])
+        keys.append(_hash(text, encoded))
     return keys
+
+
+def _hash(params_json: str, settings_json: str) -> str:
+    """:func:`point_key` from the canonical JSON of the parameters and of the settings."""
+    return hashlib.sha256(f'{{"params": {params_json}, "settings": {settings_json}}}'.encode()).hexdigest()[:32]
 
 
 def matrix_keys(settings: Mapping[str, Any], names: Sequence[str], values: np.ndarray) -> tuple[list[str], list[str]]:
@@ -93,9 +98,7 @@ def matrix_keys(settings: Mapping[str, Any], names: Sequence[str], values: np.nd
     template = _template(tuple(names[j] for j in order))
     encoded = json.dumps(_canonical(settings), sort_keys=True)
     texts = [template % tuple(row) for row in values[:, order].tolist()]
-    sha256 = hashlib.sha256
-    keys = [sha256(f'{{"params": {text}, "settings": {encoded}}}'.encode()).hexdigest()[:32] for text in texts]
-    return keys, texts
+    return [_hash(text, encoded) for text in texts], texts
 
 
 def atomic_write(path: Path, text: str) -> None:
@@ -261,19 +264,17 @@ def _finished_line(key: str, params_json: str, metrics_json: str, seconds: float
             f'"error": null, "seconds": {float(seconds)!r}}}\n')
 
 
-def _encoded_line(record: PointRecord, metrics_json: str) -> str:
-    return _finished_line(record.key, record.params_json, metrics_json, record.seconds)
-
-
 def _line(record: PointRecord) -> str:
     """One JSON line; the parameters' JSON is reused when the key's encoding made it, and
-    finite metrics are formatted without an encoder pass (``repr`` of a float is its JSON)."""
+    finite metrics are formatted as :meth:`PointStore.add_chunk` does."""
     metrics = record.metrics
     if record.params_json is not None and record.error is None and metrics is not None:
         values = tuple(metrics.values())
         if all(type(v) is float and math.isfinite(v) for v in values):
-            return _encoded_line(record, _template(tuple(metrics)) % values)
-        return _encoded_line(record, json.dumps(metrics, allow_nan=True))
+            text = _metrics_template(tuple(metrics)) % values
+        else:
+            text = json.dumps(metrics, allow_nan=True)
+        return _finished_line(record.key, record.params_json, text, record.seconds)
     return json.dumps({"key": record.key, "params": record.params, "metrics": metrics, "error": record.error,
                        "seconds": record.seconds}, allow_nan=True) + "\n"
 
@@ -291,11 +292,15 @@ class _Table:
     def column(self, name: str) -> int | None:
         return self._columns.get(name)
 
-    def extend(self, values: np.ndarray, seconds: np.ndarray) -> int:
-        """Rows ``values``; the index of the first."""
-        while self.n + len(values) > len(self.data):
+    def _reserve(self, n: int) -> None:
+        """Room for ``n`` more rows (the capacity doubles)."""
+        while self.n + n > len(self.data):
             self.data = np.concatenate([self.data, np.empty_like(self.data)])
             self.seconds = np.concatenate([self.seconds, np.empty_like(self.seconds)])
+
+    def extend(self, values: np.ndarray, seconds: np.ndarray) -> int:
+        """Rows ``values``; the index of the first."""
+        self._reserve(len(values))
         first = self.n
         self.data[first:first + len(values)] = values
         self.seconds[first:first + len(values)] = seconds
@@ -303,9 +308,8 @@ class _Table:
         return first
 
     def append(self, values, seconds: float) -> int:
-        if self.n == len(self.data):
-            self.data = np.concatenate([self.data, np.empty_like(self.data)])
-            self.seconds = np.concatenate([self.seconds, np.empty_like(self.seconds)])
+        """One row (a point read back from the file); its index."""
+        self._reserve(1)
         self.data[self.n] = values
         self.seconds[self.n] = seconds
         self.n += 1

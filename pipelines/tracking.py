@@ -105,7 +105,7 @@ class MlflowTracker:
             except (urllib.error.URLError, OSError) as exc:
                 reason = getattr(exc, "reason", exc)
                 raise TrackingError(f"tracking server {self.tracking_uri} is unreachable ({reason})") from None
-        self.client.search_experiments(max_results=1)  # creates a sqlite store, checks a server
+        self.client  # noqa: B018 - opening the client creates a sqlite store, or asks the server
 
     @property
     def client(self):

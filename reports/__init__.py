@@ -17,6 +17,7 @@ import pandas as pd
 
 from doeflow.reports import analytics as _analytics
 from doeflow.reports import figures as _figures
+from doeflow.reports.parallel import build_figures
 from doeflow.results import StudyResults
 
 __all__ = ["write_report", "render_report"]
@@ -86,12 +87,6 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None
 }
 
 
-def _build_figures(results, tables, problems: list[str], workers: int | None) -> list[_figures.Figure]:
-    from doeflow.reports.parallel import build_figures
-
-    return build_figures(FIGURES, results, tables, problems, workers)
-
-
 def _window(results: Mapping[str, Any]) -> tuple[float, float] | None:
     start = float((results.get("simulator", {}).get("road") or {}).get("start", 0.0) or 0.0)
     return (max(0.0, start - 0.2), start + 2.0) if start else None
@@ -117,7 +112,7 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
     tables = {name: _read(folder, f"{name}.csv")
               for name in ("timeseries", "frequency", "design", "holdout", "frequency_family")}
     doe_table = tables["design"]
-    figs = _build_figures(results, tables, problems, workers)
+    figs = build_figures(FIGURES, results, tables, problems, workers)
     env = Environment(loader=FileSystemLoader(_TEMPLATES), autoescape=select_autoescape(["html"]))
     env.filters["fmt"] = _fmt
     env.filters["pct"] = _pct

@@ -160,6 +160,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.y_scale_ = scale if scale > 0 else 1.0
         target = (y - self.y_mean_) / self.y_scale_
         self.X_train_scaled_ = S
+
         def start(label: str, kernel: str | None = None, nu: float | None = None):
             # A fitted kernel keeps the bounds; its hyperparameters are the optimiser's first start.
             fitted = previous.get(label)
