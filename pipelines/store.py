@@ -47,7 +47,12 @@ def point_key(settings: Mapping[str, Any], params: Mapping[str, float]) -> str:
 @lru_cache(maxsize=64)
 def _template(names: tuple[str, ...]) -> str:
     """``json.dumps`` of a dict of finite floats with these keys, as a %-format (repr is JSON)."""
-    return "{" + ", ".join(f"{json.dumps(n)}: %r" for n in names) + "}"
+    return "{" + ", ".join(f"{_escaped(n)}: %r" for n in names) + "}"
+
+
+def _escaped(name: str) -> str:
+    """A name as JSON, inside a %-format (a ``%`` in a metric name is literal)."""
+    return json.dumps(name).replace("%", "%%")
 
 
 @lru_cache(maxsize=64)
@@ -55,7 +60,15 @@ def _metrics_template(names: tuple[str, ...]) -> str:
     """A JSON object of finite floats with these keys, as a %-format: 17 significant digits
     in exponent form read back to the same float (signed zeros too), and format faster
     than the shortest repr."""
-    return "{" + ", ".join(f"{json.dumps(n)}: %.16e" for n in names) + "}"
+    return "{" + ", ".join(f"{_escaped(n)}: %.16e" for n in names) + "}"
+
+
+@lru_cache(maxsize=64)
+def _finished_template(names: tuple[str, ...]) -> str:
+    """:func:`_finished_line` of a point with these metrics as one %-format:
+    ``template % (key, params_json, *metrics, seconds)``."""
+    return ('{"key": "%s", "params": %s, "metrics": ' + _metrics_template(names)
+            + ', "error": null, "seconds": %r}\n')
 
 
 @lru_cache(maxsize=64)
@@ -232,10 +245,10 @@ class PointStore:
         else:
             regular = np.zeros(len(keys), dtype=bool)
         rows = np.flatnonzero(regular)
-        template = _metrics_template(result.names)
+        template = _finished_template(result.names)
         values = result.values[rows]
         seconds = result.seconds[rows]
-        lines = [_finished_line(keys[i], texts[i], template % tuple(row), s)
+        lines = [template % (keys[i], texts[i], *row, s)
                  for i, row, s in zip(rows.tolist(), values.tolist(), seconds.tolist())]
         others = [PointRecord(keys[i], params_of(i), result.metrics(i), result.errors[i], float(result.seconds[i]),
                               params_json=texts[i]) for i in np.flatnonzero(~regular).tolist()]

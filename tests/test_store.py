@@ -97,3 +97,9 @@ def test_a_chunk_result_is_stored_row_by_row_as_records_would_be(tmp_path):
         d = again.get("d").metrics
         assert d == {"f": 0.0, "g": 3.0} and math.copysign(1.0, d["f"]) == -1.0
     assert [json.loads(line)["key"] for line in (tmp_path / "points.jsonl").open()] == ["a", "d", "b", "c"]
+    # A "%" in a name is a character, not a format (metrics and parameters alike).
+    odd = ChunkResult(("share_%", "f"), np.array([[0.5, 1.0]]), (None,), np.array([0.1]))
+    keys, texts = matrix_keys({}, ["x%d"], np.array([[2.0]]))
+    assert keys == [point_key({}, {"x%d": 2.0})] and json.loads(texts[0]) == {"x%d": 2.0}
+    store.add_chunk(keys, texts, odd, lambda i: {"x%d": 2.0})
+    assert PointStore(tmp_path / "points.jsonl").get(keys[0]).metrics == {"share_%": 0.5, "f": 1.0}
