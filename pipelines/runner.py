@@ -32,12 +32,24 @@ from doeflow.pipelines.stages.base import variant_of
 from doeflow.pipelines.stages.results import write_results
 from doeflow.pipelines.store import PointStore, RunState, atomic_write
 from doeflow.pipelines.summary import summarize
-from doeflow.pipelines.tracking import MlflowTracker, RunInfo, flatten
+from doeflow.pipelines.tracking import RunInfo, flatten, start_study_run
 from doeflow.results import StudyResults
 
 __all__ = ["RunOptions", "StudyOutcome", "StudyRunner", "default_out_dir", "STATE_DIR"]
 
 STATE_DIR = ".doeflow"
+
+
+def _default_tracker(tracking_uri: str | None):
+    """MLflow in a tracking process of its own (see :mod:`doeflow.pipelines.tracking_process`),
+    or in this process where file descriptors cannot be handed to a child (not POSIX)."""
+    if os.name != "posix":
+        from doeflow.pipelines.tracking import MlflowTracker
+
+        return MlflowTracker(tracking_uri)
+    from doeflow.pipelines.tracking_process import TrackingProcess
+
+    return TrackingProcess(tracking_uri)
 
 
 def default_out_dir(study: Study) -> Path:
@@ -115,7 +127,10 @@ class StudyRunner:
         self.out_dir = Path(options.out_dir) if options.out_dir else default_out_dir(study)
         self.state_dir = self.out_dir / STATE_DIR
         self.stage_dir = self.state_dir / "stages"
-        self.tracker = tracker if tracker is not None else MlflowTracker(options.tracking_uri)
+        # By default the runner owns its tracker: MLflow in a process of its own, which opens
+        # the store and the run while the first stages compute (see tracking_process).
+        self._owns_tracker = tracker is None
+        self.tracker = tracker if tracker is not None else _default_tracker(options.tracking_uri)
         self.stages: list[Stage] = [cls() for cls in STAGES]
 
     # -- keys and persistence
@@ -172,7 +187,8 @@ class StudyRunner:
             return state
         return RunState(self.study.name, self.study.digest, self.study.source)
 
-    def _open_run(self, state: RunState, notes: list[str], simulator) -> RunInfo:
+    def _open_run(self, state: RunState, notes: list[str], simulator):
+        """Start opening the run (``ready()``/``get()``; see :func:`start_study_run`) and mark the state RUNNING."""
         description = self.study.study.description or f"doeflow study {self.study.name}"
         tags = {
             "doeflow.version": __version__,
@@ -205,13 +221,24 @@ class StudyRunner:
         state.model_source = source
         # A readable name that differs between runs of the same study: name and start time.
         run_name = f"{self.study.name} {time.strftime('%Y-%m-%d %H:%M:%S')}"
-        info = self.tracker.open(self.study.experiment, run_name, tags, resume_id)
-        self.tracker.describe_experiment(info.experiment_id, self.study.study.description)
-        state.run_id, state.experiment_id, state.tracking_uri = info.run_id, info.experiment_id, info.tracking_uri
+        pending = start_study_run(self.tracker, self.study.experiment, run_name, tags, resume_id,
+                                  self.study.study.description)
+        # A new run's id is saved the moment it is known (_resolve); a resumed run keeps its own.
+        state.run_id = resume_id
         state.status = "RUNNING"
         state.attempts.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "executor": self.options.executor})
         state.save(self.state_dir / "state.json")
         atomic_write(self.state_dir / "study.toml", self.study.source)
+        return pending
+
+    def _resolve(self, pending, state: RunState, timings: dict[str, float]) -> RunInfo:
+        """The opened run (waiting for it if need be), saved in the state."""
+        start = time.perf_counter()
+        info = pending.get()
+        timings["track"] = timings.get("track", 0.0) + time.perf_counter() - start
+        if (state.run_id, state.experiment_id, state.tracking_uri) != (info.run_id, info.experiment_id, info.tracking_uri):
+            state.run_id, state.experiment_id, state.tracking_uri = info.run_id, info.experiment_id, info.tracking_uri
+            state.save(self.state_dir / "state.json")
         return info
 
     def _context(self, **extra: Any) -> StageContext:
@@ -246,6 +273,13 @@ class StudyRunner:
             records = self._all_cached(dataclasses.replace(ctx, run=info))
             if records is not None:
                 return self._finished(records, info)
+        try:
+            return self._run(state, ctx)
+        finally:
+            if self._owns_tracker and hasattr(self.tracker, "stop"):
+                self.tracker.stop()
+
+    def _run(self, state: RunState, ctx: StageContext) -> StudyOutcome:
         timings: dict[str, float] = {}
         design_stage = self.stages[0]
         keys: dict[str, str] = {}
@@ -261,14 +295,30 @@ class StudyRunner:
         executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
         notes: list[str] = []
         start = time.perf_counter()
-        self.tracker.check()  # an unreachable store fails here, before anything is written
+        self.tracker.check()  # an unreachable server fails here, before anything is written
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        info = self._open_run(state, notes, ctx.simulator)
+        pending = self._open_run(state, notes, ctx.simulator)
         timings["track"] = time.perf_counter() - start
+        opened: list[RunInfo] = []
+
+        def run_info(wait: bool) -> RunInfo | None:
+            """The run once it is open (saved in the state at once); ``wait`` for it or not.
+
+            A store that failed to open raises here: between stages, or between the tasks
+            of a long simulation, not only when the run is needed.
+            """
+            if not opened and (wait or pending.ready()):
+                opened.append(self._resolve(pending, state, timings))
+            return opened[0] if opened else None
+
+        if self.options.executor != "serial":
+            run_info(wait=True)  # the store exists before any simulation worker starts
         self._save(design_stage.name, design)
         store = PointStore(self.state_dir / "points.jsonl")
         progress = not self.options.quiet and sys.stderr.isatty()
-        service = SimulationService(store, executor, self.study.study.on_error, self.study.study.timeout, progress)
+        service = SimulationService(store, executor, self.study.study.on_error, self.study.study.timeout, progress,
+                                    on_stored=lambda: run_info(wait=False))
+        info = run_info(wait=False)
         ctx = dataclasses.replace(ctx, service=service, run=info, notes=tuple(notes))
         records: dict[str, _Persisted] = {design_stage.name: design}
         ran: list[str] = []
@@ -278,6 +328,9 @@ class StudyRunner:
                 for stage in self.stages[1:]:
                     if not stage.applies(ctx):
                         continue
+                    if ctx.run is None:
+                        info = run_info(wait=stage.uses_run)
+                        ctx = dataclasses.replace(ctx, run=info)
                     keys[stage.name] = self._key(stage, ctx, keys)
                     record = self._load(stage.name, keys[stage.name])
                     if record is None:
@@ -285,6 +338,7 @@ class StudyRunner:
                         self._save(stage.name, record)
                         ran.append(stage.name)
                     records[stage.name] = record
+            info = run_info(wait=True)
             results = records["results"].output.results
             report = records.get("report")
             late = tuple(report.output.warnings) if report is not None else ()
@@ -304,6 +358,7 @@ class StudyRunner:
             if status != "FINISHED":
                 try:
                     # Every run that did not finish says why.
+                    info = run_info(wait=True)
                     self.tracker.set_tags(info.run_id, {"doeflow.error": (error or "unknown")[:5000]})
                     self.tracker.close(info.run_id, status)
                 except DoeflowError:

@@ -55,6 +55,8 @@ class SimulationService:
     failures: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)  # e.g. why a batch fell back to single points
+    #: Called after each stored task (the runner notes an MLflow run opened meanwhile).
+    on_stored: Callable[[], Any] | None = None
 
     def run(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str,
             replicates: bool = False) -> list[PointRecord]:
@@ -179,6 +181,8 @@ class SimulationService:
                 self.counts["simulated"] += len(result) - n_failed
                 if bar is not None:
                     bar.update(len(result))
+                if self.on_stored is not None:
+                    self.on_stored()
         finally:
             if bar is not None:
                 bar.close()

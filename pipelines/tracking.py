@@ -26,7 +26,8 @@ import pandas as pd
 from doeflow.errors import TrackingError
 from doeflow.pipelines import store_template
 
-__all__ = ["Tracker", "MlflowTracker", "MemoryTracker", "default_tracking_uri", "RunInfo", "flatten"]
+__all__ = ["Tracker", "MlflowTracker", "MemoryTracker", "default_tracking_uri", "RunInfo", "OpenedRun", "flatten",
+           "check_server", "open_study_run", "start_study_run"]
 
 _MAX_PARAMS = 100
 _MAX_METRICS = 1000
@@ -54,6 +55,57 @@ class RunInfo:
     tracking_uri: str
     experiment_id: str
     run_id: str
+
+
+class OpenedRun:
+    """A run that is open: ``ready()`` is true and ``get()`` gives its :class:`RunInfo`.
+
+    (:class:`~doeflow.pipelines.tracking_process.PendingRun` is the one still being opened.)
+    """
+
+    def __init__(self, info: RunInfo) -> None:
+        self._info = info
+
+    def ready(self) -> bool:
+        return True
+
+    def get(self) -> RunInfo:
+        return self._info
+
+
+def check_server(tracking_uri: str) -> None:
+    """Raise :class:`TrackingError` when ``tracking_uri`` is a server that does not answer ``/health``."""
+    if not tracking_uri.startswith(("http://", "https://")):
+        return
+    url = tracking_uri.rstrip("/") + "/health"
+    try:
+        with urllib.request.urlopen(url, timeout=5) as response:
+            if response.status >= 400:
+                raise TrackingError(f"tracking server {tracking_uri} answered {response.status}")
+    except (urllib.error.URLError, OSError) as exc:
+        reason = getattr(exc, "reason", exc)
+        raise TrackingError(f"tracking server {tracking_uri} is unreachable ({reason})") from None
+
+
+def open_study_run(tracker, experiment: str, run_name: str, tags: Mapping[str, str],
+                   resume_run_id: str | None, description: str | None) -> RunInfo:
+    """Open (or resume) a study's run and describe its experiment."""
+    info = tracker.open(experiment, run_name, tags, resume_run_id)
+    tracker.describe_experiment(info.experiment_id, description)
+    return info
+
+
+def start_study_run(tracker, experiment: str, run_name: str, tags: Mapping[str, str],
+                    resume_run_id: str | None, description: str | None):
+    """:func:`open_study_run`, in the background where the tracker can (``open_later``).
+
+    Returns an object with ``ready()`` and ``get() -> RunInfo`` (:class:`OpenedRun` when the
+    run was opened here).
+    """
+    later = getattr(tracker, "open_later", None)
+    if later is not None:
+        return later(experiment, run_name, tags, resume_run_id, description)
+    return OpenedRun(open_study_run(tracker, experiment, run_name, tags, resume_run_id, description))
 
 
 class Tracker(Protocol):
@@ -96,15 +148,7 @@ class MlflowTracker:
 
     def check(self) -> None:
         """Fail fast (before any simulation) when the store is unreachable."""
-        if self.tracking_uri.startswith(("http://", "https://")):
-            url = self.tracking_uri.rstrip("/") + "/health"
-            try:
-                with urllib.request.urlopen(url, timeout=5) as response:
-                    if response.status >= 400:
-                        raise TrackingError(f"tracking server {self.tracking_uri} answered {response.status}")
-            except (urllib.error.URLError, OSError) as exc:
-                reason = getattr(exc, "reason", exc)
-                raise TrackingError(f"tracking server {self.tracking_uri} is unreachable ({reason})") from None
+        check_server(self.tracking_uri)
         self.client  # noqa: B018 - opening the client creates a sqlite store, or asks the server
 
     @property

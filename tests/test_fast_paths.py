@@ -14,11 +14,15 @@ from doeflow.reports.figures import _pyplot, _render
 from doeflow.reports.parallel import build_figures
 
 
-def _schema(path) -> list[tuple[str, str]]:
+def _schema(path) -> list[tuple[str, list[str]]]:
+    """Every table and index with the clauses of its statement, in order of name and text.
+
+    (Two migrations in one process may list a table's CHECK constraints in another order.)
+    """
     with sqlite3.connect(path) as db:
         rows = db.execute("SELECT name, sql FROM sqlite_master WHERE sql IS NOT NULL ORDER BY name").fetchall()
     db.close()
-    return rows
+    return [(name, sorted(line.strip().rstrip(",") for line in sql.splitlines())) for name, sql in rows]
 
 
 def _open(folder):

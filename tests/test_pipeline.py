@@ -259,23 +259,39 @@ def test_resume_after_an_injected_crash_recomputes_nothing_finished(workdir, mon
 
 
 @pytest.mark.slow
-def test_a_hard_kill_is_closed_as_failed_and_resumed(workdir):
+@pytest.mark.parametrize("killed", ["study", "group"])
+def test_a_hard_kill_is_closed_as_failed_and_resumed(workdir, killed):
+    """SIGKILL of the study's process: its tracking process closes the run as FAILED; SIGKILL
+    of both (the process group): the run stays RUNNING and the resume closes it."""
     log = workdir / "calls.jsonl"
     study = crash_study(workdir)
     env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true",
                DOEFLOW_TEST_LOG=str(log), DOEFLOW_TEST_SLEEP="0.05")
     env.pop("MLFLOW_TRACKING_URI", None)
     process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet", "--no-report"],
-                               cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
     points = workdir / "doeflow-out" / "branin" / ".doeflow" / "points.jsonl"
+    state_file = points.parent / "state.json"
     deadline = time.time() + 120
-    while time.time() < deadline and (not points.exists() or len(points.read_text().splitlines()) < 10):
+    while time.time() < deadline and (not points.exists() or len(points.read_text().splitlines()) < 10
+                                      or not json.loads(state_file.read_text()).get("run_id")):
         time.sleep(0.1)
-    os.kill(process.pid, signal.SIGKILL)
+    if killed == "study":
+        os.kill(process.pid, signal.SIGKILL)
+    else:
+        os.killpg(process.pid, signal.SIGKILL)
     process.wait()
-    state = json.loads((points.parent / "state.json").read_text())
+    state = json.loads(state_file.read_text())
     client = sqlite_client(workdir)
-    assert client.get_run(state["run_id"]).info.status == "RUNNING"  # nobody closed it
+    if killed == "study":
+        deadline = time.time() + 60  # the tracking process sees its pipe close
+        while time.time() < deadline and client.get_run(state["run_id"]).info.status == "RUNNING":
+            time.sleep(0.2)
+        run = client.get_run(state["run_id"])
+        assert run.info.status == "FAILED" and "without closing the run" in run.data.tags["doeflow.error"]
+    else:
+        assert client.get_run(state["run_id"]).info.status == "RUNNING"  # nobody closed it
     finished = {json.dumps(json.loads(line)["params"], sort_keys=True) for line in points.read_text().splitlines()}
     log.write_text("")
     env.pop("DOEFLOW_TEST_SLEEP")
@@ -285,9 +301,10 @@ def test_a_hard_kill_is_closed_as_failed_and_resumed(workdir):
     again = {json.dumps(json.loads(line), sort_keys=True) for line in logged_calls(log)}
     assert not (finished & again)
     results = read_results(points.parent.parent)
-    assert any("left RUNNING" in w and "FAILED" in w for w in results["warnings"])
+    assert results["mlflow"]["run_id"] == state["run_id"]  # the same run, resumed
+    assert any("left RUNNING" in w and "FAILED" in w for w in results["warnings"]) == (killed == "group")
     assert client.get_run(state["run_id"]).info.status == "FINISHED"
-    assert len(json.loads((points.parent / "state.json").read_text())["attempts"]) == 2
+    assert len(json.loads(state_file.read_text())["attempts"]) == 2
 
 
 def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):

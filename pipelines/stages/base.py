@@ -61,7 +61,8 @@ class StageContext:
         Every simulation goes through it (cache, store, executor); None in stages that
         run before the store is opened.
     run : RunInfo or None
-        The tracked run.
+        The tracked run; None in the stages before the first one that :attr:`Stage.uses_run`
+        when the run was still being opened.
     notes : tuple of str
         Warnings raised by the runner itself (a resumed run closed as FAILED, ...).
     options : object
@@ -148,12 +149,15 @@ class Stage:
 
     Subclasses set :attr:`name` (the persisted output's name), :attr:`timer` (the key of
     ``results.json`` ``timings`` the stage's seconds count towards) and :attr:`requires`
-    (the stages whose outputs :meth:`run` receives), and implement :meth:`run`.
+    (the stages whose outputs :meth:`run` receives), and implement :meth:`run`.  A stage
+    that reads ``ctx.run`` sets :attr:`uses_run`: the run may still be opening in the
+    background while the stages before it run, and the runner waits for it only there.
     """
 
     name: ClassVar[str]
     timer: ClassVar[str]
     requires: ClassVar[tuple[str, ...]] = ()
+    uses_run: ClassVar[bool] = False
 
     def applies(self, ctx: StageContext) -> bool:
         """Whether the stage runs at all for this study (its output is None otherwise)."""

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import re
 import warnings
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
 import pandas as pd
+from threadpoolctl import threadpool_limits
 
 from doeflow.errors import DesignError, StudyError
 from doeflow.optimizers import lasso_select
@@ -16,6 +18,20 @@ from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.surrogates import SURROGATES
 
 __all__ = ["FitOutput", "FitStage", "fit_surrogate"]
+
+#: Fits on at most this many rows run with one BLAS thread.
+_ONE_THREAD_ROWS = 1000
+
+
+def blas_threads_for(n_rows: int):
+    """One BLAS thread for a surrogate on ``n_rows`` <= 1000 rows (a context manager).
+
+    Its matrices have at most a few hundred rows: a team of BLAS threads spends longer
+    waiting for each other than computing, and more so while the tracking process has the
+    other core (0.7 s against 0.35 s for the flagship's fits).  Larger fits keep the
+    library's threads.
+    """
+    return threadpool_limits(limits=1, user_api="blas") if n_rows <= _ONE_THREAD_ROWS else nullcontext()
 
 
 @dataclass(frozen=True)
@@ -92,7 +108,7 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
         X, y = X.iloc[keep], y.iloc[keep]
         weights = None if weights is None else np.asarray(weights)[keep]
     kwargs = {"sample_weight": weights} if cls.supports_sample_weight else {}
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, blas_threads_for(len(X)):
         warnings.simplefilter("always")
         try:
             model.fit(X, y, **kwargs)
@@ -121,6 +137,10 @@ class FitStage(Stage):
         X, Y = sim.doe.X, sim.doe.Y
         Xh = sim.holdout.X if sim.holdout is not None else None
         Yh = sim.holdout.Y if sim.holdout is not None else None
+        with blas_threads_for(len(X)):  # the diagnostics (leave-one-out refits) too
+            return self._fit(ctx, X, Y, Xh, Yh)
+
+    def _fit(self, ctx: StageContext, X, Y, Xh, Yh) -> FitOutput:
         study = ctx.study
         models: dict[str, dict[str, Any]] = {}
         diagnostics: dict[str, dict[str, Any]] = {}

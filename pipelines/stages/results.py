@@ -34,6 +34,7 @@ def write_results(out_dir: Path, results: StudyResults) -> Path:
 
 class ResultsStage(Stage):
     name = "results"
+    uses_run = True
     timer = "confirm"
     requires = ("design", "simulate", "fit", "sweep", "compare", "optimise", "adaptive", "direct", "verification",
                 "analysis")

@@ -94,6 +94,7 @@ def run_metrics(results: StudyResults) -> dict[str, float]:
 
 class TrackStage(Stage):
     name = "track"
+    uses_run = True
     timer = "track"
     requires = ("results", "report")
 

@@ -1,0 +1,152 @@
+"""The tracking process: MLflow in a process of its own, opened while the study computes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from doeflow.errors import TrackingError
+from doeflow.pipelines.cli import main
+from doeflow.pipelines.tracking_process import TrackingProcess
+
+from .conftest import BRANIN_STUDY, ROOT, write_study
+
+
+def _children_of(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid``."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _tracking_children() -> list[int]:
+    pids = []
+    for pid in _children_of(os.getpid()):
+        try:
+            if b"doeflow.pipelines.tracking_process" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                pids.append(pid)
+        except OSError:
+            pass
+    return pids
+
+
+def test_calls_and_errors_cross_the_process(tmp_path):
+    tracker = TrackingProcess(f"sqlite:///{tmp_path / 'mlflow.db'}", artifact_root=tmp_path / "mlartifacts")
+    tracker.check()
+    try:
+        pending = tracker.open_later("exp", "run", {"k": "v"}, None, "what the study is")
+        info = pending.get()
+        assert pending.ready() and pending.get() == info  # asked again: the same run
+        assert tracker._process.pid != os.getpid()
+        tracker.log_params(info.run_id, {"a": 1})
+        tracker.log_metrics(info.run_id, {"m": 2.5})
+        (tmp_path / "note.txt").write_text("hello")
+        tracker.log_artifact(info.run_id, tmp_path / "note.txt")
+        with pytest.raises(TrackingError, match="already logged with another value"):
+            tracker.log_params(info.run_id, {"a": 2})
+        assert tracker.status(info.run_id) == "RUNNING"
+        assert tracker.status("0" * 32) is None
+        tracker.close(info.run_id, "FINISHED")
+    finally:
+        tracker.stop()
+    assert not _tracking_children()
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    run = client.get_run(info.run_id)
+    assert run.info.status == "FINISHED" and run.data.params == {"a": "1"} and run.data.metrics == {"m": 2.5}
+    assert run.data.tags["k"] == "v"
+    assert client.get_experiment(info.experiment_id).tags["mlflow.note.content"] == "what the study is"
+    assert [a.path for a in client.list_artifacts(info.run_id)] == ["note.txt"]
+
+
+def test_a_store_that_cannot_open_is_a_tracking_error(tmp_path):
+    (tmp_path / "file").write_text("")  # a file where the store's folder should be
+    tracker = TrackingProcess(f"sqlite:///{tmp_path / 'file' / 'mlflow.db'}", artifact_root=tmp_path / "art")
+    tracker.check()  # returns at once: the store opens in the background
+    try:
+        pending = tracker.open_later("exp", "run", {}, None, None)
+        with pytest.raises(TrackingError, match="cannot open the tracking store"):
+            pending.get()
+        with pytest.raises(TrackingError, match="cannot open the tracking store"):
+            tracker.status("x")  # every later call says the same
+    finally:
+        tracker.stop()
+    assert not _tracking_children()
+
+
+def test_a_study_on_a_store_that_cannot_open_fails_and_keeps_its_points(workdir, capsys):
+    study = write_study(workdir, BRANIN_STUDY)
+    (workdir / "file").write_text("")
+    uri = f"sqlite:///{workdir / 'file' / 'mlflow.db'}"
+    assert main(["run", str(study), "--quiet", "--no-report", "--tracking-uri", uri]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot open the tracking store" in err[0]
+    state = workdir / "doeflow-out" / "branin" / ".doeflow"
+    assert json.loads((state / "state.json").read_text())["status"] == "FAILED"
+    assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
+    # The store fails after MLflow's import (a second or more): the points simulated meanwhile stay.
+    kept = [json.loads(line) for line in (state / "points.jsonl").read_text().splitlines()]
+    assert kept and all(point["error"] is None for point in kept)
+    assert not _tracking_children()
+
+
+def test_the_driver_never_imports_mlflow(workdir):
+    """A study's own process leaves MLflow to the tracking process (about 2 s of imports and ORM setup)."""
+    study = write_study(workdir, BRANIN_STUDY)
+    script = ("import sys; from doeflow.pipelines.cli import main; code = main(['run', sys.argv[1], '--quiet']); "
+              "print(code, 'mlflow' in sys.modules, 'sqlalchemy' in sys.modules)")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
+    env.pop("MLFLOW_TRACKING_URI", None)
+    done = subprocess.run([sys.executable, "-c", script, str(study)], cwd=workdir, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert done.stdout.splitlines()[-1].split() == ["0", "False", "False"], done.stdout + done.stderr
+    results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
+    run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(results["mlflow"]["run_id"])
+    assert run.info.status == "FINISHED"
+    assert "report.html" in {a.path for a in MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+                             .list_artifacts(run.info.run_id)}
+
+
+@pytest.mark.slow
+def test_sigterm_closes_the_run_as_killed_through_the_tracking_process(workdir):
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
+    study = write_study(workdir, text)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_TEST_SLEEP="0.05",
+               DOEFLOW_TEST_LOG=str(workdir / "calls.jsonl"))
+    env.pop("MLFLOW_TRACKING_URI", None)
+    process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet",
+                                "--no-report"], cwd=workdir, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, start_new_session=True)
+    state = workdir / "doeflow-out" / "branin" / ".doeflow" / "state.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (state.exists() and json.loads(state.read_text()).get("run_id")):
+        time.sleep(0.1)
+    helpers = _children_of(process.pid)
+    assert helpers, "the tracking process runs beside the study"
+    os.killpg(process.pid, signal.SIGTERM)  # the whole group, as a terminal or a scheduler does
+    assert process.wait(timeout=120) == 130
+    assert "interrupted" in process.stderr.read()
+    run_id = json.loads(state.read_text())["run_id"]
+    run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(run_id)
+    assert run.info.status == "KILLED" and "interrupted" in run.data.tags["doeflow.error"]
+    assert not [pid for pid in helpers if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
