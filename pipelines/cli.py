@@ -43,6 +43,21 @@ def _run_parser(sub) -> None:
 
 @command("run")
 def cmd_run(args: argparse.Namespace) -> int:
+    tracker = None
+    if os.name == "posix":
+        from doeflow.pipelines.tracking_process import TrackingProcess
+
+        # Started first: it imports MLflow (about 2 s) while the study loads and runs.
+        tracker = TrackingProcess(args.tracking_uri)
+        tracker.start()
+    try:
+        return _run(args, tracker)
+    finally:
+        if tracker is not None:
+            tracker.stop()
+
+
+def _run(args: argparse.Namespace, tracker) -> int:
     from pathlib import Path
 
     from doeflow.pipelines.config import load_study
@@ -69,7 +84,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     if args.overwrite:
         _remove_earlier_run(options.out_dir or default_out_dir(study))
-    outcome = run_study(study, options)
+    outcome = run_study(study, options, tracker)
     if args.quiet:
         print(f"MLflow run {outcome.run.run_id}")
         if outcome.report_path is not None:

@@ -339,6 +339,11 @@ class StudyRunner:
                         ran.append(stage.name)
                     records[stage.name] = record
             info = run_info(wait=True)
+            flush = getattr(self.tracker, "flush", None)
+            if flush is not None:  # what the tracking process was asked without waiting is done
+                start = time.perf_counter()
+                flush()
+                timings["track"] = timings.get("track", 0.0) + time.perf_counter() - start
             results = records["results"].output.results
             report = records.get("report")
             late = tuple(report.output.warnings) if report is not None else ()

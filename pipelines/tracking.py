@@ -19,15 +19,16 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Protocol
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any, Mapping, Protocol
 
 from doeflow.errors import TrackingError
 from doeflow.pipelines import store_template
 
+if TYPE_CHECKING:  # pandas is imported where a table is logged: the tracking process starts sooner
+    import pandas as pd
+
 __all__ = ["Tracker", "MlflowTracker", "MemoryTracker", "default_tracking_uri", "RunInfo", "OpenedRun", "flatten",
-           "check_server", "open_study_run", "start_study_run"]
+           "check_server", "open_study_run", "start_study_run", "sync_children"]
 
 _MAX_PARAMS = 100
 _MAX_METRICS = 1000
@@ -93,6 +94,37 @@ def open_study_run(tracker, experiment: str, run_name: str, tags: Mapping[str, s
     info = tracker.open(experiment, run_name, tags, resume_run_id)
     tracker.describe_experiment(info.experiment_id, description)
     return info
+
+
+def sync_children(tracker, parent: RunInfo, wanted: Mapping[str, tuple[dict, dict, dict]]) -> None:
+    """Make ``parent``'s child runs exactly ``wanted`` (``name -> (params, metrics, tags)``):
+    a resumed run never logs one twice.
+
+    Children of an earlier attempt are replaced (their parameters may differ), children no
+    longer wanted are deleted.  New children are created last first, so MLflow's default
+    newest-first order lists them in ``wanted``'s order.  A tracker with its own
+    ``sync_children`` (the tracking process) does it in one request.
+    """
+    own = getattr(tracker, "sync_children", None)
+    if own is not None:
+        own(parent, wanted)
+        return
+    existing = tracker.children(parent)
+    for name, run_id in existing.items():
+        if name not in wanted:
+            tracker.delete_run(run_id)
+    for name, (params, metrics, tags) in reversed(list(wanted.items())):
+        run_id = existing.get(name)
+        if run_id is not None:
+            try:
+                tracker.log_params(run_id, params)  # refuses parameters that changed
+            except TrackingError:
+                tracker.delete_run(run_id)
+            else:
+                tracker.log_metrics(run_id, metrics)
+                tracker.set_tags(run_id, tags)
+                continue
+        tracker.child(parent, name, params, metrics, tags)
 
 
 def start_study_run(tracker, experiment: str, run_name: str, tags: Mapping[str, str],
@@ -272,6 +304,7 @@ class MlflowTracker:
     def log_datasets(self, run_id, tables):
         """Each ``name -> (table, context)`` as an MLflow dataset input of the run."""
         import mlflow.data
+        import pandas as pd
         from mlflow.data.code_dataset_source import CodeDatasetSource
         from mlflow.entities import DatasetInput, InputTag
 

@@ -9,8 +9,14 @@ runs its stages, then performs every tracking call the study makes, in order.  I
 only process that writes to the store: the study's process logs through it, and simulation
 workers never do.
 
-* Calls that return something (``status``, ``children``) wait for the answer; the run is
-  opened with :meth:`TrackingProcess.open_later`, which returns at once.
+* The process starts with the ``doeflow run`` command and imports MLflow at once; it creates
+  or opens nothing until the study checks its store, so a study that fails to load leaves
+  no store behind.
+* Calls that return something (``status``, ``children``, ``close``) wait for the answer;
+  the others are posted and the study goes on (the results are logged while the report is
+  drawn); a posted call's failure is raised by the next call that waits, at the latest when
+  the run is closed.  The run is opened with :meth:`TrackingProcess.open_later`, which
+  returns at once.
 * Every error comes back as the :class:`~doeflow.errors.TrackingError` (or other
   :class:`~doeflow.errors.DoeflowError`) the same call raises in :class:`MlflowTracker`.
 * The process ignores SIGINT and SIGTERM: an interrupted study closes its run as KILLED
@@ -33,7 +39,8 @@ from typing import Any
 
 from doeflow import errors
 from doeflow.errors import DoeflowError, TrackingError
-from doeflow.pipelines.tracking import MlflowTracker, RunInfo, check_server, default_tracking_uri, open_study_run
+from doeflow.pipelines.tracking import (MlflowTracker, RunInfo, check_server, default_tracking_uri, open_study_run,
+                                       sync_children)
 
 __all__ = ["TrackingProcess", "PendingRun"]
 
@@ -55,16 +62,24 @@ def _rebuilt(name: str, message: str) -> DoeflowError:
     return cls(message)
 
 
+def _warm(tracking_uri: str) -> None:
+    """Import what the first request needs (MLflow's client and, for a local store, its ORM)."""
+    try:
+        import mlflow.entities  # noqa: F401
+        import mlflow.tracking  # noqa: F401
+
+        if not tracking_uri.startswith(("http://", "https://")):
+            import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+    except Exception:  # noqa: BLE001 - the first request that needs it says what is wrong
+        pass
+
+
 def _serve(conn, tracking_uri: str, artifact_root: str) -> None:
-    """The tracking process: open the store at once, then answer requests until told to stop."""
+    """The tracking process: import MLflow at once, then answer requests until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the study decides when tracking ends
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _warm(tracking_uri)  # while the study loads and plans; nothing is created before ``check``
     tracker = MlflowTracker(tracking_uri, Path(artifact_root))
-    startup: BaseException | None = None
-    try:
-        tracker.check()  # imports MLflow and opens (or creates) the store while the study computes
-    except Exception as exc:  # noqa: BLE001 - told to the study with its first request
-        startup = exc
     opened: set[str] = set()
     while True:
         try:
@@ -82,11 +97,11 @@ def _serve(conn, tracking_uri: str, artifact_root: str) -> None:
             return
         request_id, method, args = message
         try:
-            if startup is not None:
-                raise startup
             if method == "open_study_run":
                 value: Any = open_study_run(tracker, *args)
                 opened.add(value.run_id)
+            elif method == "sync_children":
+                value = sync_children(tracker, *args)
             else:
                 value = getattr(tracker, method)(*args)
                 if method == "close":
@@ -131,6 +146,8 @@ class TrackingProcess:
         self._conn = None
         self._ids = itertools.count()
         self._answers: dict[int, tuple[bool, Any]] = {}
+        self._posted: list[int] = []  # requests nobody waits for; their errors come with the next answer
+        self._asked = False
 
     # -- the process
 
@@ -160,10 +177,15 @@ class TrackingProcess:
         if process is None:
             return
         self._process = self._conn = None
-        try:
-            conn.send(None)
-        except (BrokenPipeError, OSError):
-            pass
+        if not self._asked:
+            # Never asked anything (a study that failed to load, a finished one resumed): it
+            # has only imported MLflow, so it ends now instead of after its imports.
+            process.kill()
+        else:
+            try:
+                conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
         try:
             process.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -176,6 +198,7 @@ class TrackingProcess:
         if self._process is None:
             self.start()
         request_id = next(self._ids)
+        self._asked = True
         try:
             self._conn.send((request_id, method, args))
         except (BrokenPipeError, OSError):
@@ -204,6 +227,14 @@ class TrackingProcess:
             if self._conn is None:
                 raise TrackingError("the tracking process was stopped")
             self._read()
+        # Answers come in order: every request posted before this one has its answer too,
+        # and the first that failed is the error of this call.
+        earlier = [posted for posted in self._posted if posted < request_id]
+        self._posted = [posted for posted in self._posted if posted > request_id]
+        for posted in earlier:
+            ok, value = self._answers.pop(posted)
+            if not ok:
+                raise _rebuilt(*value)
         ok, value = self._answers[request_id]  # kept: a PendingRun may be asked again
         if not ok:
             raise _rebuilt(*value)
@@ -212,12 +243,23 @@ class TrackingProcess:
     def _call(self, method: str, *args: Any) -> Any:
         return self._result(self._submit(method, *args))
 
+    def _post(self, method: str, *args: Any) -> None:
+        """Ask without waiting: a failure is raised by the next call that waits (or :meth:`flush`)."""
+        self._posted.append(self._submit(method, *args))
+
+    def flush(self) -> None:
+        """Wait until every request so far is done; raise the first that failed."""
+        if self._posted:
+            last = self._posted.pop()
+            self._result(last)
+            self._answers.pop(last, None)
+
     # -- the Tracker protocol
 
     def check(self) -> None:
         """A tracking server must answer now; a local store is opened by the process, in the background."""
         check_server(self.tracking_uri)
-        self.start()
+        self._post("check")  # its failure is the failure of the run's opening
 
     def open_later(self, experiment: str, run_name: str, tags, resume_run_id: str | None,
                    description: str | None) -> PendingRun:
@@ -231,38 +273,44 @@ class TrackingProcess:
     def status(self, run_id):
         return self._call("status", run_id)
 
-    def log_params(self, run_id, params):
-        return self._call("log_params", run_id, dict(params))
-
-    def log_metrics(self, run_id, metrics):
-        return self._call("log_metrics", run_id, dict(metrics))
-
-    def set_tags(self, run_id, tags):
-        return self._call("set_tags", run_id, dict(tags))
-
-    def log_artifact(self, run_id, path, artifact_path=None):
-        return self._call("log_artifact", run_id, Path(path).resolve(), artifact_path)
-
-    def log_table(self, run_id, table, artifact_file):
-        return self._call("log_table", run_id, table, artifact_file)
+    def children(self, parent):
+        return self._call("children", parent)
 
     def child(self, parent, name, params, metrics, tags):
         return self._call("child", parent, name, dict(params), dict(metrics), dict(tags))
 
-    def children(self, parent):
-        return self._call("children", parent)
-
-    def describe_experiment(self, experiment_id, description):
-        return self._call("describe_experiment", experiment_id, description)
-
-    def log_datasets(self, run_id, tables):
-        return self._call("log_datasets", run_id, dict(tables))
-
-    def delete_run(self, run_id):
-        return self._call("delete_run", run_id)
-
     def close(self, run_id, status):
         return self._call("close", run_id, status)
+
+    # What returns nothing is posted: the study goes on while the process logs.
+
+    def log_params(self, run_id, params):
+        self._post("log_params", run_id, dict(params))
+
+    def log_metrics(self, run_id, metrics):
+        self._post("log_metrics", run_id, dict(metrics))
+
+    def set_tags(self, run_id, tags):
+        self._post("set_tags", run_id, dict(tags))
+
+    def log_artifact(self, run_id, path, artifact_path=None):
+        self._post("log_artifact", run_id, Path(path).resolve(), artifact_path)
+
+    def log_table(self, run_id, table, artifact_file):
+        self._post("log_table", run_id, table, artifact_file)
+
+    def describe_experiment(self, experiment_id, description):
+        self._post("describe_experiment", experiment_id, description)
+
+    def log_datasets(self, run_id, tables):
+        self._post("log_datasets", run_id, dict(tables))
+
+    def delete_run(self, run_id):
+        self._post("delete_run", run_id)
+
+    def sync_children(self, parent, wanted):
+        """:func:`~doeflow.pipelines.tracking.sync_children` as one request (posted)."""
+        self._post("sync_children", parent, dict(wanted))
 
 
 if __name__ == "__main__":  # the tracking process: python -m doeflow.pipelines.tracking_process FD URI ROOT

@@ -38,7 +38,7 @@ def main_effects(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses
         return None
     plt = _pyplot()
     fig, axes = plt.subplots(len(responses), len(names), figsize=(2.3 * len(names), 1.9 * len(responses)),
-                             squeeze=False, sharey="row")
+                             squeeze=False, sharex="col", sharey="row")
     for i, response in enumerate(responses):
         grand = ok[response].mean()
         for j, name in enumerate(names):
@@ -73,7 +73,7 @@ def interactions(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses
         return None
     plt = _pyplot()
     fig, axes = plt.subplots(len(responses), len(pairs), figsize=(2.4 * len(pairs), 2.0 * len(responses)),
-                             squeeze=False, sharey="row")
+                             squeeze=False, sharex="col", sharey="row")
     colours = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00")
     for i, response in enumerate(responses):
         for j, (a, b) in enumerate(pairs):

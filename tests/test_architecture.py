@@ -307,7 +307,7 @@ def test_resume_after_a_failed_stage_skips_the_finished_stages(workdir, monkeypa
         run_study(study, RunOptions(quiet=True, report=False), tracker)
     monkeypatch.setattr(CompareStage, "run", original)
     outcome = run_study(study, RunOptions(quiet=True, report=False, resume=True), tracker)
-    assert outcome.stages_run == ("compare", "analysis", "results", "track")
+    assert outcome.stages_run == ("compare", "analysis", "results", "track", "publish")
     assert outcome.results["simulations"]["simulated"] > 0  # the counts of the loaded stages are kept
     parents = [r for r in tracker.runs.values() if r.parent is None]
     assert len(parents) == 1 and parents[0].status == "FINISHED"

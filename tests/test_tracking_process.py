@@ -56,8 +56,9 @@ def test_calls_and_errors_cross_the_process(tmp_path):
         tracker.log_metrics(info.run_id, {"m": 2.5})
         (tmp_path / "note.txt").write_text("hello")
         tracker.log_artifact(info.run_id, tmp_path / "note.txt")
+        tracker.log_params(info.run_id, {"a": 2})  # posted: the caller goes on
         with pytest.raises(TrackingError, match="already logged with another value"):
-            tracker.log_params(info.run_id, {"a": 2})
+            tracker.status(info.run_id)  # the next call that waits raises it, once
         assert tracker.status(info.run_id) == "RUNNING"
         assert tracker.status("0" * 32) is None
         tracker.close(info.run_id, "FINISHED")
@@ -81,7 +82,7 @@ def test_a_store_that_cannot_open_is_a_tracking_error(tmp_path):
         with pytest.raises(TrackingError, match="cannot open the tracking store"):
             pending.get()
         with pytest.raises(TrackingError, match="cannot open the tracking store"):
-            tracker.status("x")  # every later call says the same
+            tracker.close("0" * 32, "FAILED")  # every later call says the same
     finally:
         tracker.stop()
     assert not _tracking_children()

@@ -17,8 +17,9 @@ compare     compared designs, improvements, published numbers, traces        con
 verification the designs with the ideal and the mechanism inerter                 confirm
 analysis    contour grids, poles, the frequency-response family              report
 results     the results record; results.json and the tables                  confirm
+track       MLflow: parameters, metrics, results and tables, child runs      track
 report      the HTML report                                                  report
-track       MLflow: parameters, metrics, artifacts, child runs               track
+publish     MLflow: the report and its figures, the run's status tag         track
 =========== ================================================================ ==========
 """
 
@@ -35,12 +36,12 @@ from doeflow.pipelines.stages.results import ResultsStage
 from doeflow.pipelines.stages.simulate import SimulateStage
 from doeflow.pipelines.stages.sweep import SweepStage
 from doeflow.pipelines.stages.verification import VerificationStage
-from doeflow.pipelines.stages.track import TrackStage
+from doeflow.pipelines.stages.track import PublishStage, TrackStage
 
 #: The stages of every study, in the order they run.
 STAGES: tuple[type[Stage], ...] = (
     DesignStage, SimulateStage, FitStage, OptimiseStage, AdaptiveStage, DirectStage, SweepStage, CompareStage,
-    VerificationStage, AnalysisStage, ResultsStage, ReportStage, TrackStage,
+    VerificationStage, AnalysisStage, ResultsStage, TrackStage, ReportStage, PublishStage,
 )
 
 __all__ = ["STAGES", "Stage", "StageContext", "plan_designs"]

@@ -11,12 +11,11 @@ from typing import Any, Mapping
 
 import pandas as pd
 
-from doeflow.errors import TrackingError
 from doeflow.pipelines.stages.base import Stage, StageContext, improvement
-from doeflow.pipelines.tracking import flatten
+from doeflow.pipelines.tracking import flatten, sync_children
 from doeflow.results import StudyResults
 
-__all__ = ["TrackOutput", "TrackStage", "run_params", "run_metrics"]
+__all__ = ["TrackOutput", "TrackStage", "PublishOutput", "PublishStage", "run_params", "run_metrics"]
 
 
 @dataclass(frozen=True)
@@ -96,31 +95,22 @@ class TrackStage(Stage):
     name = "track"
     uses_run = True
     timer = "track"
-    requires = ("results", "report")
+    requires = ("results",)
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> TrackOutput:
         t, info, study = ctx.tracker, ctx.run, ctx.study
         results: StudyResults = inputs["results"].results
-        report = inputs.get("report")
         run = info.run_id
         t.log_params(run, run_params(ctx, results))
         t.log_metrics(run, run_metrics(results))
         t.set_tags(run, {"doeflow.infeasible": ",".join(results.infeasible) or "none"})
         if results.simulator.get("source_sha256"):
             t.set_tags(run, {"doeflow.model_source_sha256": results.simulator["source_sha256"]})
-        n_warnings = len(results.warnings) + (len(report.warnings) if report is not None else 0)
-        t.set_tags(run, {"doeflow.status": "ok" if not n_warnings else f"{n_warnings} warning(s)"})
-        # Artifacts: the study file, tables, results, report, figures.
+        # Artifacts: the study file, tables and results (the report follows in ``publish``).
         out = ctx.out_dir
         t.log_artifact(run, ctx.state_dir / "study.toml")
         for name in inputs["results"].files:
             t.log_artifact(run, out / name)
-        if report is not None and report.path is not None:
-            t.log_artifact(run, report.path)
-            figures = out / "figures"
-            if figures.is_dir():
-                for fig in sorted(figures.iterdir()):
-                    t.log_artifact(run, fig, "figures")
         doe_table = pd.read_csv(out / "design.csv")
         t.log_table(run, doe_table.drop(columns=["error"]), "doe_points.json")
         datasets = {"doe": (doe_table.drop(columns=["error"]), "training")}
@@ -131,8 +121,44 @@ class TrackStage(Stage):
         children = _children(results)
         if study.tracking.point_runs:
             children.update(_point_runs(ctx, doe_table))
-        _sync_children(t, info, children)
+        sync_children(t, info, children)
         return TrackOutput(run, len(children))
+
+
+@dataclass(frozen=True)
+class PublishOutput:
+    run_id: str
+    n_artifacts: int
+
+
+class PublishStage(Stage):
+    """The report and its figures in the run, and the run's ``doeflow.status`` tag.
+
+    A stage of its own, after the report: ``track`` runs before the report, so the
+    tracking process logs the results while the report's figures are drawn.
+    """
+
+    name = "publish"
+    uses_run = True
+    timer = "track"
+    requires = ("results", "track", "report")
+
+    def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> PublishOutput:
+        t, run = ctx.tracker, ctx.run.run_id
+        results: StudyResults = inputs["results"].results
+        report = inputs.get("report")
+        n_warnings = len(results.warnings) + (len(report.warnings) if report is not None else 0)
+        t.set_tags(run, {"doeflow.status": "ok" if not n_warnings else f"{n_warnings} warning(s)"})
+        logged = 0
+        if report is not None and report.path is not None:
+            t.log_artifact(run, report.path)
+            logged += 1
+            figures = ctx.out_dir / "figures"
+            if figures.is_dir():
+                for fig in sorted(figures.iterdir()):
+                    t.log_artifact(run, fig, "figures")
+                    logged += 1
+        return PublishOutput(run, logged)
 
 
 def _children(results: StudyResults) -> dict[str, tuple[dict, dict, dict]]:
@@ -187,28 +213,3 @@ def _point_runs(ctx: StageContext, doe_table: pd.DataFrame) -> dict[str, tuple[d
         wanted[f"doe-{row['run']}"] = (params_row, child_metrics,
                                        {"doeflow.kind": "doe-point", "doeflow.role": "doe-point"})
     return wanted
-
-
-def _sync_children(tracker, parent, wanted: Mapping[str, tuple[dict, dict, dict]]) -> None:
-    """Make the parent's child runs exactly ``wanted``: a resumed run never logs one twice.
-
-    Children of an earlier attempt are replaced (their parameters may differ), children no
-    longer wanted are deleted.  New children are created last first, so MLflow's default
-    newest-first order lists them in ``wanted``'s order.
-    """
-    existing = tracker.children(parent)
-    for name, run_id in existing.items():
-        if name not in wanted:
-            tracker.delete_run(run_id)
-    for name, (params, metrics, tags) in reversed(list(wanted.items())):
-        run_id = existing.get(name)
-        if run_id is not None:
-            try:
-                tracker.log_params(run_id, params)  # refuses parameters that changed
-            except TrackingError:
-                tracker.delete_run(run_id)
-            else:
-                tracker.log_metrics(run_id, metrics)
-                tracker.set_tags(run_id, tags)
-                continue
-        tracker.child(parent, name, params, metrics, tags)
