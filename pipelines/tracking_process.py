@@ -81,17 +81,21 @@ def _serve(conn, tracking_uri: str, artifact_root: str) -> None:
     _warm(tracking_uri)  # while the study loads and plans; nothing is created before ``check``
     tracker = MlflowTracker(tracking_uri, Path(artifact_root))
     opened: set[str] = set()
+
+    def close_orphans() -> None:
+        """The study's process is gone without stopping us: close the runs it left open."""
+        for run_id in opened:
+            try:
+                tracker.set_tags(run_id, {"doeflow.error": _ORPHAN})
+                tracker.close(run_id, "FAILED")
+            except Exception:  # noqa: BLE001 - nobody is left to tell
+                pass
+
     while True:
         try:
             message = conn.recv()
         except (EOFError, OSError):
-            # The study's process is gone without stopping us: close what it left open.
-            for run_id in opened:
-                try:
-                    tracker.set_tags(run_id, {"doeflow.error": _ORPHAN})
-                    tracker.close(run_id, "FAILED")
-                except Exception:  # noqa: BLE001 - nothing left to tell
-                    pass
+            close_orphans()
             return
         if message is None:
             return
@@ -111,7 +115,8 @@ def _serve(conn, tracking_uri: str, artifact_root: str) -> None:
             reply = (request_id, False, _portable(exc))
         try:
             conn.send(reply)
-        except (BrokenPipeError, OSError):
+        except OSError:  # a broken pipe: the study's process is gone
+            close_orphans()
             return
 
 
@@ -152,7 +157,7 @@ class TrackingProcess:
     # -- the process
 
     def start(self) -> None:
-        """Start the tracking process (it opens the store at once); idempotent."""
+        """Start the tracking process (it imports MLflow at once, and opens nothing); idempotent."""
         if self._process is not None:
             return
         # A new interpreter running this module (not multiprocessing's spawn, which would
