@@ -323,14 +323,20 @@ class StudyRunner:
         records: dict[str, _Persisted] = {design_stage.name: design}
         ran: list[str] = []
         status, error = "FAILED", None
+        prepared = False
         try:
             with executor:
-                for stage in self.stages[1:]:
+                for position, stage in enumerate(self.stages[1:], start=1):
                     if not stage.applies(ctx):
                         continue
                     if ctx.run is None:
                         info = run_info(wait=stage.uses_run)
                         ctx = dataclasses.replace(ctx, run=info)
+                    if ctx.run is not None and not prepared:
+                        prepared = True  # the tracking process is done opening: a core to spare
+                        for later in self.stages[position:]:
+                            if later.applies(ctx):
+                                later.prepare(ctx)
                     keys[stage.name] = self._key(stage, ctx, keys)
                     record = self._load(stage.name, keys[stage.name])
                     if record is None:
@@ -358,6 +364,8 @@ class StudyRunner:
             error = f"{type(exc).__name__}: {exc}"
             raise
         finally:
+            for stage in self.stages:
+                stage.release()
             state.status = status
             state.save(self.state_dir / "state.json")
             if status != "FINISHED":

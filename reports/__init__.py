@@ -17,7 +17,7 @@ import pandas as pd
 
 from doeflow.reports import analytics as _analytics
 from doeflow.reports import figures as _figures
-from doeflow.reports.parallel import build_figures
+from doeflow.reports.parallel import FigureWorkers, build_figures
 from doeflow.results import StudyResults
 
 __all__ = ["write_report", "render_report"]
@@ -93,14 +93,15 @@ def _window(results: Mapping[str, Any]) -> tuple[float, float] | None:
 
 
 def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
-                  problems: list[str] | None = None, workers: int | None = None) -> tuple[str, list[_figures.Figure]]:
+                  problems: list[str] | None = None, workers: int | None = None,
+                  pool: FigureWorkers | None = None) -> tuple[str, list[_figures.Figure]]:
     """The HTML text and the figures, from the results record and the tables in ``folder``.
 
     ``record`` is a :class:`~doeflow.results.StudyResults` (or the content of a
     ``results.json``, read into one); the template and figures read its plain-data view.
     A figure that fails is left out with a visible note (and appended to ``problems``);
     a template that fails gives a plain page with the notes and the figures.  The figures
-    are drawn by ``workers`` processes (see :func:`doeflow.reports.parallel.build_figures`).
+    are drawn by ``pool``, or ``workers`` processes (see :func:`doeflow.reports.parallel.build_figures`).
     """
     from jinja2 import Environment, FileSystemLoader, select_autoescape
 
@@ -112,7 +113,7 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
     tables = {name: _read(folder, f"{name}.csv")
               for name in ("timeseries", "frequency", "design", "holdout", "frequency_family")}
     doe_table = tables["design"]
-    figs = build_figures(FIGURES, results, tables, problems, workers)
+    figs = build_figures(FIGURES, results, tables, problems, workers, pool)
     env = Environment(loader=FileSystemLoader(_TEMPLATES), autoescape=select_autoescape(["html"]))
     env.filters["fmt"] = _fmt
     env.filters["pct"] = _pct
@@ -152,14 +153,15 @@ def _plain_page(results: Mapping[str, Any], figs, problems: list[str], css: str)
 
 
 def write_report(results: StudyResults | Mapping[str, Any], folder: str | Path,
-                 problems: list[str] | None = None, workers: int | None = None) -> Path:
+                 problems: list[str] | None = None, workers: int | None = None,
+                 pool: FigureWorkers | None = None) -> Path:
     """Write ``report.html`` and ``figures/`` into ``folder``; returns the report path.
 
     What had to be left out is appended to ``problems`` (and shown in the report).
     """
     folder = Path(folder)
     problems = problems if problems is not None else []
-    html, figs = render_report(results, folder, problems, workers)
+    html, figs = render_report(results, folder, problems, workers, pool)
     for fig in figs:
         try:
             fig.save(folder / "figures")

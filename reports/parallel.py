@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Mapping
 
-__all__ = ["build_figures", "default_workers"]
+__all__ = ["build_figures", "default_workers", "FigureWorkers"]
 
 #: What forked workers draw from: set just before the pool forks, cleared after.
 _JOB: tuple[Mapping[str, Callable], Mapping[str, Any], Mapping[str, Any]] | None = None
@@ -58,15 +58,81 @@ def _draw_in_pool(builders, results, tables, workers: int) -> dict[str, tuple[st
         _JOB = None
 
 
+def _warm() -> None:
+    """A figure worker's start: matplotlib imported, its fonts loaded, one small figure drawn."""
+    try:
+        from doeflow.reports.figures import _pyplot, _render
+
+        plt = _pyplot()
+        fig, ax = plt.subplots(figsize=(2.0, 1.5))
+        ax.plot([1, 10], [1, 10], label="warm")
+        ax.set_xscale("log")
+        ax.set_xlabel("x [m]")
+        ax.legend(fontsize=7)
+        _render(fig, "warm", "warm")
+    except Exception:  # noqa: BLE001 - a figure that fails later says why
+        pass
+
+
+def _draw_registered(name: str, results, tables) -> tuple[str, Any]:
+    from doeflow.reports import FIGURES
+
+    return _draw(FIGURES, name, results, tables)
+
+
+class FigureWorkers:
+    """Processes that will draw a report's figures, started and warmed up ahead of it.
+
+    A forked worker spends about 0.3 s importing matplotlib and loading its fonts before its
+    first figure.  Started while a core is idle (the study starts them when its MLflow run
+    is open), they are ready when the report is drawn; the results and tables then go to
+    them pickled, and they draw the figures of :data:`doeflow.reports.FIGURES` by name.
+    Use :meth:`start`, and :meth:`close` when done.
+    """
+
+    def __init__(self, pool: ProcessPoolExecutor) -> None:
+        self._pool = pool
+
+    @classmethod
+    def start(cls, workers: int | None = None) -> "FigureWorkers | None":
+        """The workers (one per core by default), or None where they cannot help or start."""
+        workers = default_workers(64) if workers is None else max(1, int(workers))
+        if workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
+            return None
+        try:
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                                       initializer=_warm)
+            pool.submit(int)  # with fork, the first task starts every worker (each warms up first)
+        except (OSError, AssertionError, RuntimeError):  # AssertionError: a daemonic process may not fork
+            return None
+        return cls(pool)
+
+    def draw(self, names, results, tables) -> dict[str, tuple[str, Any]]:
+        futures = {name: self._pool.submit(_draw_registered, name, results, tables) for name in names}
+        return {name: future.result() for name, future in futures.items()}
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def build_figures(builders: Mapping[str, Callable], results: Mapping[str, Any], tables: Mapping[str, Any],
-                  problems: list[str], workers: int | None = None) -> list:
+                  problems: list[str], workers: int | None = None, pool: FigureWorkers | None = None) -> list:
     """Every figure of ``builders`` (in their order); what failed is noted in ``problems``.
 
-    ``workers`` processes draw them (default :func:`default_workers`); 1 draws them here.
+    ``pool``, started ahead (:class:`FigureWorkers`), draws them when ``builders`` are the
+    report's own; else ``workers`` processes forked now (default :func:`default_workers`);
+    1 draws them here.
     """
+    from doeflow.reports import FIGURES
+
     workers = default_workers(len(builders)) if workers is None else max(1, int(workers))
     drawn: dict[str, tuple[str, Any]] = {}
-    if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
+    if pool is not None and all(FIGURES.get(name) is builder for name, builder in builders.items()):
+        try:
+            drawn = pool.draw(list(builders), results, tables)
+        except Exception:  # noqa: BLE001 - the pool is only a speed-up (broken, or a table that will not pickle)
+            drawn = {}
+    elif workers > 1 and "fork" in multiprocessing.get_all_start_methods():
         try:
             drawn = _draw_in_pool(builders, results, tables, workers)
         except (BrokenProcessPool, OSError, AssertionError):

@@ -116,3 +116,36 @@ def test_a_worker_that_dies_costs_no_figure():
     figures = build_figures(builders, {}, {}, problems, workers=2)
     assert [f.name for f in figures] == ["line1", "line3"] and problems == []
     assert all(f.title.endswith(str(parent)) for f in figures)  # drawn again here
+
+
+def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(workdir):
+    from doeflow.pipelines.cli import main
+    from doeflow.reports import FIGURES, render_report
+    from doeflow.reports.parallel import FigureWorkers
+    from doeflow.results import StudyResults
+
+    from .conftest import BRANIN_STUDY, write_study
+
+    assert main(["run", str(write_study(workdir, BRANIN_STUDY)), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "branin"
+    record = StudyResults.read(folder / "results.json")
+    workers = FigureWorkers.start(2)
+    assert workers is not None
+    try:
+        pids = {workers._pool.submit(os.getpid).result() for _ in range(8)}
+        assert pids and os.getpid() not in pids  # started (and warmed up) before any figure
+        _, pooled = render_report(record, folder, [], pool=workers)
+    finally:
+        workers.close()
+    _, here = render_report(record, folder, [], workers=1)
+    assert len(here) >= 5 and {f.name for f in here} <= set(FIGURES)
+    assert [(f.name, f.png) for f in pooled] == [(f.name, f.png) for f in here]
+    assert not [pid for pid in pids if os.path.exists(f"/proc/{pid}") and not _zombie(pid)]
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True

@@ -167,5 +167,15 @@ class Stage:
         """Inputs besides the study and the upstream stages that decide the output."""
         return {}
 
+    def prepare(self, ctx: StageContext) -> None:
+        """Start what :meth:`run` will use and takes long to start (the report's figure workers).
+
+        The runner calls it once, when the run is open (the tracking process has then left
+        the other core idle), for every later stage that applies; :meth:`release` ends it.
+        """
+
+    def release(self) -> None:
+        """End what :meth:`prepare` started (the runner calls it when the study ends, however it ends)."""
+
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError
