@@ -146,6 +146,32 @@ def test_sigterm_closes_the_run_as_killed_through_the_tracking_process(workdir):
     assert not [pid for pid in helpers if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
 
 
+@pytest.mark.slow
+def test_a_tracking_process_that_dies_fails_the_study_in_one_line_and_keeps_its_points(workdir):
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
+    study = write_study(workdir, text)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_TEST_SLEEP="0.05",
+               DOEFLOW_TEST_LOG=str(workdir / "calls.jsonl"))
+    env.pop("MLFLOW_TRACKING_URI", None)
+    process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet",
+                                "--no-report"], cwd=workdir, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True)
+    state = workdir / "doeflow-out" / "branin" / ".doeflow" / "state.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (state.exists() and json.loads(state.read_text()).get("run_id")):
+        time.sleep(0.1)
+    helpers = [pid for pid in _children_of(process.pid)
+               if b"tracking_process" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    assert len(helpers) == 1
+    os.kill(helpers[0], signal.SIGKILL)  # out of memory, say
+    assert process.wait(timeout=120) == 1
+    lines = [line for line in process.stderr.read().splitlines() if line.strip()]
+    assert len(lines) == 1 and "the tracking process ended unexpectedly" in lines[0], lines
+    assert json.loads(state.read_text())["status"] == "FAILED"
+    kept = (state.parent / "points.jsonl").read_text().splitlines()
+    assert kept and all(json.loads(line)["error"] is None for line in kept)
+
+
 def _zombie(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
