@@ -1,8 +1,9 @@
 """Tracking: a small protocol with an MLflow implementation and an in-memory one.
 
 Stages never import mlflow; they talk to a :class:`Tracker`.  The MLflow tracker works on
-explicit run ids through ``MlflowClient`` (child runs carry ``mlflow.parentRunId``), logs
-in batches within MLflow's per-request limits, and creates the store in the driver.
+explicit run ids through ``MlflowClient`` (child runs carry ``mlflow.parentRunId``) and logs
+in batches within MLflow's per-request limits.  A study uses it in its tracking process
+(:mod:`doeflow.pipelines.tracking_process`), the one process that writes to the store.
 
 Default store: ``MLFLOW_TRACKING_URI`` if set, else ``sqlite:///./mlflow.db`` in the
 current folder (MLflow's own default, so ``mlflow ui`` there finds it), with the
