@@ -43,17 +43,15 @@ def _run_parser(sub) -> None:
 
 @command("run")
 def cmd_run(args: argparse.Namespace) -> int:
-    tracker = None
-    if os.name == "posix":
-        from doeflow.pipelines.tracking_process import TrackingProcess
+    from doeflow.pipelines.tracking_process import default_tracker
 
-        # Started first: it imports MLflow (about 2 s) while the study loads and runs.
-        tracker = TrackingProcess(args.tracking_uri)
-        tracker.start()
+    tracker = default_tracker(args.tracking_uri)
+    if hasattr(tracker, "start"):
+        tracker.start()  # first: the tracking process imports MLflow (about 2 s) while the study loads and runs
     try:
         return _run(args, tracker)
     finally:
-        if tracker is not None:
+        if hasattr(tracker, "stop"):
             tracker.stop()
 
 

@@ -33,23 +33,12 @@ from doeflow.pipelines.stages.results import write_results
 from doeflow.pipelines.store import PointStore, RunState, atomic_write
 from doeflow.pipelines.summary import summarize
 from doeflow.pipelines.tracking import RunInfo, flatten, start_study_run
+from doeflow.pipelines.tracking_process import default_tracker
 from doeflow.results import StudyResults
 
 __all__ = ["RunOptions", "StudyOutcome", "StudyRunner", "default_out_dir", "STATE_DIR"]
 
 STATE_DIR = ".doeflow"
-
-
-def _default_tracker(tracking_uri: str | None):
-    """MLflow in a tracking process of its own (see :mod:`doeflow.pipelines.tracking_process`),
-    or in this process where file descriptors cannot be handed to a child (not POSIX)."""
-    if os.name != "posix":
-        from doeflow.pipelines.tracking import MlflowTracker
-
-        return MlflowTracker(tracking_uri)
-    from doeflow.pipelines.tracking_process import TrackingProcess
-
-    return TrackingProcess(tracking_uri)
 
 
 def default_out_dir(study: Study) -> Path:
@@ -130,7 +119,7 @@ class StudyRunner:
         # By default the runner owns its tracker: MLflow in a process of its own, which opens
         # the store and the run while the first stages compute (see tracking_process).
         self._owns_tracker = tracker is None
-        self.tracker = tracker if tracker is not None else _default_tracker(options.tracking_uri)
+        self.tracker = tracker if tracker is not None else default_tracker(options.tracking_uri)
         self.stages: list[Stage] = [cls() for cls in STAGES]
 
     # -- keys and persistence

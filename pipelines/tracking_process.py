@@ -42,7 +42,7 @@ from doeflow.errors import DoeflowError, TrackingError
 from doeflow.pipelines.tracking import (MlflowTracker, RunInfo, check_server, default_tracking_uri, open_study_run,
                                        sync_children)
 
-__all__ = ["TrackingProcess", "PendingRun"]
+__all__ = ["TrackingProcess", "PendingRun", "default_tracker"]
 
 #: The tag a run gets when the study's process died without closing it.
 _ORPHAN = "killed: the study's process ended without closing the run (closed by its tracking process)"
@@ -316,6 +316,12 @@ class TrackingProcess:
     def sync_children(self, parent, wanted):
         """:func:`~doeflow.pipelines.tracking.sync_children` as one request (posted)."""
         self._post("sync_children", parent, dict(wanted))
+
+
+def default_tracker(tracking_uri: str | None = None):
+    """A study's tracker: a :class:`TrackingProcess`, or an in-process :class:`MlflowTracker`
+    where file descriptors cannot be handed to a child (not POSIX)."""
+    return TrackingProcess(tracking_uri) if os.name == "posix" else MlflowTracker(tracking_uri)
 
 
 if __name__ == "__main__":  # the tracking process: python -m doeflow.pipelines.tracking_process FD URI ROOT

@@ -96,7 +96,9 @@ class FigureWorkers:
     @classmethod
     def start(cls, workers: int | None = None) -> "FigureWorkers | None":
         """The workers (one per core by default), or None where they cannot help or start."""
-        workers = default_workers(64) if workers is None else max(1, int(workers))
+        from doeflow.reports import FIGURES
+
+        workers = default_workers(len(FIGURES)) if workers is None else max(1, int(workers))
         if workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
             return None
         try:

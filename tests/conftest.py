@@ -166,6 +166,12 @@ def descendants(pid: int, include_helpers: bool = True) -> list[int]:
     return out
 
 
+def living(pids) -> list[int]:
+    """Those of ``pids`` that are still running (not exited, not zombies)."""
+    table = _process_table()
+    return [pid for pid in pids if table.get(pid, (0, "Z"))[1] != "Z"]
+
+
 @pytest.fixture(scope="session", autouse=True)
 def no_process_outlives_the_tests():
     """Every process a test starts ends with the tests (servers, workers, clusters)."""

@@ -124,7 +124,7 @@ def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(wor
     from doeflow.reports.parallel import FigureWorkers
     from doeflow.results import StudyResults
 
-    from .conftest import BRANIN_STUDY, write_study
+    from .conftest import BRANIN_STUDY, living, write_study
 
     assert main(["run", str(write_study(workdir, BRANIN_STUDY)), "--quiet", "--no-report"]) == 0
     folder = workdir / "doeflow-out" / "branin"
@@ -140,12 +140,4 @@ def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(wor
     _, here = render_report(record, folder, [], workers=1)
     assert len(here) >= 5 and {f.name for f in here} <= set(FIGURES)
     assert [(f.name, f.png) for f in pooled] == [(f.name, f.png) for f in here]
-    assert not [pid for pid in pids if os.path.exists(f"/proc/{pid}") and not _zombie(pid)]
-
-
-def _zombie(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return True
+    assert not living(pids)

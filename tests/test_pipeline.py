@@ -540,7 +540,7 @@ def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
     import socket
     import urllib.request
 
-    from tests.conftest import descendants
+    from tests.conftest import descendants, living
 
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
@@ -572,9 +572,9 @@ def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
         assert process.wait(timeout=30) == 0
         # The server and its workers are gone, and the port is free again.
         deadline = time.time() + 15
-        while time.time() < deadline and any(Path(f"/proc/{pid}").exists() and not _zombie(pid) for pid in server):
+        while time.time() < deadline and living(server):
             time.sleep(0.2)
-        assert not [pid for pid in server if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
+        assert not living(server)
         with socket.socket() as s:
             # SO_REUSEADDR: connections of the /health probe may linger in TIME_WAIT on this
             # port for a minute; a server still listening on it makes the bind fail all the same.
@@ -585,10 +585,3 @@ def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
         if process.poll() is None:
             process.kill()
             process.wait(timeout=30)
-
-
-def _zombie(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return True

@@ -17,31 +17,40 @@ from doeflow.errors import TrackingError
 from doeflow.pipelines.cli import main
 from doeflow.pipelines.tracking_process import TrackingProcess
 
-from .conftest import BRANIN_STUDY, ROOT, write_study
+from .conftest import BRANIN_STUDY, ROOT, descendants, living, write_study
 
 
-def _children_of(pid: int) -> list[int]:
-    """Live (not zombie) processes whose parent is ``pid``."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid and fields[0] != "Z":
-            out.append(int(stat.parent.name))
-    return out
-
-
-def _tracking_children() -> list[int]:
+def _tracking_processes(pid: int) -> list[int]:
+    """Living tracking processes started by ``pid`` (or its children)."""
     pids = []
-    for pid in _children_of(os.getpid()):
+    for child in descendants(pid):
         try:
-            if b"doeflow.pipelines.tracking_process" in Path(f"/proc/{pid}/cmdline").read_bytes():
-                pids.append(pid)
+            if b"doeflow.pipelines.tracking_process" in Path(f"/proc/{child}/cmdline").read_bytes():
+                pids.append(child)
         except OSError:
             pass
     return pids
+
+
+def _tracking_children() -> list[int]:
+    return _tracking_processes(os.getpid())
+
+
+def _slow_study_with_an_open_run(workdir: Path, **popen) -> tuple[subprocess.Popen, Path]:
+    """``doeflow run`` on a Branin study of 0.05 s a point, once its run's id is in the state."""
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
+    study = write_study(workdir, text)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_TEST_SLEEP="0.05",
+               DOEFLOW_TEST_LOG=str(workdir / "calls.jsonl"))
+    env.pop("MLFLOW_TRACKING_URI", None)
+    process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet",
+                                "--no-report"], cwd=workdir, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True, **popen)
+    state = workdir / "doeflow-out" / "branin" / ".doeflow" / "state.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (state.exists() and json.loads(state.read_text()).get("run_id")):
+        time.sleep(0.1)
+    return process, state
 
 
 def test_calls_and_errors_cross_the_process(tmp_path):
@@ -123,19 +132,8 @@ def test_the_driver_never_imports_mlflow(workdir):
 
 @pytest.mark.slow
 def test_sigterm_closes_the_run_as_killed_through_the_tracking_process(workdir):
-    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
-    study = write_study(workdir, text)
-    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_TEST_SLEEP="0.05",
-               DOEFLOW_TEST_LOG=str(workdir / "calls.jsonl"))
-    env.pop("MLFLOW_TRACKING_URI", None)
-    process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet",
-                                "--no-report"], cwd=workdir, env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True, start_new_session=True)
-    state = workdir / "doeflow-out" / "branin" / ".doeflow" / "state.json"
-    deadline = time.time() + 120
-    while time.time() < deadline and not (state.exists() and json.loads(state.read_text()).get("run_id")):
-        time.sleep(0.1)
-    helpers = _children_of(process.pid)
+    process, state = _slow_study_with_an_open_run(workdir, start_new_session=True)
+    helpers = _tracking_processes(process.pid)
     assert helpers, "the tracking process runs beside the study"
     os.killpg(process.pid, signal.SIGTERM)  # the whole group, as a terminal or a scheduler does
     assert process.wait(timeout=120) == 130
@@ -143,25 +141,13 @@ def test_sigterm_closes_the_run_as_killed_through_the_tracking_process(workdir):
     run_id = json.loads(state.read_text())["run_id"]
     run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(run_id)
     assert run.info.status == "KILLED" and "interrupted" in run.data.tags["doeflow.error"]
-    assert not [pid for pid in helpers if Path(f"/proc/{pid}").exists() and not _zombie(pid)]
+    assert not living(helpers)
 
 
 @pytest.mark.slow
 def test_a_tracking_process_that_dies_fails_the_study_in_one_line_and_keeps_its_points(workdir):
-    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
-    study = write_study(workdir, text)
-    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_TEST_SLEEP="0.05",
-               DOEFLOW_TEST_LOG=str(workdir / "calls.jsonl"))
-    env.pop("MLFLOW_TRACKING_URI", None)
-    process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet",
-                                "--no-report"], cwd=workdir, env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True)
-    state = workdir / "doeflow-out" / "branin" / ".doeflow" / "state.json"
-    deadline = time.time() + 120
-    while time.time() < deadline and not (state.exists() and json.loads(state.read_text()).get("run_id")):
-        time.sleep(0.1)
-    helpers = [pid for pid in _children_of(process.pid)
-               if b"tracking_process" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    process, state = _slow_study_with_an_open_run(workdir)
+    helpers = _tracking_processes(process.pid)
     assert len(helpers) == 1
     os.kill(helpers[0], signal.SIGKILL)  # out of memory, say
     assert process.wait(timeout=120) == 1
@@ -170,10 +156,3 @@ def test_a_tracking_process_that_dies_fails_the_study_in_one_line_and_keeps_its_
     assert json.loads(state.read_text())["status"] == "FAILED"
     kept = (state.parent / "points.jsonl").read_text().splitlines()
     assert kept and all(json.loads(line)["error"] is None for line in kept)
-
-
-def _zombie(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return True
