@@ -22,24 +22,29 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
-import gc, json, sys, time, tomllib
+import json, sys, time, tomllib
 from pathlib import Path
 t0 = time.perf_counter()
-from doeflow.pipelines.cli import main
-import doeflow.pipelines.config, doeflow.pipelines.study  # what `doeflow run` imports first
+import doeflow.pipelines.config, doeflow.pipelines.study  # what `doeflow run` imports
 imported = time.perf_counter() - t0
-if main(["run", sys.argv[1], "--quiet"]) != 0:
-    raise SystemExit(1)
-name = tomllib.loads(Path(sys.argv[1]).read_text())["study"]["name"]
-results = json.loads((Path("doeflow-out") / name / "results.json").read_text())
-print(json.dumps({"stages": {"import": imported, **results["timings"]}, "n_doe": results["doe"]["n"]}))
+print(json.dumps({"import": imported}))
+"""
+
+# Exactly the console script: `doeflow run` starts its tracking process before it imports
+# the study's modules (the two then load at once).
+_STUDY = r"""
+import sys
+from doeflow.pipelines.cli import console
+sys.argv = ["doeflow", "run", sys.argv[1], "--quiet"]
+code = console()
 sys.stdout.flush()
-gc.freeze()  # as the doeflow console script exits
+raise SystemExit(code)
 """
 
 
@@ -48,15 +53,20 @@ def run_cold(study: Path, cache: str) -> dict:
         env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_CACHE_DIR=cache)
         env.pop("MLFLOW_TRACKING_URI", None)
         start = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", _CHILD, str(study)], cwd=folder, env=env,
+        done = subprocess.run([sys.executable, "-c", _STUDY, str(study)], cwd=folder, env=env,
                               capture_output=True, text=True, check=False)
         total = time.perf_counter() - start
-    if done.returncode != 0:
-        raise SystemExit(f"study {study.name} failed:\n{done.stderr}")
-    data = json.loads(done.stdout.strip().splitlines()[-1])
+        if done.returncode != 0:
+            raise SystemExit(f"study {study.name} failed:\n{done.stderr}")
+        name = tomllib.loads(study.read_text())["study"]["name"]
+        results = json.loads((Path(folder) / "doeflow-out" / name / "results.json").read_text())
+        # The imports on their own, in a process of their own (the study's overlap its tracking process's).
+        imports = subprocess.run([sys.executable, "-c", _CHILD], cwd=folder, env=env,
+                                 capture_output=True, text=True, check=True)
+    timings = {**json.loads(imports.stdout.strip().splitlines()[-1]), **results["timings"]}
     order = ["import", "doe", "simulate", "fit", "optimise", "sweep", "confirm", "track", "report"]
-    stages = {name: round(data["stages"].get(name, 0.0), 3) for name in order}
-    return {"total_s": round(total, 2), "stages": stages, "doe_points": data["n_doe"]}
+    stages = {name: round(timings.get(name, 0.0), 3) for name in order}
+    return {"total_s": round(total, 2), "stages": stages, "doe_points": results["doe"]["n"]}
 
 
 def main() -> None:

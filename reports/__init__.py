@@ -86,6 +86,15 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None
     "residuals": lambda r, t: _analytics.residuals(r.get("surrogates", {})),
 }
 
+#: Each figure's drawing time on the flagship study, in seconds (one core): the figure
+#: workers take the heaviest first, so the last figure to start is a short one and no core
+#: waits long for another at the end.  A figure not listed counts as the lightest.
+FIGURE_COST: dict[str, float] = {
+    "interactions": 0.50, "main_effects": 0.42, "residuals": 0.41, "frequency_responses": 0.36,
+    "frequency_family": 0.36, "parity": 0.32, "effects_pareto": 0.28, "contours": 0.21,
+    "time_histories": 0.21, "adaptive_history": 0.15, "pareto": 0.12, "refinement": 0.08,
+}
+
 
 def _window(results: Mapping[str, Any]) -> tuple[float, float] | None:
     start = float((results.get("simulator", {}).get("road") or {}).get("start", 0.0) or 0.0)

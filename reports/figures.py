@@ -59,6 +59,9 @@ def _render(fig, name: str, title: str) -> Figure:
     plt = _pyplot()
     buffer = io.BytesIO()
     fig.tight_layout()
+    # tight_layout leaves a placeholder layout engine, for which savefig lays the figure out
+    # once more without drawing it: a sixth of a figure's time, for the same pixels.
+    fig.set_layout_engine(None)
     fig.savefig(buffer, format="png")
     plt.close(fig)
     return Figure(name, title, buffer.getvalue())
@@ -82,6 +85,15 @@ def _gain_unit(unit: str | None) -> str:
     if not unit:
         return ""
     return "1/s^2" if unit in ("m/s^2", "m/s²") else f"{unit}/m"
+
+
+def _minor_ticks_2_5(ax) -> None:
+    """Minor ticks of a log-log plot at 2 and 5 of each decade (not 2..9): as readable, and a
+    third of the tick artists, which are most of such a figure's drawing time."""
+    from matplotlib.ticker import LogLocator
+
+    ax.xaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+    ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
 
 
 def _ordered(table: pd.DataFrame, order) -> list[str]:
@@ -118,6 +130,7 @@ def frequency_responses(table: pd.DataFrame, order=(), units: Mapping[str, str] 
         for design in names:
             part = table[table["design"] == design]
             ax.loglog(part["frequency_hz"], part[gain], label=design, **styles[design])
+        _minor_ticks_2_5(ax)
         out = gain[: -len("_gain")]
         unit = _gain_unit(units.get(f"rms_{out}") or units.get(out))
         ax.set_ylabel(f"|{out} / road| [{unit}]" if unit else f"|{out} / road|")
@@ -144,6 +157,7 @@ def frequency_family(table: pd.DataFrame, units: Mapping[str, str] | None = None
             part = table[table["value"] == value]
             ax.loglog(part["frequency_hz"], part[gain], color=cmap(i / max(len(values) - 1, 1)), lw=1.2,
                       label=f"{factor} = {value:.4g}" + (f" {unit}" if unit else ""))
+        _minor_ticks_2_5(ax)
         out = gain[: -len("_gain")]
         gunit = _gain_unit(units.get(f"rms_{out}") or units.get(out))
         ax.set_ylabel(f"|{out} / road| [{gunit}]" if gunit else f"|{out} / road|")

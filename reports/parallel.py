@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Mapping
 
-__all__ = ["build_figures", "default_workers", "FigureWorkers"]
+__all__ = ["build_figures", "default_workers", "heaviest_first", "FigureWorkers"]
 
 #: What forked workers draw from: set just before the pool forks, cleared after.
 _JOB: tuple[Mapping[str, Callable], Mapping[str, Any], Mapping[str, Any]] | None = None
@@ -46,20 +46,37 @@ def _draw_inherited(name: str) -> tuple[str, Any]:
     return _draw(builders, name, results, tables)
 
 
+def heaviest_first(names) -> list[str]:
+    """``names`` in the order workers should take them (:data:`doeflow.reports.FIGURE_COST`,
+    largest first; ties and unlisted figures keep their order, unlisted last)."""
+    from doeflow.reports import FIGURE_COST
+
+    return sorted(names, key=lambda name: -FIGURE_COST.get(name, 0.0))
+
+
 def _draw_in_pool(builders, results, tables, workers: int) -> dict[str, tuple[str, Any]]:
     global _JOB
     _JOB = (builders, results, tables)
     try:
         context = multiprocessing.get_context("fork")
         with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            futures = {name: pool.submit(_draw_inherited, name) for name in builders}
+            futures = {name: pool.submit(_draw_inherited, name) for name in heaviest_first(builders)}
             return {name: future.result() for name, future in futures.items()}
     finally:
         _JOB = None
 
 
 def _warm() -> None:
-    """A figure worker's start: matplotlib imported, its fonts loaded, one small figure drawn."""
+    """A figure worker's start: matplotlib imported, its fonts loaded, one small figure drawn.
+
+    The worker runs at a lower priority (``DOEFLOW_REPORT_NICE``, default 5 more than the
+    study's): it warms up while the study still optimises, and must not slow that down.
+    When the report is drawn the study's process only waits for it.
+    """
+    try:
+        os.nice(int(os.environ.get("DOEFLOW_REPORT_NICE", "5")))
+    except (OSError, ValueError):
+        pass
     try:
         from doeflow.reports.figures import _pyplot, _render
 
@@ -110,7 +127,7 @@ class FigureWorkers:
         return cls(pool)
 
     def draw(self, names, results, tables) -> dict[str, tuple[str, Any]]:
-        futures = {name: self._pool.submit(_draw_registered, name, results, tables) for name in names}
+        futures = {name: self._pool.submit(_draw_registered, name, results, tables) for name in heaviest_first(names)}
         return {name: future.result() for name, future in futures.items()}
 
     def close(self) -> None:

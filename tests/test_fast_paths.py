@@ -134,6 +134,8 @@ def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(wor
     try:
         pids = {workers._pool.submit(os.getpid).result() for _ in range(8)}
         assert pids and os.getpid() not in pids  # started (and warmed up) before any figure
+        # Below the study's priority, so their warm-up never slows the study's own stages.
+        assert {os.getpriority(os.PRIO_PROCESS, pid) for pid in pids} == {min(os.getpriority(os.PRIO_PROCESS, 0) + 5, 19)}
         _, pooled = render_report(record, folder, [], pool=workers)
     finally:
         workers.close()
@@ -141,3 +143,14 @@ def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(wor
     assert len(here) >= 5 and {f.name for f in here} <= set(FIGURES)
     assert [(f.name, f.png) for f in pooled] == [(f.name, f.png) for f in here]
     assert not living(pids)
+
+
+def test_workers_take_the_heaviest_figures_first():
+    from doeflow.reports import FIGURE_COST, FIGURES
+    from doeflow.reports.parallel import heaviest_first
+
+    order = heaviest_first([*FIGURES, "a-plugin-figure"])
+    costs = [FIGURE_COST[name] for name in order[:-1]]
+    assert costs == sorted(costs, reverse=True) and set(order) == {*FIGURES, "a-plugin-figure"}
+    assert order[0] != next(iter(FIGURES)) and order[-1] == "a-plugin-figure"  # unlisted: lightest
+    assert set(FIGURE_COST) == set(FIGURES)  # every figure of the report has a cost
