@@ -326,6 +326,7 @@ class StudyRunner:
                         for later in self.stages[position:]:
                             if later.applies(ctx):
                                 later.prepare(ctx)
+                        self._ahead(ctx, records, position)
                     keys[stage.name] = self._key(stage, ctx, keys)
                     record = self._load(stage.name, keys[stage.name])
                     if record is None:
@@ -333,6 +334,8 @@ class StudyRunner:
                         self._save(stage.name, record)
                         ran.append(stage.name)
                     records[stage.name] = record
+                    if prepared:
+                        self._ahead(ctx, records, position + 1)
             info = run_info(wait=True)
             flush = getattr(self.tracker, "flush", None)
             if flush is not None:  # what the tracking process was asked without waiting is done
@@ -366,6 +369,13 @@ class StudyRunner:
                 except DoeflowError:
                     pass  # the store itself may be what failed; the state file says FAILED
         return self._outcome(results, info, records, tuple(ran))
+
+    def _ahead(self, ctx: StageContext, records: dict[str, _Persisted], position: int) -> None:
+        """:meth:`Stage.ahead` of the stages from ``position`` on, with the outputs so far."""
+        outputs = {name: record.output for name, record in records.items()}
+        for later in self.stages[position:]:
+            if later.applies(ctx):
+                later.ahead(ctx, outputs)
 
     def _inputs(self, stage: Stage, records: dict[str, _Persisted]) -> dict[str, Any]:
         inputs: dict[str, Any] = {name: (records[name].output if name in records else None) for name in stage.requires}

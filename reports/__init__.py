@@ -17,7 +17,7 @@ import pandas as pd
 
 from doeflow.reports import analytics as _analytics
 from doeflow.reports import figures as _figures
-from doeflow.reports.parallel import FigureWorkers, build_figures
+from doeflow.reports.parallel import TABLE_NAMES, FigureWorkers, build_figures
 from doeflow.results import StudyResults
 
 __all__ = ["write_report", "render_report"]
@@ -95,6 +95,19 @@ FIGURE_COST: dict[str, float] = {
     "time_histories": 0.21, "adaptive_history": 0.15, "pareto": 0.12, "refinement": 0.08,
 }
 
+#: What the figures that can be drawn ahead of the report read: ``(results keys, tables)``.
+#: A study that has these parts before its results are complete (the DOE table after its
+#: simulation, the surrogates' diagnostics after the fit) lets :class:`FigureWorkers` draw
+#: those figures while it optimises; the report uses such a figure only when the final
+#: results hold the same parts, and draws it again otherwise.
+FIGURE_INPUTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "main_effects": (("factors", "responses"), ("design",)),
+    "interactions": (("factors", "responses"), ("design",)),
+    "effects_pareto": (("surrogates",), ()),
+    "residuals": (("surrogates",), ()),
+    "parity": (("surrogates", "simulator", "factors"), ()),
+}
+
 
 def _window(results: Mapping[str, Any]) -> tuple[float, float] | None:
     start = float((results.get("simulator", {}).get("road") or {}).get("start", 0.0) or 0.0)
@@ -120,7 +133,7 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
     problems = problems if problems is not None else []
 
     tables = {name: _read(folder, f"{name}.csv")
-              for name in ("timeseries", "frequency", "design", "holdout", "frequency_family")}
+              for name in TABLE_NAMES}
     doe_table = tables["design"]
     figs = build_figures(FIGURES, results, tables, problems, workers, pool)
     env = Environment(loader=FileSystemLoader(_TEMPLATES), autoescape=select_autoescape(["html"]))

@@ -27,11 +27,19 @@ def _levels(values: pd.Series, n_bins: int = 3) -> pd.Series:
     return pd.Series(centres[np.clip(np.searchsorted(edges, values, side="right") - 1, 0, n_bins - 1)], index=values.index)
 
 
+def _succeeded(doe: pd.DataFrame) -> pd.DataFrame:
+    """The runs without an error (an empty ``error`` column reads back as NaN)."""
+    if "error" not in doe:
+        return doe
+    error = doe["error"]
+    return doe[error.isna() | (error.astype(str) == "")]
+
+
 def main_effects(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses: Sequence[str]) -> Figure | None:
     """Mean response per factor level (Taguchi style), natural units, one row per response."""
     if doe is None or not factors or not responses:
         return None
-    ok = doe[doe["error"].fillna("") == ""] if "error" in doe else doe
+    ok = _succeeded(doe)
     names = [f for f in factors if f in ok]
     responses = [r for r in responses if r in ok]
     if not names or not responses or len(ok) < 3:
@@ -65,7 +73,7 @@ def interactions(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses
     (parallel lines: no interaction), for every pair of factors, one row per response."""
     if doe is None or not factors or not responses:
         return None
-    ok = doe[doe["error"].fillna("") == ""] if "error" in doe else doe
+    ok = _succeeded(doe)
     names = [f for f in factors if f in ok]
     responses = [r for r in responses if r in ok][:3]
     pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]][:6]

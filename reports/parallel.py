@@ -10,13 +10,17 @@ PNGs are the same either way.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Mapping
 
-__all__ = ["build_figures", "default_workers", "heaviest_first", "FigureWorkers"]
+__all__ = ["TABLE_NAMES", "build_figures", "default_workers", "heaviest_first", "FigureWorkers"]
+
+#: The tables a figure may read (``tables[name]``: ``NAME.csv`` beside results.json, or None).
+TABLE_NAMES = ("timeseries", "frequency", "design", "holdout", "frequency_family")
 
 #: What forked workers draw from: set just before the pool forks, cleared after.
 _JOB: tuple[Mapping[str, Callable], Mapping[str, Any], Mapping[str, Any]] | None = None
@@ -97,6 +101,14 @@ def _draw_registered(name: str, results, tables) -> tuple[str, Any]:
     return _draw(FIGURES, name, results, tables)
 
 
+def _signature(results: Mapping[str, Any], keys) -> str:
+    return json.dumps({key: results.get(key) for key in keys}, sort_keys=True, default=str)
+
+
+def _same_tables(drawn_from: Mapping[str, Any], tables: Mapping[str, Any]) -> bool:
+    return all(tables.get(name) is not None and tables[name].equals(table) for name, table in drawn_from.items())
+
+
 class FigureWorkers:
     """Processes that will draw a report's figures, started and warmed up ahead of it.
 
@@ -109,6 +121,9 @@ class FigureWorkers:
 
     def __init__(self, pool: ProcessPoolExecutor) -> None:
         self._pool = pool
+        self._ahead: dict[str, tuple[str, dict[str, Any], Future]] = {}
+        #: The figures :meth:`draw` took from :meth:`draw_ahead` (their inputs had not changed).
+        self.reused: set[str] = set()
 
     @classmethod
     def start(cls, workers: int | None = None) -> "FigureWorkers | None":
@@ -126,9 +141,51 @@ class FigureWorkers:
             return None
         return cls(pool)
 
+    def draw_ahead(self, results: Mapping[str, Any], tables: Mapping[str, Any]) -> list[str]:
+        """Start drawing the figures of :data:`doeflow.reports.FIGURE_INPUTS` whose inputs
+        ``results`` (plain data, a part of the final results) and ``tables`` already hold.
+
+        Returns the names started now.  The workers run below the study's priority, so this
+        takes only a core the study leaves idle.
+        """
+        from doeflow.reports import FIGURE_INPUTS
+
+        started = []
+        for name in heaviest_first(FIGURE_INPUTS):
+            keys, table_names = FIGURE_INPUTS[name]
+            if name in self._ahead or not all(k in results for k in keys) or not all(t in tables for t in table_names):
+                continue
+            part = json.loads(_signature(results, keys))  # plain data, as read from results.json
+            drawn_from = {t: tables[t] for t in table_names}
+            future = self._pool.submit(_draw_registered, name, part, {t: drawn_from.get(t) for t in TABLE_NAMES})
+            self._ahead[name] = (_signature(part, keys), drawn_from, future)
+            started.append(name)
+        return started
+
+    def _early(self, name: str, results, tables) -> Future | None:
+        """The figure drawn ahead, if its inputs are those of the final results and tables."""
+        from doeflow.reports import FIGURE_INPUTS
+
+        if name not in self._ahead:
+            return None
+        signature, drawn_from, future = self._ahead[name]
+        same = signature == _signature(results, FIGURE_INPUTS[name][0]) and _same_tables(drawn_from, tables)
+        return future if same else None
+
     def draw(self, names, results, tables) -> dict[str, tuple[str, Any]]:
-        futures = {name: self._pool.submit(_draw_registered, name, results, tables) for name in heaviest_first(names)}
-        return {name: future.result() for name, future in futures.items()}
+        futures = {}
+        for name in heaviest_first(names):
+            early = self._early(name, results, tables)
+            futures[name] = (early if early is not None else self._pool.submit(_draw_registered, name, results, tables),
+                             early is not None)
+        drawn = {}
+        for name, (future, early) in futures.items():
+            drawn[name] = future.result()
+            if early and drawn[name][0] == "ok" and drawn[name][1] is not None:
+                self.reused.add(name)
+            elif early:  # failed or empty from a part of the inputs: drawn from the whole
+                drawn[name] = self._pool.submit(_draw_registered, name, results, tables).result()
+        return drawn
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

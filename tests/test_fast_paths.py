@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import sqlite3
 
+import pandas as pd
 import pytest
 
 from doeflow.pipelines import store_template
@@ -154,3 +155,51 @@ def test_workers_take_the_heaviest_figures_first():
     assert costs == sorted(costs, reverse=True) and set(order) == {*FIGURES, "a-plugin-figure"}
     assert order[0] != next(iter(FIGURES)) and order[-1] == "a-plugin-figure"  # unlisted: lightest
     assert set(FIGURE_COST) == set(FIGURES)  # every figure of the report has a cost
+
+
+def test_figures_drawn_ahead_by_a_study_are_the_ones_its_report_would_draw(workdir, monkeypatch):
+    from doeflow.pipelines.config import load_study
+    from doeflow.pipelines.study import RunOptions, StudyRunner
+    from doeflow.reports import FIGURE_INPUTS, render_report
+    from doeflow.results import StudyResults
+
+    from .conftest import BRANIN_STUDY, write_study
+
+    monkeypatch.setenv("DOEFLOW_REPORT_WORKERS", "2")  # figure workers even on one core
+    runner = StudyRunner(load_study(write_study(workdir, BRANIN_STUDY)), RunOptions(quiet=True))
+    runner.run()
+    report = next(stage for stage in runner.stages if stage.name == "report")
+    # Every figure that can be drawn from the DOE and the fit alone was, and was used.
+    assert report.drawn_ahead == set(FIGURE_INPUTS)
+    folder = workdir / "doeflow-out" / "branin"
+    _, here = render_report(StudyResults.read(folder / "results.json"), folder, [], workers=1)
+    assert {f.name: f.png for f in here if f.name in FIGURE_INPUTS} == {
+        name: (folder / "figures" / f"{name}.png").read_bytes() for name in FIGURE_INPUTS}
+
+
+def test_a_figure_drawn_ahead_from_other_inputs_is_drawn_again(workdir):
+    from doeflow.pipelines.cli import main
+    from doeflow.reports import render_report
+    from doeflow.reports.parallel import FigureWorkers
+    from doeflow.results import StudyResults
+
+    from .conftest import BRANIN_STUDY, write_study
+
+    assert main(["run", str(write_study(workdir, BRANIN_STUDY)), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "branin"
+    record = StudyResults.read(folder / "results.json")
+    final = record.to_dict()
+    design = pd.read_csv(folder / "design.csv")
+    workers = FigureWorkers.start(2)
+    assert workers is not None
+    try:
+        changed = design.assign(branin=design["branin"] * 2.0)  # another DOE table
+        assert set(workers.draw_ahead({"factors": final["factors"], "responses": final["responses"],
+                                       "surrogates": final["surrogates"]}, {"design": changed})) == {
+            "main_effects", "interactions", "effects_pareto", "residuals"}  # parity also needs "simulator"
+        _, pooled = render_report(record, folder, [], pool=workers)
+    finally:
+        workers.close()
+    assert workers.reused == {"effects_pareto", "residuals"}  # same inputs; the DOE's figures were redrawn
+    _, here = render_report(record, folder, [], workers=1)
+    assert [(f.name, f.png) for f in pooled] == [(f.name, f.png) for f in here]

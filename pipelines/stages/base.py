@@ -174,6 +174,10 @@ class Stage:
         the other core idle), for every later stage that applies; :meth:`release` ends it.
         """
 
+    def ahead(self, ctx: StageContext, outputs: Mapping[str, Any]) -> None:
+        """Start work on the outputs of the stages done so far (the report draws the figures
+        whose inputs are complete): called after :meth:`prepare`, then after every stage."""
+
     def release(self) -> None:
         """End what :meth:`prepare` started (the runner calls it when the study ends, however it ends)."""
 

@@ -26,6 +26,10 @@ class ReportStage(Stage):
 
     def __init__(self) -> None:
         self._workers = None  # figure workers started ahead (prepare), or None
+        self._part: dict[str, Any] = {}  # the parts of the results known so far (ahead)
+        self._tables: dict[str, Any] = {}
+        #: The figures of the last report that were drawn ahead and used as they were.
+        self.drawn_ahead: frozenset[str] = frozenset()
 
     def applies(self, ctx: StageContext) -> bool:
         return bool(ctx.options.report)
@@ -36,9 +40,33 @@ class ReportStage(Stage):
         if self._workers is None:
             self._workers = FigureWorkers.start()
 
+    def ahead(self, ctx: StageContext, outputs: Mapping[str, Any]) -> None:
+        """The DOE's figures once it is simulated, the surrogates' once they are fitted: drawn
+        from the same plain data the results stage will write (the report checks it is)."""
+        if self._workers is None:
+            return
+        import io
+
+        import pandas as pd
+
+        from doeflow.pipelines.stages.results import design_csv, simulator_record
+
+        simulated, fitted = outputs.get("simulate"), outputs.get("fit")
+        try:
+            if simulated is not None and "design" not in self._tables:
+                self._part.update(factors=ctx.space.to_dict(), responses=list(ctx.study.responses))
+                self._tables["design"] = pd.read_csv(io.StringIO(design_csv(simulated)))  # as the report reads it
+            if fitted is not None and "surrogates" not in self._part:
+                self._part.update(surrogates=fitted.diagnostics, simulator=simulator_record(ctx))
+            self._workers.draw_ahead(self._part, self._tables)
+        except Exception:  # noqa: BLE001 - only a head start: the report draws what is missing
+            pass
+
     def release(self) -> None:
         workers, self._workers = self._workers, None
+        self._part, self._tables = {}, {}
         if workers is not None:
+            self.drawn_ahead = frozenset(workers.reused)
             workers.close()
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> ReportOutput:

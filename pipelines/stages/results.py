@@ -13,7 +13,7 @@ from doeflow.pipelines.store import atomic_write
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.results import StudyResults
 
-__all__ = ["ResultsOutput", "ResultsStage", "write_results"]
+__all__ = ["ResultsOutput", "ResultsStage", "design_csv", "simulator_record", "write_results"]
 
 #: Stages whose outputs carry warnings, in the order they are reported.
 _WARNING_STAGES = ("simulate", "fit", "optimise", "adaptive", "direct", "sweep", "compare", "verification", "analysis")
@@ -23,6 +23,19 @@ _WARNING_STAGES = ("simulate", "fit", "optimise", "adaptive", "direct", "sweep",
 class ResultsOutput:
     results: StudyResults
     files: tuple[str, ...]
+
+
+def simulator_record(ctx: StageContext) -> dict[str, Any]:
+    """``results.json`` ``simulator``: its settings, fixed values, defaults and units."""
+    return {**ctx.simulator.settings(), "fixed_params": dict(ctx.fixed),
+            "parameters": {n: s.default for n, s in ctx.simulator.parameters.items()},
+            "parameter_units": {n: s.unit for n, s in ctx.simulator.parameters.items() if s.unit},
+            "metric_units": dict(getattr(ctx.simulator, "metric_units", {}))}
+
+
+def design_csv(simulated) -> str:
+    """``design.csv``: the DOE's points, metrics and errors, with a run number."""
+    return simulated.doe.table(run_column=True).to_csv(index=False)
 
 
 def write_results(out_dir: Path, results: StudyResults) -> Path:
@@ -64,10 +77,7 @@ class ResultsStage(Stage):
             study={"name": study.name, "description": study.study.description, "seed": study.study.seed,
                    "file": study.path, "digest": study.digest, "doeflow_version": __version__},
             mlflow={"tracking_uri": info.tracking_uri, "experiment_id": info.experiment_id, "run_id": info.run_id},
-            simulator={**ctx.simulator.settings(), "fixed_params": dict(ctx.fixed),
-                       "parameters": {n: s.default for n, s in ctx.simulator.parameters.items()},
-                       "parameter_units": {n: s.unit for n, s in ctx.simulator.parameters.items() if s.unit},
-                       "metric_units": dict(getattr(ctx.simulator, "metric_units", {}))},
+            simulator=simulator_record(ctx),
             factors=ctx.space.to_dict(),
             doe={**design.settings, "n": design.n_runs, "n_failed": sim.doe.n_failed,
                  "diagnostics": design.diagnostics(study.surrogate_model()).to_dict()},
@@ -97,7 +107,7 @@ class ResultsStage(Stage):
         results = StudyResults.from_dict(results.to_dict())
         out = ctx.out_dir
         files = ["design.csv"]
-        atomic_write(out / "design.csv", sim.doe.table(run_column=True).to_csv(index=False))
+        atomic_write(out / "design.csv", design_csv(sim))
         if sim.holdout is not None:
             atomic_write(out / "holdout.csv", sim.holdout.table().to_csv(index=False))
             files.append("holdout.csv")
