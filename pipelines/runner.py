@@ -312,7 +312,7 @@ class StudyRunner:
         records: dict[str, _Persisted] = {design_stage.name: design}
         ran: list[str] = []
         status, error = "FAILED", None
-        prepared = False
+        prepared: set[str] = set()
         try:
             with executor:
                 for position, stage in enumerate(self.stages[1:], start=1):
@@ -321,12 +321,8 @@ class StudyRunner:
                     if ctx.run is None:
                         info = run_info(wait=stage.uses_run)
                         ctx = dataclasses.replace(ctx, run=info)
-                    if ctx.run is not None and not prepared:
-                        prepared = True  # the tracking process is done opening: a core to spare
-                        for later in self.stages[position:]:
-                            if later.applies(ctx):
-                                later.prepare(ctx)
-                        self._ahead(ctx, records, position)
+                    if ctx.run is not None:  # the tracking process is done opening: a core to spare
+                        self._prepare_stages(ctx, records, position, prepared)
                     keys[stage.name] = self._key(stage, ctx, keys)
                     record = self._load(stage.name, keys[stage.name])
                     if record is None:
@@ -334,8 +330,7 @@ class StudyRunner:
                         self._save(stage.name, record)
                         ran.append(stage.name)
                     records[stage.name] = record
-                    if prepared:
-                        self._ahead(ctx, records, position + 1)
+                    self._prepare_stages(ctx, records, position + 1, prepared, after=stage.name)
             info = run_info(wait=True)
             flush = getattr(self.tracker, "flush", None)
             if flush is not None:  # what the tracking process was asked without waiting is done
@@ -370,12 +365,22 @@ class StudyRunner:
                     pass  # the store itself may be what failed; the state file says FAILED
         return self._outcome(results, info, records, tuple(ran))
 
-    def _ahead(self, ctx: StageContext, records: dict[str, _Persisted], position: int) -> None:
-        """:meth:`Stage.ahead` of the stages from ``position`` on, with the outputs so far."""
+    def _prepare_stages(self, ctx: StageContext, records: dict[str, _Persisted], position: int,
+                        prepared: set[str], after: str | None = None) -> None:
+        """:meth:`Stage.prepare` the stages from ``position`` on (all of them, or with ``after``
+        those whose :attr:`Stage.prepare_after` it is), then :meth:`Stage.ahead` the prepared
+        ones with the outputs so far."""
+        later = [stage for stage in self.stages[position:] if stage.applies(ctx)]
+        new = [stage for stage in later if stage.name not in prepared and (after is None or stage.prepare_after == after)]
+        for stage in new:
+            prepared.add(stage.name)
+            stage.prepare(ctx)
+        if after is None and not new:
+            return  # nothing new since the last stage
         outputs = {name: record.output for name, record in records.items()}
-        for later in self.stages[position:]:
-            if later.applies(ctx):
-                later.ahead(ctx, outputs)
+        for stage in later:
+            if stage.name in prepared:
+                stage.ahead(ctx, outputs)
 
     def _inputs(self, stage: Stage, records: dict[str, _Persisted]) -> dict[str, Any]:
         inputs: dict[str, Any] = {name: (records[name].output if name in records else None) for name in stage.requires}

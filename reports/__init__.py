@@ -17,7 +17,8 @@ import pandas as pd
 
 from doeflow.reports import analytics as _analytics
 from doeflow.reports import figures as _figures
-from doeflow.reports.parallel import TABLE_NAMES, FigureWorkers, build_figures
+from doeflow.reports.parallel import TABLE_NAMES, build_figures
+from doeflow.reports.workers import FigureWorkers
 from doeflow.results import StudyResults
 
 __all__ = ["write_report", "render_report"]

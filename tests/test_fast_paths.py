@@ -122,7 +122,7 @@ def test_a_worker_that_dies_costs_no_figure():
 def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(workdir):
     from doeflow.pipelines.cli import main
     from doeflow.reports import FIGURES, render_report
-    from doeflow.reports.parallel import FigureWorkers
+    from doeflow.reports.workers import FigureWorkers
     from doeflow.results import StudyResults
 
     from .conftest import BRANIN_STUDY, living, write_study
@@ -133,10 +133,10 @@ def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(wor
     workers = FigureWorkers.start(2)
     assert workers is not None
     try:
-        pids = {workers._pool.submit(os.getpid).result() for _ in range(8)}
-        assert pids and os.getpid() not in pids  # started (and warmed up) before any figure
+        pids = workers.pids()  # the server, then its two workers: started (and warmed up) before any figure
+        assert len(set(pids)) == 3 and os.getpid() not in pids
         # Below the study's priority, so their warm-up never slows the study's own stages.
-        assert {os.getpriority(os.PRIO_PROCESS, pid) for pid in pids} == {min(os.getpriority(os.PRIO_PROCESS, 0) + 5, 19)}
+        assert {os.getpriority(os.PRIO_PROCESS, pid) for pid in pids} == {19}
         _, pooled = render_report(record, folder, [], pool=workers)
     finally:
         workers.close()
@@ -180,7 +180,7 @@ def test_figures_drawn_ahead_by_a_study_are_the_ones_its_report_would_draw(workd
 def test_a_figure_drawn_ahead_from_other_inputs_is_drawn_again(workdir):
     from doeflow.pipelines.cli import main
     from doeflow.reports import render_report
-    from doeflow.reports.parallel import FigureWorkers
+    from doeflow.reports.workers import FigureWorkers
     from doeflow.results import StudyResults
 
     from .conftest import BRANIN_STUDY, write_study
@@ -203,3 +203,34 @@ def test_a_figure_drawn_ahead_from_other_inputs_is_drawn_again(workdir):
     assert workers.reused == {"effects_pareto", "residuals"}  # same inputs; the DOE's figures were redrawn
     _, here = render_report(record, folder, [], workers=1)
     assert [(f.name, f.png) for f in pooled] == [(f.name, f.png) for f in here]
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_figure_workers_end_with_a_study_that_is_killed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from .conftest import living
+
+    script = tmp_path / "starts_workers.py"
+    script.write_text(
+        "import sys, time\n"
+        "from doeflow.reports.workers import FigureWorkers\n"
+        "workers = FigureWorkers.start(2)\n"
+        "print(*workers.pids(), flush=True)\n"
+        "time.sleep(120)\n")
+    study = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(pid) for pid in study.stdout.readline().split()]
+        assert len(pids) == 3 and living(pids) == pids
+        study.send_signal(signal.SIGKILL)  # no cleanup of its own
+        study.wait(timeout=10)
+        deadline = time.time() + 10
+        while living(pids) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not living(pids)  # the server and its workers ended with it
+    finally:
+        study.kill()
+        study.stdout.close()

@@ -158,6 +158,8 @@ class Stage:
     timer: ClassVar[str]
     requires: ClassVar[tuple[str, ...]] = ()
     uses_run: ClassVar[bool] = False
+    #: :meth:`prepare` this stage once the stage of this name is done, if the run is not open by then.
+    prepare_after: ClassVar[str | None] = None
 
     def applies(self, ctx: StageContext) -> bool:
         """Whether the stage runs at all for this study (its output is None otherwise)."""
@@ -170,8 +172,9 @@ class Stage:
     def prepare(self, ctx: StageContext) -> None:
         """Start what :meth:`run` will use and takes long to start (the report's figure workers).
 
-        The runner calls it once, when the run is open (the tracking process has then left
-        the other core idle), for every later stage that applies; :meth:`release` ends it.
+        The runner calls it once, for every later stage that applies, when the run is open
+        (the tracking process has then left the other core idle), or earlier, once the stage
+        named by :attr:`prepare_after` is done; :meth:`release` ends it.
         """
 
     def ahead(self, ctx: StageContext, outputs: Mapping[str, Any]) -> None:

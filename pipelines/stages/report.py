@@ -23,6 +23,9 @@ class ReportStage(Stage):
     name = "report"
     timer = "report"
     requires = ("results",)
+    # The figure workers run below the study's priority: started once the first figures can
+    # be drawn ahead (the DOE's and the fit's), they warm up on what the study leaves idle.
+    prepare_after = "fit"
 
     def __init__(self) -> None:
         self._workers = None  # figure workers started ahead (prepare), or None
@@ -35,7 +38,7 @@ class ReportStage(Stage):
         return bool(ctx.options.report)
 
     def prepare(self, ctx: StageContext) -> None:
-        from doeflow.reports.parallel import FigureWorkers
+        from doeflow.reports.workers import FigureWorkers
 
         if self._workers is None:
             self._workers = FigureWorkers.start()
