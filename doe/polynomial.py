@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from itertools import product
 from typing import Mapping
 
@@ -42,17 +42,25 @@ def monomials(U: np.ndarray, powers: np.ndarray) -> np.ndarray:
 def monomial_gradient(U: np.ndarray, powers: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
     """Gradient of ``monomials(U, powers) @ coefficients``, shape ``(n, n_vars)``."""
     U = np.atleast_2d(np.asarray(U, dtype=float))
-    powers = np.asarray(powers, dtype=int)
-    coefficients = np.asarray(coefficients, dtype=float)
-    grad = np.zeros_like(U)
-    for j in range(U.shape[1]):
-        mask = powers[:, j] > 0
-        if not mask.any():
-            continue
-        lowered = powers[mask].copy()
-        lowered[:, j] -= 1
-        grad[:, j] = monomials(U, lowered) @ (coefficients[mask] * powers[mask, j])
-    return grad
+    powers = np.asarray(powers, dtype=int).reshape(-1, U.shape[1])
+    lowered = _lowered(powers.tobytes(), powers.shape)
+    n_terms, n_vars = powers.shape
+    factors = powers.T * np.asarray(coefficients, dtype=float)  # (n_vars, n_terms)
+    values = monomials(U, lowered).reshape(len(U), n_vars, n_terms)
+    return (values * factors).sum(axis=-1)
+
+
+@lru_cache(maxsize=256)
+def _lowered(powers_bytes: bytes, shape: tuple[int, int]) -> np.ndarray:
+    """Every partial derivative's exponents in one array, ``(n_vars * n_terms, n_vars)``: term k
+    of d/du_j is ``powers[k, j] * coef[k] * u^(powers[k] - e_j)``; terms without u_j keep a
+    zero power there (their factor is zero), so one evaluation gives the whole gradient."""
+    powers = np.frombuffer(powers_bytes, dtype=int).reshape(shape)
+    n_terms, n_vars = shape
+    lowered = np.maximum(powers[None, :, :] - np.eye(n_vars, dtype=int)[:, None, :], 0)
+    lowered = lowered.reshape(n_vars * n_terms, n_vars)
+    lowered.flags.writeable = False
+    return lowered
 
 
 def monomial_hessian(U: np.ndarray, powers: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
