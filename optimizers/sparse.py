@@ -71,12 +71,12 @@ def _press(A: np.ndarray, y: np.ndarray) -> float:
 
 def _closure(selected: set[int], powers: np.ndarray) -> set[int]:
     """Add every term whose exponents are componentwise below a selected one's."""
-    out = set(selected)
-    for i in selected:
-        for j, row in enumerate(powers):
-            if np.all(row <= powers[i]):
-                out.add(j)
-    return out
+    if not selected:
+        return set()
+    powers = np.asarray(powers)
+    chosen = powers[sorted(selected)]  # (n_selected, n_vars)
+    below = np.all(powers[None, :, :] <= chosen[:, None, :], axis=-1).any(axis=0)
+    return set(selected) | {int(j) for j in np.flatnonzero(below)}
 
 
 def lasso_select(
