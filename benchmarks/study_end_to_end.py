@@ -1,8 +1,11 @@
 """Whole studies, cold: a fresh process, a fresh folder and a fresh MLflow store.
 
-``--json`` prints ``{"total_s", "stages": {NAME: seconds}}`` for the flagship study (stages:
-import (what ``doeflow run`` imports before it starts; MLflow, cvxpy and matplotlib are
-imported by the stages that use them and counted there), doe, simulate, fit, optimise, sweep, confirm, track, report), and the same for the
+``--json`` prints ``{"total_s", "stages": {NAME: seconds}}`` for the flagship study.
+``total_s`` is the wall time of the ``doeflow`` console script itself (``doeflow run STUDY
+--quiet``), from the new process to its exit.  Stages: import (what ``doeflow run`` imports
+for a study, timed in a process of its own: in the study it overlaps the tracking process's
+start; MLflow, cvxpy and matplotlib are imported where they are used and counted there),
+doe, simulate, fit, optimise, sweep, confirm, track, report), and the same for the
 10,000-point LHS study under ``"lhs_10000"`` (quadratic surrogate; the GP on a random
 subset of 600 points).  Each study runs in a new process, folder and MLflow store.
 ``first_on_machine_s`` is the flagship with an empty doeflow cache, as on a machine's first
