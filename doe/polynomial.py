@@ -36,7 +36,23 @@ def monomials(U: np.ndarray, powers: np.ndarray) -> np.ndarray:
     Leading axes of ``U`` broadcast: ``(n, d)`` gives ``(n, p)``, ``(n, c, d)`` ``(n, c, p)``.
     """
     U = np.asarray(U, dtype=float)
-    return np.prod(U[..., None, :] ** np.asarray(powers)[(None,) * (U.ndim - 1)], axis=-1)
+    powers = np.asarray(powers)
+    if U.size * len(powers) < _TABLE_FROM or powers.dtype.kind not in "iu" or not powers.size or powers.min() < 0:
+        return np.prod(U[..., None, :] ** powers[(None,) * (U.ndim - 1)], axis=-1)
+    # Many points (a column search, a large DOE): the powers of each variable by repeated
+    # multiplication, then one product per variable, instead of a float ``pow`` per element.
+    table = np.empty((int(powers.max()) + 1, *U.shape))
+    table[0] = 1.0
+    for exponent in range(1, len(table)):
+        table[exponent] = table[exponent - 1] * U
+    out = np.ones((*U.shape[:-1], len(powers)))
+    for j in range(U.shape[-1]):
+        out *= np.moveaxis(table[powers[:, j], ..., j], 0, -1)
+    return out
+
+
+#: Points x terms from which :func:`monomials` uses a table of powers.
+_TABLE_FROM = 20_000
 
 
 def monomial_gradient(U: np.ndarray, powers: np.ndarray, coefficients: np.ndarray) -> np.ndarray:

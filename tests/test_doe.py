@@ -279,3 +279,20 @@ def test_natural_points_are_a_dataframe_in_factor_order():
     design = make_design(SPACE, "lhs", n=5, seed=0)
     assert isinstance(design.points, pd.DataFrame)
     assert list(design.points.columns) == ["k", "c", "b", "kt"]
+
+
+@pytest.mark.parametrize("shape", [(3, 2), (6000, 2), (40, 700, 2)])  # small, many points, a stack
+def test_monomials_and_their_gradient_are_the_products_of_powers(shape):
+    from doeflow.doe.polynomial import monomial_gradient, monomials
+
+    rng = np.random.default_rng(7)
+    U = rng.uniform(-1.5, 1.5, shape)
+    powers = np.array([[0, 0], [1, 0], [0, 3], [2, 1], [4, 2]])
+    expected = np.stack([U[..., 0] ** a * U[..., 1] ** b for a, b in powers], axis=-1)  # by definition
+    np.testing.assert_allclose(monomials(U, powers), expected, rtol=1e-14, atol=0)
+    coefficients = np.array([0.5, -1.0, 2.0, 3.0, -0.25])
+    points = U.reshape(-1, 2)[:50]
+    x, y = points[:, 0], points[:, 1]
+    gradient = np.column_stack([-1.0 + 3.0 * 2 * x * y - 0.25 * 4 * x**3 * y**2,
+                                2.0 * 3 * y**2 + 3.0 * x**2 - 0.25 * 2 * x**4 * y])  # by hand
+    np.testing.assert_allclose(monomial_gradient(points, powers, coefficients), gradient, rtol=1e-12, atol=1e-12)
