@@ -63,12 +63,15 @@ def _metrics_template(names: tuple[str, ...]) -> str:
     return "{" + ", ".join(f"{_escaped(n)}: %.16e" for n in names) + "}"
 
 
+#: A finished point's JSON line around its metrics' JSON (%-formats: key and parameters' JSON, seconds).
+_FINISHED_HEAD, _FINISHED_TAIL = '{"key": "%s", "params": %s, "metrics": ', ', "error": null, "seconds": %r}\n'
+
+
 @lru_cache(maxsize=64)
 def _finished_template(names: tuple[str, ...]) -> str:
     """:func:`_finished_line` of a point with these metrics as one %-format:
     ``template % (key, params_json, *metrics, seconds)``."""
-    return ('{"key": "%s", "params": %s, "metrics": ' + _metrics_template(names)
-            + ', "error": null, "seconds": %r}\n')
+    return _FINISHED_HEAD + _metrics_template(names) + _FINISHED_TAIL
 
 
 @lru_cache(maxsize=64)
@@ -273,8 +276,7 @@ class PointStore:
 
 def _finished_line(key: str, params_json: str, metrics_json: str, seconds: float) -> str:
     """The JSON line of a finished point from its parameters' and metrics' JSON."""
-    return (f'{{"key": "{key}", "params": {params_json}, "metrics": {metrics_json}, '
-            f'"error": null, "seconds": {float(seconds)!r}}}\n')
+    return (_FINISHED_HEAD + "%s" + _FINISHED_TAIL) % (key, params_json, metrics_json, float(seconds))
 
 
 def _line(record: PointRecord) -> str:
