@@ -18,9 +18,9 @@ rest of doeflow):
 * ``"hybrid"``: rounds alternate between ``"ei"`` over the whole box and ``"trust-region"``
   around the best point; the box is sized as in ``"trust-region"`` but starts again at its
   initial side when it shrinks below 1/32 instead of stopping the loop.  Global rounds find
-  the basin, local rounds refine within it (in the sample-efficiency benchmark: about as
-  good as ``"ei"`` in two dimensions, and half the simulations of ``"ei"`` on the flagship's
-  road-holding objective, whose optimum sits in a narrow valley at two bounds);
+  the basin, local rounds refine within it (in the sample-efficiency benchmark, from a
+  (d+1)-point start: 2 fewer simulations than ``"ei"`` on two 4-D problems, 2 to 9 more on
+  the three others);
 * ``"sego"``: expected improvement maximised subject to every constraint's GP *mean*
   (Sasena, Papalambros & Goovaerts 2002, "super-efficient global optimisation"; Bartoli et
   al. 2019).  The product with a probability of feasibility halves EI on a constraint's
