@@ -239,6 +239,21 @@ def run_doeflow(*args, cwd: Path, timeout: float = 600, env=None):
                           timeout=timeout, env=environment)
 
 
+def _interrupt_on_sigterm(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def pytest_configure(config):
+    """A SIGTERM to the test session ends it as Ctrl-C does: the fixtures' teardowns run, so
+    the servers and workers the tests started (in process groups of their own, which the
+    signal does not reach) end with it instead of outliving it."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt_on_sigterm)
+
+
 @pytest.fixture(scope="session")
 def mlflow_server(tmp_path_factory):
     """A real ``mlflow server`` on loopback for the session."""
@@ -253,35 +268,35 @@ def mlflow_server(tmp_path_factory):
         start_new_session=True,  # its own process group: the server and its workers end together
     )
     url = f"http://127.0.0.1:{port}"
+    import signal
     import urllib.request
 
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError("mlflow server exited early")
-        try:
-            with urllib.request.urlopen(url + "/health", timeout=2) as r:
-                if r.status == 200:
-                    break
-        except OSError:
-            time.sleep(0.5)
-    else:
-        process.kill()
-        raise RuntimeError("mlflow server did not start")
-    yield url
-    import signal
-
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(process.pid, sig)
-        except ProcessLookupError:
+    try:  # the group ends however the session does: a failed start, a Ctrl-C or SIGTERM included
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            if process.poll() is not None:
+                raise RuntimeError("mlflow server exited early")
+            try:
+                with urllib.request.urlopen(url + "/health", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                time.sleep(0.5)
+        else:
+            raise RuntimeError("mlflow server did not start")
+        yield url
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(process.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                process.wait(timeout=20)
+                os.killpg(process.pid, signal.SIGKILL)  # workers the leader left behind
+            except (subprocess.TimeoutExpired, ProcessLookupError):
+                continue
             break
-        try:
-            process.wait(timeout=20)
-            os.killpg(process.pid, signal.SIGKILL)  # workers the leader left behind
-        except (subprocess.TimeoutExpired, ProcessLookupError):
-            continue
-        break
 
 
 @contextlib.contextmanager
