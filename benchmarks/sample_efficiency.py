@@ -36,7 +36,8 @@ fewer than half the seeds reach the target within the budget; ``ratio_vs_best_pe
 doeflow adaptive's median over the best non-doeflow method's (lower is better);
 ``ratio_vs_best_peer_variants`` gives the same for each other acquisition that ran.
 
-Usage: ``python benchmarks/sample_efficiency.py --json [--seeds 3] [--problems a,b]``.
+Usage: ``python benchmarks/sample_efficiency.py --json [--seeds 3] [--problems a,b]
+[--methods m,n] [--stop-at-target]``.
 Needs ``pip install optuna torch`` (benchmark-only; torch for Optuna's GP sampler).
 """
 
@@ -120,15 +121,25 @@ def flagship(response: str):
     return bounds, function
 
 
+class TargetReached(BaseException):
+    """Ends a run at its first feasible simulation on target (``--stop-at-target``).
+
+    A BaseException, so the methods' own ``except Exception`` (and Optuna's) let it through.
+    """
+
+
 class Counter:
     """Every call is one simulation; remembers (value, feasible) in call order."""
 
-    def __init__(self, problem: Problem, tolerance: float = 1e-9):
-        self.problem, self.calls, self.tolerance = problem, [], tolerance
+    def __init__(self, problem: Problem, tolerance: float = 1e-9, stop_at: float | None = None):
+        self.problem, self.calls, self.tolerance, self.stop_at = problem, [], tolerance, stop_at
 
     def __call__(self, x) -> tuple[float, np.ndarray]:
         f, g = self.problem.function(np.asarray(x, dtype=float))
-        self.calls.append((float(f), bool(np.all(g <= self.tolerance)), np.asarray(x, dtype=float)))
+        feasible = bool(np.all(g <= self.tolerance))
+        self.calls.append((float(f), feasible, np.asarray(x, dtype=float)))
+        if self.stop_at is not None and feasible and f <= self.stop_at and len(self.calls) <= self.problem.budget:
+            raise TargetReached
         return f, g
 
     def best(self) -> float | None:
@@ -343,12 +354,17 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--problems", default="", help="comma-separated subset")
     parser.add_argument("--methods", default="", help="comma-separated subset")
+    parser.add_argument("--stop-at-target", action="store_true",
+                        help="end each run at its first feasible simulation on target: the same "
+                             "median_sims_to_target (a run's calls before it do not change), in a "
+                             "fraction of the time; best_feasible is then that simulation's value")
     args = parser.parse_args()
     chosen = problems()
     if args.problems:
         chosen = {k: v for k, v in chosen.items() if k in args.problems.split(",")}
     methods = {k: v for k, v in METHODS.items() if not args.methods or k in args.methods.split(",")}
-    out: dict = {"problems": {}, "ratio_vs_best_peer": {}, "seeds": args.seeds, "references": {}}
+    out: dict = {"problems": {}, "ratio_vs_best_peer": {}, "seeds": args.seeds, "references": {},
+                 "stop_at_target": args.stop_at_target}
     for name, problem in chosen.items():
         best, f_range = reference(problem)
         target = best + 0.005 * f_range
@@ -358,11 +374,14 @@ def main() -> int:
         for method, run in methods.items():
             reached, bests, seconds = [], [], []
             for seed in range(args.seeds):
-                counter = Counter(problem)
+                counter = Counter(problem, stop_at=target if args.stop_at_target else None)
                 start = time.perf_counter()
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    run(problem, seed, counter)
+                    try:
+                        run(problem, seed, counter)
+                    except TargetReached:
+                        pass
                 seconds.append(time.perf_counter() - start)
                 counter.calls = counter.calls[: problem.budget]  # what the budget allowed
                 reached.append(counter.sims_to(target))
