@@ -8,8 +8,9 @@ rest of doeflow):
 * ``"ei"``: expected improvement over the best feasible simulated value, times the
   probability that every constraint holds (``lower <= g <= upper`` under each GP); with
   ``exploit``, every second round starts instead with the GP mean's minimum among points
-  feasible with probability >= 1/2 (an exploitation step; in the sample-efficiency
-  benchmark it helped on one problem in five and cost 2 to 7 simulations on three);
+  feasible with probability >= 1/2 (an exploitation step; in an earlier run of the
+  sample-efficiency benchmark it helped on one problem in five and cost 2 to 7 simulations
+  on three);
 * ``"lcb"``: the lower confidence bound ``mu - kappa sigma`` among points whose probability
   of feasibility is at least one half;
 * ``"trust-region"``: expected improvement x feasibility inside a box around the best point
@@ -19,7 +20,7 @@ rest of doeflow):
   around the best point; the box is sized as in ``"trust-region"`` but starts again at its
   initial side when it shrinks below 1/32 instead of stopping the loop.  Global rounds find
   the basin, local rounds refine within it (in the sample-efficiency benchmark, from a
-  (d+1)-point start: 2 fewer simulations than ``"ei"`` on two 4-D problems, 2 to 9 more on
+  (d+1)-point start: level with ``"ei"`` on two 4-D problems, 1 to 7 simulations more on
   the three others);
 * ``"sego"``: expected improvement maximised subject to every constraint's GP *mean*
   (Sasena, Papalambros & Goovaerts 2002, "super-efficient global optimisation"; Bartoli et
@@ -32,7 +33,8 @@ by ``1 - exp(-|x - x_k|^2 / (2 r^2))``, ``r`` the objective GP's shortest length
 so the points of one batch spread out and several workers stay busy.  The loop stops when the
 budget is spent or when the best expected improvement, relative to the objective's range,
 falls below ``tolerance``.  The acquisition is maximised over 2048 scrambled Sobol points and
-polished from the best three with L-BFGS-B.
+polished from the best three with L-BFGS-B, in units of the objective's range (so the
+points do not depend on the objective's units).
 """
 
 from __future__ import annotations
@@ -218,7 +220,8 @@ def adaptive_infill(
                 return pof  # nothing feasible yet: look for feasibility first
             if acquisition == "lcb":
                 gain = f_best - (mu - kappa * sd)
-                return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * pof
+                # A slight preference for feasibility, in the objective's units like the gain.
+                return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * f_scale * pof
             z = (f_best - mu) / sd
             ei = (f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)
             if sego:
@@ -270,9 +273,16 @@ def adaptive_infill(
                     u = np.clip(res.x, lows, highs)
                     value = float(penalised(u[None])[0])  # gated again: feasible on the means
                 else:
-                    res = scipy_minimize(lambda u: -float(penalised(u[None])[0]), start, method="L-BFGS-B",
+                    # In units of the objective's range, as the stopping rule: L-BFGS-B's gradient
+                    # tolerance is absolute, so in the objective's own units an EI of 1e-5 (a response in
+                    # metres) would stop it where it starts.  (Units of the start's value instead polish
+                    # late rounds further: 91 simulations against 75 over the five problems of
+                    # benchmarks/sample_efficiency.py.)
+                    unit = f_scale if f_best is not None else 1.0
+                    res = scipy_minimize(lambda u: -float(penalised(u[None])[0]) / unit, start, method="L-BFGS-B",
                                          bounds=list(zip(lows, highs)), options={"maxiter": 60})
-                    u, value = res.x, float(-res.fun) if np.isfinite(res.fun) else _EXCLUDED
+                    u = np.clip(res.x, lows, highs)
+                    value = float(penalised(u[None])[0])
                 if value > best_value:
                     best_u, best_value = u, value
             chosen.append(np.clip(best_u, -1, 1))

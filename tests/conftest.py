@@ -269,19 +269,17 @@ def mlflow_server(tmp_path_factory):
     )
     url = f"http://127.0.0.1:{port}"
     import signal
-    import urllib.request
+
+    from doeflow.pipelines.ui import _healthy  # the same /health check `doeflow ui` waits on
 
     try:  # the group ends however the session does: a failed start, a Ctrl-C or SIGTERM included
         deadline = time.time() + 120
         while time.time() < deadline:
             if process.poll() is not None:
                 raise RuntimeError("mlflow server exited early")
-            try:
-                with urllib.request.urlopen(url + "/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                time.sleep(0.5)
+            if _healthy(url):
+                break
+            time.sleep(0.5)
         else:
             raise RuntimeError("mlflow server did not start")
         yield url

@@ -77,6 +77,26 @@ def test_constraints_are_met_on_the_simulator(start, acquisition):
     assert gaps.min() > 1e-6
 
 
+@pytest.mark.parametrize("acquisition", ["ei", "lcb"])
+def test_the_infill_does_not_depend_on_the_objectives_units(start, acquisition):
+    # The same study with the objective in units 2**20 times larger (metres against
+    # micrometres; a power of two scales every float exactly): the same points, the same
+    # result.  An acquisition polished in the objective's own units stalls when the response
+    # is small (an expected improvement of 1e-5 has a gradient below L-BFGS-B's tolerance).
+    X0, Y0 = start
+    small = 2.0 ** -20
+
+    def simulate_small(points):
+        return simulate(points).assign(branin=lambda frame: frame["branin"] * small)
+
+    runs = [adaptive_infill(SPACE, X0, Y0.assign(branin=Y0["branin"] * factor), "branin", [], fit, function,
+                            budget=6, acquisition=acquisition, tolerance=1e-9, scales={"branin": BRANIN_RANGE * factor})
+            for factor, function in ((1.0, simulate), (small, simulate_small))]
+    np.testing.assert_allclose(SPACE.to_coded(runs[1].X), SPACE.to_coded(runs[0].X), rtol=0, atol=1e-6)
+    assert runs[1].value == pytest.approx(runs[0].value * small, rel=1e-9)
+    assert runs[0].n_infill == runs[1].n_infill == 6
+
+
 ADAPTIVE_STUDY = BRANIN_STUDY.replace("tests.toy_models:branin", "tests.toy_models:counting_branin").replace(
     'n = 40\ncriterion = "maximin"', 'n = 10\ncriterion = "maximin"').replace(
     "[optimizer.direct]\nmaxiter = 60\nn_starts = 3", "[optimizer.adaptive]\nenabled = true\nbudget = 8\nbatch = 2\n"
