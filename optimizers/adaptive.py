@@ -245,6 +245,12 @@ def adaptive_infill(
             if x_mean is not None:
                 chosen.append(x_mean)
         sego = acquisition == "sego" and f_best is not None and bool(constraints)
+        # The polish works in units of the objective's range, as the stopping rule: SciPy's
+        # tolerances are absolute, so in the objective's own units an EI of 1e-5 (a response in
+        # metres) would stop L-BFGS-B where it starts.  (Units of each start's value polish late
+        # rounds further: 91 simulations against 75 over benchmarks/sample_efficiency.py's five
+        # problems.)  Before anything is feasible the score is a probability: unscaled.
+        unit = f_scale if f_best is not None else 1.0
         for _ in range(min(batch, budget - used) - len(chosen)):
             def penalised(Uc, chosen=tuple(chosen), gate=True):
                 s = score(Uc, gate, sego)
@@ -265,20 +271,13 @@ def adaptive_infill(
                 if penalised(start[None])[0] <= _EXCLUDED:
                     continue
                 if sego:
-                    # EI scaled by the objective's range (SLSQP's tolerances are absolute).
-                    res = scipy_minimize(lambda u: -float(penalised(u[None], gate=False)[0]) / f_scale, start,
+                    res = scipy_minimize(lambda u: -float(penalised(u[None], gate=False)[0]) / unit, start,
                                          method="SLSQP", bounds=list(zip(lows, highs)),
                                          constraints=[{"type": "ineq", "fun": lambda u: margins(u[None])[0]}],
                                          options={"maxiter": 60, "ftol": 1e-12})
                     u = np.clip(res.x, lows, highs)
                     value = float(penalised(u[None])[0])  # gated again: feasible on the means
                 else:
-                    # In units of the objective's range, as the stopping rule: L-BFGS-B's gradient
-                    # tolerance is absolute, so in the objective's own units an EI of 1e-5 (a response in
-                    # metres) would stop it where it starts.  (Units of the start's value instead polish
-                    # late rounds further: 91 simulations against 75 over the five problems of
-                    # benchmarks/sample_efficiency.py.)
-                    unit = f_scale if f_best is not None else 1.0
                     res = scipy_minimize(lambda u: -float(penalised(u[None])[0]) / unit, start, method="L-BFGS-B",
                                          bounds=list(zip(lows, highs)), options={"maxiter": 60})
                     u = np.clip(res.x, lows, highs)
