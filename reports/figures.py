@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["Figure", "time_histories", "frequency_responses", "frequency_family", "contours", "parity", "pareto",
-           "refinement", "adaptive_history", "design_styles", "PALETTE"]
+           "refinement", "adaptive_history", "route_costs", "design_styles", "PALETTE"]
 
 #: Okabe & Ito's colour-blind-safe palette (black first, for the baseline).
 PALETTE = ("#000000", "#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442")
@@ -297,40 +297,71 @@ def refinement(designs: Mapping[str, Any]) -> Figure | None:
     return _render(fig, "refinement", "Confirmation error through the refinement")
 
 
-def adaptive_history(results: Mapping[str, Any], units: Mapping[str, str] | None = None) -> Figure | None:
-    """Best feasible value against simulations: the adaptive loop beside the other routes
-    (the DOE + surrogate optimum + refinement, and the direct optimisation)."""
+def route_costs(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per objective with an adaptive history: each route's simulations and best feasible value.
+
+    Every route is charged the simulations it depended on, counted from the study's first
+    run: the DOE and its hold-out (simulated before any route starts; the surrogates are
+    fitted and checked on them), then
+
+    * ``"adaptive"``: the loop's start (``n_initial``) and one more per infill simulation,
+      as ``(simulations, best feasible value)`` steps (``None`` while nothing is feasible);
+    * ``"surrogate"``: the refinement's added points and the optimum's confirmation run;
+    * ``"direct"``: the surrogate route's count (its first start is the surrogate optimum)
+      plus the direct optimisation's own simulations.
+
+    Returns ``{objective: {"response", "adaptive": [(n, value), ...], "surrogate": (n, value)
+    | None, "direct": (n, value) | None, "acquisition"}}``.
+    """
     adaptive = results.get("adaptive") or {}
-    history = adaptive.get("history") or {}
-    if not history:
-        return None
-    plt = _pyplot()
-    units = units or {}
     designs = results.get("designs", {})
-    n_doe = (results.get("doe") or {}).get("n", 0) + ((results.get("holdout") or {}).get("n", 0))
-    fig, axes = plt.subplots(1, len(history), figsize=(5.0 * len(history), 3.4), squeeze=False)
-    for ax, (objective, values) in zip(axes[0], history.items()):
+    n_runs = (results.get("doe") or {}).get("n", 0) + ((results.get("holdout") or {}).get("n", 0))
+    out: dict[str, dict[str, Any]] = {}
+    for objective, values in (adaptive.get("history") or {}).items():
         info = (adaptive.get("objectives") or {}).get(objective, {})
-        start = info.get("n_initial", n_doe)
-        xs = [start] + [start + i + 1 for i in range(len(values))]
-        ys = [info.get("initial_best")] + list(values)
-        pairs = [(x, y) for x, y in zip(xs, ys) if y is not None]
-        if pairs:
-            ax.step(*zip(*pairs), where="post", color="#0072B2", lw=1.6, label=f"adaptive ({info.get('acquisition')})")
-        optimum = designs.get(f"optimal-{objective}") or {}
         metric = info.get("response", objective)
+        start = info.get("n_initial", n_runs)
+        steps = [(start, info.get("initial_best"))] + [(start + i + 1, v) for i, v in enumerate(values)]
+        route: dict[str, Any] = {"response": metric, "acquisition": info.get("acquisition"),
+                                 "adaptive": steps, "surrogate": None, "direct": None}
+        optimum = designs.get(f"optimal-{objective}") or {}
+        surrogate_cost = n_runs
         if optimum.get("metrics") and metric in optimum["metrics"]:
             added = ((optimum.get("optimizer") or {}).get("refinement") or {}).get("points_added", 0)
-            ax.plot(n_doe + added + 1, optimum["metrics"][metric], "*", ms=12, color="#D55E00",
-                    mec="black", label="DOE + surrogate + refinement")
+            surrogate_cost = n_runs + added + 1
+            route["surrogate"] = (surrogate_cost, optimum["metrics"][metric])
         direct = designs.get(f"direct-{objective}") or {}
         if direct.get("metrics") and metric in direct["metrics"]:
             n = (direct.get("optimizer") or {}).get("n_simulations") or 0
-            ax.plot(results.get("doe", {}).get("n", 0) + n, direct["metrics"][metric], "P", ms=9, color="#009E73",
-                    mec="black", label="direct on the simulator")
-        ax.set_xlabel("simulations")
+            route["direct"] = (surrogate_cost + n, direct["metrics"][metric])
+        out[objective] = route
+    return out
+
+
+def adaptive_history(results: Mapping[str, Any], units: Mapping[str, str] | None = None) -> Figure | None:
+    """Best feasible value against simulations: the adaptive loop beside the other routes
+    (the DOE + surrogate optimum + refinement, and the direct optimisation), each at the
+    simulations it cost (:func:`route_costs`)."""
+    routes = route_costs(results)
+    if not routes:
+        return None
+    plt = _pyplot()
+    units = units or {}
+    fig, axes = plt.subplots(1, len(routes), figsize=(5.0 * len(routes), 3.4), squeeze=False)
+    for ax, (objective, route) in zip(axes[0], routes.items()):
+        metric = route["response"]
+        pairs = [(x, y) for x, y in route["adaptive"] if y is not None]
+        if pairs:
+            ax.step(*zip(*pairs), where="post", color="#0072B2", lw=1.6, label=f"adaptive ({route['acquisition']})")
+        if route["surrogate"]:
+            ax.plot(*route["surrogate"], "*", ms=12, color="#D55E00", mec="black",
+                    label="DOE + surrogate + refinement")
+        if route["direct"]:
+            ax.plot(*route["direct"], "P", ms=9, color="#009E73", mec="black", label="direct on the simulator")
+        ax.set_xlabel("simulations (from the study's first run)")
         ax.set_ylabel(f"best feasible {metric}" + (f" [{units[metric]}]" if units.get(metric) else ""))
         ax.set_title(objective if metric == objective else f"{objective} ({metric})", fontsize=9)
         ax.legend(fontsize=7)
     return _render(fig, "adaptive_history", "Best feasible value against the number of simulations: adaptive "
-                   "infill beside the surrogate optimum and the direct optimisation")
+                   "infill beside the surrogate optimum and the direct optimisation, each counting the DOE, "
+                   "the hold-out and every simulation it built on")

@@ -14,6 +14,7 @@ import pytest
 from doeflow.doe import DesignSpace, make_design
 from doeflow.optimizers import adaptive_infill
 from doeflow.pipelines.cli import main
+from doeflow.reports.figures import route_costs
 from doeflow.surrogates import GaussianProcessSurrogate
 from tests.conftest import BRANIN_STUDY, write_study
 from tests.toy_models import branin
@@ -126,4 +127,31 @@ def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir,
     assert design["metrics"]["branin"] == pytest.approx(branin(design["params"])["branin"], rel=1e-12)
     assert len(set(calls)) == 10 + 10 + 1 + 8  # every infill point simulated once, across both attempts
     assert math.isfinite(results["adaptive"]["objectives"]["branin"]["value"])
+    # The report's routes: the loop starts after the DOE and hold-out (it does not use the
+    # surrogate optimum); the surrogate route adds its confirmation run (no refinement here).
+    route = route_costs(results)["branin"]
+    assert [n for n, _ in route["adaptive"]] == list(range(20, 29))
+    assert route["surrogate"] == (21, pytest.approx(results["designs"]["optimal-branin"]["metrics"]["branin"]))
+    assert route["direct"] is None
     os.environ.pop("DOEFLOW_TEST_LOG", None)
+
+
+def test_each_route_is_charged_every_simulation_it_built_on():
+    # The flagship's layout: an L27 with a 20-run hold-out; the surrogate optimum after 8
+    # refinement points; the direct optimisation started from it and spent 189.
+    results = {
+        "doe": {"n": 27}, "holdout": {"n": 20},
+        "adaptive": {"history": {"rms_zs": [0.0049, None, 0.0048]},
+                     "objectives": {"rms_zs": {"n_initial": 47, "initial_best": 0.0050, "acquisition": "ei"}}},
+        "designs": {
+            "optimal-rms_zs": {"metrics": {"rms_zs": 0.00481}, "optimizer": {"refinement": {"points_added": 8}}},
+            "direct-rms_zs": {"metrics": {"rms_zs": 0.00479}, "optimizer": {"n_simulations": 189}},
+        },
+    }
+    route = route_costs(results)["rms_zs"]
+    assert route["adaptive"] == [(47, 0.0050), (48, 0.0049), (49, None), (50, 0.0048)]
+    assert route["surrogate"] == (27 + 20 + 8 + 1, 0.00481)
+    assert route["direct"] == (27 + 20 + 8 + 1 + 189, 0.00479)
+    # Without a surrogate optimum the direct route starts from DOE points only.
+    del results["designs"]["optimal-rms_zs"]
+    assert route_costs(results)["rms_zs"]["direct"] == (27 + 20 + 189, 0.00479)
