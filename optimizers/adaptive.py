@@ -8,9 +8,9 @@ rest of doeflow):
 * ``"ei"``: expected improvement over the best feasible simulated value, times the
   probability that every constraint holds (``lower <= g <= upper`` under each GP); with
   ``exploit``, every second round starts instead with the GP mean's minimum among points
-  feasible with probability >= 1/2 (an exploitation step; in an earlier run of the
-  sample-efficiency benchmark it helped on one problem in five and cost 2 to 7 simulations
-  on three);
+  feasible with probability >= 1/2 (an exploitation step; in the sample-efficiency
+  benchmark, from a (d+1)-point start, it saves 1 simulation on one problem in five and
+  costs 1 to 8 on the four others);
 * ``"lcb"``: the lower confidence bound ``mu - kappa sigma`` among points whose probability
   of feasibility is at least one half;
 * ``"trust-region"``: expected improvement x feasibility inside a box around the best point
