@@ -133,6 +133,12 @@ def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir,
     assert [n for n, _ in route["adaptive"]] == list(range(20, 29))
     assert route["surrogate"] == (21, pytest.approx(results["designs"]["optimal-branin"]["metrics"]["branin"]))
     assert route["direct"] is None
+    # The report draws the routes from the saved results (no simulation).
+    rebuilt = workdir / "rebuilt"
+    assert main(["report", str(workdir / "doeflow-out" / "branin"), "--out", str(rebuilt)]) == 0
+    assert (rebuilt / "figures" / "adaptive_history.png").stat().st_size > 0
+    assert 'alt="adaptive_history"' in (rebuilt / "report.html").read_text()
+    assert len(log.read_text().splitlines()) == len(calls)
     os.environ.pop("DOEFLOW_TEST_LOG", None)
 
 
