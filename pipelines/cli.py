@@ -293,6 +293,9 @@ def console() -> int:
     """
     import gc
 
+    from doeflow.runtime import tune_collector
+
+    tune_collector()  # a short, import-heavy process (doeflow.runtime)
     code = main()
     sys.stdout.flush()
     sys.stderr.flush()

@@ -39,6 +39,7 @@ from typing import Any
 
 from doeflow import errors
 from doeflow.errors import DoeflowError, TrackingError
+from doeflow.runtime import tune_collector
 from doeflow.pipelines.tracking import (MlflowTracker, RunInfo, check_server, default_tracking_uri, open_study_run,
                                        sync_children)
 
@@ -78,7 +79,9 @@ def _serve(conn, tracking_uri: str, artifact_root: str) -> None:
     """The tracking process: import MLflow at once, then answer requests until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the study decides when tracking ends
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    tune_collector()  # MLflow's import walks its objects a third less often (doeflow.runtime)
     _warm(tracking_uri)  # while the study loads and plans; nothing is created before ``check``
+    tune_collector(freeze=True)
     tracker = MlflowTracker(tracking_uri, Path(artifact_root))
     opened: set[str] = set()
 

@@ -22,6 +22,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any, Mapping
 
 from doeflow.reports.parallel import TABLE_NAMES, _draw_registered, default_workers, heaviest_first
+from doeflow.runtime import tune_collector
 
 __all__ = ["FigureWorkers"]
 
@@ -67,6 +68,7 @@ def _serve(workers: int, parent: int) -> None:
     except (OSError, ValueError):
         pass
     _warm()
+    tune_collector(freeze=True)  # matplotlib's objects, out of the collector's view in every worker
     _INNER = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
                                  initializer=_die_with, initargs=(os.getpid(),))
     _INNER.submit(int).result()  # with fork, the first task starts every worker

@@ -3,6 +3,7 @@ the report's figures drawn on several cores."""
 
 from __future__ import annotations
 
+import json
 import os
 import sqlite3
 
@@ -234,3 +235,27 @@ def test_figure_workers_end_with_a_study_that_is_killed(tmp_path):
     finally:
         study.kill()
         study.stdout.close()
+
+
+def _python(code: str) -> str:
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+
+
+def test_doeflows_own_processes_collect_less_often_and_importing_doeflow_changes_nothing():
+    fresh = json.loads(_python("import gc, json; print(json.dumps(gc.get_threshold()))"))
+    imported = _python("import gc, json, doeflow.pipelines.cli, doeflow.reports.workers; "
+                       "print(json.dumps(gc.get_threshold()))")
+    assert json.loads(imported) == fresh
+    tuned = json.loads(_python(
+        "import gc, json\nfrom doeflow.runtime import tune_collector\n"
+        "tune_collector(); a = gc.get_threshold()\n"
+        "gc.set_threshold(0); tune_collector(); b = gc.get_threshold()\n"  # switched off on purpose: left off
+        "gc.set_threshold(700, 10, 10); before = gc.get_freeze_count(); tune_collector(freeze=True)\n"
+        "print(json.dumps([a, b, gc.get_freeze_count() > before]))"))
+    young, middle, old = fresh
+    assert tuned[0] == [max(10_000, young), middle, old]
+    assert tuned[1][0] == 0
+    assert tuned[2] is True
