@@ -39,9 +39,9 @@ from typing import Any
 
 from doeflow import errors
 from doeflow.errors import DoeflowError, TrackingError
-from doeflow.runtime import tune_collector
 from doeflow.pipelines.tracking import (MlflowTracker, RunInfo, check_server, default_tracking_uri, open_study_run,
                                        sync_children)
+from doeflow.runtime import tune_collector
 
 __all__ = ["TrackingProcess", "PendingRun", "default_tracker"]
 
@@ -79,9 +79,9 @@ def _serve(conn, tracking_uri: str, artifact_root: str) -> None:
     """The tracking process: import MLflow at once, then answer requests until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the study decides when tracking ends
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    tune_collector()  # MLflow's import walks its objects a third less often (doeflow.runtime)
+    tune_collector()  # MLflow's import: the collector runs 1/14 as often (doeflow.runtime)
     _warm(tracking_uri)  # while the study loads and plans; nothing is created before ``check``
-    tune_collector(freeze=True)
+    tune_collector(freeze=True)  # MLflow's modules, imported for good
     tracker = MlflowTracker(tracking_uri, Path(artifact_root))
     opened: set[str] = set()
 
