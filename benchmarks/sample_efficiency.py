@@ -24,6 +24,8 @@ probability of feasibility, from a (d+1)-point LHS, the fewest that fix a linear
 its other acquisitions as
 ``doeflow-adaptive-exploit`` (the exploitation step every second round),
 ``doeflow-adaptive-sego``, ``doeflow-adaptive-trust-region`` and ``doeflow-adaptive-hybrid``;
+``doeflow-adaptive-trend`` is the default on GPs with ``trend="auto"`` (a quadratic trend
+where it predicts its points better left out);
 ``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS); doeflow's DOE +
 quadratic response surface + trust-region
 refinement (a face-centred CCD); SciPy SLSQP from random starts with finite differences on
@@ -176,7 +178,7 @@ def _frame_function(problem, counter):
 
 
 def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: bool = False,
-                     acquisition: str = "ei", n_initial: int | None = None) -> None:
+                     acquisition: str = "ei", n_initial: int | None = None, trend: str = "constant") -> None:
     from doeflow.doe import make_design
     from doeflow.optimizers import adaptive_infill
     from doeflow.surrogates import GaussianProcessSurrogate
@@ -193,7 +195,7 @@ def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: boo
 
     def fit(X, Y):  # refitted every round, from the previous round's hyperparameters
         for r in Y.columns:
-            model = models.get(r) or GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=bounds,
+            model = models.get(r) or GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=bounds, trend=trend,
                                                               random_state=seed, warm_start=True)
             models[r] = model.fit(X, Y[r])
         return dict(models)
@@ -287,6 +289,8 @@ METHODS = {
     "doeflow-adaptive-sego": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="sego"),
     "doeflow-adaptive-trust-region": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="trust-region"),
     "doeflow-adaptive-hybrid": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="hybrid"),
+    # The default acquisition on GPs whose trend is constant or quadratic, by leave-one-out.
+    "doeflow-adaptive-trend": lambda p, s, c: doeflow_adaptive(p, s, c, trend="auto"),
     # The default acquisition from the 2d + 1 points of earlier versions of this benchmark.
     "doeflow-adaptive-lhs-2d1": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=2 * p.dim + 1),
     "doeflow-rsm": doeflow_rsm,

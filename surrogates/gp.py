@@ -10,7 +10,7 @@ import numpy as np
 from scipy.linalg import cho_solve
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern, WhiteKernel
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Exponentiation, Matern, Sum, WhiteKernel
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from doeflow.surrogates.base import Surrogate
@@ -28,18 +28,46 @@ class GPOptions:
         "auto", doc="ARD kernel: auto (the lowest leave-one-out error of Matern 3/2, Matern 5/2 and RBF), matern or rbf")
     nu: float | None = setting(None, exclusive_minimum=0.0,
                                doc="Matern smoothness: 0.5, 1.5 or 2.5 (kernel = \"matern\" only; default 2.5)")
+    trend: Literal["constant", "linear", "quadratic", "auto"] = setting(
+        "constant", doc="the GP's mean: constant (ordinary kriging), linear or quadratic (a Bayesian polynomial "
+                        "added to the kernel, as universal kriging), or auto (constant or quadratic, the lower "
+                        "leave-one-out error)")
     noise: bool = setting(False, doc="fit a white-noise term (noisy simulators)")
     n_restarts_optimizer: int = setting(3, minimum=0, doc="restarts of the marginal-likelihood optimiser")
     alpha: float = setting(1e-10, exclusive_minimum=0.0, doc="jitter added to the kernel diagonal")
     max_points: int = setting(1000, minimum=2, doc="fit on a random subset of at most this many points (cost ~ n^3)")
 
     def __post_init__(self) -> None:
+        if self.kernel not in ("auto", "matern", "rbf"):
+            raise FieldError("kernel", f"unknown value {self.kernel!r}; valid: auto, matern, rbf")
+        if self.trend not in TRENDS:
+            raise FieldError("trend", f"unknown value {self.trend!r}; valid: {', '.join(TRENDS)}")
         if self.nu is not None and self.nu not in (0.5, 1.5, 2.5):
             raise FieldError("nu", "must be 0.5, 1.5 or 2.5 for the Matern kernel (or use kernel = \"rbf\")")
         if self.nu is not None and self.kernel != "matern":
             raise FieldError("nu", f"applies only with kernel = \"matern\" (kernel is {self.kernel!r})")
 
 _NUS = (0.5, 1.5, 2.5, math.inf)
+TRENDS = ("constant", "linear", "quadratic", "auto")
+#: The candidates of ``trend = "auto"``.
+_AUTO_TRENDS = ("constant", "quadratic")
+#: Bounds of the trend's amplitude (normalised targets: low enough to switch it off) and of
+#: its dot product's offset (the weight of the lower-order terms).
+_TREND_AMPLITUDE_BOUNDS, _TREND_OFFSET_BOUNDS = (1e-6, 1e3), (1e-2, 1e2)
+
+
+class _CentredDotProduct(DotProduct):
+    """``sigma_0^2 + (s - 1/2) . (s' - 1/2)``: the dot product about the box's centre.
+
+    The scaled inputs lie in ``[0, 1]``; about the centre the polynomial prior treats every
+    corner alike instead of favouring the box's lower corner.
+    """
+
+    def __call__(self, X, Y=None, eval_gradient=False):
+        return super().__call__(np.asarray(X) - 0.5, None if Y is None else np.asarray(Y) - 0.5, eval_gradient)
+
+    def diag(self, X):
+        return super().diag(np.asarray(X) - 0.5)
 
 
 class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
@@ -47,7 +75,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     Inputs are scaled to ``[0, 1]`` (by ``input_bounds`` or the training range) and
     targets normalised to zero mean and unit variance, so the length-scale bounds are in
-    fractions of each factor's range.  The kernel is ``C * k(l_1..l_d) [+ White]``.
+    fractions of each factor's range.  The kernel is ``C * k(l_1..l_d) [+ C_t * T] [+ White]``,
+    ``T`` the trend's polynomial kernel (``trend``).
 
     Parameters
     ----------
@@ -55,6 +84,18 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         ``auto`` fits the ARD Matern 3/2, Matern 5/2 and RBF kernels and keeps the one with
         the smallest exact leave-one-out RMSE (``kernel_choice_``; every candidate's in
         ``kernel_scores_``).
+    trend : {"constant", "linear", "quadratic", "auto"}, default="constant"
+        The prior mean.  ``constant`` is ordinary kriging (the normalised targets' zero
+        mean).  ``linear`` and ``quadratic`` add ``C_t (sigma_0^2 + u . u')^p`` (``p`` = 1
+        or 2, ``u`` the inputs about the box's centre) to the kernel: a Bayesian polynomial
+        whose coefficients are integrated out, the kernel form of universal kriging (DACE's
+        and SMT's ``regr``/``poly`` = linear, quadratic).  Unlike a least-squares trend it
+        needs no more points than terms, and the marginal likelihood sets its weight.
+        ``auto`` fits ``constant`` and ``quadratic`` and keeps the one with the smaller
+        leave-one-out RMSE (``trend_choice_``; with ``kernel="auto"`` every pair is a
+        candidate).  On responses that are nearly quadratic over the box (many
+        simulators' over a design range) the quadratic trend extrapolates between sparse
+        points where a stationary kernel reverts to the mean.
     nu : float, default=2.5
         Matern smoothness: 0.5, 1.5, 2.5 or inf (inf is the RBF).
     noise : bool, default=False
@@ -82,9 +123,14 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
     kernel_ : kernel with the fitted hyperparameters
     length_scales_ : ndarray of shape (n_features_in_,)
         In fractions of each factor's range.
+    kernel_choice_, trend_choice_ : str
+        The kernel (``"matern-2.5"``, ...) and trend kept.
+    kernel_scores_ : dict
+        Leave-one-out RMSE (the target's units) of each candidate, by label (``"rbf"``,
+        ``"matern-2.5+quadratic"``, ...); empty with a single candidate.
     candidate_kernels_ : dict
-        The fitted kernel of each candidate (one unless ``kernel="auto"``): where a warm
-        start begins.
+        The fitted kernel of each candidate (one unless ``kernel`` or ``trend`` is
+        ``"auto"``): where a warm start begins.
     y_mean_, y_scale_ : float
     lower_, span_ : ndarray
         Input scaling ``s = (x - lower_) / span_``.
@@ -96,6 +142,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self,
         kernel: str = "matern",
         nu: float = 2.5,
+        trend: str = "constant",
         noise: bool = False,
         noise_level: float = 1e-6,
         noise_level_bounds=(1e-12, 1e-1),
@@ -109,6 +156,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
     ):
         self.kernel = kernel
         self.nu = nu
+        self.trend = trend
         self.noise = noise
         self.noise_level = noise_level
         self.noise_level_bounds = noise_level_bounds
@@ -123,8 +171,9 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
     #: The candidates of ``kernel = "auto"``: (label, kernel, nu).
     AUTO_CANDIDATES = (("matern-1.5", "matern", 1.5), ("matern-2.5", "matern", 2.5), ("rbf", "rbf", math.inf))
 
-    def _kernel(self, d: int, kernel: str | None = None, nu: float | None = None):
+    def _kernel(self, d: int, kernel: str | None = None, nu: float | None = None, trend: str | None = None):
         kernel = self.kernel if kernel is None else kernel
+        trend = self.trend if trend is None else trend
         nu = self.nu if nu is None else nu
         if kernel not in ("matern", "rbf"):
             raise ValueError(f"kernel: unknown value {kernel!r}; valid: matern, rbf, auto")
@@ -135,6 +184,12 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         else:
             base = Matern(length_scale=np.full(d, 0.5), length_scale_bounds=self.length_scale_bounds, nu=nu)
         k = ConstantKernel(1.0, self.constant_bounds) * base
+        if trend in ("linear", "quadratic"):
+            dot = _CentredDotProduct(1.0, _TREND_OFFSET_BOUNDS)
+            polynomial = dot if trend == "linear" else Exponentiation(dot, 2)
+            k = k + ConstantKernel(0.1, _TREND_AMPLITUDE_BOUNDS) * polynomial
+        elif trend != "constant":
+            raise ValueError(f"trend: unknown value {trend!r}; valid: {', '.join(TRENDS)}")
         if self.noise:
             k = k + WhiteKernel(self.noise_level, self.noise_level_bounds)
         return k
@@ -161,26 +216,33 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         target = (y - self.y_mean_) / self.y_scale_
         self.X_train_scaled_ = S
 
-        def start(label: str, kernel: str | None = None, nu: float | None = None):
-            # A fitted kernel keeps the bounds; its hyperparameters are the optimiser's first start.
-            fitted = previous.get(label)
-            return fitted if fitted is not None else self._kernel(X.shape[1], kernel, nu)
-
+        if self.trend not in TRENDS:
+            raise ValueError(f"trend: unknown value {self.trend!r}; valid: {', '.join(TRENDS)}")
         if self.kernel == "auto":
-            fits = {}
-            for label, kernel, nu in self.AUTO_CANDIDATES:
-                self.gpr_ = self._regressor(start(label, kernel, nu)).fit(S, target)
-                self.kernel_ = self.gpr_.kernel_
-                fits[label] = (float(np.sqrt(np.mean(self.loo_residuals() ** 2))), self.gpr_)
-            self.kernel_scores_ = {label: score for label, (score, _) in fits.items()}
-            self.kernel_choice_ = min(self.kernel_scores_, key=self.kernel_scores_.get)
-            self.gpr_ = fits[self.kernel_choice_][1]
-            self.candidate_kernels_ = {label: gpr.kernel_ for label, (_, gpr) in fits.items()}
+            kernels = self.AUTO_CANDIDATES
         else:
-            self.kernel_choice_ = "rbf" if self.kernel == "rbf" or self.nu == math.inf else f"matern-{self.nu:g}"
-            self.gpr_ = self._regressor(start(self.kernel_choice_)).fit(S, target)
-            self.kernel_scores_ = {}
-            self.candidate_kernels_ = {self.kernel_choice_: self.gpr_.kernel_}
+            label = "rbf" if self.kernel == "rbf" or self.nu == math.inf else f"matern-{self.nu:g}"
+            kernels = ((label, self.kernel, self.nu),)
+        trends = _AUTO_TRENDS if self.trend == "auto" else (self.trend,)
+        # (label, kernel, nu, trend); the label names the trend unless it is the constant.
+        candidates = [(label if trend == "constant" else f"{label}+{trend}", kernel, nu, trend)
+                      for label, kernel, nu in kernels for trend in trends]
+        fits = {}
+        for label, kernel, nu, trend in candidates:
+            # A fitted kernel keeps the bounds; its hyperparameters are the optimiser's first start.
+            first = previous.get(label)
+            self.trend_choice_ = trend
+            self.gpr_ = self._regressor(first if first is not None else self._kernel(X.shape[1], kernel, nu, trend))
+            self.gpr_.fit(S, target)
+            self.kernel_ = self.gpr_.kernel_
+            score = float(np.sqrt(np.mean(self.loo_residuals() ** 2))) if len(candidates) > 1 else 0.0
+            fits[label] = (score, self.gpr_, candidates.index((label, kernel, nu, trend)))
+        self.kernel_scores_ = {label: score for label, (score, _, _) in fits.items()} if len(candidates) > 1 else {}
+        chosen = min(fits, key=lambda label: fits[label][0])
+        label, _, _, self.trend_choice_ = candidates[fits[chosen][2]]
+        self.kernel_choice_ = label.split("+")[0]
+        self.gpr_ = fits[chosen][1]
+        self.candidate_kernels_ = {label: gpr.kernel_ for label, (_, gpr, _) in fits.items()}
         self.kernel_ = self.gpr_.kernel_
         self._alpha_vector = np.asarray(self.gpr_.alpha_).ravel()
         return self
@@ -200,11 +262,18 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     # ------------------------------------------------------------------ kernel parts
 
-    def _parts(self):
-        """(signal variance, length scales, nu or inf) of the fitted kernel."""
+    def _split(self):
+        """(the stationary part ``C * k``, the trend's ``C_t * T`` or None) of the fitted kernel."""
         k = self.kernel_
-        product_kernel = k.k1 if isinstance(k.k2, WhiteKernel) else k
-        constant, base = product_kernel.k1, product_kernel.k2
+        if isinstance(k, Sum) and isinstance(k.k2, WhiteKernel):
+            k = k.k1
+        if getattr(self, "trend_choice_", "constant") != "constant":
+            return k.k1, k.k2
+        return k, None
+
+    def _parts(self):
+        """(signal variance, length scales, nu or inf) of the fitted kernel's stationary part."""
+        constant, base = self._split()[0].k1, self._split()[0].k2
         nu = math.inf if isinstance(base, RBF) and not isinstance(base, Matern) else base.nu
         return float(constant.constant_value), np.atleast_1d(base.length_scale).astype(float), nu
 
@@ -254,6 +323,14 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
             with np.errstate(divide="ignore", invalid="ignore"):
                 g = np.where(r > 0, np.exp(-r) / r, 0.0)
         dk = -sigma2 * g[:, :, None] * diff / ell  # d k / d s, (n, m, d)
+        trend = self._split()[1]
+        if trend is not None:
+            # C_t (sigma_0^2 + u . u_i)^p, u = s - 1/2: d/ds = C_t p (sigma_0^2 + u . u_i)^(p-1) u_i.
+            amplitude, polynomial = float(trend.k1.constant_value), trend.k2
+            power, dot = (2, polynomial.kernel) if isinstance(polynomial, Exponentiation) else (1, polynomial)
+            U, U_train = S - 0.5, self.X_train_scaled_ - 0.5
+            inner = dot.sigma_0**2 + U @ U_train.T  # (n, m)
+            dk = dk + (amplitude * power * inner ** (power - 1))[:, :, None] * U_train[None, :, :]
         alpha = np.asarray(self.gpr_.alpha_).ravel()
         grad_scaled = np.einsum("nmd,m->nd", dk, alpha)
         return self.y_scale_ * grad_scaled / self.span_
@@ -273,7 +350,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     @classmethod
     def from_options(cls, options: GPOptions, *, input_bounds, random_state=None) -> GaussianProcessSurrogate:
-        return cls(kernel=options.kernel, nu=2.5 if options.nu is None else options.nu, noise=options.noise,
+        return cls(kernel=options.kernel, nu=2.5 if options.nu is None else options.nu, trend=options.trend,
+                   noise=options.noise,
                    n_restarts_optimizer=options.n_restarts_optimizer, alpha=options.alpha,
                    input_bounds=input_bounds, random_state=random_state)
 
@@ -288,6 +366,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     def describe(self, response: str) -> dict[str, Any]:
         return {"length_scales": self.length_scales_.tolist(), "kernel_choice": self.kernel_choice_,
+                "trend_choice": self.trend_choice_,
                 "kernel_scores_loo_rmse": dict(self.kernel_scores_)}
 
     def __sklearn_tags__(self):

@@ -111,11 +111,14 @@ def test_quadratic_gradient_and_hessian_match_finite_differences(form):
         np.testing.assert_allclose(hess[:, :, j], fd_grad, rtol=1e-5, atol=1e-7 * np.max(np.abs(hess)) + 1e-30)
 
 
-@pytest.mark.parametrize("kernel, nu", [("rbf", 2.5), ("matern", 1.5), ("matern", 2.5)])
-def test_gp_gradient_matches_finite_differences(kernel, nu):
+@pytest.mark.parametrize("kernel, nu, trend", [("rbf", 2.5, "constant"), ("matern", 1.5, "constant"),
+                                              ("matern", 2.5, "constant"), ("matern", 2.5, "linear"),
+                                              ("matern", 1.5, "quadratic")])
+def test_gp_gradient_matches_finite_differences(kernel, nu, trend):
     X = make_design(SPACE, "lhs", n=30, seed=8).points
     y = np.cos(X["k"] / 5000.0) + (X["b"] / 20.0) ** 2
-    est = GaussianProcessSurrogate(kernel=kernel, nu=nu, n_restarts_optimizer=1, random_state=0).fit(X, y)
+    est = GaussianProcessSurrogate(kernel=kernel, nu=nu, trend=trend, n_restarts_optimizer=1, random_state=0).fit(X, y)
+    assert est.trend_choice_ == trend
     x0 = make_design(SPACE, "lhs", n=5, seed=9).points
     grad = est.predict_gradient(x0)
     steps = 1e-5 * SPACE.half_ranges
@@ -149,8 +152,9 @@ def test_gp_noise_term_smooths():
 
 @pytest.mark.parametrize(
     "estimator",
-    [QuadraticSurrogate(), QuadraticSurrogate(form="interaction"), GaussianProcessSurrogate(n_restarts_optimizer=0)],
-    ids=["quadratic", "interaction", "gp"],
+    [QuadraticSurrogate(), QuadraticSurrogate(form="interaction"), GaussianProcessSurrogate(n_restarts_optimizer=0),
+     GaussianProcessSurrogate(trend="auto", n_restarts_optimizer=0)],
+    ids=["quadratic", "interaction", "gp", "gp-auto-trend"],
 )
 def test_scikit_learn_estimator_contract(estimator):
     with warnings.catch_warnings():
@@ -300,6 +304,66 @@ def test_gp_kernel_auto_picks_by_leave_one_out_and_that_pays_on_a_hold_out():
     rmse = {name: float(np.sqrt(np.mean((f(Xh) - m.predict(Xh)) ** 2))) for name, m in (("auto", auto), ("m52", fixed))}
     assert rmse["auto"] < 0.5 * rmse["m52"]
     assert auto.describe("y")["kernel_choice"] == "rbf"
+
+
+@pytest.mark.parametrize("trend, degree, n_points", [("linear", 1, 6), ("quadratic", 2, 12)])
+def test_gp_polynomial_trend_reproduces_a_polynomial_of_its_degree_from_few_points(trend, degree, n_points):
+    """A GP whose trend has the response's degree predicts it to round-off away from the
+    points (the posterior mean of a Bayesian polynomial that fits them); the stationary
+    kernel alone, from the same points, misses by ten times more (a linear response) or
+    by percent of the range (a quadratic one)."""
+    space = DesignSpace.from_bounds({"a": (-3, 3), "b": (10, 20), "c": (0, 1)})
+    bounds = np.column_stack([space.lows, space.highs])
+    X = make_design(space, "lhs", n=n_points, seed=3).points
+    Xh = make_design(space, "lhs", n=300, seed=4).points
+
+    def f(P):
+        linear = 2 * P["a"] - 0.3 * P["b"] + 5 * P["c"]
+        return linear if degree == 1 else linear + P["a"] ** 2 - 0.1 * P["a"] * P["b"] + 4 * (P["c"] - 0.3) ** 2
+
+    scale = float(np.ptp(f(Xh)))
+    errors = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # length scales at their bounds: the trend explains all
+        for t in ("constant", trend):
+            gp = GaussianProcessSurrogate(trend=t, input_bounds=bounds, n_restarts_optimizer=2, random_state=0)
+            errors[t] = float(np.max(np.abs(gp.fit(X, f(X)).predict(Xh) - f(Xh)))) / scale
+    assert errors[trend] < min(1e-4, 0.1 * errors["constant"])
+    if degree == 2:
+        assert errors["constant"] > 1e-2
+
+
+def test_gp_trend_auto_keeps_the_candidate_with_the_smaller_leave_one_out_error():
+    space = DesignSpace.from_bounds({"a": (0, 1), "b": (0, 1)})
+    bounds = np.column_stack([space.lows, space.highs])
+    X = make_design(space, "lhs", n=14, seed=5).points
+    quadratic = 3 * X["a"] ** 2 - 2 * X["a"] * X["b"] + X["b"]
+    wavy = np.sin(9 * X["a"]) * np.cos(7 * X["b"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fits = [GaussianProcessSurrogate(trend="auto", input_bounds=bounds, n_restarts_optimizer=1,
+                                         random_state=0).fit(X, y) for y in (quadratic, wavy)]
+    for gp in fits:
+        assert set(gp.kernel_scores_) == {"matern-2.5", "matern-2.5+quadratic"}
+        best = min(gp.kernel_scores_, key=gp.kernel_scores_.get)
+        assert best == gp.kernel_choice_ + ("" if gp.trend_choice_ == "constant" else f"+{gp.trend_choice_}")
+        assert gp.describe("y")["trend_choice"] == gp.trend_choice_
+        # The kept candidate is the one predicting: its leave-one-out residuals are the model's.
+        np.testing.assert_allclose(np.sqrt(np.mean(gp.loo_residuals() ** 2)), gp.kernel_scores_[best], rtol=1e-9)
+    assert fits[0].trend_choice_ == "quadratic"
+
+
+def test_gp_trend_names_its_valid_values():
+    from doeflow.errors import ConfigError
+    from doeflow.surrogates.gp import GPOptions
+    from doeflow.validation import from_mapping
+
+    with pytest.raises(ConfigError, match=r"surrogates\.gp\.trend.*constant.*linear.*quadratic.*auto"):
+        from_mapping(GPOptions, {"trend": "cubic"}, "surrogates.gp")
+    with pytest.raises(ConfigError, match=r"trend: unknown value 'cubic'; valid: constant, linear, quadratic, auto"):
+        GPOptions(trend="cubic")
+    with pytest.raises(ValueError, match="valid: constant, linear, quadratic, auto"):
+        GaussianProcessSurrogate(trend="cubic").fit(np.eye(3), np.arange(3.0))
 
 
 def test_gp_array_predictions_equal_the_validated_ones():

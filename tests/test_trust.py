@@ -272,7 +272,9 @@ def test_gp_q2_on_a_subset_is_computed_on_that_subset(workdir):
     from doeflow.pipelines.tracking import MemoryTracker
     from tests.conftest import BRANIN_STUDY
 
-    text = BRANIN_STUDY.replace("[objectives.branin]", "[surrogates.gp]\nmax_points = 15\nn_restarts_optimizer = 0\n\n"
+    # trend = "auto": the study's options reach the GP (the rebuilt GP below must match it).
+    text = BRANIN_STUDY.replace("[objectives.branin]", "[surrogates.gp]\nmax_points = 15\nn_restarts_optimizer = 0\n"
+                                "trend = \"auto\"\n\n"
                                 "[objectives.branin]").replace("[optimizer.direct]\nmaxiter = 60\nn_starts = 3",
                                                                "[optimizer.direct]\nenabled = false")
     outcome = run_study(load_study(write_study(workdir, text)), RunOptions(quiet=True, report=False), MemoryTracker())
@@ -284,8 +286,11 @@ def test_gp_q2_on_a_subset_is_computed_on_that_subset(workdir):
     X, y = design[["x1", "x2"]].to_numpy()[keep], design["branin"].to_numpy()[keep]
     from doeflow.surrogates import GaussianProcessSurrogate  # rebuilt as the fit stage builds it
 
-    gp = GaussianProcessSurrogate(kernel="auto", n_restarts_optimizer=0, input_bounds=[[-5, 10], [0, 15]], random_state=5)
+    gp = GaussianProcessSurrogate(kernel="auto", trend="auto", n_restarts_optimizer=0, input_bounds=[[-5, 10], [0, 15]],
+                                  random_state=5)
     gp.fit(pd.DataFrame(X, columns=["x1", "x2"]), y)
+    assert entry["trend_choice"] == gp.trend_choice_ and entry["kernel_choice"] == gp.kernel_choice_
+    assert len(entry["kernel_scores_loo_rmse"]) == 6  # three kernels x (constant, quadratic)
     S = (X - gp.lower_) / gp.span_
     t = (y - gp.y_mean_) / gp.y_scale_
     loo = []
