@@ -38,7 +38,10 @@ fewer than half the seeds reach the target within the budget; ``ratio_vs_best_pe
 doeflow adaptive's median over the best non-doeflow method's (lower is better);
 ``ratio_vs_best_peer_variants`` gives the same for each other acquisition that ran.
 
-Usage: ``python benchmarks/sample_efficiency.py --json [--seeds 3] [--problems a,b]
+``sims_per_seed`` lists each seed's count (null: missed), so runs over other seeds
+(``--first-seed``) can be pooled.
+
+Usage: ``python benchmarks/sample_efficiency.py --json [--seeds 3] [--first-seed 0] [--problems a,b]
 [--methods m,n] [--stop-at-target]``.
 Needs ``pip install optuna torch`` (benchmark-only; torch for Optuna's GP sampler).
 """
@@ -356,6 +359,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds first-seed ... first-seed + seeds - 1")
     parser.add_argument("--problems", default="", help="comma-separated subset")
     parser.add_argument("--methods", default="", help="comma-separated subset")
     parser.add_argument("--stop-at-target", action="store_true",
@@ -367,7 +371,8 @@ def main() -> int:
     if args.problems:
         chosen = {k: v for k, v in chosen.items() if k in args.problems.split(",")}
     methods = {k: v for k, v in METHODS.items() if not args.methods or k in args.methods.split(",")}
-    out: dict = {"problems": {}, "ratio_vs_best_peer": {}, "seeds": args.seeds, "references": {},
+    out: dict = {"problems": {}, "ratio_vs_best_peer": {}, "seeds": args.seeds, "first_seed": args.first_seed,
+                 "references": {},
                  "stop_at_target": args.stop_at_target}
     for name, problem in chosen.items():
         best, f_range = reference(problem)
@@ -377,7 +382,7 @@ def main() -> int:
         rows = {}
         for method, run in methods.items():
             reached, bests, seconds = [], [], []
-            for seed in range(args.seeds):
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
                 counter = Counter(problem, stop_at=target if args.stop_at_target else None)
                 start = time.perf_counter()
                 with warnings.catch_warnings():
@@ -399,6 +404,7 @@ def main() -> int:
             rows[method] = {"median_sims_to_target": None if not math.isfinite(median) else median,
                             "best_feasible": float(np.median(feasible_bests)) if feasible_bests else None,
                             "target": target, "reached": f"{len(hits)}/{len(reached)}",
+                            "sims_per_seed": reached,
                             "seconds_per_run": round(float(np.mean(seconds)), 2)}
             print(f"{name} {method}: {rows[method]}", file=sys.stderr)
         out["problems"][name] = rows
