@@ -372,8 +372,7 @@ def main() -> int:
         chosen = {k: v for k, v in chosen.items() if k in args.problems.split(",")}
     methods = {k: v for k, v in METHODS.items() if not args.methods or k in args.methods.split(",")}
     out: dict = {"problems": {}, "ratio_vs_best_peer": {}, "seeds": args.seeds, "first_seed": args.first_seed,
-                 "references": {},
-                 "stop_at_target": args.stop_at_target}
+                 "references": {}, "stop_at_target": args.stop_at_target}
     for name, problem in chosen.items():
         best, f_range = reference(problem)
         target = best + 0.005 * f_range

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -15,9 +16,12 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from doeflow.surrogates.base import Surrogate
 from doeflow.surrogates.diagnostics import SurrogateDiagnostics, fit_statistics
-from doeflow.validation import FieldError, setting
+from doeflow.validation import FieldError, as_choice, setting
 
 __all__ = ["GaussianProcessSurrogate", "GPOptions"]
+
+Trend = Literal["constant", "linear", "quadratic", "auto"]
+TRENDS: tuple[str, ...] = typing.get_args(Trend)
 
 
 @dataclass(frozen=True)
@@ -28,7 +32,7 @@ class GPOptions:
         "auto", doc="ARD kernel: auto (the lowest leave-one-out error of Matern 3/2, Matern 5/2 and RBF), matern or rbf")
     nu: float | None = setting(None, exclusive_minimum=0.0,
                                doc="Matern smoothness: 0.5, 1.5 or 2.5 (kernel = \"matern\" only; default 2.5)")
-    trend: Literal["constant", "linear", "quadratic", "auto"] = setting(
+    trend: Trend = setting(
         "constant", doc="the GP's mean: constant (ordinary kriging), linear or quadratic (a Bayesian polynomial "
                         "added to the kernel, as universal kriging), or auto (constant or quadratic, the lower "
                         "leave-one-out error)")
@@ -38,17 +42,13 @@ class GPOptions:
     max_points: int = setting(1000, minimum=2, doc="fit on a random subset of at most this many points (cost ~ n^3)")
 
     def __post_init__(self) -> None:
-        if self.kernel not in ("auto", "matern", "rbf"):
-            raise FieldError("kernel", f"unknown value {self.kernel!r}; valid: auto, matern, rbf")
-        if self.trend not in TRENDS:
-            raise FieldError("trend", f"unknown value {self.trend!r}; valid: {', '.join(TRENDS)}")
+        as_choice(self.trend, "trend", TRENDS)
         if self.nu is not None and self.nu not in (0.5, 1.5, 2.5):
             raise FieldError("nu", "must be 0.5, 1.5 or 2.5 for the Matern kernel (or use kernel = \"rbf\")")
         if self.nu is not None and self.kernel != "matern":
             raise FieldError("nu", f"applies only with kernel = \"matern\" (kernel is {self.kernel!r})")
 
 _NUS = (0.5, 1.5, 2.5, math.inf)
-TRENDS = ("constant", "linear", "quadratic", "auto")
 #: The candidates of ``trend = "auto"``.
 _AUTO_TRENDS = ("constant", "quadratic")
 #: Bounds of the trend's amplitude (normalised targets: low enough to switch it off) and of
@@ -188,8 +188,6 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
             dot = _CentredDotProduct(1.0, _TREND_OFFSET_BOUNDS)
             polynomial = dot if trend == "linear" else Exponentiation(dot, 2)
             k = k + ConstantKernel(0.1, _TREND_AMPLITUDE_BOUNDS) * polynomial
-        elif trend != "constant":
-            raise ValueError(f"trend: unknown value {trend!r}; valid: {', '.join(TRENDS)}")
         if self.noise:
             k = k + WhiteKernel(self.noise_level, self.noise_level_bounds)
         return k
@@ -216,33 +214,27 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         target = (y - self.y_mean_) / self.y_scale_
         self.X_train_scaled_ = S
 
-        if self.trend not in TRENDS:
-            raise ValueError(f"trend: unknown value {self.trend!r}; valid: {', '.join(TRENDS)}")
+        as_choice(self.trend, "trend", TRENDS)  # a ConfigError: a ValueError, as scikit-learn expects
         if self.kernel == "auto":
             kernels = self.AUTO_CANDIDATES
         else:
             label = "rbf" if self.kernel == "rbf" or self.nu == math.inf else f"matern-{self.nu:g}"
             kernels = ((label, self.kernel, self.nu),)
         trends = _AUTO_TRENDS if self.trend == "auto" else (self.trend,)
-        # (label, kernel, nu, trend); the label names the trend unless it is the constant.
-        candidates = [(label if trend == "constant" else f"{label}+{trend}", kernel, nu, trend)
-                      for label, kernel, nu in kernels for trend in trends]
-        fits = {}
-        for label, kernel, nu, trend in candidates:
-            # A fitted kernel keeps the bounds; its hyperparameters are the optimiser's first start.
-            first = previous.get(label)
-            self.trend_choice_ = trend
-            self.gpr_ = self._regressor(first if first is not None else self._kernel(X.shape[1], kernel, nu, trend))
-            self.gpr_.fit(S, target)
-            self.kernel_ = self.gpr_.kernel_
-            score = float(np.sqrt(np.mean(self.loo_residuals() ** 2))) if len(candidates) > 1 else 0.0
-            fits[label] = (score, self.gpr_, candidates.index((label, kernel, nu, trend)))
-        self.kernel_scores_ = {label: score for label, (score, _, _) in fits.items()} if len(candidates) > 1 else {}
-        chosen = min(fits, key=lambda label: fits[label][0])
-        label, _, _, self.trend_choice_ = candidates[fits[chosen][2]]
-        self.kernel_choice_ = label.split("+")[0]
-        self.gpr_ = fits[chosen][1]
-        self.candidate_kernels_ = {label: gpr.kernel_ for label, (_, gpr, _) in fits.items()}
+        several = len(kernels) * len(trends) > 1
+        fits = {}  # label -> (leave-one-out RMSE, regressor, kernel label, trend)
+        for kernel_label, kernel, nu in kernels:
+            for trend in trends:
+                label = kernel_label if trend == "constant" else f"{kernel_label}+{trend}"
+                # A fitted kernel keeps the bounds; its hyperparameters are the optimiser's first start.
+                first = previous.get(label)
+                self.gpr_ = self._regressor(first if first is not None else self._kernel(X.shape[1], kernel, nu, trend))
+                self.gpr_.fit(S, target)
+                score = float(np.sqrt(np.mean(self.loo_residuals() ** 2))) if several else 0.0
+                fits[label] = (score, self.gpr_, kernel_label, trend)
+        self.kernel_scores_ = {label: fit[0] for label, fit in fits.items()} if several else {}
+        _, self.gpr_, self.kernel_choice_, self.trend_choice_ = min(fits.values(), key=lambda fit: fit[0])
+        self.candidate_kernels_ = {label: fit[1].kernel_ for label, fit in fits.items()}
         self.kernel_ = self.gpr_.kernel_
         self._alpha_vector = np.asarray(self.gpr_.alpha_).ravel()
         return self
@@ -273,7 +265,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     def _parts(self):
         """(signal variance, length scales, nu or inf) of the fitted kernel's stationary part."""
-        constant, base = self._split()[0].k1, self._split()[0].k2
+        stationary = self._split()[0]
+        constant, base = stationary.k1, stationary.k2
         nu = math.inf if isinstance(base, RBF) and not isinstance(base, Matern) else base.nu
         return float(constant.constant_value), np.atleast_1d(base.length_scale).astype(float), nu
 
