@@ -26,7 +26,8 @@ its other acquisitions as
 ``doeflow-adaptive-sego``, ``doeflow-adaptive-trust-region`` and ``doeflow-adaptive-hybrid``;
 ``doeflow-adaptive-trend`` is the default on GPs with ``trend="auto"`` (a quadratic trend
 where it predicts its points better left out);
-``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS); doeflow's DOE +
+``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS;
+``doeflow-adaptive-uncapped`` is the default without the collapse check); doeflow's DOE +
 quadratic response surface + trust-region
 refinement (a face-centred CCD); SciPy SLSQP from random starts with finite differences on
 the function; Optuna's TPE and GP samplers with their constraint handling.  Every call of
@@ -181,7 +182,8 @@ def _frame_function(problem, counter):
 
 
 def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: bool = False,
-                     acquisition: str = "ei", n_initial: int | None = None, trend: str = "constant") -> None:
+                     acquisition: str = "ei", n_initial: int | None = None, trend: str = "constant",
+                     uncapped: bool = False) -> None:
     from doeflow.doe import make_design
     from doeflow.optimizers import adaptive_infill
     from doeflow.surrogates import GaussianProcessSurrogate
@@ -207,7 +209,7 @@ def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: boo
     scales = {c: max(float(np.ptp(Y0[c])), 1e-12) for c in Y0.columns}
     adaptive_infill(space, X0, Y0, "f", constraints, fit, simulate, budget=problem.budget - len(X0),
                     acquisition=acquisition, tolerance=0.0, feasibility_tolerance=0.0, scales=scales, seed=seed,
-                    exploit=exploit)
+                    exploit=exploit, **({"length_scale_cap": None} if uncapped else {}))
 
 
 def doeflow_rsm(problem: Problem, seed: int, counter: Counter) -> None:
@@ -294,6 +296,8 @@ METHODS = {
     "doeflow-adaptive-hybrid": lambda p, s, c: doeflow_adaptive(p, s, c, acquisition="hybrid"),
     # The default acquisition on GPs whose trend is constant or quadratic, by leave-one-out.
     "doeflow-adaptive-trend": lambda p, s, c: doeflow_adaptive(p, s, c, trend="auto"),
+    # The default without the collapse check (no second look on capped length scales).
+    "doeflow-adaptive-uncapped": lambda p, s, c: doeflow_adaptive(p, s, c, uncapped=True),
     # The default acquisition from the 2d + 1 points of earlier versions of this benchmark.
     "doeflow-adaptive-lhs-2d1": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=2 * p.dim + 1),
     "doeflow-rsm": doeflow_rsm,

@@ -28,6 +28,21 @@ rest of doeflow):
   predicted boundary, where constrained optima sit; SEGO lets the infill land on it, and
   the polish is SLSQP with the mean constraints.
 
+**Collapse check** (EI-based acquisitions).  Maximum likelihood gives a factor whose effect
+is small next to the others' a length scale at its bound: the GP then treats the objective as
+flat along it, is sure (to many standard deviations) that nothing near the best point
+improves, and its expected improvement collapses while the optimum lies along that factor.
+On the flagship's RMS(zt) (benchmark seed 5) the best point stayed 1.06 % of the range from
+the optimum from the 14th to the 37th simulation; the GP put the optimum 1.4 % of the range
+above its true value, 90 standard deviations off (its EI there below 1e-67 of the range),
+with the k length scale at 46-100 and the optimum at another k.  So a round whose best
+acquisition falls below ``max(tolerance, collapse)`` of the objective's range (``collapse``
+1e-2: in the benchmark it did better than 1e-6 or 1e-3, and asking every round cost the 2-D
+problems simulations) is chosen again on the objective's GP refitted with every length scale at most
+``length_scale_cap`` (2: a factor may not be more than nearly flat over its range), and that
+choice is kept when it expects more.  The loop stops on ``tolerance`` only when the capped
+model agrees; ``rounds[i]["capped"]`` says which model chose.
+
 A batch is chosen by **local penalisation**: after each pick the acquisition is multiplied
 by ``1 - exp(-|x - x_k|^2 / (2 r^2))``, ``r`` the objective GP's shortest length scale (coded),
 so the points of one batch spread out and several workers stay busy.  The loop stops when the
@@ -39,6 +54,7 @@ points do not depend on the objective's units).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -117,6 +133,25 @@ def _mean_minimum(terms, lows, highs, sobol, U) -> np.ndarray | None:
     return x
 
 
+def _capped(model: Any, X: pd.DataFrame, y: pd.Series, cap: float) -> Any | None:
+    """``model`` refitted with every length scale at most ``cap`` (units of each factor's range).
+
+    None when the model has no length scales or its own fit is within the cap already.
+    """
+    from sklearn.base import clone
+    from sklearn.exceptions import ConvergenceWarning
+
+    params = model.get_params() if hasattr(model, "get_params") else {}
+    fitted = getattr(model, "length_scales_", None)
+    if "length_scale_bounds" not in params or fitted is None or np.max(fitted) <= cap:
+        return None
+    low = min(params["length_scale_bounds"][0], 0.5 * cap)
+    changes = {"length_scale_bounds": (low, cap), **({"warm_start": False} if "warm_start" in params else {})}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)  # a length scale at the cap is the point of the refit
+        return clone(model).set_params(**changes).fit(X, y)
+
+
 def adaptive_infill(
     space: DesignSpace,
     X0: pd.DataFrame,
@@ -135,6 +170,8 @@ def adaptive_infill(
     scales: Mapping[str, float] | None = None,
     kappa: float = 2.0,
     exploit: bool = False,
+    length_scale_cap: float | None = 2.0,
+    collapse: float = 1e-2,
     seed: int | None = 0,
 ) -> AdaptiveResult:
     """Run the infill loop from the simulated points ``(X0, Y0)`` (natural units).
@@ -152,6 +189,13 @@ def adaptive_infill(
         Each response's range: the scale of feasibility and of the stopping rule.
     exploit : bool
         ``"ei"`` only: every second round starts with the GP mean's feasible minimum.
+    length_scale_cap : float or None
+        The collapse check (module docstring): a round whose best acquisition, over the
+        objective's range, is below ``max(tolerance, collapse)`` is chosen again on the
+        objective's GP refitted with every length scale at most ``length_scale_cap``
+        (units of each factor's range); None turns the check off.
+    collapse : float
+        The check's threshold when ``tolerance`` is below it.
     """
     if acquisition not in ACQUISITIONS:
         raise ValueError(f"acquisition: unknown value {acquisition!r}; valid: {', '.join(ACQUISITIONS)}")
@@ -187,105 +231,119 @@ def adaptive_infill(
             lows = np.maximum(U[i_best] - length / 2, -1.0)
             highs = np.minimum(U[i_best] + length / 2, 1.0)
 
-        def terms(Uc: np.ndarray):
-            frame = space.to_natural(np.clip(Uc, -1, 1))
-            mu, sd = models[objective].predict(frame, return_std=True)
-            mu, sd = sign * np.asarray(mu, dtype=float), np.maximum(np.asarray(sd, dtype=float), 1e-12 * f_scale)
-            pof = np.ones(len(Uc))
-            for response, lo, hi in constraints:
-                m, s = models[response].predict(frame, return_std=True)
-                s = np.maximum(np.asarray(s, dtype=float), 1e-12 * max(scales.get(response, 1.0), 1e-300))
-                upper = stats.norm.cdf((hi - m) / s) if hi is not None else 1.0
-                lower = stats.norm.cdf((lo - m) / s) if lo is not None else 0.0
-                pof = pof * np.clip(upper - lower, 0.0, 1.0)
-            return mu, sd, pof
+        def choose(models: Mapping[str, Any]):
+            """The round's points by the acquisition on ``models``: (coded points, their scores, exploiting)."""
+            def terms(Uc: np.ndarray):
+                frame = space.to_natural(np.clip(Uc, -1, 1))
+                mu, sd = models[objective].predict(frame, return_std=True)
+                mu, sd = sign * np.asarray(mu, dtype=float), np.maximum(np.asarray(sd, dtype=float), 1e-12 * f_scale)
+                pof = np.ones(len(Uc))
+                for response, lo, hi in constraints:
+                    m, s = models[response].predict(frame, return_std=True)
+                    s = np.maximum(np.asarray(s, dtype=float), 1e-12 * max(scales.get(response, 1.0), 1e-300))
+                    upper = stats.norm.cdf((hi - m) / s) if hi is not None else 1.0
+                    lower = stats.norm.cdf((lo - m) / s) if lo is not None else 0.0
+                    pof = pof * np.clip(upper - lower, 0.0, 1.0)
+                return mu, sd, pof
 
-        def margins(Uc: np.ndarray) -> np.ndarray:
-            """Each bound's slack under the constraint GPs' means, on the response's scale
-            (>= 0 where the mean satisfies it); shape (n, n_bounds)."""
-            frame = space.to_natural(np.clip(Uc, -1, 1))
-            out = []
-            for response, lo, hi in constraints:
-                m = np.asarray(models[response].predict(frame), dtype=float)
-                scale = max(scales.get(response, 0.0), 1e-300)
-                if hi is not None:
-                    out.append((hi - m) / scale)
-                if lo is not None:
-                    out.append((m - lo) / scale)
-            return np.column_stack(out) if out else np.zeros((len(Uc), 0))
+            def margins(Uc: np.ndarray) -> np.ndarray:
+                """Each bound's slack under the constraint GPs' means, on the response's scale
+                (>= 0 where the mean satisfies it); shape (n, n_bounds)."""
+                frame = space.to_natural(np.clip(Uc, -1, 1))
+                out = []
+                for response, lo, hi in constraints:
+                    m = np.asarray(models[response].predict(frame), dtype=float)
+                    scale = max(scales.get(response, 0.0), 1e-300)
+                    if hi is not None:
+                        out.append((hi - m) / scale)
+                    if lo is not None:
+                        out.append((m - lo) / scale)
+                return np.column_stack(out) if out else np.zeros((len(Uc), 0))
 
-        def score(Uc: np.ndarray, gate: bool, sego: bool) -> np.ndarray:
-            mu, sd, pof = terms(Uc)
-            if f_best is None:
-                return pof  # nothing feasible yet: look for feasibility first
-            if acquisition == "lcb":
-                gain = f_best - (mu - kappa * sd)
-                # A slight preference for feasibility, in the objective's units like the gain.
-                return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * f_scale * pof
-            z = (f_best - mu) / sd
-            ei = (f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)
-            if sego:
-                if not gate:
-                    return ei
-                slack = margins(Uc)  # 1e-9: SLSQP ends on the boundary to round-off
-                return np.where(slack.min(axis=1, initial=np.inf) >= -1e-9, ei, _EXCLUDED)
-            return ei * pof
-
-        radius = 0.2
-        ls = getattr(models[objective], "length_scales_", None)
-        if ls is not None:
-            radius = float(np.clip(2.0 * np.min(np.atleast_1d(ls)), 0.05, 0.5))  # [0, 1] units -> coded
-        chosen: list[np.ndarray] = []
-        best_scores = []
-        sobol = stats.qmc.Sobol(len(names), scramble=True, seed=rng)
-        exploiting = exploit and acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
-        if exploiting:
-            # Every second round starts with the GP mean's feasible minimum (pure exploitation).
-            x_mean = _mean_minimum(terms, lows, highs, sobol, U)
-            if x_mean is not None:
-                chosen.append(x_mean)
-        sego = acquisition == "sego" and f_best is not None and bool(constraints)
-        # The polish works in units of the objective's range, as the stopping rule: SciPy's
-        # tolerances are absolute, so in the objective's own units an EI of 1e-5 (a response in
-        # metres) would stop L-BFGS-B where it starts.  (Units of each start's value polish late
-        # rounds further: 91 simulations against 75 over benchmarks/sample_efficiency.py's five
-        # problems.)  Before anything is feasible the score is a probability: unscaled.
-        unit = f_scale if f_best is not None else 1.0
-        for _ in range(min(batch, budget - used) - len(chosen)):
-            def penalised(Uc, chosen=tuple(chosen), gate=True):
-                s = score(Uc, gate, sego)
-                for x in chosen:
-                    s = s * (1.0 - np.exp(-np.sum((Uc - x) ** 2, axis=1) / (2 * radius**2)))
-                # Never a point already simulated.
-                near = np.min(np.sum((Uc[:, None, :] - U[None, :, :]) ** 2, axis=2), axis=1) < 1e-12
-                return np.where(near, _EXCLUDED, s)
-
-            candidates = lows + (highs - lows) * sobol.random(2048)
-            values = penalised(candidates)
-            if sego and values.max() <= _EXCLUDED:
-                sego = False  # no candidate satisfies the mean constraints: EI x feasibility
-                values = penalised(candidates)
-            order = np.argsort(values)[::-1][:3]
-            best_u, best_value = candidates[order[0]], float(values[order[0]])
-            for start in candidates[order]:
-                if penalised(start[None])[0] <= _EXCLUDED:
-                    continue
+            def score(Uc: np.ndarray, gate: bool, sego: bool) -> np.ndarray:
+                mu, sd, pof = terms(Uc)
+                if f_best is None:
+                    return pof  # nothing feasible yet: look for feasibility first
+                if acquisition == "lcb":
+                    gain = f_best - (mu - kappa * sd)
+                    # A slight preference for feasibility, in the objective's units like the gain.
+                    return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * f_scale * pof
+                z = (f_best - mu) / sd
+                ei = (f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)
                 if sego:
-                    res = scipy_minimize(lambda u: -float(penalised(u[None], gate=False)[0]) / unit, start,
-                                         method="SLSQP", bounds=list(zip(lows, highs)),
-                                         constraints=[{"type": "ineq", "fun": lambda u: margins(u[None])[0]}],
-                                         options={"maxiter": 60, "ftol": 1e-12})
-                    u = np.clip(res.x, lows, highs)
-                    value = float(penalised(u[None])[0])  # gated again: feasible on the means
-                else:
-                    res = scipy_minimize(lambda u: -float(penalised(u[None])[0]) / unit, start, method="L-BFGS-B",
-                                         bounds=list(zip(lows, highs)), options={"maxiter": 60})
-                    u = np.clip(res.x, lows, highs)
-                    value = float(penalised(u[None])[0])
-                if value > best_value:
-                    best_u, best_value = u, value
-            chosen.append(np.clip(best_u, -1, 1))
-            best_scores.append(best_value)
+                    if not gate:
+                        return ei
+                    slack = margins(Uc)  # 1e-9: SLSQP ends on the boundary to round-off
+                    return np.where(slack.min(axis=1, initial=np.inf) >= -1e-9, ei, _EXCLUDED)
+                return ei * pof
+
+            radius = 0.2
+            ls = getattr(models[objective], "length_scales_", None)
+            if ls is not None:
+                radius = float(np.clip(2.0 * np.min(np.atleast_1d(ls)), 0.05, 0.5))  # [0, 1] units -> coded
+            chosen: list[np.ndarray] = []
+            best_scores = []
+            sobol = stats.qmc.Sobol(len(names), scramble=True, seed=rng)
+            exploiting = exploit and acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
+            if exploiting:
+                # Every second round starts with the GP mean's feasible minimum (pure exploitation).
+                x_mean = _mean_minimum(terms, lows, highs, sobol, U)
+                if x_mean is not None:
+                    chosen.append(x_mean)
+            sego = acquisition == "sego" and f_best is not None and bool(constraints)
+            # The polish works in units of the objective's range, as the stopping rule: SciPy's
+            # tolerances are absolute, so in the objective's own units an EI of 1e-5 (a response in
+            # metres) would stop L-BFGS-B where it starts.  (Units of each start's value polish late
+            # rounds further: 91 simulations against 75 over benchmarks/sample_efficiency.py's five
+            # problems.)  Before anything is feasible the score is a probability: unscaled.
+            unit = f_scale if f_best is not None else 1.0
+            for _ in range(min(batch, budget - used) - len(chosen)):
+                def penalised(Uc, chosen=tuple(chosen), gate=True):
+                    s = score(Uc, gate, sego)
+                    for x in chosen:
+                        s = s * (1.0 - np.exp(-np.sum((Uc - x) ** 2, axis=1) / (2 * radius**2)))
+                    # Never a point already simulated.
+                    near = np.min(np.sum((Uc[:, None, :] - U[None, :, :]) ** 2, axis=2), axis=1) < 1e-12
+                    return np.where(near, _EXCLUDED, s)
+
+                candidates = lows + (highs - lows) * sobol.random(2048)
+                values = penalised(candidates)
+                if sego and values.max() <= _EXCLUDED:
+                    sego = False  # no candidate satisfies the mean constraints: EI x feasibility
+                    values = penalised(candidates)
+                order = np.argsort(values)[::-1][:3]
+                best_u, best_value = candidates[order[0]], float(values[order[0]])
+                for start in candidates[order]:
+                    if penalised(start[None])[0] <= _EXCLUDED:
+                        continue
+                    if sego:
+                        res = scipy_minimize(lambda u: -float(penalised(u[None], gate=False)[0]) / unit, start,
+                                             method="SLSQP", bounds=list(zip(lows, highs)),
+                                             constraints=[{"type": "ineq", "fun": lambda u: margins(u[None])[0]}],
+                                             options={"maxiter": 60, "ftol": 1e-12})
+                        u = np.clip(res.x, lows, highs)
+                        value = float(penalised(u[None])[0])  # gated again: feasible on the means
+                    else:
+                        res = scipy_minimize(lambda u: -float(penalised(u[None])[0]) / unit, start, method="L-BFGS-B",
+                                             bounds=list(zip(lows, highs)), options={"maxiter": 60})
+                        u = np.clip(res.x, lows, highs)
+                        value = float(penalised(u[None])[0])
+                    if value > best_value:
+                        best_u, best_value = u, value
+                chosen.append(np.clip(best_u, -1, 1))
+                best_scores.append(best_value)
+            return chosen, best_scores, exploiting
+
+        chosen, best_scores, exploiting = choose(models)
+        capped_chose = False
+        collapsed = (f_best is not None and best_scores and not exploiting and acquisition != "lcb"
+                     and best_scores[0] / f_scale < max(tolerance, collapse))
+        if collapsed and length_scale_cap is not None:
+            capped = _capped(models[objective], X, Y[objective], length_scale_cap)
+            if capped is not None:
+                alternative = choose({**models, objective: capped})
+                if alternative[1] and alternative[1][0] > best_scores[0]:
+                    (chosen, best_scores, exploiting), capped_chose = alternative, True
         if f_best is not None and best_scores and not exploiting and best_scores[0] / f_scale < tolerance:
             stopped = (f"lower confidence bound within {tolerance:g} of the objective's range of the best value"
                        if acquisition == "lcb" else f"expected improvement below {tolerance:g} of the objective's range")
@@ -315,7 +373,7 @@ def adaptive_infill(
                 length, failures = length / 2, 0
         rounds.append({"points": len(points), "acquisition": best_scores[0] if best_scores else None,
                        "exploit": bool(exploiting), "local": bool(local and i_best is not None),
-                       "best": f_new,
+                       "best": f_new, "capped": capped_chose,
                        "trust_length": length if boxed else None})
         if boxed and length < 2.0 / 32:
             if acquisition == "trust-region":

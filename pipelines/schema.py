@@ -271,6 +271,11 @@ class AdaptiveConfig:
                                doc="stop when the best expected improvement, over the objective's range, is below")
     kappa: float = setting(2.0, exclusive_minimum=0.0, doc="lcb: mu - kappa sigma")
     exploit: bool = setting(False, doc="ei: every second round starts with the GP mean's feasible minimum")
+    length_scale_cap: float = setting(
+        2.0, exclusive_minimum=0.0,
+        doc="when the best expected improvement falls below max(tolerance, 0.01) of the objective's range, refit "
+            "the objective's GP with every length scale at most this (in units of each factor's range) and take the "
+            "round's points from it if it expects more; 100 (the GP's bound) turns the check off")
 
 
 @dataclass(frozen=True)

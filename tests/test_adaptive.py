@@ -98,6 +98,54 @@ def test_the_infill_does_not_depend_on_the_objectives_units(start, acquisition):
     assert runs[0].n_infill == runs[1].n_infill == 6
 
 
+# A bowl whose x3 effect is small next to x1's and x2's: maximum likelihood gives x3 a long
+# length scale, and the expected improvement collapses before the minimum (0 at (0.8, 0, 0.4)).
+WEAK_SPACE = DesignSpace.from_bounds({"x1": (0, 1), "x2": (0, 1), "x3": (0, 1)})
+WEAK_RANGE = 4 * 0.8**2 + 0.3 + 0.05 * 0.6**2  # max - min over the box
+
+
+def weak_bowl(points: pd.DataFrame) -> pd.DataFrame:
+    x1, x2, x3 = (points[n].to_numpy(dtype=float) for n in ("x1", "x2", "x3"))
+    return pd.DataFrame({"f": 4 * (x1 - 0.8) ** 2 + 0.3 * x2**2 + 0.05 * (x3 - 0.4) ** 2})
+
+
+def fit_weak(X, Y):
+    return {"f": GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=np.array([[0.0, 1.0]] * 3),
+                                          random_state=0).fit(X, Y["f"])}
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_collapsed_expected_improvement_is_checked_on_capped_length_scales(seed):
+    X0 = make_design(WEAK_SPACE, "lhs", n=6, seed=seed).points
+    runs = {cap: adaptive_infill(WEAK_SPACE, X0, weak_bowl(X0), "f", [], fit_weak, weak_bowl, budget=30,
+                                 tolerance=1e-3, scales={"f": WEAK_RANGE}, length_scale_cap=cap)
+            for cap in (None, 2.0)}
+    for run in runs.values():
+        assert "expected improvement below" in run.stopped
+        assert run.value == pytest.approx(float(weak_bowl(pd.DataFrame([run.x]))["f"][0]), rel=1e-12)
+    # Without the check the loop believes its model and stops more than 0.2 % of the range
+    # above the minimum; with it the capped GP keeps it going to within 0.1 %.
+    assert not any(r["capped"] for r in runs[None].rounds)
+    assert runs[None].value > 0.002 * WEAK_RANGE
+    assert any(r["capped"] for r in runs[2.0].rounds)
+    assert runs[2.0].value < 0.001 * WEAK_RANGE
+    assert runs[2.0].n_infill > runs[None].n_infill
+
+
+def test_the_capped_refit_keeps_every_length_scale_within_the_cap():
+    from doeflow.optimizers.adaptive import _capped
+
+    X = make_design(WEAK_SPACE, "lhs", n=12, seed=2).points
+    y = weak_bowl(X)["f"]
+    model = fit_weak(X, pd.DataFrame({"f": y}))["f"]
+    cap = 0.5 * float(np.max(model.length_scales_))
+    capped = _capped(model, X, y, cap)
+    assert np.all(capped.length_scales_ <= cap * (1 + 1e-9))
+    assert capped.get_params()["length_scale_bounds"][1] == cap and model.length_scale_bounds == (1e-2, 1e2)
+    # A model already within the cap is not refitted (the same model would come back).
+    assert _capped(model, X, y, float(np.max(model.length_scales_))) is None
+
+
 ADAPTIVE_STUDY = BRANIN_STUDY.replace("tests.toy_models:branin", "tests.toy_models:counting_branin").replace(
     'n = 40\ncriterion = "maximin"', 'n = 10\ncriterion = "maximin"').replace(
     "[optimizer.direct]\nmaxiter = 60\nn_starts = 3", "[optimizer.adaptive]\nenabled = true\nbudget = 8\nbatch = 2\n"
@@ -140,6 +188,28 @@ def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir,
     assert 'alt="adaptive_history"' in (rebuilt / "report.html").read_text()
     assert len(log.read_text().splitlines()) == len(calls)
     os.environ.pop("DOEFLOW_TEST_LOG", None)
+
+
+def test_the_study_passes_its_length_scale_cap_to_the_loop_and_rejects_a_bad_one(workdir, monkeypatch, capsys):
+    import doeflow.pipelines.stages.adaptive as stage
+
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["length_scale_cap"])
+        return adaptive_infill(*args, **{**kwargs, "budget": 2})
+
+    monkeypatch.setattr(stage, "adaptive_infill", spy)
+    text = ADAPTIVE_STUDY.replace("tolerance = 1e-9\n", "tolerance = 1e-9\nlength_scale_cap = 0.75\n")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    assert seen == [0.75]
+    results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
+    rounds = results["adaptive"]["objectives"]["branin"]["rounds"]
+    assert rounds and all(isinstance(r["capped"], bool) for r in rounds)
+    capsys.readouterr()
+    bad = write_study(workdir, text.replace("length_scale_cap = 0.75", "length_scale_cap = 0"), name="bad.toml")
+    assert main(["run", str(bad), "--quiet"]) == 2
+    assert "optimizer.adaptive.length_scale_cap" in capsys.readouterr().err
 
 
 def test_each_route_is_charged_every_simulation_it_built_on():
