@@ -144,6 +144,10 @@ def test_the_capped_refit_keeps_every_length_scale_within_the_cap():
     assert capped.get_params()["length_scale_bounds"][1] == cap and model.length_scale_bounds == (1e-2, 1e2)
     # A model already within the cap is not refitted (the same model would come back).
     assert _capped(model, X, y, float(np.max(model.length_scales_))) is None
+    # A model fitted on a subset (a study's max_points) is refitted on as many points.
+    more = make_design(WEAK_SPACE, "lhs", n=30, seed=4).points
+    capped = _capped(model, more, weak_bowl(more)["f"], cap)
+    assert capped.gpr_.X_train_.shape[0] == len(X) < len(more)
 
 
 ADAPTIVE_STUDY = BRANIN_STUDY.replace("tests.toy_models:branin", "tests.toy_models:counting_branin").replace(
