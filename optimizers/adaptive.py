@@ -340,17 +340,22 @@ def adaptive_infill(
                 best_scores.append(best_value)
             return chosen, best_scores, exploiting
 
+        def relative(best_scores, exploiting) -> float | None:
+            """The round's best acquisition over the objective's range (None: no stopping rule applies)."""
+            return best_scores[0] / f_scale if f_best is not None and best_scores and not exploiting else None
+
         chosen, best_scores, exploiting = choose(models)
         capped_chose = False
-        collapsed = (f_best is not None and best_scores and not exploiting and acquisition != "lcb"
-                     and best_scores[0] / f_scale < max(tolerance, collapse))
-        if collapsed and length_scale_cap is not None:
+        first = relative(best_scores, exploiting)
+        if (first is not None and first < max(tolerance, collapse) and acquisition != "lcb"
+                and length_scale_cap is not None):
             capped = _capped(models[objective], X, Y[objective], length_scale_cap)
             if capped is not None:
                 alternative = choose({**models, objective: capped})
                 if alternative[1] and alternative[1][0] > best_scores[0]:
                     (chosen, best_scores, exploiting), capped_chose = alternative, True
-        if f_best is not None and best_scores and not exploiting and best_scores[0] / f_scale < tolerance:
+        final = relative(best_scores, exploiting)
+        if final is not None and final < tolerance:
             stopped = (f"lower confidence bound within {tolerance:g} of the objective's range of the best value"
                        if acquisition == "lcb" else f"expected improvement below {tolerance:g} of the objective's range")
             break
