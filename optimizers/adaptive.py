@@ -136,9 +136,9 @@ def _mean_minimum(terms, lows, highs, sobol, U) -> np.ndarray | None:
 def _capped(model: Any, X: pd.DataFrame, y: pd.Series, cap: float) -> Any | None:
     """``model`` refitted with every length scale at most ``cap`` (units of each factor's range).
 
-    None when the model has no length scales or its own fit is within the cap already.  It
-    is fitted on as many points as ``model`` was (a seeded random subset of ``X`` when a study
-    caps the GP's training set, ``surrogates.gp.max_points``): a GP's cost grows as n^3.
+    None when the model has no length scales or its own fit is within the cap already.  The
+    refit is a clone of ``model``: where it fits on a seeded subset (a GP's ``max_points``),
+    the clone fits on the same rows of ``X``.
     """
     from sklearn.base import clone
     from sklearn.exceptions import ConvergenceWarning
@@ -149,10 +149,6 @@ def _capped(model: Any, X: pd.DataFrame, y: pd.Series, cap: float) -> Any | None
         return None
     low = min(params["length_scale_bounds"][0], 0.5 * cap)
     changes = {"length_scale_bounds": (low, cap), **({"warm_start": False} if "warm_start" in params else {})}
-    n_fitted = getattr(getattr(model, "gpr_", None), "X_train_", X).shape[0]
-    if n_fitted < len(X):
-        keep = np.sort(np.random.default_rng(0).choice(len(X), n_fitted, replace=False))
-        X, y = X.iloc[keep], y.iloc[keep]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)  # a length scale at the cap is the point of the refit
         return clone(model).set_params(**changes).fit(X, y)

@@ -12,6 +12,7 @@ from scipy.linalg import cho_solve
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Exponentiation, Matern, Sum, WhiteKernel
+from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from doeflow.surrogates.base import Surrogate
@@ -116,10 +117,18 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         call to ``fit`` (of each ``auto`` candidate), as in scikit-learn's other
         ``warm_start`` estimators; the random restarts still run.  For refits on growing
         data (adaptive infill), where the optimum moves little.
+    max_points : int, default=None
+        Fit on a random subset of at most this many of the points given (a GP's fit costs
+        ~ n^3).  With an integer ``random_state`` the subset depends only on it and on the
+        number of points, so a clone fitted on the same data (a refit with other bounds)
+        sees the same rows.
+        None fits on every point.
 
     Attributes
     ----------
     gpr_ : GaussianProcessRegressor
+    training_rows_ : ndarray of shape (n_fitted,)
+        The rows of ``X`` fitted on, ascending: all of them unless ``max_points`` is smaller.
     kernel_ : kernel with the fitted hyperparameters
     length_scales_ : ndarray of shape (n_features_in_,)
         In fractions of each factor's range.
@@ -153,6 +162,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         input_bounds=None,
         random_state=None,
         warm_start: bool = False,
+        max_points: int | None = None,
     ):
         self.kernel = kernel
         self.nu = nu
@@ -167,6 +177,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.input_bounds = input_bounds
         self.random_state = random_state
         self.warm_start = warm_start
+        self.max_points = max_points
 
     #: The candidates of ``kernel = "auto"``: (label, kernel, nu).
     AUTO_CANDIDATES = (("matern-1.5", "matern", 1.5), ("matern-2.5", "matern", 2.5), ("rbf", "rbf", math.inf))
@@ -206,6 +217,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
             self.lower_, span = b[:, 0], b[:, 1] - b[:, 0]
         else:
             self.lower_, span = X.min(axis=0), np.ptp(X, axis=0)
+        self.training_rows_ = self._training_rows(len(X))
+        X, y = X[self.training_rows_], y[self.training_rows_]
         self.span_ = np.where(span > 0, span, 1.0)
         S = (X - self.lower_) / self.span_
         self.y_mean_ = float(np.mean(y))
@@ -238,6 +251,17 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.kernel_ = self.gpr_.kernel_
         self._alpha_vector = np.asarray(self.gpr_.alpha_).ravel()
         return self
+
+    def _training_rows(self, n: int) -> np.ndarray:
+        """The rows to fit on: all ``n``, or a seeded subset of ``max_points`` of them."""
+        if self.max_points is not None and (not isinstance(self.max_points, (int, np.integer)) or self.max_points < 2):
+            raise ValueError(f"max_points: must be an integer >= 2 or None, got {self.max_points!r}")
+        if self.max_points is None or n <= self.max_points:
+            return np.arange(n)
+        seed = self.random_state
+        if not (seed is None or isinstance(seed, (int, np.integer))):
+            seed = int(check_random_state(seed).randint(2**31 - 1))  # a RandomState: one draw of it
+        return np.sort(np.random.default_rng(seed).choice(n, int(self.max_points), replace=False))
 
     def _regressor(self, kernel) -> GaussianProcessRegressor:
         return GaussianProcessRegressor(kernel=kernel, alpha=self.alpha, normalize_y=False,
@@ -346,7 +370,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         return cls(kernel=options.kernel, nu=2.5 if options.nu is None else options.nu, trend=options.trend,
                    noise=options.noise,
                    n_restarts_optimizer=options.n_restarts_optimizer, alpha=options.alpha,
-                   input_bounds=input_bounds, random_state=random_state)
+                   input_bounds=input_bounds, random_state=random_state, max_points=options.max_points)
 
     def diagnose(self, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
         stats = fit_statistics(self, X, y, X_holdout, y_holdout)

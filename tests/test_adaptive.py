@@ -132,6 +132,22 @@ def test_a_collapsed_expected_improvement_is_checked_on_capped_length_scales(see
     assert runs[2.0].n_infill > runs[None].n_infill
 
 
+def test_the_study_options_document_the_loop_defaults():
+    # [optimizer.adaptive] and adaptive_infill are written in two places (the schema may not
+    # import the optimisers): their defaults, and the collapse threshold the doc quotes, agree.
+    import dataclasses
+    import inspect
+
+    from doeflow.pipelines.schema import AdaptiveConfig
+
+    keywords = inspect.signature(adaptive_infill).parameters
+    fields = {f.name: f for f in dataclasses.fields(AdaptiveConfig) if f.name != "enabled"}
+    assert fields and set(fields) <= set(keywords)
+    for name, f in fields.items():
+        assert f.default == keywords[name].default, name
+    assert f"max(tolerance, {keywords['collapse'].default:g})" in fields["length_scale_cap"].metadata["doc"]
+
+
 def test_the_capped_refit_keeps_every_length_scale_within_the_cap():
     from doeflow.optimizers.adaptive import _capped
 
@@ -144,10 +160,14 @@ def test_the_capped_refit_keeps_every_length_scale_within_the_cap():
     assert capped.get_params()["length_scale_bounds"][1] == cap and model.length_scale_bounds == (1e-2, 1e2)
     # A model already within the cap is not refitted (the same model would come back).
     assert _capped(model, X, y, float(np.max(model.length_scales_))) is None
-    # A model fitted on a subset (a study's max_points) is refitted on as many points.
+    # A model fitted on a subset (max_points) is refitted on the same rows.
     more = make_design(WEAK_SPACE, "lhs", n=30, seed=4).points
-    capped = _capped(model, more, weak_bowl(more)["f"], cap)
-    assert capped.gpr_.X_train_.shape[0] == len(X) < len(more)
+    subset = GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=np.array([[0.0, 1.0]] * 3),
+                                      random_state=5, max_points=12).fit(more, weak_bowl(more)["f"])
+    capped = _capped(subset, more, weak_bowl(more)["f"], 0.5 * float(np.max(subset.length_scales_)))
+    assert len(subset.training_rows_) == 12
+    np.testing.assert_array_equal(capped.training_rows_, subset.training_rows_)
+    np.testing.assert_array_equal(capped.gpr_.X_train_, subset.gpr_.X_train_)
 
 
 ADAPTIVE_STUDY = BRANIN_STUDY.replace("tests.toy_models:branin", "tests.toy_models:counting_branin").replace(

@@ -153,13 +153,34 @@ def test_gp_noise_term_smooths():
 @pytest.mark.parametrize(
     "estimator",
     [QuadraticSurrogate(), QuadraticSurrogate(form="interaction"), GaussianProcessSurrogate(n_restarts_optimizer=0),
-     GaussianProcessSurrogate(trend="auto", n_restarts_optimizer=0)],
-    ids=["quadratic", "interaction", "gp", "gp-auto-trend"],
+     GaussianProcessSurrogate(trend="auto", n_restarts_optimizer=0),
+     GaussianProcessSurrogate(n_restarts_optimizer=0, max_points=20, random_state=0)],
+    ids=["quadratic", "interaction", "gp", "gp-auto-trend", "gp-max-points"],
 )
 def test_scikit_learn_estimator_contract(estimator):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RankDeficientWarning)
         check_estimator(estimator)
+
+
+def test_gp_max_points_fits_a_seeded_subset_that_a_clone_repeats():
+    X = make_design(SPACE, "lhs", n=60, seed=3).points
+    y = X["k"] / 3e4 + np.sin(X["c"] / 300.0)
+    est = GaussianProcessSurrogate(n_restarts_optimizer=0, max_points=25, random_state=4).fit(X, y)
+    rows = est.training_rows_
+    assert len(rows) == 25 and np.all(np.diff(rows) > 0) and rows[-1] < 60
+    # It interpolates the rows it fitted, not the others.
+    np.testing.assert_allclose(est.predict(X.iloc[rows]), y.iloc[rows], atol=1e-6 * np.ptp(y))
+    left = np.setdiff1d(np.arange(60), rows)
+    assert np.max(np.abs(est.predict(X.iloc[left]) - y.iloc[left])) > 1e-4 * np.ptp(y)
+    np.testing.assert_array_equal(clone(est).fit(X, y).training_rows_, rows)
+    other = GaussianProcessSurrogate(n_restarts_optimizer=0, max_points=25, random_state=5).fit(X, y)
+    assert not np.array_equal(other.training_rows_, rows)
+    everything = GaussianProcessSurrogate(n_restarts_optimizer=0, max_points=60).fit(X, y)
+    np.testing.assert_array_equal(everything.training_rows_, np.arange(60))
+    for bad in (1, 2.5):
+        with pytest.raises(ValueError, match="max_points"):
+            GaussianProcessSurrogate(max_points=bad).fit(X, y)
 
 
 def test_registry_and_clone():

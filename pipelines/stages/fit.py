@@ -80,13 +80,10 @@ def choose_kind(use: str, diagnostics: Mapping[str, Mapping[str, Any]]) -> dict[
     return {"kind": max(usable, key=usable.get), "by": "leave-one-out Q^2 (highest)", "scores": q2}
 
 
-def _training_subset(ctx: StageContext, kind: str, n: int) -> np.ndarray | None:
-    """Rows to fit on when the kind caps its training set (``max_points``), else None."""
-    cap = getattr(ctx.study.surrogates.options(kind), "max_points", None)
-    if cap is None or n <= cap:
-        return None
-    rng = np.random.default_rng(ctx.study.study.seed)
-    return np.sort(rng.choice(n, cap, replace=False))
+def _training_subset(model, n: int) -> np.ndarray | None:
+    """The rows ``model`` was fitted on when it fitted on fewer than all ``n`` (a GP's ``max_points``), else None."""
+    rows = getattr(model, "training_rows_", None)
+    return None if rows is None or len(rows) == n else np.asarray(rows)
 
 
 def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, weights=None,
@@ -103,10 +100,6 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
     else:
         model = cls.from_options(ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
                                  random_state=ctx.study.study.seed)
-    keep = _training_subset(ctx, kind, len(X))
-    if keep is not None:
-        X, y = X.iloc[keep], y.iloc[keep]
-        weights = None if weights is None else np.asarray(weights)[keep]
     kwargs = {"sample_weight": weights} if cls.supports_sample_weight else {}
     with warnings.catch_warnings(record=True) as caught, blas_threads_for(len(X)):
         warnings.simplefilter("always")
@@ -152,7 +145,7 @@ class FitStage(Stage):
             for kind in study.surrogates.kinds:
                 model = fit_surrogate(ctx, kind, X, Y[response], notes=notes)
                 models[response][kind] = model
-                keep = _training_subset(ctx, kind, len(X))
+                keep = _training_subset(model, len(X))
                 if keep is None:
                     entry = model.diagnose(X, Y[response], Xh, yh).to_dict()
                 else:
