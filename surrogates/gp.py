@@ -40,7 +40,8 @@ class GPOptions:
     noise: bool = setting(False, doc="fit a white-noise term (noisy simulators)")
     n_restarts_optimizer: int = setting(3, minimum=0, doc="restarts of the marginal-likelihood optimiser")
     alpha: float = setting(1e-10, exclusive_minimum=0.0, doc="jitter added to the kernel diagonal")
-    max_points: int = setting(1000, minimum=2, doc="fit on a random subset of at most this many points (cost ~ n^3)")
+    max_points: int = setting(1000, minimum=2, doc="fit on a random subset (drawn from study.seed) of at most this "
+                                                     "many points (cost ~ n^3); the other points are an extra hold-out")
 
     def __post_init__(self) -> None:
         as_choice(self.trend, "trend", TRENDS)
