@@ -20,13 +20,17 @@ done here.  The target is that value plus 0.5 % of the objective's range over th
 4096 Sobol points), reached by a point that is feasible on the function.
 
 Methods (several seeds each): doeflow's adaptive infill (its default acquisition, EI x
-probability of feasibility, from a (d+1)-point LHS, the fewest that fix a linear trend; and
+probability of feasibility, from a (d+1)-point LHS, the fewest that fix a linear trend, on
+GPs with an ARD Matern 5/2 kernel, a constant trend and one restart, warm-started each
+round; a study's GPs take ``[surrogates.gp]``, whose kernel default is ``auto``); and
 its other acquisitions as
 ``doeflow-adaptive-exploit`` (the exploitation step every second round),
 ``doeflow-adaptive-sego``, ``doeflow-adaptive-trust-region`` and ``doeflow-adaptive-hybrid``;
 ``doeflow-adaptive-trend`` is the default on GPs with ``trend="auto"`` (a quadratic trend
 where it predicts its points better left out);
 ``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS;
+``doeflow-adaptive-rbf`` is the default on an RBF kernel, ``doeflow-adaptive-kernel-auto``
+on the kernel of the lowest leave-one-out error each round (a study's default);
 ``doeflow-adaptive-uncapped`` is the default without the collapse check); doeflow's DOE +
 quadratic response surface + trust-region
 refinement (a face-centred CCD); SciPy SLSQP from random starts with finite differences on
@@ -183,7 +187,7 @@ def _frame_function(problem, counter):
 
 def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: bool = False,
                      acquisition: str = "ei", n_initial: int | None = None, trend: str = "constant",
-                     uncapped: bool = False) -> None:
+                     uncapped: bool = False, kernel: str = "matern") -> None:
     from doeflow.doe import make_design
     from doeflow.optimizers import adaptive_infill
     from doeflow.surrogates import GaussianProcessSurrogate
@@ -201,7 +205,7 @@ def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: boo
     def fit(X, Y):  # refitted every round, from the previous round's hyperparameters
         for r in Y.columns:
             model = models.get(r) or GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=bounds, trend=trend,
-                                                              random_state=seed, warm_start=True)
+                                                              kernel=kernel, random_state=seed, warm_start=True)
             models[r] = model.fit(X, Y[r])
         return dict(models)
 
@@ -298,6 +302,10 @@ METHODS = {
     "doeflow-adaptive-trend": lambda p, s, c: doeflow_adaptive(p, s, c, trend="auto"),
     # The default without the collapse check (no second look on capped length scales).
     "doeflow-adaptive-uncapped": lambda p, s, c: doeflow_adaptive(p, s, c, uncapped=True),
+    # The default on an RBF kernel instead of Matern 5/2.
+    "doeflow-adaptive-rbf": lambda p, s, c: doeflow_adaptive(p, s, c, kernel="rbf"),
+    # The default on a study's default kernel choice (Matern 3/2, 5/2 or RBF by leave-one-out, each round).
+    "doeflow-adaptive-kernel-auto": lambda p, s, c: doeflow_adaptive(p, s, c, kernel="auto"),
     # The default acquisition from the 2d + 1 points of earlier versions of this benchmark.
     "doeflow-adaptive-lhs-2d1": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=2 * p.dim + 1),
     "doeflow-rsm": doeflow_rsm,
