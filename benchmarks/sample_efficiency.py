@@ -21,8 +21,8 @@ done here.  The target is that value plus 0.5 % of the objective's range over th
 
 Methods (several seeds each): doeflow's adaptive infill (its default acquisition, EI x
 probability of feasibility, from a (d+1)-point LHS, the fewest that fix a linear trend, on
-GPs with an ARD Matern 5/2 kernel, a constant trend and one restart, warm-started each
-round; a study's GPs take ``[surrogates.gp]``, whose kernel default is ``auto``); and
+GPs with an ARD Matern 5/2 kernel (a study's loop's default, ``[optimizer.adaptive]
+kernel``), a constant trend and one restart, warm-started each round); and
 its other acquisitions as
 ``doeflow-adaptive-exploit`` (the exploitation step every second round),
 ``doeflow-adaptive-sego``, ``doeflow-adaptive-trust-region`` and ``doeflow-adaptive-hybrid``;
@@ -30,7 +30,7 @@ its other acquisitions as
 where it predicts its points better left out);
 ``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS;
 ``doeflow-adaptive-rbf`` is the default on an RBF kernel, ``doeflow-adaptive-kernel-auto``
-on the kernel of the lowest leave-one-out error each round (a study's default);
+on the kernel of the lowest leave-one-out error each round (the fit stage's default);
 ``doeflow-adaptive-uncapped`` is the default without the collapse check); doeflow's DOE +
 quadratic response surface + trust-region
 refinement (a face-centred CCD); SciPy SLSQP from random starts with finite differences on
@@ -304,7 +304,7 @@ METHODS = {
     "doeflow-adaptive-uncapped": lambda p, s, c: doeflow_adaptive(p, s, c, uncapped=True),
     # The default on an RBF kernel instead of Matern 5/2.
     "doeflow-adaptive-rbf": lambda p, s, c: doeflow_adaptive(p, s, c, kernel="rbf"),
-    # The default on a study's default kernel choice (Matern 3/2, 5/2 or RBF by leave-one-out, each round).
+    # The default on the fit stage's default kernel choice (Matern 3/2, 5/2 or RBF by leave-one-out, each round).
     "doeflow-adaptive-kernel-auto": lambda p, s, c: doeflow_adaptive(p, s, c, kernel="auto"),
     # The default acquisition from the 2d + 1 points of earlier versions of this benchmark.
     "doeflow-adaptive-lhs-2d1": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=2 * p.dim + 1),

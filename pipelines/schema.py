@@ -271,6 +271,10 @@ class AdaptiveConfig:
                                doc="stop when the best expected improvement, over the objective's range, is below")
     kappa: float = setting(2.0, exclusive_minimum=0.0, doc="lcb: mu - kappa sigma")
     exploit: bool = setting(False, doc="ei: every second round starts with the GP mean's feasible minimum")
+    kernel: Literal["matern", "rbf", "auto"] = setting(
+        "matern", doc="the loop's GP kernel (its other options are [surrogates.gp]'s): matern (5/2, or "
+                      "[surrogates.gp] nu), rbf, or auto (chosen again each round by leave-one-out error; on "
+                      "few points a worse guide)")
     length_scale_cap: float = setting(
         2.0, exclusive_minimum=0.0,
         doc="when the best expected improvement falls below max(tolerance, 0.01) of the objective's range, refit "

@@ -141,7 +141,8 @@ def test_the_study_options_document_the_loop_defaults():
     from doeflow.pipelines.schema import AdaptiveConfig
 
     keywords = inspect.signature(adaptive_infill).parameters
-    fields = {f.name: f for f in dataclasses.fields(AdaptiveConfig) if f.name != "enabled"}
+    # enabled and kernel are the stage's (it runs the loop, and fits its GPs).
+    fields = {f.name: f for f in dataclasses.fields(AdaptiveConfig) if f.name not in ("enabled", "kernel")}
     assert fields and set(fields) <= set(keywords)
     for name, f in fields.items():
         assert f.default == keywords[name].default, name
@@ -234,6 +235,41 @@ def test_the_study_passes_its_length_scale_cap_to_the_loop_and_rejects_a_bad_one
     bad = write_study(workdir, text.replace("length_scale_cap = 0.75", "length_scale_cap = 0"), name="bad.toml")
     assert main(["run", str(bad), "--quiet"]) == 2
     assert "optimizer.adaptive.length_scale_cap" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("setting, labels", [("", {"matern-2.5"}), ('kernel = "rbf"\n', {"rbf"}),
+                                             ('kernel = "auto"\n', {"matern-1.5", "matern-2.5", "rbf"})])
+def test_the_loop_fits_its_gps_with_its_own_kernel(workdir, monkeypatch, setting, labels):
+    # The study's [surrogates.gp] kernel is "auto" (its default); the loop's is Matern 5/2
+    # unless [optimizer.adaptive] kernel says otherwise.
+    import doeflow.pipelines.stages.adaptive as stage
+
+    fitted = []
+
+    def spy(space, X, Y, objective, constraints, fit, simulate, **kwargs):
+        fitted.append(fit(X, Y))
+        return adaptive_infill(space, X, Y, objective, constraints, fit, simulate, **{**kwargs, "budget": 1})
+
+    monkeypatch.setattr(stage, "adaptive_infill", spy)
+    text = ADAPTIVE_STUDY.replace("tolerance = 1e-9\n", "tolerance = 1e-9\n" + setting)
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    models = fitted[0]
+    assert models and all(m.kernel == (setting.split('"')[1] if setting else "matern") for m in models.values())
+    assert {m.kernel_choice_ for m in models.values()} <= labels
+    if len(labels) > 1:
+        assert all(len(m.kernel_scores_) == 3 for m in models.values())  # every candidate scored
+    results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
+    assert results["adaptive"]["objectives"]["branin"]["kernel"] == (setting.split('"')[1] if setting else "matern")
+    # The fit stage's own GP keeps the study's kernel ("auto": every candidate scored).
+    assert len(results["surrogates"]["branin"]["gp"]["kernel_scores_loo_rmse"]) == 3
+
+
+def test_an_unknown_loop_kernel_is_refused_naming_the_field(workdir, capsys):
+    text = ADAPTIVE_STUDY.replace("tolerance = 1e-9\n", 'tolerance = 1e-9\nkernel = "cubic"\n')
+    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "optimizer.adaptive.kernel" in err and "matern" in err and "Traceback" not in err
+    assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
 
 
 def test_each_route_is_charged_every_simulation_it_built_on():

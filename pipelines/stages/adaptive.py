@@ -2,14 +2,16 @@
 (``[optimizer.adaptive]``), every infill point simulated and stored as it is chosen.
 
 The loop starts from the DOE and hold-out runs (everything already simulated) and refits a
-GP (the study's ``[surrogates.gp]`` options) per response it needs every round.  Its points
+GP per response it needs every round: the study's ``[surrogates.gp]`` options with the
+loop's own ``kernel`` (default Matern 5/2: ``benchmarks/sample_efficiency.py`` measured
+the ``auto`` choice, re-made each round on a handful of points, a worse guide).  Its points
 go through the point store, and the loop is deterministic given the points, so a study
 killed mid-loop replays the finished rounds from the store on ``--resume`` and goes on.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 import pandas as pd
@@ -47,6 +49,9 @@ class AdaptiveStage(Stage):
         ok = Y.notna().all(axis=1).to_numpy()
         X, Y = X[ok].reset_index(drop=True), Y[ok].reset_index(drop=True)
         tolerance = ctx.study.optimizer.refine.tolerance if ctx.study.optimizer.refine.enabled else 1e-3
+        study_gp = ctx.study.surrogates.options("gp")
+        # The study's nu is set only for its own Matern kernel; it carries over to the loop's.
+        gp_options = replace(study_gp, kernel=options.kernel, nu=study_gp.nu if options.kernel == "matern" else None)
         notes: list[str] = []
         designs: dict[str, DesignResult] = {}
         history: dict[str, list] = {}
@@ -60,7 +65,8 @@ class AdaptiveStage(Stage):
             def refit(X_, Y_, needed=tuple(dict.fromkeys(needed)), fitted=fitted):
                 # Each round's GP starts from the previous round's hyperparameters.
                 for r in needed:
-                    fitted[r] = fit_surrogate(ctx, "gp", X_, Y_[r], notes=notes, previous=fitted.get(r))
+                    fitted[r] = fit_surrogate(ctx, "gp", X_, Y_[r], notes=notes, previous=fitted.get(r),
+                                              options=gp_options)
                 return dict(fitted)
 
             simulate = ctx.simulate_fn(f"adaptive {objective.name}", strict=not ctx.skipping)
@@ -74,7 +80,7 @@ class AdaptiveStage(Stage):
             )
             name = f"adaptive-{objective.name}"
             record = {**result.to_dict(), "response": objective.response, "sense": objective.sense,
-                      "acquisition": options.acquisition, "batch": options.batch,
+                      "acquisition": options.acquisition, "kernel": options.kernel, "batch": options.batch,
                       "budget": options.budget, "success": result.x is not None,
                       "message": result.stopped if result.x is not None else f"no feasible point: {result.stopped}",
                       "n_simulations": result.n_infill}

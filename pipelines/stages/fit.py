@@ -87,18 +87,19 @@ def _training_subset(model, n: int) -> np.ndarray | None:
 
 
 def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, weights=None,
-                  notes: list[str] | None = None, previous=None):
+                  notes: list[str] | None = None, previous=None, options=None):
     """A fitted surrogate of ``kind`` (the registry's class, built from its study options).
 
     What the fit warns about (a GP hyperparameter at its bound, ...) is appended to ``notes``.
     ``previous``, a model of the same kind fitted on fewer points, is refitted with a warm
-    start where the model has one (``warm_start``: the GP's hyperparameters).
+    start where the model has one (``warm_start``: the GP's hyperparameters).  ``options``,
+    when given, replace the study's ``[surrogates.KIND]`` options.
     """
     cls = SURROGATES.lookup(kind, "surrogates.kinds")
     if previous is not None and "warm_start" in previous.get_params():
         model = previous.set_params(warm_start=True)
     else:
-        model = cls.from_options(ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
+        model = cls.from_options(options or ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
                                  random_state=ctx.study.study.seed)
     kwargs = {"sample_weight": weights} if cls.supports_sample_weight else {}
     with warnings.catch_warnings(record=True) as caught, blas_threads_for(len(X)):
