@@ -133,8 +133,9 @@ def test_a_collapsed_expected_improvement_is_checked_on_capped_length_scales(see
 
 
 def test_the_study_options_document_the_loop_defaults():
-    # [optimizer.adaptive] and adaptive_infill are written in two places (the schema may not
-    # import the optimisers): their defaults, and the collapse threshold the doc quotes, agree.
+    # [optimizer.adaptive] and adaptive_infill are written in two places (the schema does not
+    # import the optimisers: `doeflow validate` would pay their 0.4 s of scikit-learn import):
+    # their defaults, and the collapse threshold the doc quotes, agree.
     import dataclasses
     import inspect
 
@@ -253,13 +254,14 @@ def test_the_loop_fits_its_gps_with_its_own_kernel(workdir, monkeypatch, setting
     monkeypatch.setattr(stage, "adaptive_infill", spy)
     text = ADAPTIVE_STUDY.replace("tolerance = 1e-9\n", "tolerance = 1e-9\n" + setting)
     assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    kernel = setting.split('"')[1] if setting else "matern"
     models = fitted[0]
-    assert models and all(m.kernel == (setting.split('"')[1] if setting else "matern") for m in models.values())
+    assert models and all(m.kernel == kernel for m in models.values())
     assert {m.kernel_choice_ for m in models.values()} <= labels
     if len(labels) > 1:
         assert all(len(m.kernel_scores_) == 3 for m in models.values())  # every candidate scored
     results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
-    assert results["adaptive"]["objectives"]["branin"]["kernel"] == (setting.split('"')[1] if setting else "matern")
+    assert results["adaptive"]["objectives"]["branin"]["kernel"] == kernel
     # The fit stage's own GP keeps the study's kernel ("auto": every candidate scored).
     assert len(results["surrogates"]["branin"]["gp"]["kernel_scores_loo_rmse"]) == 3
 
