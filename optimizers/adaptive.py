@@ -133,6 +133,135 @@ def _mean_minimum(terms, lows, highs, sobol, U) -> np.ndarray | None:
     return x
 
 
+@dataclass(frozen=True)
+class _Scorer:
+    """One round's acquisition on its fitted models: coded points in, scores out (larger is better)."""
+
+    space: DesignSpace
+    models: Mapping[str, Any]
+    objective: str
+    constraints: tuple[tuple[str, float | None, float | None], ...]
+    scales: Mapping[str, float]
+    sign: float  # 1 to minimise, -1 to maximise: every value below is minimised
+    f_scale: float  # the objective's range
+    f_best: float | None  # the best feasible simulated value (signed), None while none is
+    acquisition: str
+    kappa: float
+
+    def terms(self, Uc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The objective GP's signed mean and standard deviation, and the probability that
+        every constraint holds, at the coded points ``Uc``."""
+        frame = self.space.to_natural(np.clip(Uc, -1, 1))
+        mu, sd = self.models[self.objective].predict(frame, return_std=True)
+        mu = self.sign * np.asarray(mu, dtype=float)
+        sd = np.maximum(np.asarray(sd, dtype=float), 1e-12 * self.f_scale)
+        pof = np.ones(len(Uc))
+        for response, lo, hi in self.constraints:
+            m, s = self.models[response].predict(frame, return_std=True)
+            s = np.maximum(np.asarray(s, dtype=float), 1e-12 * max(self.scales.get(response, 1.0), 1e-300))
+            upper = stats.norm.cdf((hi - m) / s) if hi is not None else 1.0
+            lower = stats.norm.cdf((lo - m) / s) if lo is not None else 0.0
+            pof = pof * np.clip(upper - lower, 0.0, 1.0)
+        return mu, sd, pof
+
+    def margins(self, Uc: np.ndarray) -> np.ndarray:
+        """Each bound's slack under the constraint GPs' means, on the response's scale
+        (>= 0 where the mean satisfies it); shape (n, n_bounds)."""
+        frame = self.space.to_natural(np.clip(Uc, -1, 1))
+        out = []
+        for response, lo, hi in self.constraints:
+            m = np.asarray(self.models[response].predict(frame), dtype=float)
+            scale = max(self.scales.get(response, 0.0), 1e-300)
+            if hi is not None:
+                out.append((hi - m) / scale)
+            if lo is not None:
+                out.append((m - lo) / scale)
+        return np.column_stack(out) if out else np.zeros((len(Uc), 0))
+
+    def score(self, Uc: np.ndarray, gate: bool, sego: bool) -> np.ndarray:
+        """The acquisition; with ``sego`` expected improvement alone, and with ``gate`` too
+        :data:`_EXCLUDED` where the constraint means are violated."""
+        mu, sd, pof = self.terms(Uc)
+        if self.f_best is None:
+            return pof  # nothing feasible yet: look for feasibility first
+        if self.acquisition == "lcb":
+            gain = self.f_best - (mu - self.kappa * sd)
+            # A slight preference for feasibility, in the objective's units like the gain.
+            return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * self.f_scale * pof
+        z = (self.f_best - mu) / sd
+        ei = (self.f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)
+        if sego:
+            if not gate:
+                return ei
+            slack = self.margins(Uc)  # 1e-9: SLSQP ends on the boundary to round-off
+            return np.where(slack.min(axis=1, initial=np.inf) >= -1e-9, ei, _EXCLUDED)
+        return ei * pof
+
+
+def _penalised(scorer: _Scorer, Uc: np.ndarray, chosen: Sequence[np.ndarray], radius: float, U: np.ndarray,
+               sego: bool, gate: bool = True) -> np.ndarray:
+    """The score with local penalisation around the points already chosen this round, and
+    :data:`_EXCLUDED` at points already simulated (``U``, coded)."""
+    s = scorer.score(Uc, gate, sego)
+    for x in chosen:
+        s = s * (1.0 - np.exp(-np.sum((Uc - x) ** 2, axis=1) / (2 * radius**2)))
+    near = np.min(np.sum((Uc[:, None, :] - U[None, :, :]) ** 2, axis=2), axis=1) < 1e-12
+    return np.where(near, _EXCLUDED, s)
+
+
+def _choose(scorer: _Scorer, U: np.ndarray, lows: np.ndarray, highs: np.ndarray, rng: np.random.Generator,
+            n_points: int, exploiting: bool) -> tuple[list[np.ndarray], list[float]]:
+    """A round's ``n_points`` coded points within ``[lows, highs]`` and the score of each
+    (the first of them the GP mean's feasible minimum when ``exploiting``, unscored)."""
+    ls = getattr(scorer.models[scorer.objective], "length_scales_", None)
+    # The penalisation radius: the shortest length scale, [0, 1] units -> coded.
+    radius = 0.2 if ls is None else float(np.clip(2.0 * np.min(np.atleast_1d(ls)), 0.05, 0.5))
+    chosen: list[np.ndarray] = []
+    best_scores: list[float] = []
+    sobol = stats.qmc.Sobol(len(lows), scramble=True, seed=rng)
+    if exploiting:
+        # Every second round starts with the GP mean's feasible minimum (pure exploitation).
+        x_mean = _mean_minimum(scorer.terms, lows, highs, sobol, U)
+        if x_mean is not None:
+            chosen.append(x_mean)
+    sego = scorer.acquisition == "sego" and scorer.f_best is not None and bool(scorer.constraints)
+    # The polish works in units of the objective's range, as the stopping rule: SciPy's
+    # tolerances are absolute, so in the objective's own units an EI of 1e-5 (a response in
+    # metres) would stop L-BFGS-B where it starts.  (Units of each start's value polish late
+    # rounds further: 91 simulations against 75 over benchmarks/sample_efficiency.py's five
+    # problems.)  Before anything is feasible the score is a probability: unscaled.
+    unit = scorer.f_scale if scorer.f_best is not None else 1.0
+    bounds = list(zip(lows, highs))
+    for _ in range(n_points - len(chosen)):
+        def value_at(u: np.ndarray, gate: bool = True, picked=tuple(chosen)) -> float:
+            return float(_penalised(scorer, u[None], picked, radius, U, sego, gate)[0])
+
+        candidates = lows + (highs - lows) * sobol.random(2048)
+        values = _penalised(scorer, candidates, chosen, radius, U, sego)
+        if sego and values.max() <= _EXCLUDED:
+            sego = False  # no candidate satisfies the mean constraints: EI x feasibility
+            values = _penalised(scorer, candidates, chosen, radius, U, sego)
+        order = np.argsort(values)[::-1][:3]
+        best_u, best_value = candidates[order[0]], float(values[order[0]])
+        for start in candidates[order]:
+            if value_at(start) <= _EXCLUDED:
+                continue
+            if sego:
+                res = scipy_minimize(lambda u: -value_at(u, gate=False) / unit, start, method="SLSQP", bounds=bounds,
+                                     constraints=[{"type": "ineq", "fun": lambda u: scorer.margins(u[None])[0]}],
+                                     options={"maxiter": 60, "ftol": 1e-12})
+            else:
+                res = scipy_minimize(lambda u: -value_at(u) / unit, start, method="L-BFGS-B", bounds=bounds,
+                                     options={"maxiter": 60})
+            u = np.clip(res.x, lows, highs)
+            value = value_at(u)  # with sego gated again: feasible on the means
+            if value > best_value:
+                best_u, best_value = u, value
+        chosen.append(np.clip(best_u, -1, 1))
+        best_scores.append(best_value)
+    return chosen, best_scores
+
+
 def _capped(model: Any, X: pd.DataFrame, y: pd.Series, cap: float) -> Any | None:
     """``model`` refitted with every length scale at most ``cap`` (units of each factor's range).
 
@@ -195,7 +324,9 @@ def adaptive_infill(
         The collapse check (module docstring): a round whose best acquisition, over the
         objective's range, is below ``max(tolerance, collapse)`` is chosen again on the
         objective's GP refitted with every length scale at most ``length_scale_cap``
-        (units of each factor's range); None turns the check off.
+        (units of each factor's range).  None turns the check off, as does any cap at or
+        above the GP's own upper bound (the study file's way: ``length_scale_cap = 100``,
+        since TOML has no None): no fitted length scale then exceeds it.
     collapse : float
         The check's threshold when ``tolerance`` is below it.
     """
@@ -233,124 +364,29 @@ def adaptive_infill(
             lows = np.maximum(U[i_best] - length / 2, -1.0)
             highs = np.minimum(U[i_best] + length / 2, 1.0)
 
-        def choose(models: Mapping[str, Any]):
-            """The round's points by the acquisition on ``models``: (coded points, their scores, exploiting)."""
-            def terms(Uc: np.ndarray):
-                frame = space.to_natural(np.clip(Uc, -1, 1))
-                mu, sd = models[objective].predict(frame, return_std=True)
-                mu, sd = sign * np.asarray(mu, dtype=float), np.maximum(np.asarray(sd, dtype=float), 1e-12 * f_scale)
-                pof = np.ones(len(Uc))
-                for response, lo, hi in constraints:
-                    m, s = models[response].predict(frame, return_std=True)
-                    s = np.maximum(np.asarray(s, dtype=float), 1e-12 * max(scales.get(response, 1.0), 1e-300))
-                    upper = stats.norm.cdf((hi - m) / s) if hi is not None else 1.0
-                    lower = stats.norm.cdf((lo - m) / s) if lo is not None else 0.0
-                    pof = pof * np.clip(upper - lower, 0.0, 1.0)
-                return mu, sd, pof
+        exploiting = exploit and acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
+        n_points = min(batch, budget - used)
 
-            def margins(Uc: np.ndarray) -> np.ndarray:
-                """Each bound's slack under the constraint GPs' means, on the response's scale
-                (>= 0 where the mean satisfies it); shape (n, n_bounds)."""
-                frame = space.to_natural(np.clip(Uc, -1, 1))
-                out = []
-                for response, lo, hi in constraints:
-                    m = np.asarray(models[response].predict(frame), dtype=float)
-                    scale = max(scales.get(response, 0.0), 1e-300)
-                    if hi is not None:
-                        out.append((hi - m) / scale)
-                    if lo is not None:
-                        out.append((m - lo) / scale)
-                return np.column_stack(out) if out else np.zeros((len(Uc), 0))
+        def choose(models_: Mapping[str, Any]) -> tuple[list[np.ndarray], list[float]]:
+            scorer = _Scorer(space, models_, objective, tuple(constraints), scales, sign, f_scale, f_best,
+                             acquisition, kappa)
+            return _choose(scorer, U, lows, highs, rng, n_points, exploiting)
 
-            def score(Uc: np.ndarray, gate: bool, sego: bool) -> np.ndarray:
-                mu, sd, pof = terms(Uc)
-                if f_best is None:
-                    return pof  # nothing feasible yet: look for feasibility first
-                if acquisition == "lcb":
-                    gain = f_best - (mu - kappa * sd)
-                    # A slight preference for feasibility, in the objective's units like the gain.
-                    return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * f_scale * pof
-                z = (f_best - mu) / sd
-                ei = (f_best - mu) * stats.norm.cdf(z) + sd * stats.norm.pdf(z)
-                if sego:
-                    if not gate:
-                        return ei
-                    slack = margins(Uc)  # 1e-9: SLSQP ends on the boundary to round-off
-                    return np.where(slack.min(axis=1, initial=np.inf) >= -1e-9, ei, _EXCLUDED)
-                return ei * pof
-
-            radius = 0.2
-            ls = getattr(models[objective], "length_scales_", None)
-            if ls is not None:
-                radius = float(np.clip(2.0 * np.min(np.atleast_1d(ls)), 0.05, 0.5))  # [0, 1] units -> coded
-            chosen: list[np.ndarray] = []
-            best_scores = []
-            sobol = stats.qmc.Sobol(len(names), scramble=True, seed=rng)
-            exploiting = exploit and acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
-            if exploiting:
-                # Every second round starts with the GP mean's feasible minimum (pure exploitation).
-                x_mean = _mean_minimum(terms, lows, highs, sobol, U)
-                if x_mean is not None:
-                    chosen.append(x_mean)
-            sego = acquisition == "sego" and f_best is not None and bool(constraints)
-            # The polish works in units of the objective's range, as the stopping rule: SciPy's
-            # tolerances are absolute, so in the objective's own units an EI of 1e-5 (a response in
-            # metres) would stop L-BFGS-B where it starts.  (Units of each start's value polish late
-            # rounds further: 91 simulations against 75 over benchmarks/sample_efficiency.py's five
-            # problems.)  Before anything is feasible the score is a probability: unscaled.
-            unit = f_scale if f_best is not None else 1.0
-            for _ in range(min(batch, budget - used) - len(chosen)):
-                def penalised(Uc, chosen=tuple(chosen), gate=True):
-                    s = score(Uc, gate, sego)
-                    for x in chosen:
-                        s = s * (1.0 - np.exp(-np.sum((Uc - x) ** 2, axis=1) / (2 * radius**2)))
-                    # Never a point already simulated.
-                    near = np.min(np.sum((Uc[:, None, :] - U[None, :, :]) ** 2, axis=2), axis=1) < 1e-12
-                    return np.where(near, _EXCLUDED, s)
-
-                candidates = lows + (highs - lows) * sobol.random(2048)
-                values = penalised(candidates)
-                if sego and values.max() <= _EXCLUDED:
-                    sego = False  # no candidate satisfies the mean constraints: EI x feasibility
-                    values = penalised(candidates)
-                order = np.argsort(values)[::-1][:3]
-                best_u, best_value = candidates[order[0]], float(values[order[0]])
-                for start in candidates[order]:
-                    if penalised(start[None])[0] <= _EXCLUDED:
-                        continue
-                    if sego:
-                        res = scipy_minimize(lambda u: -float(penalised(u[None], gate=False)[0]) / unit, start,
-                                             method="SLSQP", bounds=list(zip(lows, highs)),
-                                             constraints=[{"type": "ineq", "fun": lambda u: margins(u[None])[0]}],
-                                             options={"maxiter": 60, "ftol": 1e-12})
-                        u = np.clip(res.x, lows, highs)
-                        value = float(penalised(u[None])[0])  # gated again: feasible on the means
-                    else:
-                        res = scipy_minimize(lambda u: -float(penalised(u[None])[0]) / unit, start, method="L-BFGS-B",
-                                             bounds=list(zip(lows, highs)), options={"maxiter": 60})
-                        u = np.clip(res.x, lows, highs)
-                        value = float(penalised(u[None])[0])
-                    if value > best_value:
-                        best_u, best_value = u, value
-                chosen.append(np.clip(best_u, -1, 1))
-                best_scores.append(best_value)
-            return chosen, best_scores, exploiting
-
-        def relative(best_scores, exploiting) -> float | None:
+        def relative(best_scores: list[float]) -> float | None:
             """The round's best acquisition over the objective's range (None: no stopping rule applies)."""
             return best_scores[0] / f_scale if f_best is not None and best_scores and not exploiting else None
 
-        chosen, best_scores, exploiting = choose(models)
+        chosen, best_scores = choose(models)
         capped_chose = False
-        first = relative(best_scores, exploiting)
+        first = relative(best_scores)
         if (first is not None and first < max(tolerance, collapse) and acquisition != "lcb"
                 and length_scale_cap is not None):
             capped = _capped(models[objective], X, Y[objective], length_scale_cap)
             if capped is not None:
                 alternative = choose({**models, objective: capped})
                 if alternative[1] and alternative[1][0] > best_scores[0]:
-                    (chosen, best_scores, exploiting), capped_chose = alternative, True
-        final = relative(best_scores, exploiting)
+                    (chosen, best_scores), capped_chose = alternative, True
+        final = relative(best_scores)
         if final is not None and final < tolerance:
             stopped = (f"lower confidence bound within {tolerance:g} of the objective's range of the best value"
                        if acquisition == "lcb" else f"expected improvement below {tolerance:g} of the objective's range")
