@@ -26,7 +26,10 @@ rest of doeflow):
   (Sasena, Papalambros & Goovaerts 2002, "super-efficient global optimisation"; Bartoli et
   al. 2019).  The product with a probability of feasibility halves EI on a constraint's
   predicted boundary, where constrained optima sit; SEGO lets the infill land on it, and
-  the polish is SLSQP with the mean constraints.
+  the polish is SLSQP with the mean constraints.  A GP sure of its constraint means leaves
+  SEGO nothing to gain outside the region they allow: when a round's best EI falls below
+  the collapse threshold (below), the round is chosen again by ``"ei"`` and that choice
+  is kept when it expects more (``rounds[i]["fallback"]``).
 
 **Collapse check** (EI-based acquisitions).  Maximum likelihood gives a factor whose effect
 is small next to the others' a length scale at its bound: the GP then treats the objective as
@@ -367,9 +370,8 @@ def adaptive_infill(
         exploiting = exploit and acquisition == "ei" and f_best is not None and len(rounds) % 2 == 1
         n_points = min(batch, budget - used)
 
-        def choose(models_: Mapping[str, Any]) -> tuple[list[np.ndarray], list[float]]:
-            scorer = _Scorer(space, models_, objective, tuple(constraints), scales, sign, f_scale, f_best,
-                             acquisition, kappa)
+        def choose(models_: Mapping[str, Any], kind: str = acquisition) -> tuple[list[np.ndarray], list[float]]:
+            scorer = _Scorer(space, models_, objective, tuple(constraints), scales, sign, f_scale, f_best, kind, kappa)
             return _choose(scorer, U, lows, highs, rng, n_points, exploiting)
 
         def relative(best_scores: list[float]) -> float | None:
@@ -386,6 +388,14 @@ def adaptive_infill(
                 alternative = choose({**models, objective: capped})
                 if alternative[1] and alternative[1][0] > best_scores[0]:
                     (chosen, best_scores), capped_chose = alternative, True
+        fallback = False
+        if acquisition == "sego" and first is not None and first < max(tolerance, collapse):
+            # SEGO's EI is gated by the constraint means: sure of them, it finds nothing to gain
+            # (down to exactly 0) and its points are arbitrary.  EI x feasibility looks where the
+            # means may be wrong; kept when it expects more.
+            alternative = choose({**models, objective: capped} if capped_chose else models, "ei")
+            if alternative[1] and alternative[1][0] > best_scores[0]:
+                (chosen, best_scores), fallback = alternative, True
         final = relative(best_scores)
         if final is not None and final < tolerance:
             stopped = (f"lower confidence bound within {tolerance:g} of the objective's range of the best value"
@@ -416,7 +426,7 @@ def adaptive_infill(
                 length, failures = length / 2, 0
         rounds.append({"points": len(points), "acquisition": best_scores[0] if best_scores else None,
                        "exploit": bool(exploiting), "local": bool(local and i_best is not None),
-                       "best": f_new, "capped": capped_chose,
+                       "best": f_new, "capped": capped_chose, "fallback": fallback,
                        "trust_length": length if boxed else None})
         if boxed and length < 2.0 / 32:
             if acquisition == "trust-region":

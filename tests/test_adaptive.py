@@ -132,6 +132,39 @@ def test_a_collapsed_expected_improvement_is_checked_on_capped_length_scales(see
     assert runs[2.0].n_infill > runs[None].n_infill
 
 
+class _Known:
+    """A model with a given mean and standard deviation in ``x``: what a GP sure of itself predicts."""
+
+    def __init__(self, mean, std):
+        self.mean, self.std = mean, std
+
+    def predict(self, X, return_std=False):
+        x = X["x"].to_numpy(dtype=float)
+        return (self.mean(x), self.std(x)) if return_std else self.mean(x)
+
+
+def test_sego_looks_past_constraint_means_it_is_sure_of():
+    # f = x; the constraint's GP is sure that g = -1 on x >= 0.5 and unsure (g ~ N(1, 2^2)) below.
+    # SEGO's EI, gated by the constraint means, is nothing on x >= 0.5 (f_best = 0.5 there);
+    # EI x feasibility peaks at x = 0: (0.5 - 0) * P(g <= 0) = 0.5 * Phi(-1/2).
+    from scipy.stats import norm
+
+    space = DesignSpace.from_bounds({"x": (0.0, 1.0)})
+    models = {"f": _Known(lambda x: x, lambda x: np.full_like(x, 1e-9)),
+              "g": _Known(lambda x: np.where(x < 0.5, 1.0, -1.0), lambda x: np.where(x < 0.5, 2.0, 1e-9))}
+    X0, Y0 = pd.DataFrame({"x": [0.5, 0.9]}), pd.DataFrame({"f": [0.5, 0.9], "g": [-1.0, -1.0]})
+
+    def simulate_known(points):
+        return pd.DataFrame({"f": points["x"].to_numpy(), "g": -np.ones(len(points))})
+
+    result = adaptive_infill(space, X0, Y0, "f", [("g", None, 0.0)], lambda X, Y: models, simulate_known, budget=1,
+                             acquisition="sego", tolerance=1e-12, scales={"f": 1.0, "g": 2.0})
+    (round_,) = result.rounds
+    assert round_["fallback"] is True
+    assert result.x["x"] < 0.01
+    assert round_["acquisition"] == pytest.approx(0.5 * norm.cdf(-0.5), rel=0.02)
+
+
 def test_the_study_options_document_the_loop_defaults():
     # [optimizer.adaptive] and adaptive_infill are written in two places (the schema does not
     # import the optimisers: `doeflow validate` would pay their 0.4 s of scikit-learn import):
