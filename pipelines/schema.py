@@ -266,7 +266,8 @@ class AdaptiveConfig:
     acquisition: Literal["ei", "lcb", "trust-region", "sego", "hybrid"] = setting(
         "ei", doc="ei: expected improvement x probability of feasibility; lcb: lower confidence bound; "
                   "trust-region: ei within a box around the best point; sego: ei subject to the constraints' "
-                  "GP means (a round whose ei collapses is chosen again by ei x feasibility); hybrid: ei rounds alternating with trust-region rounds")
+                  "GP means (a round whose ei collapses is chosen again by ei x feasibility); hybrid: ei rounds "
+                  "alternating with trust-region rounds")
     tolerance: float = setting(1e-3, exclusive_minimum=0.0,
                                doc="stop when the best expected improvement, over the objective's range, is below")
     kappa: float = setting(2.0, exclusive_minimum=0.0, doc="lcb: mu - kappa sigma")
