@@ -29,7 +29,14 @@ rest of doeflow):
   the polish is SLSQP with the mean constraints.  A GP sure of its constraint means leaves
   SEGO nothing to gain outside the region they allow: when a round's best EI falls below
   the collapse threshold (below), the round is chosen again by ``"ei"`` and that choice
-  is kept when it expects more (``rounds[i]["fallback"]``).
+  is kept when it expects more (``rounds[i]["fallback"]``).  Wherever ``"sego"`` asks for a
+  probability of feasibility (that fallback, the search for a first feasible point), each
+  constraint GP's standard deviation is at least ``sego_sd_floor`` (1e-2) of the
+  constraint's range: SEGO's points on the boundary are often infeasible by a hair, and a GP
+  through them is sure, to many standard deviations, that the boundary lies where it says,
+  so the fallback's EI x feasibility is exactly 0 beyond it (in the benchmark, Rosen-Suzuki
+  seed 3 never reached the target; with the floor it does at the 16th simulation).  ``"ei"``
+  trusts its GPs: with the same floor it missed the target on 4 of 9 Gramacy seeds.
 
 **Collapse check** (EI-based acquisitions).  Maximum likelihood gives a factor whose effect
 is small next to the others' a length scale at its bound: the GP then treats the objective as
@@ -150,6 +157,7 @@ class _Scorer:
     f_best: float | None  # the best feasible simulated value (signed), None while none is
     acquisition: str
     kappa: float
+    sd_floor: float = 0.0  # the constraint GPs' least standard deviation, in units of each one's scale
 
     def terms(self, Uc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The objective GP's signed mean and standard deviation, and the probability that
@@ -161,7 +169,8 @@ class _Scorer:
         pof = np.ones(len(Uc))
         for response, lo, hi in self.constraints:
             m, s = self.models[response].predict(frame, return_std=True)
-            s = np.maximum(np.asarray(s, dtype=float), 1e-12 * max(self.scales.get(response, 1.0), 1e-300))
+            floor = max(self.sd_floor, 1e-12) * max(self.scales.get(response, 1.0), 1e-300)
+            s = np.maximum(np.asarray(s, dtype=float), floor)
             upper = stats.norm.cdf((hi - m) / s) if hi is not None else 1.0
             lower = stats.norm.cdf((lo - m) / s) if lo is not None else 0.0
             pof = pof * np.clip(upper - lower, 0.0, 1.0)
@@ -306,6 +315,7 @@ def adaptive_infill(
     exploit: bool = False,
     length_scale_cap: float | None = 2.0,
     collapse: float = 1e-2,
+    sego_sd_floor: float = 1e-2,
     seed: int | None = 0,
 ) -> AdaptiveResult:
     """Run the infill loop from the simulated points ``(X0, Y0)`` (natural units).
@@ -332,9 +342,16 @@ def adaptive_infill(
         since TOML has no None): no fitted length scale then exceeds it.
     collapse : float
         The check's threshold when ``tolerance`` is below it.
+    sego_sd_floor : float
+        ``"sego"`` only: the least standard deviation of every constraint's GP, in units of
+        that constraint's scale, wherever the loop asks for a probability of feasibility
+        (module docstring); 0 trusts the GPs entirely.
     """
     if acquisition not in ACQUISITIONS:
         raise ValueError(f"acquisition: unknown value {acquisition!r}; valid: {', '.join(ACQUISITIONS)}")
+    if not sego_sd_floor >= 0.0:  # also NaN
+        raise ValueError(f"sego_sd_floor: must be >= 0 (a fraction of each constraint's scale), got {sego_sd_floor!r}")
+    sd_floor = sego_sd_floor if acquisition == "sego" else 0.0
     names = list(space.names)
     sign = 1.0 if sense == "min" else -1.0
     scales = dict(scales or {})
@@ -371,7 +388,8 @@ def adaptive_infill(
         n_points = min(batch, budget - used)
 
         def choose(models_: Mapping[str, Any], kind: str = acquisition) -> tuple[list[np.ndarray], list[float]]:
-            scorer = _Scorer(space, models_, objective, tuple(constraints), scales, sign, f_scale, f_best, kind, kappa)
+            scorer = _Scorer(space, models_, objective, tuple(constraints), scales, sign, f_scale, f_best, kind, kappa,
+                             sd_floor)
             return _choose(scorer, U, lows, highs, rng, n_points, exploiting)
 
         def relative(best_scores: list[float]) -> float | None:

@@ -296,8 +296,11 @@ def moment_relaxation(problem: Problem, objective: Polynomial, rows, order: int,
                 a[index[_add(k, shift)]] += c
         return a
 
-    def linear(poly: Polynomial, shift=zero):
-        return coefficients(poly, shift) @ y
+    # The scalar rows (a @ y >= 0, a @ y == 0) are stacked into two constraints: cvxpy
+    # compiles per constraint object, and fifty one-row ones cost a third of a quartic
+    # certificate's time (the same bound to the last digit).
+    at_least_zero: list[np.ndarray] = []
+    equal_zero: list[np.ndarray] = []
 
     def matrix(poly: Polynomial | None, basis):
         """The localising (or, for ``None``, moment) matrix: vec = A @ y, A built in numpy."""
@@ -315,7 +318,7 @@ def moment_relaxation(problem: Problem, objective: Polynomial, rows, order: int,
         box = Polynomial(d, {zero: 1.0, tuple(e): -1.0})
         lower_basis = _monomials(d, order - 1)
         if len(lower_basis) == 1:
-            constraints.append(linear(box) >= 0)
+            at_least_zero.append(coefficients(box))
         else:
             L = matrix(box, lower_basis)
             constraints.append(0.5 * (L + L.T) >> 0)
@@ -329,20 +332,23 @@ def moment_relaxation(problem: Problem, objective: Polynomial, rows, order: int,
             terms[ej] = terms.get(ej, 0.0) - sj
             eij = _add(ei, ej)
             terms[eij] = terms.get(eij, 0.0) + si * sj
-            constraints.append(linear(Polynomial(d, terms)) >= 0)
+            at_least_zero.append(coefficients(Polynomial(d, terms)))
     # Problem constraints g <= 0 (or == 0), localised as far as the order allows.
     for _, poly, equality in rows:
         r = order - math.ceil(poly.degree / 2)
         neg = poly.scale(-1.0)
         if r <= 0:
-            constraints.append(linear(poly) == 0 if equality else linear(neg) >= 0)
+            (equal_zero if equality else at_least_zero).append(coefficients(poly if equality else neg))
         elif equality:
-            for shift in _monomials(d, 2 * r):
-                constraints.append(linear(poly, shift) == 0)
+            equal_zero += [coefficients(poly, shift) for shift in _monomials(d, 2 * r)]
         else:
             L = matrix(neg, _monomials(d, r))
             constraints.append(0.5 * (L + L.T) >> 0)
-    prob = cp.Problem(cp.Minimize(linear(objective)), constraints)
+    if at_least_zero:
+        constraints.append(np.array(at_least_zero) @ y >= 0)
+    if equal_zero:
+        constraints.append(np.array(equal_zero) @ y == 0)
+    prob = cp.Problem(cp.Minimize(coefficients(objective) @ y), constraints)
     used = _solve(prob, solver)
     method = "shor" if order == 1 else f"moment-{order}"
     if prob.status not in ("optimal", "optimal_inaccurate"):

@@ -281,6 +281,11 @@ class AdaptiveConfig:
         doc="when the best expected improvement falls below max(tolerance, 0.01) of the objective's range, refit "
             "the objective's GP with every length scale at most this (in units of each factor's range) and take the "
             "round's points from it if it expects more; 100 (the GP's bound) turns the check off")
+    sego_sd_floor: float = setting(
+        1e-2, minimum=0.0,
+        doc="sego: the least standard deviation of each constraint's GP, in units of that constraint's range, "
+            "wherever a probability of feasibility is asked (its fallback to ei, the search for a first feasible "
+            "point): a GP that interpolates a deterministic simulator is over-confident near its points; 0 trusts it")
 
 
 @dataclass(frozen=True)

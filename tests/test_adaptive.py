@@ -165,6 +165,42 @@ def test_sego_looks_past_constraint_means_it_is_sure_of():
     assert round_["acquisition"] == pytest.approx(0.5 * norm.cdf(-0.5), rel=0.02)
 
 
+@pytest.mark.parametrize("acquisition, floor", [("sego", 0.0), ("sego", 1e-2), ("sego", 5e-2), ("ei", 5e-2)])
+def test_sego_sd_floor_keeps_a_sure_boundary_worth_crossing(acquisition, floor):
+    # f = x; the constraint's GP is sure (sd 1e-9) that g = 0.005 on x < 0.5 (infeasible by half a
+    # percent of its range 1) and -1 on x >= 0.5, where f_best = 0.5.  SEGO's gated EI is nothing,
+    # and so is its fallback's EI x feasibility on GPs it trusts: the loop stops.  With their sd at
+    # least floor * range, feasibility below x = 0.5 is Phi(-0.005 / floor), and the fallback's
+    # EI x feasibility peaks at x = 0: 0.5 * Phi(-0.005 / floor).  "ei" never floors the sd.
+    from scipy.stats import norm
+
+    space = DesignSpace.from_bounds({"x": (0.0, 1.0)})
+    models = {"f": _Known(lambda x: x, lambda x: np.full_like(x, 1e-9)),
+              "g": _Known(lambda x: np.where(x < 0.5, 0.005, -1.0), lambda x: np.full_like(x, 1e-9))}
+    X0, Y0 = pd.DataFrame({"x": [0.5, 0.9]}), pd.DataFrame({"f": [0.5, 0.9], "g": [-1.0, -1.0]})
+
+    def simulate_known(points):
+        return pd.DataFrame({"f": points["x"].to_numpy(), "g": -np.ones(len(points))})
+
+    result = adaptive_infill(space, X0, Y0, "f", [("g", None, 0.0)], lambda X, Y: models, simulate_known, budget=1,
+                             acquisition=acquisition, tolerance=1e-6, scales={"f": 1.0, "g": 1.0},
+                             sego_sd_floor=floor)
+    if floor == 0.0 or acquisition == "ei":
+        assert result.n_infill == 0 and "expected improvement below" in result.stopped
+        return
+    (round_,) = result.rounds
+    assert round_["fallback"] is True
+    assert result.x["x"] < 0.01
+    assert round_["acquisition"] == pytest.approx(0.5 * norm.cdf(-0.005 / floor), rel=0.02)
+
+
+def test_sego_sd_floor_must_not_be_negative():
+    space = DesignSpace.from_bounds({"x": (0.0, 1.0)})
+    X0, Y0 = pd.DataFrame({"x": [0.5]}), pd.DataFrame({"f": [0.5]})
+    with pytest.raises(ValueError, match="sego_sd_floor"):
+        adaptive_infill(space, X0, Y0, "f", [], lambda X, Y: {}, lambda p: p, budget=1, sego_sd_floor=-0.1)
+
+
 def test_the_study_options_document_the_loop_defaults():
     # [optimizer.adaptive] and adaptive_infill are written in two places (the schema does not
     # import the optimisers: `doeflow validate` would pay their 0.4 s of scikit-learn import):

@@ -76,7 +76,8 @@ class AdaptiveStage(Stage):
                 sense=objective.sense, budget=options.budget, batch=options.batch,
                 acquisition=options.acquisition, tolerance=options.tolerance, feasibility_tolerance=tolerance,
                 scales=fit.scales, kappa=options.kappa, exploit=options.exploit,
-                length_scale_cap=options.length_scale_cap, seed=ctx.study.study.seed,
+                length_scale_cap=options.length_scale_cap, sego_sd_floor=options.sego_sd_floor,
+                seed=ctx.study.study.seed,
             )
             name = f"adaptive-{objective.name}"
             record = {**result.to_dict(), "response": objective.response, "sense": objective.sense,
