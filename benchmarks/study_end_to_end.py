@@ -11,6 +11,10 @@ subset of 600 points).  Each study runs in a new process, folder and MLflow stor
 ``first_on_machine_s`` is the flagship with an empty doeflow cache, as on a machine's first
 study: MLflow migrates its new store (``first_on_machine_track_s``) and doeflow keeps an
 empty copy that ``total_s`` and every later new store start from.
+``baseline_s`` is a fixed pure-Python job on one core in a process of its own, timed
+before, between and after the studies (the median): ``total_vs_baseline`` is
+``total_s / baseline_s``, the flagship's time in units of this machine's speed at the time,
+which compares runs on machines (or moments) of different speed.
 Targets: flagship <= 5 s, 10,000 points <= 60 s on 2 cores.
 
 Usage: ``python benchmarks/study_end_to_end.py --json [--skip-large]``.
@@ -51,6 +55,23 @@ raise SystemExit(code)
 """
 
 
+# The machine's speed at the time: interpreter work (calls, dicts, integer arithmetic), like
+# most of a cheap study's (imports, matplotlib's artists, SciPy's wrappers), on one core.
+_BASELINE = r"""
+import time
+start = time.perf_counter()
+table = {}
+for i in range(1_500_000):
+    table[i % 1024] = table.get(i % 1024, 0) + (i * i) % 7
+print(time.perf_counter() - start)
+"""
+
+
+def baseline() -> float:
+    done = subprocess.run([sys.executable, "-c", _BASELINE], capture_output=True, text=True, check=True)
+    return float(done.stdout.strip())
+
+
 def run_cold(study: Path, cache: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="doeflow-bench-") as folder:
         env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_CACHE_DIR=cache)
@@ -81,11 +102,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="doeflow-bench-cache-") as cache:
         # The first study on a machine migrates a new MLflow store and keeps an empty copy in
         # doeflow's cache; every later new store (another folder, another study) is that copy.
+        speed = [baseline()]
         first = run_cold(flagship_file, cache)
+        speed.append(baseline())
         flagship = run_cold(flagship_file, cache)
+        speed.append(baseline())
         large = None if args.skip_large else run_cold(ROOT / "studies" / "quarter_car_lhs_10000.toml", cache)
+    baseline_s = sorted(speed)[1]
     result = {"total_s": flagship["total_s"], "stages": flagship["stages"],
-              "first_on_machine_s": first["total_s"], "first_on_machine_track_s": first["stages"]["track"]}
+              "first_on_machine_s": first["total_s"], "first_on_machine_track_s": first["stages"]["track"],
+              "baseline_s": round(baseline_s, 3), "total_vs_baseline": round(flagship["total_s"] / baseline_s, 2)}
     if large is not None:
         result["lhs_10000"] = {**large, "gp": "fitted on a random subset of 600 points (surrogates.gp.max_points)"}
     if args.json:
