@@ -159,14 +159,17 @@ class _Scorer:
     kappa: float
     sd_floor: float = 0.0  # the constraint GPs' least standard deviation, in units of each one's scale
 
-    def terms(self, Uc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The objective GP's signed mean and standard deviation, and the probability that
-        every constraint holds, at the coded points ``Uc``."""
-        frame = self.space.to_natural(np.clip(Uc, -1, 1))
+    def _frame(self, Uc: np.ndarray) -> pd.DataFrame:
+        return self.space.to_natural(np.clip(Uc, -1, 1))
+
+    def _objective(self, frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+        """The objective GP's signed mean and standard deviation."""
         mu, sd = self.models[self.objective].predict(frame, return_std=True)
-        mu = self.sign * np.asarray(mu, dtype=float)
-        sd = np.maximum(np.asarray(sd, dtype=float), 1e-12 * self.f_scale)
-        pof = np.ones(len(Uc))
+        return self.sign * np.asarray(mu, dtype=float), np.maximum(np.asarray(sd, dtype=float), 1e-12 * self.f_scale)
+
+    def _feasibility(self, frame: pd.DataFrame) -> np.ndarray:
+        """The probability that every constraint holds under its GP."""
+        pof = np.ones(len(frame))
         for response, lo, hi in self.constraints:
             m, s = self.models[response].predict(frame, return_std=True)
             floor = max(self.sd_floor, 1e-12) * max(self.scales.get(response, 1.0), 1e-300)
@@ -174,12 +177,9 @@ class _Scorer:
             upper = stats.norm.cdf((hi - m) / s) if hi is not None else 1.0
             lower = stats.norm.cdf((lo - m) / s) if lo is not None else 0.0
             pof = pof * np.clip(upper - lower, 0.0, 1.0)
-        return mu, sd, pof
+        return pof
 
-    def margins(self, Uc: np.ndarray) -> np.ndarray:
-        """Each bound's slack under the constraint GPs' means, on the response's scale
-        (>= 0 where the mean satisfies it); shape (n, n_bounds)."""
-        frame = self.space.to_natural(np.clip(Uc, -1, 1))
+    def _margins(self, frame: pd.DataFrame) -> np.ndarray:
         out = []
         for response, lo, hi in self.constraints:
             m = np.asarray(self.models[response].predict(frame), dtype=float)
@@ -188,15 +188,29 @@ class _Scorer:
                 out.append((hi - m) / scale)
             if lo is not None:
                 out.append((m - lo) / scale)
-        return np.column_stack(out) if out else np.zeros((len(Uc), 0))
+        return np.column_stack(out) if out else np.zeros((len(frame), 0))
+
+    def terms(self, Uc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The objective GP's signed mean and standard deviation, and the probability that
+        every constraint holds, at the coded points ``Uc``."""
+        frame = self._frame(Uc)
+        return (*self._objective(frame), self._feasibility(frame))
+
+    def margins(self, Uc: np.ndarray) -> np.ndarray:
+        """Each bound's slack under the constraint GPs' means, on the response's scale
+        (>= 0 where the mean satisfies it); shape (n, n_bounds)."""
+        return self._margins(self._frame(Uc))
 
     def score(self, Uc: np.ndarray, gate: bool, sego: bool) -> np.ndarray:
         """The acquisition; with ``sego`` expected improvement alone, and with ``gate`` too
-        :data:`_EXCLUDED` where the constraint means are violated."""
-        mu, sd, pof = self.terms(Uc)
+        :data:`_EXCLUDED` where the constraint means are violated.  Each term is predicted
+        only where it is used: SEGO's rounds ask the constraint GPs for their means alone."""
+        frame = self._frame(Uc)
         if self.f_best is None:
-            return pof  # nothing feasible yet: look for feasibility first
+            return self._feasibility(frame)  # nothing feasible yet: look for feasibility first
+        mu, sd = self._objective(frame)
         if self.acquisition == "lcb":
+            pof = self._feasibility(frame)
             gain = self.f_best - (mu - self.kappa * sd)
             # A slight preference for feasibility, in the objective's units like the gain.
             return np.where(pof >= 0.5, gain, _EXCLUDED) + 1e-9 * self.f_scale * pof
@@ -205,9 +219,9 @@ class _Scorer:
         if sego:
             if not gate:
                 return ei
-            slack = self.margins(Uc)  # 1e-9: SLSQP ends on the boundary to round-off
+            slack = self._margins(frame)  # 1e-9: SLSQP ends on the boundary to round-off
             return np.where(slack.min(axis=1, initial=np.inf) >= -1e-9, ei, _EXCLUDED)
-        return ei * pof
+        return ei * self._feasibility(frame)
 
 
 def _penalised(scorer: _Scorer, Uc: np.ndarray, chosen: Sequence[np.ndarray], radius: float, U: np.ndarray,

@@ -143,22 +143,28 @@ class _Known:
         return (self.mean(x), self.std(x)) if return_std else self.mean(x)
 
 
+def _one_round_on_known(g_mean, g_std, g_scale: float, **options):
+    """One round of the loop on f = x over [0, 1] (best so far 0.5 at x = 0.5) with a constraint
+    g <= 0 whose GP predicts ``g_mean``, ``g_std``; every simulated point is feasible."""
+    space = DesignSpace.from_bounds({"x": (0.0, 1.0)})
+    models = {"f": _Known(lambda x: x, lambda x: np.full_like(x, 1e-9)), "g": _Known(g_mean, g_std)}
+    X0, Y0 = pd.DataFrame({"x": [0.5, 0.9]}), pd.DataFrame({"f": [0.5, 0.9], "g": [-1.0, -1.0]})
+
+    def simulate_known(points):
+        return pd.DataFrame({"f": points["x"].to_numpy(), "g": -np.ones(len(points))})
+
+    return adaptive_infill(space, X0, Y0, "f", [("g", None, 0.0)], lambda X, Y: models, simulate_known, budget=1,
+                           scales={"f": 1.0, "g": g_scale}, **options)
+
+
 def test_sego_looks_past_constraint_means_it_is_sure_of():
     # f = x; the constraint's GP is sure that g = -1 on x >= 0.5 and unsure (g ~ N(1, 2^2)) below.
     # SEGO's EI, gated by the constraint means, is nothing on x >= 0.5 (f_best = 0.5 there);
     # EI x feasibility peaks at x = 0: (0.5 - 0) * P(g <= 0) = 0.5 * Phi(-1/2).
     from scipy.stats import norm
 
-    space = DesignSpace.from_bounds({"x": (0.0, 1.0)})
-    models = {"f": _Known(lambda x: x, lambda x: np.full_like(x, 1e-9)),
-              "g": _Known(lambda x: np.where(x < 0.5, 1.0, -1.0), lambda x: np.where(x < 0.5, 2.0, 1e-9))}
-    X0, Y0 = pd.DataFrame({"x": [0.5, 0.9]}), pd.DataFrame({"f": [0.5, 0.9], "g": [-1.0, -1.0]})
-
-    def simulate_known(points):
-        return pd.DataFrame({"f": points["x"].to_numpy(), "g": -np.ones(len(points))})
-
-    result = adaptive_infill(space, X0, Y0, "f", [("g", None, 0.0)], lambda X, Y: models, simulate_known, budget=1,
-                             acquisition="sego", tolerance=1e-12, scales={"f": 1.0, "g": 2.0})
+    result = _one_round_on_known(lambda x: np.where(x < 0.5, 1.0, -1.0), lambda x: np.where(x < 0.5, 2.0, 1e-9), 2.0,
+                                 acquisition="sego", tolerance=1e-12)
     (round_,) = result.rounds
     assert round_["fallback"] is True
     assert result.x["x"] < 0.01
@@ -174,17 +180,8 @@ def test_sego_sd_floor_keeps_a_sure_boundary_worth_crossing(acquisition, floor):
     # EI x feasibility peaks at x = 0: 0.5 * Phi(-0.005 / floor).  "ei" never floors the sd.
     from scipy.stats import norm
 
-    space = DesignSpace.from_bounds({"x": (0.0, 1.0)})
-    models = {"f": _Known(lambda x: x, lambda x: np.full_like(x, 1e-9)),
-              "g": _Known(lambda x: np.where(x < 0.5, 0.005, -1.0), lambda x: np.full_like(x, 1e-9))}
-    X0, Y0 = pd.DataFrame({"x": [0.5, 0.9]}), pd.DataFrame({"f": [0.5, 0.9], "g": [-1.0, -1.0]})
-
-    def simulate_known(points):
-        return pd.DataFrame({"f": points["x"].to_numpy(), "g": -np.ones(len(points))})
-
-    result = adaptive_infill(space, X0, Y0, "f", [("g", None, 0.0)], lambda X, Y: models, simulate_known, budget=1,
-                             acquisition=acquisition, tolerance=1e-6, scales={"f": 1.0, "g": 1.0},
-                             sego_sd_floor=floor)
+    result = _one_round_on_known(lambda x: np.where(x < 0.5, 0.005, -1.0), lambda x: np.full_like(x, 1e-9), 1.0,
+                                 acquisition=acquisition, tolerance=1e-6, sego_sd_floor=floor)
     if floor == 0.0 or acquisition == "ei":
         assert result.n_infill == 0 and "expected improvement below" in result.stopped
         return
