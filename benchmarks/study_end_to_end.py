@@ -15,6 +15,9 @@ empty copy that ``total_s`` and every later new store start from.
 before, between and after the studies (the median): ``total_vs_baseline`` is
 ``total_s / baseline_s``, the flagship's time in units of this machine's speed at the time,
 which compares runs on machines (or moments) of different speed.
+``cpu_s`` is the CPU time (user + system) of the ``doeflow`` process and of every process
+it started (its tracking process, figure server and workers), and ``busy_cores`` is
+``cpu_s / total_s``: at 2 on 2 cores, only less work, not more overlap, shortens the study.
 Targets: flagship <= 5 s, 10,000 points <= 60 s on 2 cores.
 
 Usage: ``python benchmarks/study_end_to_end.py --json [--skip-large]``.
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -72,14 +76,23 @@ def baseline() -> float:
     return float(done.stdout.strip())
 
 
+def _children_cpu() -> float:
+    """User + system CPU seconds of this process's ended (and waited-for) descendants."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def run_cold(study: Path, cache: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="doeflow-bench-") as folder:
         env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_CACHE_DIR=cache)
         env.pop("MLFLOW_TRACKING_URI", None)
+        used = _children_cpu()
         start = time.perf_counter()
         done = subprocess.run([sys.executable, "-c", _STUDY, str(study)], cwd=folder, env=env,
                               capture_output=True, text=True, check=False)
         total = time.perf_counter() - start
+        # Every process of the study's tree is waited for by its parent, so its CPU is here.
+        cpu = _children_cpu() - used
         if done.returncode != 0:
             raise SystemExit(f"study {study.name} failed:\n{done.stderr}")
         name = tomllib.loads(study.read_text())["study"]["name"]
@@ -90,7 +103,8 @@ def run_cold(study: Path, cache: str) -> dict:
     timings = {**json.loads(imports.stdout.strip().splitlines()[-1]), **results["timings"]}
     order = ["import", "doe", "simulate", "fit", "optimise", "sweep", "confirm", "track", "report"]
     stages = {name: round(timings.get(name, 0.0), 3) for name in order}
-    return {"total_s": round(total, 2), "stages": stages, "doe_points": results["doe"]["n"]}
+    return {"total_s": round(total, 2), "stages": stages, "doe_points": results["doe"]["n"],
+            "cpu_s": round(cpu, 2), "busy_cores": round(cpu / total, 2)}
 
 
 def main() -> None:
@@ -111,7 +125,8 @@ def main() -> None:
     baseline_s = sorted(speed)[1]
     result = {"total_s": flagship["total_s"], "stages": flagship["stages"],
               "first_on_machine_s": first["total_s"], "first_on_machine_track_s": first["stages"]["track"],
-              "baseline_s": round(baseline_s, 3), "total_vs_baseline": round(flagship["total_s"] / baseline_s, 2)}
+              "baseline_s": round(baseline_s, 3), "total_vs_baseline": round(flagship["total_s"] / baseline_s, 2),
+              "cpu_s": flagship["cpu_s"], "busy_cores": flagship["busy_cores"]}
     if large is not None:
         result["lhs_10000"] = {**large, "gp": "fitted on a random subset of 600 points (surrogates.gp.max_points)"}
     if args.json:
