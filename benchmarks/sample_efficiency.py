@@ -28,7 +28,8 @@ its other acquisitions as
 ``doeflow-adaptive-sego``, ``doeflow-adaptive-trust-region`` and ``doeflow-adaptive-hybrid``;
 ``doeflow-adaptive-trend`` is the default on GPs with ``trend="auto"`` (a quadratic trend
 where it predicts its points better left out);
-``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS;
+``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS, ``doeflow-adaptive-lhs-3``
+from a 3-point one (in 2-D the default's);
 ``doeflow-adaptive-rbf`` is the default on an RBF kernel, ``doeflow-adaptive-kernel-auto``
 on the kernel of the lowest leave-one-out error each round (the fit stage's default);
 ``doeflow-adaptive-uncapped`` is the default without the collapse check); doeflow's DOE +
@@ -308,6 +309,8 @@ METHODS = {
     "doeflow-adaptive-kernel-auto": lambda p, s, c: doeflow_adaptive(p, s, c, kernel="auto"),
     # The default acquisition from the 2d + 1 points of earlier versions of this benchmark.
     "doeflow-adaptive-lhs-2d1": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=2 * p.dim + 1),
+    # Fewer initial points than d + 1 in 4-D: a GP with a constant trend does not need a linear one fixed.
+    "doeflow-adaptive-lhs-3": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=3),
     "doeflow-rsm": doeflow_rsm,
     "scipy-slsqp": scipy_slsqp,
     "optuna-tpe": lambda p, s, c: _optuna(p, s, c, "tpe"),
