@@ -19,10 +19,32 @@ from typing import Any, Mapping
 
 from doeflow.serialization import to_jsonable
 
-__all__ = ["DesignResult", "SweepPoint", "ReferenceRow", "StudyResults", "OPTIONAL_DESIGN_KEYS"]
+__all__ = ["DesignResult", "SweepPoint", "ReferenceRow", "StudyResults", "OPTIONAL_DESIGN_KEYS", "adaptive_steps"]
 
 #: Keys of a design entry that ``results.json`` leaves out when they do not apply.
 OPTIONAL_DESIGN_KEYS = ("predicted", "optimizer", "improvement_vs_base", "error")
+
+
+def adaptive_steps(results: "StudyResults | Mapping[str, Any]") -> dict[str, list[tuple[int, float | None]]]:
+    """Per objective of the adaptive loop: ``(simulations, best feasible value)`` after each step.
+
+    Simulations count from the study's first run: the first step is the loop's start
+    (``n_initial``, the DOE and its hold-out) with the best feasible value among those
+    points, then one step per infill simulation.  A value is None while nothing is feasible.
+    The report's history figure and the MLflow metric history both use these steps.
+    """
+    if isinstance(results, Mapping):
+        adaptive, doe, holdout = results.get("adaptive"), results.get("doe"), results.get("holdout")
+    else:
+        adaptive, doe, holdout = results.adaptive, results.doe, results.holdout
+    adaptive = adaptive or {}
+    n_runs = (doe or {}).get("n", 0) + (holdout or {}).get("n", 0)
+    out: dict[str, list[tuple[int, float | None]]] = {}
+    for objective, values in (adaptive.get("history") or {}).items():
+        info = (adaptive.get("objectives") or {}).get(objective, {})
+        start = info.get("n_initial", n_runs)
+        out[objective] = [(start, info.get("initial_best"))] + [(start + i + 1, v) for i, v in enumerate(values)]
+    return out
 
 
 @dataclass(frozen=True)

@@ -89,7 +89,9 @@ class AdaptiveResult:
 
     ``history[i]`` is the best feasible objective value (in its own sense) after the
     ``i``-th simulation of the loop (None while none is feasible); ``initial_best`` the
-    value before the loop.
+    value before the loop.  ``X`` and ``Y`` hold every point, the ``n_initial`` it started
+    from first, then the infill points in the order they were simulated; ``feasible[i]``
+    says whether the ``i``-th infill point met every constraint.
     """
 
     x: Mapping[str, float] | None
@@ -103,6 +105,7 @@ class AdaptiveResult:
     rounds: tuple[Mapping[str, Any], ...] = field(default_factory=tuple)
     X: pd.DataFrame | None = None
     Y: pd.DataFrame | None = None
+    feasible: tuple[bool, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {"x": None if self.x is None else dict(self.x), "value": self.value, "history": list(self.history),
@@ -466,10 +469,12 @@ def adaptive_infill(
                 break
             length, successes, failures = 0.8, 0, 0  # hybrid: the global rounds go on; the box starts again
     i_best, f_best = best_of(X, Y)
+    infill_ok = tuple(bool(b) for b in _feasible(Y.iloc[len(X0):], constraints, scales, feasibility_tolerance))
     if i_best is None:
         return AdaptiveResult(None, None, None, tuple(history), initial, len(X0), used, stopped + "; no feasible point",
-                              tuple(rounds), X, Y)
+                              tuple(rounds), X, Y, infill_ok)
     x = {n: float(X.iloc[i_best][n]) for n in names}
     metrics = {k: float(v) for k, v in Y.iloc[i_best].items()}
     return AdaptiveResult(x, sign * f_best, metrics, tuple(None if h is None else sign * h for h in history),
-                          None if initial is None else sign * initial, len(X0), used, stopped, tuple(rounds), X, Y)
+                          None if initial is None else sign * initial, len(X0), used, stopped, tuple(rounds), X, Y,
+                          infill_ok)

@@ -153,8 +153,18 @@ def parse_study(text: str, path: str | None = None) -> Study:
             import dataclasses
 
             file = dataclasses.replace(file, simulator=dataclasses.replace(file.simulator, model=f"fmu:{beside}"))
+    from doeflow.simulators import RESERVED_NAMES
+
     simulator = file.simulator.build()
     specs = simulator.parameters
+    for name in file.factors:
+        if name in RESERVED_NAMES:
+            raise ConfigError(f"factors.{name}: the name is reserved (reserved: {', '.join(sorted(RESERVED_NAMES))}, "
+                              "the point tables' own columns); rename the parameter")
+    for name in simulator.metric_names:
+        if name in RESERVED_NAMES:
+            raise ConfigError(f"simulator.model: {file.simulator.model} has a metric named {name!r}, which is reserved "
+                              f"(reserved: {', '.join(sorted(RESERVED_NAMES))}, the point tables' own columns); rename it")
     for name, factor in file.factors.items():
         if specs and name not in specs:
             raise ConfigError(f"factors.{name}: not a parameter of {file.simulator.model}; valid: {', '.join(specs)}")

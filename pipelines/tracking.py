@@ -15,12 +15,13 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import time
 import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Protocol
+from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence
 
 from doeflow.errors import TrackingError
 from doeflow.pipelines import store_template
@@ -146,6 +147,7 @@ class Tracker(Protocol):
     def status(self, run_id: str) -> str | None: ...
     def log_params(self, run_id: str, params: Mapping[str, Any]) -> None: ...
     def log_metrics(self, run_id: str, metrics: Mapping[str, float]) -> None: ...
+    def log_metric_history(self, run_id: str, key: str, points: Sequence[tuple[int, float]]) -> None: ...
     def set_tags(self, run_id: str, tags: Mapping[str, str]) -> None: ...
     def log_artifact(self, run_id: str, path: Path, artifact_path: str | None = None) -> None: ...
     def log_table(self, run_id: str, table: pd.DataFrame, artifact_file: str) -> None: ...
@@ -158,8 +160,27 @@ class Tracker(Protocol):
     def close(self, run_id: str, status: str) -> None: ...
 
 
+# What MLflow accepts in a metric's name; a simulator's metric may hold anything else (an FMU
+# output such as ``der(v)``): each other character is logged as ``_``.
+_NOT_IN_A_NAME = re.compile(r"[^\w.\- /:]")
+
+
+def metric_key(name: str) -> str:
+    """``name`` as MLflow can store it: characters it refuses become ``_``."""
+    return _NOT_IN_A_NAME.sub("_", name)
+
+
 def _finite(metrics: Mapping[str, float]) -> dict[str, float]:
-    return {k: float(v) for k, v in metrics.items() if v is not None and math.isfinite(float(v))}
+    return {metric_key(k): float(v) for k, v in metrics.items() if v is not None and math.isfinite(float(v))}
+
+
+def _steps(points: Sequence[tuple[int, float]]) -> list[tuple[int, float]]:
+    """``(step, value)`` with finite values, one per step (the last given wins), by step."""
+    out: dict[int, float] = {}
+    for step, value in points:
+        if value is not None and math.isfinite(float(value)):
+            out[int(step)] = float(value)
+    return sorted(out.items())
 
 
 def _param_value(value: Any) -> str:
@@ -261,6 +282,18 @@ class MlflowTracker:
         for i in range(0, len(items), _MAX_METRICS):
             self._call("log_batch", self.client.log_batch, run_id, metrics=items[i:i + _MAX_METRICS])
 
+    def log_metric_history(self, run_id, key, points):
+        """``key`` at each ``(step, value)``; steps the run already holds are not logged again
+        (a resumed study logs its history once)."""
+        from mlflow.entities import Metric
+
+        key = metric_key(key)
+        have = {m.step for m in self._call("get_metric_history", self.client.get_metric_history, run_id, key)}
+        stamp = int(time.time() * 1000)
+        items = [Metric(key, value, stamp, step) for step, value in _steps(points) if step not in have]
+        for i in range(0, len(items), _MAX_METRICS):
+            self._call("log_batch", self.client.log_batch, run_id, metrics=items[i:i + _MAX_METRICS])
+
     def set_tags(self, run_id, tags):
         from mlflow.entities import RunTag
 
@@ -349,6 +382,7 @@ class _MemoryRun:
     metrics: dict[str, float] = field(default_factory=dict)
     tags: dict[str, str] = field(default_factory=dict)
     artifacts: list[str] = field(default_factory=list)
+    histories: dict[str, dict[int, float]] = field(default_factory=dict)  # key -> {step: value}
     datasets: list[tuple[str, str, int]] = field(default_factory=list)
 
 
@@ -385,6 +419,11 @@ class MemoryTracker:
 
     def log_metrics(self, run_id, metrics):
         self.runs[run_id].metrics.update(_finite(metrics))
+
+    def log_metric_history(self, run_id, key, points):
+        history = self.runs[run_id].histories.setdefault(metric_key(key), {})
+        for step, value in _steps(points):
+            history.setdefault(step, value)
 
     def set_tags(self, run_id, tags):
         self.runs[run_id].tags.update({k: str(v) for k, v in tags.items()})

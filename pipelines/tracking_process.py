@@ -298,6 +298,9 @@ class TrackingProcess:
     def log_metrics(self, run_id, metrics):
         self._post("log_metrics", run_id, dict(metrics))
 
+    def log_metric_history(self, run_id, key, points):
+        self._post("log_metric_history", run_id, key, [(int(s), v) for s, v in points])
+
     def set_tags(self, run_id, tags):
         self._post("set_tags", run_id, dict(tags))
 

@@ -9,6 +9,8 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
+from doeflow.results import adaptive_steps
+
 __all__ = ["Figure", "time_histories", "frequency_responses", "frequency_family", "contours", "parity", "pareto",
            "refinement", "adaptive_history", "route_costs", "design_styles", "PALETTE"]
 
@@ -317,11 +319,9 @@ def route_costs(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     designs = results.get("designs", {})
     n_runs = (results.get("doe") or {}).get("n", 0) + ((results.get("holdout") or {}).get("n", 0))
     out: dict[str, dict[str, Any]] = {}
-    for objective, values in (adaptive.get("history") or {}).items():
+    for objective, steps in adaptive_steps(results).items():
         info = (adaptive.get("objectives") or {}).get(objective, {})
         metric = info.get("response", objective)
-        start = info.get("n_initial", n_runs)
-        steps = [(start, info.get("initial_best"))] + [(start + i + 1, v) for i, v in enumerate(values)]
         route: dict[str, Any] = {"response": metric, "acquisition": info.get("acquisition"),
                                  "adaptive": steps, "surrogate": None, "direct": None}
         optimum = designs.get(f"optimal-{objective}") or {}

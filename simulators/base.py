@@ -12,7 +12,11 @@ import pandas as pd
 from doeflow.errors import ConfigError
 from doeflow.validation import join_path
 
-__all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table", "pole_notes"]
+__all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table", "pole_notes", "RESERVED_NAMES"]
+
+#: Names no parameter or metric may have: a study's point tables (``design.csv``,
+#: ``holdout.csv``) keep their own ``run`` number and ``error`` message beside them.
+RESERVED_NAMES = frozenset({"run", "error"})
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError, SimulationError
-from doeflow.simulators.base import ParameterSpec, SimResult, validate_parameter_table
+from doeflow.simulators.base import RESERVED_NAMES, ParameterSpec, SimResult, validate_parameter_table
 
 __all__ = ["PythonSimulator", "load_function"]
 
@@ -125,6 +125,9 @@ class PythonSimulator:
             raise SimulationError(f"{self.model} returned {type(result).__name__}, expected a dict of metrics")
         metrics = {}
         for key, value in result.items():
+            if key in RESERVED_NAMES:
+                raise SimulationError(f"{self.model}: a metric may not be named {key!r} (reserved: "
+                                      f"{', '.join(sorted(RESERVED_NAMES))}, the point tables' own columns); rename it")
             try:
                 number = float(value)
             except (TypeError, ValueError):

@@ -273,6 +273,31 @@ def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir,
     assert [n for n, _ in route["adaptive"]] == list(range(20, 29))
     assert route["surrogate"] == (21, pytest.approx(results["designs"]["optimal-branin"]["metrics"]["branin"]))
     assert route["direct"] is None
+    # MLflow charts the same steps: the best feasible value against the simulations so far.
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    logged = client.get_metric_history(results["mlflow"]["run_id"], "adaptive.branin.best_feasible")
+    expected = [(n, v) for n, v in route["adaptive"] if v is not None]
+    assert [(m.step, m.value) for m in sorted(logged, key=lambda m: m.step)] == expected
+    assert expected[-1] == (28, pytest.approx(design["metrics"]["branin"]))
+    # adaptive.csv: every infill point once, in order, checked against the function itself.
+    table = pd.read_csv(workdir / "doeflow-out" / "branin" / "adaptive.csv")
+    assert list(table.columns) == ["objective", "step", "round", "x1", "x2", "branin", "distance", "feasible",
+                                   "best_feasible"]
+    assert table["step"].tolist() == list(range(21, 29)) and table["round"].tolist() == [1, 1, 2, 2, 3, 3, 4, 4]
+    assert len(table) == len(set(calls)) - 21 and (table["objective"] == "branin").all()
+    for row in table.to_dict("records"):
+        truth = branin(row)
+        assert row["branin"] == pytest.approx(truth["branin"], rel=1e-12)
+        assert row["feasible"] == (truth["distance"] <= 9.0)
+    running, best = results["adaptive"]["objectives"]["branin"]["initial_best"], []
+    for value, feasible in zip(table["branin"], table["feasible"]):
+        running = min(running, value) if feasible else running
+        best.append(running)
+    assert table["best_feasible"].tolist() == pytest.approx(best) == history
+    inputs = client.get_run(results["mlflow"]["run_id"]).inputs.dataset_inputs
+    assert {(d.dataset.name, d.tags[0].value) for d in inputs} >= {("adaptive", "infill"), ("doe", "training")}
     # The report draws the routes from the saved results (no simulation).
     rebuilt = workdir / "rebuilt"
     assert main(["report", str(workdir / "doeflow-out" / "branin"), "--out", str(rebuilt)]) == 0

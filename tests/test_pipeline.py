@@ -459,6 +459,10 @@ BAD_INPUTS = [
     (SMALL_STUDY + '\n[[reference]]\nlabel = "x"\nmetric = "rms_zs"\ndesign = "optimum"\nbaseline = "base"\npublished = 1.0\n',
      "reference[0].design: unknown design 'optimum'"),
     (SMALL_STUDY.replace("[factors]", "[simulator.params]\nk = 24000\n\n[factors]"), "factors.k: also fixed in simulator.params"),
+    # design.csv keeps its own run and error columns: no factor or metric may take those names.
+    (SMALL_STUDY.replace("k = { low = 18000", "run = { low = 18000"), "factors.run: the name is reserved (reserved: error, run"),
+    (BRANIN_STUDY.replace("toy_models:branin", "toy_models:tracking_error"),
+     "simulator.model: python:tests.toy_models:tracking_error has a metric named 'error', which is reserved"),
 ]
 
 
@@ -473,6 +477,27 @@ def test_bad_study_files_exit_2_naming_the_field(workdir, capsys, text, fragment
     # Nothing half-written: no store, no run, no output folder.
     assert not (workdir / "mlflow.db").exists()
     assert not (workdir / "doeflow-out").exists()
+
+
+def test_a_metric_name_mlflow_refuses_is_logged_with_underscores(workdir):
+    text = BRANIN_STUDY.replace("toy_models:branin", "toy_models:branin_with_odd_names").replace(
+        "[optimizer.direct]\nmaxiter = 60\nn_starts = 3", "[optimizer.direct]\nenabled = false")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
+    optimum = results["designs"]["optimal-branin"]
+    assert optimum["metrics"]["peak(der[x1])"] == pytest.approx(abs(optimum["params"]["x1"]))  # kept as named
+    logged = sqlite_client(workdir).get_run(results["mlflow"]["run_id"]).data.metrics
+    assert logged["optimal-branin.peak_der_x1__"] == pytest.approx(abs(optimum["params"]["x1"]))
+    assert not [k for k in logged if "(" in k or "[" in k]
+
+
+def test_a_metric_named_like_a_table_column_fails_every_point_saying_so(workdir, capsys):
+    # Undeclared metrics are known only once the model runs: each point fails with the reason.
+    study = write_study(workdir, BRANIN_STUDY.replace("toy_models:branin", "toy_models:undeclared_error"))
+    assert main(["run", str(study), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "a metric may not be named 'error'" in err and "Traceback" not in err
+    assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
 
 
 @pytest.mark.parametrize(

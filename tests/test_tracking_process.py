@@ -63,6 +63,9 @@ def test_calls_and_errors_cross_the_process(tmp_path):
         assert tracker._process.pid != os.getpid()
         tracker.log_params(info.run_id, {"a": 1})
         tracker.log_metrics(info.run_id, {"m": 2.5})
+        # A history logged twice (a resumed study): each step once; steps without a value left out.
+        tracker.log_metric_history(info.run_id, "h", [(3, 1.0), (4, None), (5, 0.5)])
+        tracker.log_metric_history(info.run_id, "h", [(3, 1.0), (5, 0.5), (6, float("nan")), (7, 0.25)])
         (tmp_path / "note.txt").write_text("hello")
         tracker.log_artifact(info.run_id, tmp_path / "note.txt")
         tracker.log_params(info.run_id, {"a": 2})  # posted: the caller goes on
@@ -76,7 +79,9 @@ def test_calls_and_errors_cross_the_process(tmp_path):
     assert not _tracking_children()
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     run = client.get_run(info.run_id)
-    assert run.info.status == "FINISHED" and run.data.params == {"a": "1"} and run.data.metrics == {"m": 2.5}
+    assert run.info.status == "FINISHED" and run.data.params == {"a": "1"}
+    assert run.data.metrics == {"m": 2.5, "h": 0.25}  # a history's latest step is the run's value
+    assert [(m.step, m.value) for m in client.get_metric_history(info.run_id, "h")] == [(3, 1.0), (5, 0.5), (7, 0.25)]
     assert run.data.tags["k"] == "v"
     assert client.get_experiment(info.experiment_id).tags["mlflow.note.content"] == "what the study is"
     assert [a.path for a in client.list_artifacts(info.run_id)] == ["note.txt"]

@@ -96,3 +96,24 @@ def noisy_cubic(params):
 
 noisy_cubic.METRICS = ("f",)
 noisy_cubic.PARAMETERS = {"x": 0.0, "y": 0.0}
+
+
+def tracking_error(params):
+    """Branin with its value under a name the point tables keep for themselves (``error``)."""
+    return {"error": branin(params)["branin"], "distance": branin(params)["distance"]}
+
+
+tracking_error.METRICS = ("error", "distance")
+
+
+def undeclared_error(params):
+    """:func:`tracking_error` without declared metrics: the clash shows only when it runs."""
+    return tracking_error(params)
+
+
+def branin_with_odd_names(params):
+    """Branin plus a metric named as an FMU might name it, with characters MLflow refuses."""
+    return {**branin(params), "peak(der[x1])": abs(params["x1"])}
+
+
+branin_with_odd_names.METRICS = ("branin", "distance", "peak(der[x1])")

@@ -20,7 +20,7 @@ from doeflow.optimizers import adaptive_infill
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.results import DesignResult
 
-__all__ = ["AdaptiveOutput", "AdaptiveStage"]
+__all__ = ["AdaptiveOutput", "AdaptiveStage", "infill_table"]
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,33 @@ class AdaptiveOutput:
     designs: Mapping[str, DesignResult]
     record: Mapping[str, Any]
     warnings: tuple[str, ...] = ()
+    #: Every infill point (``adaptive.csv``): see :func:`infill_table`.
+    points: pd.DataFrame | None = None
+
+
+def infill_table(objective: str, result) -> pd.DataFrame:
+    """The loop's infill points for ``objective``, in the order they were simulated.
+
+    Columns: ``objective``, ``step`` (simulations counted from the study's first run, as in
+    the loop's history), ``round`` (from 1), the factors, every simulated response,
+    ``feasible`` and ``best_feasible`` (the best feasible value after this simulation).  Where
+    a factor or response has one of these five names, the loop's column is ``adaptive_<name>``.
+    """
+    n0, n = result.n_initial, result.n_infill
+    rounds = ([i + 1 for i, r in enumerate(result.rounds) for _ in range(int(r["points"]))] + [None] * n)[:n]
+    table = pd.concat([result.X.iloc[n0:n0 + n].reset_index(drop=True),
+                       result.Y.iloc[n0:n0 + n].reset_index(drop=True)], axis=1)
+    taken = set(table.columns)
+
+    def own(name: str) -> str:
+        return f"adaptive_{name}" if name in taken else name
+
+    table.insert(0, own("round"), rounds)
+    table.insert(0, own("step"), [n0 + i + 1 for i in range(n)])
+    table.insert(0, own("objective"), objective)
+    table[own("feasible")] = list(result.feasible[:n])
+    table[own("best_feasible")] = list(result.history[:n])
+    return table
 
 
 class AdaptiveStage(Stage):
@@ -56,6 +83,7 @@ class AdaptiveStage(Stage):
         designs: dict[str, DesignResult] = {}
         history: dict[str, list] = {}
         details: dict[str, Any] = {}
+        tables: list[pd.DataFrame] = []
         for objective in ctx.study.objectives:
             needed = [objective.response] + [c.response for c in objective.constraints]
             constraints = [(c.response, *ctx.bounds_of(c, fit.ranges)) for c in objective.constraints]
@@ -93,4 +121,8 @@ class AdaptiveStage(Stage):
                                              optimizer=record)
             history[objective.name] = list(result.history)
             details[objective.name] = {k: v for k, v in record.items() if k not in ("history", "x")}
-        return AdaptiveOutput(designs, {"history": history, "objectives": details}, tuple(dict.fromkeys(notes)))
+            if result.n_infill:
+                tables.append(infill_table(objective.name, result))
+        points = pd.concat(tables, ignore_index=True) if tables else None
+        return AdaptiveOutput(designs, {"history": history, "objectives": details}, tuple(dict.fromkeys(notes)),
+                              points)

@@ -112,6 +112,9 @@ class ResultsStage(Stage):
             atomic_write(out / "holdout.csv", sim.holdout.table().to_csv(index=False))
             files.append("holdout.csv")
         tables = dict(compare.traces or {})
+        points = getattr(inputs.get("adaptive"), "points", None)  # None too from a cache written before it
+        if points is not None and len(points):
+            tables["adaptive"] = points
         if analysis is not None and analysis.family is not None:
             tables["frequency_family"] = analysis.family
         for name, frame in tables.items():

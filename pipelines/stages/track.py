@@ -13,7 +13,7 @@ import pandas as pd
 
 from doeflow.pipelines.stages.base import Stage, StageContext, improvement
 from doeflow.pipelines.tracking import flatten, sync_children
-from doeflow.results import StudyResults
+from doeflow.results import StudyResults, adaptive_steps
 
 __all__ = ["TrackOutput", "TrackStage", "PublishOutput", "PublishStage", "run_params", "run_metrics"]
 
@@ -103,6 +103,9 @@ class TrackStage(Stage):
         run = info.run_id
         t.log_params(run, run_params(ctx, results))
         t.log_metrics(run, run_metrics(results))
+        # The loop's convergence as a chart in MLflow: the step is the simulation count.
+        for objective, steps in adaptive_steps(results).items():
+            t.log_metric_history(run, f"adaptive.{objective}.best_feasible", steps)
         t.set_tags(run, {"doeflow.infeasible": ",".join(results.infeasible) or "none"})
         if results.simulator.get("source_sha256"):
             t.set_tags(run, {"doeflow.model_source_sha256": results.simulator["source_sha256"]})
@@ -116,6 +119,8 @@ class TrackStage(Stage):
         datasets = {"doe": (doe_table.drop(columns=["error"]), "training")}
         if (out / "holdout.csv").exists():
             datasets["holdout"] = (pd.read_csv(out / "holdout.csv").drop(columns=["error"]), "evaluation")
+        if (out / "adaptive.csv").exists() and "adaptive.csv" in inputs["results"].files:
+            datasets["adaptive"] = (pd.read_csv(out / "adaptive.csv"), "infill")
         t.log_datasets(run, datasets)
         # Child runs: every compared design, optimum and sweep point, once per name per parent.
         children = _children(results)
