@@ -162,6 +162,9 @@ def parse_study(text: str, path: str | None = None) -> Study:
             raise ConfigError(f"factors.{name}: the name is reserved (reserved: {', '.join(sorted(RESERVED_NAMES))}, "
                               "the point tables' own columns); rename the parameter")
     for name in simulator.metric_names:
+        if name in file.factors:
+            raise ConfigError(f"factors.{name}: {file.simulator.model} also has a metric named {name!r}; "
+                              "rename the metric (the point tables hold factors and metrics side by side)")
         if name in RESERVED_NAMES:
             raise ConfigError(f"simulator.model: {file.simulator.model} has a metric named {name!r}, which is reserved "
                               f"(reserved: {', '.join(sorted(RESERVED_NAMES))}, the point tables' own columns); rename it")

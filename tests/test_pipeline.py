@@ -463,6 +463,8 @@ BAD_INPUTS = [
     (SMALL_STUDY.replace("k = { low = 18000", "run = { low = 18000"), "factors.run: the name is reserved (reserved: error, run"),
     (BRANIN_STUDY.replace("toy_models:branin", "toy_models:tracking_error"),
      "simulator.model: python:tests.toy_models:tracking_error has a metric named 'error', which is reserved"),
+    (BRANIN_STUDY.replace("toy_models:branin", "toy_models:echoing_branin"),
+     "factors.x1: python:tests.toy_models:echoing_branin also has a metric named 'x1'"),
 ]
 
 
@@ -491,12 +493,16 @@ def test_a_metric_name_mlflow_refuses_is_logged_with_underscores(workdir):
     assert not [k for k in logged if "(" in k or "[" in k]
 
 
-def test_a_metric_named_like_a_table_column_fails_every_point_saying_so(workdir, capsys):
-    # Undeclared metrics are known only once the model runs: each point fails with the reason.
-    study = write_study(workdir, BRANIN_STUDY.replace("toy_models:branin", "toy_models:undeclared_error"))
+@pytest.mark.parametrize("model, fragment", [
+    ("undeclared_error", "a metric may not be named 'error'"),
+    ("undeclared_echo", "returned a metric with the name of a factor (x1)"),
+])
+def test_a_metric_named_like_a_table_column_fails_the_study_saying_so(workdir, capsys, model, fragment):
+    # Undeclared metrics are known only once the model runs.
+    study = write_study(workdir, BRANIN_STUDY.replace("toy_models:branin", f"toy_models:{model}"))
     assert main(["run", str(study), "--quiet"]) == 1
     err = capsys.readouterr().err
-    assert "a metric may not be named 'error'" in err and "Traceback" not in err
+    assert fragment in err and "Traceback" not in err
     assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
 
 

@@ -117,3 +117,16 @@ def branin_with_odd_names(params):
 
 
 branin_with_odd_names.METRICS = ("branin", "distance", "peak(der[x1])")
+
+
+def echoing_branin(params):
+    """Branin that also returns one of its inputs under the input's own name."""
+    return {**branin(params), "x1": params["x1"]}
+
+
+echoing_branin.METRICS = ("branin", "distance", "x1")
+
+
+def undeclared_echo(params):
+    """:func:`echoing_branin` without declared metrics."""
+    return echoing_branin(params)

@@ -74,6 +74,10 @@ class SimulateStage(Stage):
 
         doe = simulated(design.points, "doe")
         names = tuple(doe.metrics.columns)
+        both = [name for name in names if name in design.points.columns]
+        if both:  # undeclared metrics (a python: model without METRICS) are known only now
+            raise StudyError(f"the simulator returned a metric with the name of a factor ({', '.join(both)}); "
+                             "rename the metric: the point tables hold both side by side")
         for name in ctx.study.responses:
             if name not in doe.metrics.columns:
                 raise StudyError(f"the simulator returned no metric {name!r}; it returned {', '.join(names)}")
