@@ -55,6 +55,7 @@ Needs ``pip install optuna torch`` (benchmark-only; torch for Optuna's GP sample
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import os
@@ -383,9 +384,22 @@ def main() -> int:
                              "fraction of the time; best_feasible is then that simulation's value")
     args = parser.parse_args()
     chosen = problems()
+    for flag, given, valid in (("--problems", args.problems, chosen), ("--methods", args.methods, METHODS)):
+        unknown = [name for name in given.split(",") if name and name not in valid]
+        if unknown:
+            parser.error(f"{flag}: unknown {', '.join(map(repr, unknown))}; valid: {', '.join(valid)}")
     if args.problems:
         chosen = {k: v for k, v in chosen.items() if k in args.problems.split(",")}
     methods = {k: v for k, v in METHODS.items() if not args.methods or k in args.methods.split(",")}
+    # Optuna (and PyTorch, for its GP sampler) are this benchmark's own dependencies.
+    needs = {"optuna-tpe": ("optuna",), "optuna-gp": ("optuna", "torch")}
+    missing = sorted({module for m in methods for module in needs.get(m, ())
+                      if importlib.util.find_spec(module) is None})
+    if missing:
+        others = ", ".join(k for k in METHODS if k not in needs)
+        wanting = [m for m in methods if m in needs]
+        parser.error(f"--methods: {', '.join(wanting)} need{'s' if len(wanting) == 1 else ''} {' and '.join(missing)} "
+                     f"(pip install optuna torch), or choose --methods among: {others}")
     out: dict = {"problems": {}, "ratio_vs_best_peer": {}, "seeds": args.seeds, "first_seed": args.first_seed,
                  "references": {}, "stop_at_target": args.stop_at_target}
     for name, problem in chosen.items():
