@@ -30,6 +30,10 @@ def main() -> int:
     parser.add_argument("--t-end", type=float, default=5.0, help="simulated seconds per point (default 5)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
+    if not 0 < args.t_end < float("inf"):
+        parser.error(f"--t-end: must be finite and > 0, got {args.t_end}")
+    if args.workers < 1:
+        parser.error(f"--workers: must be >= 1, got {args.workers}")
 
     import numpy as np
 

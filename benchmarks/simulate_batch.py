@@ -92,6 +92,10 @@ def main() -> None:
     parser.add_argument("--h2-designs", type=int, default=20000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    for flag, value in (("--designs", args.designs), ("--lsim-designs", args.lsim_designs),
+                        ("--h2-designs", args.h2_designs)):
+        if value is not None and value < 1:
+            parser.error(f"{flag}: must be >= 1, got {value}")
 
     rng = np.random.default_rng(args.seed)
     n = args.lsim_designs
