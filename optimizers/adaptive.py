@@ -8,9 +8,7 @@ rest of doeflow):
 * ``"ei"``: expected improvement over the best feasible simulated value, times the
   probability that every constraint holds (``lower <= g <= upper`` under each GP); with
   ``exploit``, every second round starts instead with the GP mean's minimum among points
-  feasible with probability >= 1/2 (an exploitation step; in the sample-efficiency
-  benchmark, from a (d+1)-point start, it saves 1 simulation on one problem in five and
-  costs 1 to 8 on the four others);
+  feasible with probability >= 1/2 (an exploitation step);
 * ``"lcb"``: the lower confidence bound ``mu - kappa sigma`` among points whose probability
   of feasibility is at least one half;
 * ``"trust-region"``: expected improvement x feasibility inside a box around the best point
@@ -19,9 +17,7 @@ rest of doeflow):
 * ``"hybrid"``: rounds alternate between ``"ei"`` over the whole box and ``"trust-region"``
   around the best point; the box is sized as in ``"trust-region"`` but starts again at its
   initial side when it shrinks below 1/32 instead of stopping the loop.  Global rounds find
-  the basin, local rounds refine within it (in the sample-efficiency benchmark, from a
-  (d+1)-point start: level with ``"ei"`` on two 4-D problems, 1 to 7 simulations more on
-  the three others);
+  the basin, local rounds refine within it;
 * ``"sego"``: expected improvement maximised subject to every constraint's GP *mean*
   (Sasena, Papalambros & Goovaerts 2002, "super-efficient global optimisation"; Bartoli et
   al. 2019).  The product with a probability of feasibility halves EI on a constraint's
@@ -34,23 +30,17 @@ rest of doeflow):
   constraint GP's standard deviation is at least ``sego_sd_floor`` (1e-2) of the
   constraint's range: SEGO's points on the boundary are often infeasible by a hair, and a GP
   through them is sure, to many standard deviations, that the boundary lies where it says,
-  so the fallback's EI x feasibility is exactly 0 beyond it (in the benchmark, Rosen-Suzuki
-  seed 3 never reached the target; with the floor it does at the 16th simulation).  ``"ei"``
-  trusts its GPs: with the same floor it missed the target on 4 of 9 Gramacy seeds.
+  so the fallback's EI x feasibility is exactly 0 beyond it.  ``"ei"`` trusts its GPs.
+  docs/optimisation.md gives what the sample-efficiency benchmark measured of each.
 
 **Collapse check** (EI-based acquisitions).  Maximum likelihood gives a factor whose effect
 is small next to the others' a length scale at its bound: the GP then treats the objective as
 flat along it, is sure (to many standard deviations) that nothing near the best point
 improves, and its expected improvement collapses while the optimum lies along that factor.
-On the flagship's RMS(zt) (benchmark seed 5) the best point stayed 1.06 % of the range from
-the optimum from the 14th to the 37th simulation; the GP put the optimum 1.4 % of the range
-above its true value, 90 standard deviations off (its EI there below 1e-67 of the range),
-with the k length scale at 46-100 and the optimum at another k.  So a round whose best
-acquisition falls below ``max(tolerance, collapse)`` of the objective's range (``collapse``
-1e-2: in the benchmark it did better than 1e-6 or 1e-3, and asking every round cost the 2-D
-problems simulations) is chosen again on the objective's GP refitted with every length scale at most
-``length_scale_cap`` (2: a factor may not be more than nearly flat over its range), and that
-choice is kept when it expects more.  The loop stops on ``tolerance`` only when the capped
+So a round whose best acquisition falls below ``max(tolerance, collapse)`` of the objective's
+range (``collapse`` 1e-2) is chosen again on the objective's GP refitted with every length
+scale at most ``length_scale_cap`` (2: a factor may not be more than nearly flat over its
+range), and that choice is kept when it expects more.  The loop stops on ``tolerance`` only when the capped
 model agrees; ``rounds[i]["capped"]`` says which model chose.
 
 A batch is chosen by **local penalisation**: after each pick the acquisition is multiplied
@@ -60,6 +50,10 @@ budget is spent or when the best expected improvement, relative to the objective
 falls below ``tolerance``.  The acquisition is maximised over 2048 scrambled Sobol points and
 polished from the best three with L-BFGS-B, in units of the objective's range (so the
 points do not depend on the objective's units).
+
+A **failed simulation** (a NaN row from ``simulate``) counts as spent and is never chosen
+again; the GPs see its missing values at the worst value simulated (for a constraint, the
+value furthest on its violated side), which steers the next points away from it.
 """
 
 from __future__ import annotations
@@ -111,6 +105,29 @@ class AdaptiveResult:
         return {"x": None if self.x is None else dict(self.x), "value": self.value, "history": list(self.history),
                 "initial_best": self.initial_best, "n_initial": self.n_initial, "n_infill": self.n_infill,
                 "stopped": self.stopped, "rounds": [dict(r) for r in self.rounds]}
+
+
+def _imputed(Y: pd.DataFrame, objective: str, sign: float, constraints) -> pd.DataFrame:
+    """``Y`` for the GPs: a failed simulation's missing values at the worst value simulated
+    (a constraint's: the one furthest on its violated side; see the module docstring)."""
+    missing = ~np.isfinite(Y.to_numpy(dtype=float))
+    sides = {response: (lo, hi) for response, lo, hi in constraints}
+    Y = Y.copy() if missing.any() else Y
+    for j in np.flatnonzero(missing.any(axis=0)):
+        column = Y.columns[j]
+        finite = Y[column].to_numpy(dtype=float)[~missing[:, j]]
+        lo, hi = sides.get(column, (None, None))
+        if not finite.size:
+            continue
+        if column == objective or (lo is None) != (hi is None):  # the objective's worst, or the violated side
+            high = sign > 0 if column == objective else hi is not None
+        elif lo is not None:  # a band: its end further from the middle
+            high = finite.max() - 0.5 * (lo + hi) >= 0.5 * (lo + hi) - finite.min()
+        else:
+            Y.loc[missing[:, j], column] = float(np.median(finite))
+            continue
+        Y.loc[missing[:, j], column] = finite.max() if high else finite.min()
+    return Y
 
 
 def _feasible(Y: pd.DataFrame, constraints, scales: Mapping[str, float], tolerance: float) -> np.ndarray:
@@ -392,7 +409,8 @@ def adaptive_infill(
     stopped = "budget spent"
     used = 0
     while used < budget:
-        models = fit(X, Y)
+        Y_fit = _imputed(Y, objective, sign, constraints)
+        models = fit(X, Y_fit)
         i_best, f_best = best_of(X, Y)
         U = space.to_coded(X)
         lows, highs = -np.ones(len(names)), np.ones(len(names))
@@ -418,7 +436,7 @@ def adaptive_infill(
         first = relative(best_scores)
         if (first is not None and first < max(tolerance, collapse) and acquisition != "lcb"
                 and length_scale_cap is not None):
-            capped = _capped(models[objective], X, Y[objective], length_scale_cap)
+            capped = _capped(models[objective], X, Y_fit[objective], length_scale_cap)
             if capped is not None:
                 alternative = choose({**models, objective: capped})
                 if alternative[1] and alternative[1][0] > best_scores[0]:

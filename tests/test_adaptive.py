@@ -78,6 +78,30 @@ def test_constraints_are_met_on_the_simulator(start, acquisition):
     assert gaps.min() > 1e-6
 
 
+@pytest.mark.parametrize("acquisition", ["ei", "sego"])
+def test_the_loop_goes_on_past_failed_simulations_and_steers_away_from_them(acquisition):
+    # Branin fails (a NaN row) wherever x1 > 7: one of its three minima is out of reach.
+    def failing(points):
+        out = simulate(points)
+        out.loc[points["x1"].to_numpy() > 7.0] = np.nan
+        return out
+
+    X0 = make_design(SPACE, "lhs", n=8, seed=0).points
+    X0 = X0[X0["x1"] <= 7.0].reset_index(drop=True)
+    result = adaptive_infill(SPACE, X0, simulate(X0), "branin", [("distance", None, 9.0)], fit, failing, budget=25,
+                             tolerance=1e-6, scales={"branin": BRANIN_RANGE, "distance": 10.0},
+                             acquisition=acquisition)
+    infill_X, infill_Y = result.X.iloc[result.n_initial:], result.Y.iloc[result.n_initial:]
+    failed = infill_Y.isna().any(axis=1).to_numpy()
+    assert len(infill_X) == result.n_infill == len(result.history) == len(result.feasible)  # failures count
+    assert (failed == (infill_X["x1"].to_numpy() > 7.0)).all()
+    # Seen at the worst value simulated, a failure repels: few of the infill points fail.
+    assert 1 <= failed.sum() <= 3
+    assert list(result.feasible) == list(~failed & (infill_Y["distance"].fillna(np.inf).to_numpy() <= 9.0))
+    assert result.x["x1"] <= 7.0 and result.value <= BRANIN_MIN + 0.005 * BRANIN_RANGE
+    assert result.value == pytest.approx(branin(result.x)["branin"], rel=1e-12)
+
+
 @pytest.mark.parametrize("acquisition", ["ei", "lcb"])
 def test_the_infill_does_not_depend_on_the_objectives_units(start, acquisition):
     # The same study with the objective in units 2**20 times larger (metres against
@@ -305,6 +329,23 @@ def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir,
     assert 'alt="adaptive_history"' in (rebuilt / "report.html").read_text()
     assert len(log.read_text().splitlines()) == len(calls)
     os.environ.pop("DOEFLOW_TEST_LOG", None)
+
+
+def test_a_study_that_skips_failures_keeps_its_failed_infill_points_on_record(workdir):
+    # tests.toy_models.flaky fails for x1 > 8 and gives NaN for x2 > 13.
+    text = ADAPTIVE_STUDY.replace("toy_models:counting_branin", "toy_models:flaky").replace(
+        'name = "branin"', 'name = "branin"\non_error = "skip"')
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "branin"
+    results = json.loads((folder / "results.json").read_text())
+    table = pd.read_csv(folder / "adaptive.csv")
+    failed = table["branin"].isna().to_numpy()
+    assert len(table) == 8 and failed.any()
+    assert (failed == ((table["x1"] > 8) | (table["x2"] > 13)).to_numpy()).all()
+    assert not table.loc[failed, "feasible"].any()
+    assert any(f"{failed.sum()} of 8 infill simulation(s) failed" in w for w in results["warnings"])
+    best = results["designs"]["adaptive-branin"]
+    assert best["metrics"]["branin"] == pytest.approx(branin(best["params"])["branin"], rel=1e-12)
 
 
 def test_the_study_passes_its_length_scale_cap_to_the_loop_and_rejects_a_bad_one(workdir, monkeypatch, capsys):

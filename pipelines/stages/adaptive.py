@@ -123,6 +123,10 @@ class AdaptiveStage(Stage):
             details[objective.name] = {k: v for k, v in record.items() if k not in ("history", "x")}
             if result.n_infill:
                 tables.append(infill_table(objective.name, result))
+                failed = int(result.Y.iloc[result.n_initial:].isna().any(axis=1).sum())
+                if failed:
+                    notes.append(f"{name}: {failed} of {result.n_infill} infill simulation(s) failed (skipped; the "
+                                 "loop's GPs saw them at the worst value simulated)")
         points = pd.concat(tables, ignore_index=True) if tables else None
         return AdaptiveOutput(designs, {"history": history, "objectives": details}, tuple(dict.fromkeys(notes)),
                               points)
