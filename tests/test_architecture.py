@@ -311,3 +311,20 @@ def test_resume_after_a_failed_stage_skips_the_finished_stages(workdir, monkeypa
     assert outcome.results["simulations"]["simulated"] > 0  # the counts of the loaded stages are kept
     parents = [r for r in tracker.runs.values() if r.parent is None]
     assert len(parents) == 1 and parents[0].status == "FINISHED"
+
+
+@pytest.mark.parametrize("tracker_class", ["MlflowTracker", "MemoryTracker", "TrackingProcess"])
+def test_every_tracker_implements_the_whole_tracker_protocol(tracker_class):
+    import inspect
+
+    from doeflow.pipelines import tracking, tracking_process
+    from doeflow.pipelines.tracking import Tracker
+
+    cls = getattr(tracking, tracker_class, None) or getattr(tracking_process, tracker_class)
+    for name, member in inspect.getmembers(Tracker, inspect.isfunction):
+        if name.startswith("_"):
+            continue
+        implemented = getattr(cls, name, None)
+        assert callable(implemented), f"{tracker_class} lacks {name}"
+        wanted = list(inspect.signature(member).parameters)
+        assert list(inspect.signature(implemented).parameters) == wanted, (tracker_class, name)
