@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -27,8 +28,10 @@ __all__ = ["FmuSimulator", "metric_base"]
 
 
 def metric_base(variable: str) -> str:
-    """The metric stem of an FMU variable: dots (and brackets) become underscores."""
-    return variable.replace(".", "_").replace("[", "_").replace("]", "")
+    """The metric stem of an FMU variable, an identifier: ``body.r[1]`` -> ``body_r_1``,
+    ``der(body.v)`` -> ``der_body_v``; any other character becomes an underscore too."""
+    stem = variable.replace("]", "").replace(")", "")
+    return re.sub(r"\W", "_", stem)
 
 
 def _fmpy():
@@ -121,6 +124,14 @@ class FmuSimulator:
         if not outputs:
             raise ConfigError(f"{self.names['model']}: the FMU has no output variables; name some in "
                               f"{self.names['fmu']}.outputs")
+        stems: dict[str, str] = {}
+        for variable in outputs:
+            other = stems.setdefault(metric_base(variable), variable)
+            if other != variable or outputs.count(variable) > 1:
+                what = (f"{variable!r} is listed twice" if other == variable
+                        else f"{other!r} and {variable!r} would both give")
+                raise ConfigError(f"{self.names['fmu']}.outputs: {what} the metrics *_{metric_base(variable)}; "
+                                  "list each once")
         self.outputs = tuple(outputs)
         self._parameters = {}
         for study_name, variable in mapping.items():

@@ -4,6 +4,7 @@ through FMPy on its own, from the CLI and in a study, against the built-in model
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import zipfile
@@ -14,7 +15,9 @@ import pandas as pd
 import pytest
 
 from doeflow.pipelines.cli import main
+from doeflow.errors import ConfigError
 from doeflow.simulators import QuarterCar, make_simulator
+from doeflow.simulators.fmu_backend import metric_base
 from tests.conftest import write_study
 
 SOURCE = Path(__file__).parent / "fmu" / "QuarterCarFmu.py"
@@ -73,6 +76,17 @@ def test_bad_fmu_input_exits_2(fmu_file, tmp_path, capsys):
     assert "is not an FMU" in capsys.readouterr().err
     assert main(["simulate", f"fmu:{fmu_file}", "--set", "spring.q=1"]) == 2
     assert "spring.q" in capsys.readouterr().err
+    # Two outputs whose metrics would share a name, or one listed twice.
+    for outputs, fragment in ((["body.zs", "body_zs"], "'body.zs' and 'body_zs' would both give the metrics *_body_zs"),
+                              (["tyre.deflection", "tyre.deflection"], "'tyre.deflection' is listed twice")):
+        with pytest.raises(ConfigError, match=re.escape(fragment)):
+            make_simulator(f"fmu:{fmu_file}", t_end=2.0, dt=0.002, fmu={"outputs": outputs})
+
+
+@pytest.mark.parametrize("variable, stem", [("body.zs", "body_zs"), ("body.r[1]", "body_r_1"),
+                                            ("der(body.v)", "der_body_v"), ("x", "x"), ("a,b c", "a_b_c")])
+def test_an_fmu_variable_gives_a_metric_stem_that_is_an_identifier(variable, stem):
+    assert metric_base(variable) == stem and stem.isidentifier()
 
 
 FMU_STUDY = """

@@ -29,6 +29,8 @@ class QuarterCarFmu(Fmi2Slave):
                                     setter=lambda v: setattr(self, "spring_k", v)))
         self.register_variable(Real("body.zs", causality=Fmi2Causality.output, getter=lambda: self.zs))
         self.register_variable(Real("tyre.deflection", causality=Fmi2Causality.output, getter=lambda: self.tire))
+        # A local whose metric stem is body.zs's own (body_zs): listing both as outputs is an error.
+        self.register_variable(Real("body_zs", causality=Fmi2Causality.local, getter=lambda: self.zs))
 
     @staticmethod
     def road(t):
