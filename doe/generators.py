@@ -104,6 +104,11 @@ class Generator:
             return "--" + key.replace("_", "-")
         return f"{self.field}.{key}"
 
+    def too_few_factors(self, least: int) -> ConfigError:
+        """The error for a kind that needs ``least`` factors: on ``doe.kind`` in a study, ``--factor`` on the CLI."""
+        where = "--factor" if self.field == "--" else self.path("kind")
+        return ConfigError(f"{where}: {self.name} needs at least {least} factors, got {self.n_factors}")
+
     def generate(self) -> np.ndarray:
         """Points in coded units, shape ``(n_runs, n_factors)``."""
         raise NotImplementedError
@@ -316,7 +321,7 @@ class CentralComposite(Generator):
         import pyDOE3
 
         if self.n_factors < 2:
-            raise ConfigError(f"{self.field}: ccd needs at least 2 factors")
+            raise self.too_few_factors(2)
         variant = self.settings.get("variant", "face")
         if variant not in CCD_VARIANTS:
             raise ConfigError(f"{self.path('variant')}: unknown value {variant!r}; valid: {', '.join(CCD_VARIANTS)}")
@@ -347,7 +352,7 @@ class BoxBehnken(Generator):
         import pyDOE3
 
         if self.n_factors < 3:
-            raise ConfigError(f"{self.field}: box-behnken needs at least 3 factors")
+            raise self.too_few_factors(3)
         center = self.settings.get("center", 1)
         if isinstance(center, bool) or not isinstance(center, int) or center < 1:
             raise ConfigError(f"{self.path('center')}: must be an integer >= 1")

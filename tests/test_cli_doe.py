@@ -61,6 +61,8 @@ def test_full_factorial_and_ccd(capsys):
         (["doe", "lhs", "--factor", "k=0:1", "--n", "4", "--criterion", "best"], "--criterion: unknown value 'best'"),
         (["doe", "latin", "--factor", "k=0:1"], "KIND: unknown value 'latin'"),
         (["doe", "full-factorial", "--factor", "k=0:1", "--levels", "x"], "--levels: expected integers"),
+        (["doe", "ccd", "--factor", "k=0:1"], "--factor: ccd needs at least 2 factors, got 1"),
+        (["doe", "box-behnken", "--factor", "k=0:1", "--factor", "c=0:1"], "--factor: box-behnken needs at least 3 factors"),
     ],
 )
 def test_flag_errors_exit_2(args, fragment):

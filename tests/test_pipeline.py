@@ -459,6 +459,8 @@ BAD_INPUTS = [
     (SMALL_STUDY + '\n[[reference]]\nlabel = "x"\nmetric = "rms_zs"\ndesign = "optimum"\nbaseline = "base"\npublished = 1.0\n',
      "reference[0].design: unknown design 'optimum'"),
     (SMALL_STUDY.replace("[factors]", "[simulator.params]\nk = 24000\n\n[factors]"), "factors.k: also fixed in simulator.params"),
+    (BRANIN_STUDY.replace('kind = "lhs"\nn = 40\ncriterion = "maximin"', 'kind = "box-behnken"'),
+     "doe.kind: box-behnken needs at least 3 factors, got 2"),
     # design.csv keeps its own run and error columns: no factor or metric may take those names.
     (SMALL_STUDY.replace("k = { low = 18000", "run = { low = 18000"), "factors.run: the name is reserved (reserved: error, run"),
     (BRANIN_STUDY.replace("toy_models:branin", "toy_models:tracking_error"),
