@@ -74,7 +74,8 @@ def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
     """
     prefix, separator, address = model.partition(":") if isinstance(model, str) else ("", "", "")
     if separator and prefix in BACKENDS:
-        return BACKENDS[prefix].from_address(address, **settings)
+        names = {"model": field, **(settings.pop("names", None) or {})}  # how messages name the model's field
+        return BACKENDS[prefix].from_address(address, names=names, **settings)
     cls = MODELS.lookup(model, field)
     if "fmu" in settings:
         raise ConfigError(f"{(settings.get('names') or {}).get('fmu', 'simulator.fmu')}: applies to fmu: models only")

@@ -67,12 +67,12 @@ class PythonSimulator:
         """The backend for ``python:ADDRESS``; a Python model takes no simulator settings."""
         for key in settings:
             raise ConfigError(f"{(names or {}).get(key, f'simulator.{key}')}: does not apply to a python: model")
-        return cls(address)
+        return cls(address, field=(names or {}).get("model", "simulator.model"))
 
-    def __init__(self, address: str) -> None:
+    def __init__(self, address: str, field: str = "simulator.model") -> None:
         self.address = address
         self.model = f"python:{address}"
-        self.function = load_function(address)
+        self.function = load_function(address, field)
         module = importlib.import_module(address.partition(":")[0])
         self.source_sha256 = _source_digest(module, self.function)
         declared = getattr(self.function, "PARAMETERS", None) or getattr(module, "PARAMETERS", None)

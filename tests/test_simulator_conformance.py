@@ -76,8 +76,13 @@ def test_unknown_model_lists_the_registry():
     ],
 )
 def test_python_backend_address_errors(model, fragment):
-    with pytest.raises(ConfigError, match=fragment):
+    with pytest.raises(ConfigError, match=fragment) as info:
         make_simulator(model)
+    assert str(info.value).startswith("simulator.model: ")
+    # Each caller names the field its user wrote: the CLI's MODEL argument, for one.
+    with pytest.raises(ConfigError, match=fragment) as info:
+        make_simulator(model, field="MODEL")
+    assert str(info.value).startswith("MODEL: ")
 
 
 def test_python_backend_reports_failures_as_simulation_errors():
