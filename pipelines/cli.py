@@ -20,7 +20,7 @@ from doeflow.pipelines.cli_common import COMMANDS, Parser, command
 from doeflow.pipelines.cli_tools import doe_parser, inertance_parser, simulate_parser
 
 #: The tables a report is drawn from besides results.json (copied with it, downloaded with it).
-REPORT_TABLES = ("design.csv", "holdout.csv", "timeseries.csv", "frequency.csv", "frequency_family.csv")
+REPORT_TABLES = ("design.csv", "holdout.csv", "timeseries.csv", "frequency.csv", "frequency_family.csv", "adaptive.csv")
 
 __all__ = ["main", "build_parser"]
 

@@ -135,7 +135,7 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
 
     tables = {name: _read(folder, f"{name}.csv")
               for name in TABLE_NAMES}
-    doe_table = tables["design"]
+    doe_table, infill = tables["design"], tables["adaptive"]
     figs = build_figures(FIGURES, results, tables, problems, workers, pool)
     env = Environment(loader=FileSystemLoader(_TEMPLATES), autoescape=select_autoescape(["html"]))
     env.filters["fmt"] = _fmt
@@ -153,6 +153,8 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
             responses=responses,
             doe_rows=[] if doe_table is None else doe_table.to_dict("records"),
             doe_columns=[] if doe_table is None else list(doe_table.columns),
+            infill_rows=[] if infill is None else infill.to_dict("records"),
+            infill_columns=[] if infill is None else list(infill.columns),
             css=css,
             report_notes=list(problems),
         )

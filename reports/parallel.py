@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 __all__ = ["TABLE_NAMES", "build_figures", "default_workers", "heaviest_first"]
 
 #: The tables a figure may read (``tables[name]``: ``NAME.csv`` beside results.json, or None).
-TABLE_NAMES = ("timeseries", "frequency", "design", "holdout", "frequency_family")
+TABLE_NAMES = ("timeseries", "frequency", "design", "holdout", "frequency_family", "adaptive")
 
 #: What forked workers draw from: set just before the pool forks, cleared after.
 _JOB: tuple[Mapping[str, Callable], Mapping[str, Any], Mapping[str, Any]] | None = None

@@ -326,7 +326,11 @@ def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir,
     rebuilt = workdir / "rebuilt"
     assert main(["report", str(workdir / "doeflow-out" / "branin"), "--out", str(rebuilt)]) == 0
     assert (rebuilt / "figures" / "adaptive_history.png").stat().st_size > 0
-    assert 'alt="adaptive_history"' in (rebuilt / "report.html").read_text()
+    html = (rebuilt / "report.html").read_text()
+    assert 'alt="adaptive_history"' in html
+    # ... with every infill point in a table of its own, as in adaptive.csv.
+    infill = html.split('id="infill-table"', 1)[1].split("</table>", 1)[0]
+    assert infill.count("<tr>") == 1 + len(table) and f"<td>{table['step'].iloc[-1]}</td>" in infill
     assert len(log.read_text().splitlines()) == len(calls)
     os.environ.pop("DOEFLOW_TEST_LOG", None)
 

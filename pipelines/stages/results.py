@@ -115,6 +115,8 @@ class ResultsStage(Stage):
         points = getattr(inputs.get("adaptive"), "points", None)  # None too from a cache written before it
         if points is not None and len(points):
             tables["adaptive"] = points
+        else:  # an earlier run's infill points are not this run's
+            (out / "adaptive.csv").unlink(missing_ok=True)
         if analysis is not None and analysis.family is not None:
             tables["frequency_family"] = analysis.family
         for name, frame in tables.items():
