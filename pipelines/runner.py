@@ -30,7 +30,7 @@ from doeflow.pipelines.simulation import SimulationService, empty_counts
 from doeflow.pipelines.stages import STAGES, Stage, StageContext
 from doeflow.pipelines.stages.base import variant_of
 from doeflow.pipelines.stages.results import write_results
-from doeflow.pipelines.store import PointStore, RunState, atomic_write
+from doeflow.pipelines.store import FolderLock, PointStore, RunState, atomic_write
 from doeflow.pipelines.summary import summarize
 from doeflow.pipelines.tracking import RunInfo, flatten, start_study_run
 from doeflow.pipelines.tracking_process import default_tracker
@@ -119,6 +119,7 @@ class StudyRunner:
         # By default the runner owns its tracker: MLflow in a process of its own, which opens
         # the store and the run while the first stages compute (see tracking_process).
         self._owns_tracker = tracker is None
+        self._lock: FolderLock | None = None  # held while the run works in its folder
         self.tracker = tracker if tracker is not None else default_tracker(options.tracking_uri)
         self.stages: list[Stage] = [cls() for cls in STAGES]
 
@@ -267,6 +268,9 @@ class StudyRunner:
         finally:
             if self._owns_tracker and hasattr(self.tracker, "stop"):
                 self.tracker.stop()
+            if self._lock is not None:
+                self._lock.release()
+                self._lock = None
 
     def _run(self, state: RunState, ctx: StageContext) -> StudyOutcome:
         timings: dict[str, float] = {}
@@ -286,6 +290,13 @@ class StudyRunner:
         start = time.perf_counter()
         self.tracker.check()  # an unreachable server fails here, before anything is written
         self.state_dir.mkdir(parents=True, exist_ok=True)
+        lock = FolderLock.take(self.state_dir)
+        if isinstance(lock, str):
+            holder = f" (process {lock})" if lock else ""
+            raise ConfigError(f"--out: {self.out_dir} is in use by another doeflow run{holder}; "
+                              "wait for it to end, or choose another --out")
+        self._lock = lock
+        state = self._prepare()  # again, holding the lock: another run may have started and ended meanwhile
         pending = self._open_run(state, notes, ctx.simulator)
         timings["track"] = time.perf_counter() - start
         opened: list[RunInfo] = []

@@ -7,6 +7,8 @@
     twice for the same settings.  A torn last line (a kill mid-write) is ignored.
 ``DIR/.doeflow/state.json``
     The run's identity: study digest and text, MLflow run and experiment, status, attempts.
+``DIR/.doeflow/lock``
+    Held (``flock``) by the one ``doeflow run`` working in ``DIR``, with its process id.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ import numpy as np
 if TYPE_CHECKING:
     from doeflow.pipelines.executors import ChunkResult
 
-__all__ = ["PointRecord", "PointStore", "RunState", "point_key", "point_keys", "matrix_keys", "atomic_write"]
+__all__ = ["PointRecord", "PointStore", "RunState", "point_key", "point_keys", "matrix_keys", "atomic_write",
+           "FolderLock"]
 
 
 def _canonical(value: Any) -> Any:
@@ -356,3 +359,44 @@ class RunState:
 
     def save(self, path: Path) -> None:
         atomic_write(path, json.dumps(asdict(self), indent=2))
+
+
+class FolderLock:
+    """The exclusive right to run in an output folder, held until :meth:`release` (or the
+    process ends, however it ends: the kernel drops the lock with the file descriptor).
+
+    Two studies started at once into one folder would append to one point store and write
+    over each other's state and results; the second to take the lock gets None.
+    """
+
+    def __init__(self, fd: int, path: Path) -> None:
+        self._fd: int | None = fd
+        self.path = path
+
+    @classmethod
+    def take(cls, state_dir: Path) -> "FolderLock | str | None":
+        """The lock; or the holder's process id (as text, possibly empty) when another process
+        holds it; or None where locks are not supported (no ``fcntl``, a file system without locks)."""
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock (one study per folder is then up to the user)
+            return None
+        path = state_dir / "lock"
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip()
+            os.close(fd)
+            return holder
+        except OSError:  # a file system without locks
+            os.close(fd)
+            return None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        return cls(fd, path)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None

@@ -495,6 +495,32 @@ def test_a_metric_name_mlflow_refuses_is_logged_with_underscores(workdir):
     assert not [k for k in logged if "(" in k or "[" in k]
 
 
+def test_a_folder_another_run_works_in_is_refused_and_left_as_it_is(workdir, capsys):
+    from doeflow.pipelines.store import FolderLock
+
+    study = write_study(workdir, BRANIN_STUDY)
+    state_dir = workdir / "doeflow-out" / "branin" / ".doeflow"
+    state_dir.mkdir(parents=True)
+    other = FolderLock.take(state_dir)  # as a run started a moment earlier holds it
+    assert isinstance(other, FolderLock)
+    try:
+        assert main(["run", str(study), "--quiet", "--no-report"]) == 2
+        err = capsys.readouterr().err
+        assert f"is in use by another doeflow run (process {os.getpid()})" in err and "Traceback" not in err
+        assert sorted(p.name for p in state_dir.iterdir()) == ["lock"]  # no state, no points
+        if (workdir / "mlflow.db").exists():
+            assert not sqlite_client(workdir).search_runs([e.experiment_id for e in
+                                                          sqlite_client(workdir).search_experiments()])
+    finally:
+        other.release()
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0  # free again
+    assert json.loads((state_dir / "state.json").read_text())["status"] == "FINISHED"
+    # The lock went with the run that held it.
+    again = FolderLock.take(state_dir)
+    assert isinstance(again, FolderLock)
+    again.release()
+
+
 @pytest.mark.parametrize("model, fragment", [
     ("undeclared_error", "a metric may not be named 'error'"),
     ("undeclared_echo", "returned a metric with the name of a factor (x1)"),
