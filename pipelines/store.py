@@ -361,12 +361,31 @@ class RunState:
         atomic_write(path, json.dumps(asdict(self), indent=2))
 
 
+#: Descriptors of the folder locks this process holds: a forked child (a figure or
+#: simulation worker) closes its copies, so that only the run itself holds the lock and a
+#: killed run's folder is free as soon as it is gone, whatever its workers still do.
+_HELD: set[int] = set()
+
+
+def _drop_in_child() -> None:
+    for fd in _HELD:
+        try:
+            os.close(fd)  # the parent's descriptor keeps the lock
+        except OSError:
+            pass
+    _HELD.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_drop_in_child)
+
+
 class FolderLock:
     """The exclusive right to run in an output folder, held until :meth:`release` (or the
     process ends, however it ends: the kernel drops the lock with the file descriptor).
 
     Two studies started at once into one folder would append to one point store and write
-    over each other's state and results; the second to take the lock gets None.
+    over each other's state and results; the second to take the lock is told who holds it.
     """
 
     def __init__(self, fd: int, path: Path) -> None:
@@ -394,9 +413,11 @@ class FolderLock:
             return None
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
+        _HELD.add(fd)
         return cls(fd, path)
 
     def release(self) -> None:
         if self._fd is not None:
+            _HELD.discard(self._fd)
             os.close(self._fd)  # closing drops the flock
             self._fd = None

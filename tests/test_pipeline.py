@@ -518,7 +518,24 @@ def test_a_folder_another_run_works_in_is_refused_and_left_as_it_is(workdir, cap
     # The lock went with the run that held it.
     again = FolderLock.take(state_dir)
     assert isinstance(again, FolderLock)
-    again.release()
+    # A forked child (a worker) holds no copy: the folder is free once this process lets go.
+    ready, started = os.pipe()
+    child = os.fork()
+    if child == 0:  # its fork hooks have run once its own code runs
+        os.write(started, b"1")
+        time.sleep(30)
+        os._exit(0)
+    try:
+        assert os.read(ready, 1) == b"1"
+        again.release()
+        free = FolderLock.take(state_dir)
+        assert isinstance(free, FolderLock), free
+        free.release()
+    finally:
+        os.kill(child, signal.SIGKILL)
+        os.waitpid(child, 0)
+        os.close(ready)
+        os.close(started)
 
 
 @pytest.mark.parametrize("model, fragment", [
