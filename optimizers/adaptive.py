@@ -83,9 +83,8 @@ class AdaptiveResult:
 
     ``history[i]`` is the best feasible objective value (in its own sense) after the
     ``i``-th simulation of the loop (None while none is feasible); ``initial_best`` the
-    value before the loop.  ``X`` and ``Y`` hold every point, the ``n_initial`` it started
-    from first, then the infill points in the order they were simulated; ``feasible[i]``
-    says whether the ``i``-th infill point met every constraint.
+    value before the loop.  ``X``, ``Y``: every point, the ``n_initial`` first, then the infill
+    points in simulation order; ``feasible[i]``: the ``i``-th infill point met every constraint.
     """
 
     x: Mapping[str, float] | None
@@ -116,17 +115,19 @@ def _imputed(Y: pd.DataFrame, objective: str, sign: float, constraints) -> pd.Da
     for j in np.flatnonzero(missing.any(axis=0)):
         column = Y.columns[j]
         finite = Y[column].to_numpy(dtype=float)[~missing[:, j]]
-        lo, hi = sides.get(column, (None, None))
         if not finite.size:
             continue
-        if column == objective or (lo is None) != (hi is None):  # the objective's worst, or the violated side
-            high = sign > 0 if column == objective else hi is not None
-        elif lo is not None:  # a band: its end further from the middle
-            high = finite.max() - 0.5 * (lo + hi) >= 0.5 * (lo + hi) - finite.min()
-        else:
-            Y.loc[missing[:, j], column] = float(np.median(finite))
-            continue
-        Y.loc[missing[:, j], column] = finite.max() if high else finite.min()
+        lo, hi = sides.get(column, (None, None))
+        if column == objective:
+            worst = finite.max() if sign > 0 else finite.min()
+        elif lo is None and hi is None:  # neither objective nor constraint: nothing is worse
+            worst = float(np.median(finite))
+        elif lo is None or hi is None:  # one bound: the side it is violated on
+            worst = finite.max() if hi is not None else finite.min()
+        else:  # a band: its end further from the middle
+            middle = 0.5 * (lo + hi)
+            worst = finite.max() if finite.max() - middle >= middle - finite.min() else finite.min()
+        Y.loc[missing[:, j], column] = worst
     return Y
 
 
@@ -404,6 +405,7 @@ def adaptive_infill(
 
     _, initial = best_of(X, Y)
     history: list[float | None] = []
+    infill_ok: list[bool] = []  # per infill point: every constraint met
     rounds: list[dict[str, Any]] = []
     length, successes, failures = 0.8, 0, 0
     stopped = "budget spent"
@@ -462,8 +464,9 @@ def adaptive_infill(
         # The best feasible value after each new simulation: a running minimum from f_best.
         new = Y.iloc[len(Y) - len(points):]
         running = f_best
-        for feasible, value in zip(_feasible(new, constraints, scales, feasibility_tolerance),
-                                   sign * new[objective].to_numpy(dtype=float)):
+        ok_new = _feasible(new, constraints, scales, feasibility_tolerance)
+        infill_ok.extend(bool(b) for b in ok_new)
+        for feasible, value in zip(ok_new, sign * new[objective].to_numpy(dtype=float)):
             if feasible and (running is None or value < running):
                 running = float(value)
             history.append(running)
@@ -487,12 +490,11 @@ def adaptive_infill(
                 break
             length, successes, failures = 0.8, 0, 0  # hybrid: the global rounds go on; the box starts again
     i_best, f_best = best_of(X, Y)
-    infill_ok = tuple(bool(b) for b in _feasible(Y.iloc[len(X0):], constraints, scales, feasibility_tolerance))
     if i_best is None:
         return AdaptiveResult(None, None, None, tuple(history), initial, len(X0), used, stopped + "; no feasible point",
-                              tuple(rounds), X, Y, infill_ok)
+                              tuple(rounds), X, Y, tuple(infill_ok))
     x = {n: float(X.iloc[i_best][n]) for n in names}
     metrics = {k: float(v) for k, v in Y.iloc[i_best].items()}
     return AdaptiveResult(x, sign * f_best, metrics, tuple(None if h is None else sign * h for h in history),
                           None if initial is None else sign * initial, len(X0), used, stopped, tuple(rounds), X, Y,
-                          infill_ok)
+                          tuple(infill_ok))

@@ -119,7 +119,7 @@ class TrackStage(Stage):
         datasets = {"doe": (doe_table.drop(columns=["error"]), "training")}
         if (out / "holdout.csv").exists():
             datasets["holdout"] = (pd.read_csv(out / "holdout.csv").drop(columns=["error"]), "evaluation")
-        if (out / "adaptive.csv").exists() and "adaptive.csv" in inputs["results"].files:
+        if "adaptive.csv" in inputs["results"].files:  # written by this run (an earlier run's is removed)
             datasets["adaptive"] = (pd.read_csv(out / "adaptive.csv"), "infill")
         t.log_datasets(run, datasets)
         # Child runs: every compared design, optimum and sweep point, once per name per parent.
