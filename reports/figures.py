@@ -59,14 +59,31 @@ class Figure:
 
 def _render(fig, name: str, title: str) -> Figure:
     plt = _pyplot()
-    buffer = io.BytesIO()
     fig.tight_layout()
     # tight_layout leaves a placeholder layout engine, for which savefig lays the figure out
     # once more without drawing it: a sixth of a figure's time, for the same pixels.
     fig.set_layout_engine(None)
-    fig.savefig(buffer, format="png")
+    fig.canvas.draw()
+    png = _png(np.asarray(fig.canvas.buffer_rgba()), fig.dpi)
     plt.close(fig)
-    return Figure(name, title, buffer.getvalue())
+    return Figure(name, title, png)
+
+
+def _png(rgba: np.ndarray, dpi: float) -> bytes:
+    """An opaque figure's pixels as a 256-colour PNG.
+
+    The report embeds every figure, so its size is theirs: lines, text and their
+    anti-aliasing on a white ground need far fewer than 256 colours to look the same
+    (no pixel moves by more than a fifth of the 0-255 scale, on average by about 1), in
+    half the bytes of the full-colour file or less (the flagship's figures: a third), and
+    faster to encode.
+    """
+    from PIL import Image
+
+    image = Image.fromarray(np.ascontiguousarray(rgba[..., :3]))
+    buffer = io.BytesIO()
+    image.quantize(256, method=Image.Quantize.FASTOCTREE).save(buffer, format="png", dpi=(dpi, dpi))
+    return buffer.getvalue()
 
 
 def design_styles(names) -> dict[str, dict[str, Any]]:

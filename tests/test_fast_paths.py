@@ -259,3 +259,47 @@ def test_doeflows_own_processes_collect_less_often_and_importing_doeflow_changes
     assert tuned[0] == [max(10_000, young), middle, old]
     assert tuned[1][0] == 0
     assert tuned[2] is True
+
+
+def _many_lines(plt):
+    """Anti-aliased curves in every palette colour, a legend and a filled contour: thousands of colours."""
+    import numpy as np
+
+    from doeflow.reports.figures import PALETTE
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(7.0, 3.0))
+    t = np.linspace(0.0, 3.0, 2000)
+    for k, colour in enumerate(PALETTE):
+        left.plot(t, np.sin(2 * np.pi * (k + 1) * t / 3) * np.exp(-t), color=colour, label=f"design {k}")
+    left.legend(fontsize=6, ncol=2)
+    x, y = np.meshgrid(np.linspace(-1, 1, 80), np.linspace(-1, 1, 80))
+    right.contourf(x, y, x**2 + 0.5 * y, levels=20, cmap="cividis")
+    right.set_xlabel("k [N/m]")
+    return fig
+
+
+def test_report_figures_are_palette_pngs_that_look_like_the_full_colour_ones():
+    """The 256-colour PNG a figure becomes is at most half Agg's own PNG and differs from it by at
+    most a fifth of the 0-255 scale in any pixel, about 1 on average."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    plt = _pyplot()
+    fig = _many_lines(plt)
+    fig.tight_layout()
+    fig.set_layout_engine(None)
+    full = io.BytesIO()
+    fig.savefig(full, format="png")  # matplotlib's own full-colour PNG: the reference
+    plt.close(fig)
+    figure = _render(_many_lines(plt), "lines", "lines")
+
+    reference, palette = Image.open(io.BytesIO(full.getvalue())), Image.open(io.BytesIO(figure.png))
+    assert palette.mode == "P" and palette.size == reference.size
+    assert len(reference.convert("RGB").getcolors(1 << 24)) > 1000  # the reference needs more than 256
+    assert round(palette.info["dpi"][0]) == round(reference.info["dpi"][0])
+    difference = np.abs(np.asarray(palette.convert("RGB"), dtype=int) - np.asarray(reference.convert("RGB"), dtype=int))
+    assert difference.max() <= 255 / 5
+    assert difference.mean() <= 2.0
+    assert len(figure.png) * 2 <= len(full.getvalue())
