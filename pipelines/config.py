@@ -153,21 +153,20 @@ def parse_study(text: str, path: str | None = None) -> Study:
             import dataclasses
 
             file = dataclasses.replace(file, simulator=dataclasses.replace(file.simulator, model=f"fmu:{beside}"))
-    from doeflow.simulators import RESERVED_NAMES
+    from doeflow.simulators import RESERVED_NAMES, reserved_reason
 
     simulator = file.simulator.build()
     specs = simulator.parameters
     for name in file.factors:
         if name in RESERVED_NAMES:
-            raise ConfigError(f"factors.{name}: the name is reserved (reserved: {', '.join(sorted(RESERVED_NAMES))}, "
-                              "the point tables' own columns); rename the parameter")
+            raise ConfigError(f"factors.{name}: the name is reserved {reserved_reason()}; rename the parameter")
     for name in simulator.metric_names:
         if name in file.factors:
             raise ConfigError(f"factors.{name}: {file.simulator.model} also has a metric named {name!r}; "
                               "rename the metric (the point tables hold factors and metrics side by side)")
         if name in RESERVED_NAMES:
             raise ConfigError(f"simulator.model: {file.simulator.model} has a metric named {name!r}, which is reserved "
-                              f"(reserved: {', '.join(sorted(RESERVED_NAMES))}, the point tables' own columns); rename it")
+                              f"{reserved_reason()}; rename it")
     for name, factor in file.factors.items():
         if specs and name not in specs:
             raise ConfigError(f"factors.{name}: not a parameter of {file.simulator.model}; valid: {', '.join(specs)}")

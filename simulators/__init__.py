@@ -12,7 +12,8 @@ from typing import Any
 
 from doeflow.errors import ConfigError
 from doeflow.registry import Registry
-from doeflow.simulators.base import RESERVED_NAMES, ParameterSpec, Pole, SimResult, Simulator, validate_parameter_table
+from doeflow.simulators.base import (RESERVED_NAMES, ParameterSpec, Pole, SimResult, Simulator, reserved_reason,
+                                    validate_parameter_table)
 from doeflow.simulators.networks import LAYOUTS, Damper, Inerter, Network, Parallel, Series, Spring, parse_network, resolve_layout
 from doeflow.simulators.python_backend import PythonSimulator
 from doeflow.simulators.roads import ROADS, Road, iso8608_kappa, make_road
@@ -40,6 +41,7 @@ __all__ = [
     "Pole",
     "validate_parameter_table",
     "RESERVED_NAMES",
+    "reserved_reason",
     "QuarterCar",
     "QuarterCarMechanism",
     "HalfCar",

@@ -12,11 +12,17 @@ import pandas as pd
 from doeflow.errors import ConfigError
 from doeflow.validation import join_path
 
-__all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table", "pole_notes", "RESERVED_NAMES"]
+__all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table", "pole_notes", "RESERVED_NAMES",
+           "reserved_reason"]
 
 #: Names no parameter or metric may have: a study's point tables (``design.csv``,
 #: ``holdout.csv``) keep their own ``run`` number and ``error`` message beside them.
 RESERVED_NAMES = frozenset({"run", "error"})
+
+
+def reserved_reason() -> str:
+    """Why a name in :data:`RESERVED_NAMES` is refused, for the end of an error message."""
+    return f"(reserved: {', '.join(sorted(RESERVED_NAMES))}, the point tables' own columns)"
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError, SimulationError
-from doeflow.simulators.base import RESERVED_NAMES, ParameterSpec, SimResult, validate_parameter_table
+from doeflow.simulators.base import (RESERVED_NAMES, ParameterSpec, SimResult, reserved_reason,
+                                    validate_parameter_table)
 
 __all__ = ["PythonSimulator", "load_function"]
 
@@ -126,8 +127,7 @@ class PythonSimulator:
         metrics = {}
         for key, value in result.items():
             if key in RESERVED_NAMES:
-                raise SimulationError(f"{self.model}: a metric may not be named {key!r} (reserved: "
-                                      f"{', '.join(sorted(RESERVED_NAMES))}, the point tables' own columns); rename it")
+                raise SimulationError(f"{self.model}: a metric may not be named {key!r} {reserved_reason()}; rename it")
             try:
                 number = float(value)
             except (TypeError, ValueError):
