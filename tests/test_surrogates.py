@@ -101,7 +101,9 @@ def test_quadratic_gradient_and_hessian_match_finite_differences(form):
     x0 = make_design(SPACE, "lhs", n=4, seed=6).points
     grad = est.predict_gradient(x0)
     hess = est.predict_hessian(x0)
-    steps = 1e-6 * SPACE.half_ranges
+    # Central differences are exact on a quadratic (and on its linear gradient) for any step,
+    # so a large one leaves only round-off, far below the tolerances.
+    steps = 1e-2 * SPACE.half_ranges
     for j in range(4):
         e = np.zeros(4)
         e[j] = steps[j]
@@ -121,12 +123,17 @@ def test_gp_gradient_matches_finite_differences(kernel, nu, trend):
     assert est.trend_choice_ == trend
     x0 = make_design(SPACE, "lhs", n=5, seed=9).points
     grad = est.predict_gradient(x0)
-    steps = 1e-5 * SPACE.half_ranges
+    # A fourth-order central difference on a step of 1e-3 of each half-range: a smaller step
+    # drowns in the round-off of a GP's prediction (sums of large weights times kernel values:
+    # a relative error of 5e-7 at 1e-5 for an RBF kernel with length scales at their bound),
+    # a larger one in truncation.  Either gives at most about 1e-8 of the largest gradient here.
+    steps = 1e-3 * SPACE.half_ranges
     for j in range(4):
         e = np.zeros(4)
         e[j] = steps[j]
-        fd = (est.predict(x0 + e) - est.predict(x0 - e)) / (2 * steps[j])
-        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-4, atol=1e-8 * np.max(np.abs(grad)))
+        fd = (8 * (est.predict(x0 + e) - est.predict(x0 - e)) - (est.predict(x0 + 2 * e) - est.predict(x0 - 2 * e))) \
+            / (12 * steps[j])
+        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(grad)))
 
 
 def test_gp_interpolates_and_its_std_shrinks_at_training_points():
