@@ -19,10 +19,20 @@ from typing import Any, Mapping
 
 from doeflow.serialization import to_jsonable
 
-__all__ = ["DesignResult", "SweepPoint", "ReferenceRow", "StudyResults", "OPTIONAL_DESIGN_KEYS", "adaptive_steps"]
+__all__ = ["DesignResult", "SweepPoint", "ReferenceRow", "StudyResults", "OPTIONAL_DESIGN_KEYS", "adaptive_steps",
+           "initial_runs"]
 
 #: Keys of a design entry that ``results.json`` leaves out when they do not apply.
 OPTIONAL_DESIGN_KEYS = ("predicted", "optimizer", "improvement_vs_base", "error")
+
+
+def initial_runs(results: "StudyResults | Mapping[str, Any]") -> int:
+    """The simulations every route starts from: the DOE's runs and its hold-out's."""
+    if isinstance(results, Mapping):
+        doe, holdout = results.get("doe"), results.get("holdout")
+    else:
+        doe, holdout = results.doe, results.holdout
+    return (doe or {}).get("n", 0) + (holdout or {}).get("n", 0)
 
 
 def adaptive_steps(results: "StudyResults | Mapping[str, Any]") -> dict[str, list[tuple[int, float | None]]]:
@@ -33,12 +43,8 @@ def adaptive_steps(results: "StudyResults | Mapping[str, Any]") -> dict[str, lis
     points, then one step per infill simulation.  A value is None while nothing is feasible.
     The report's history figure and the MLflow metric history both use these steps.
     """
-    if isinstance(results, Mapping):
-        adaptive, doe, holdout = results.get("adaptive"), results.get("doe"), results.get("holdout")
-    else:
-        adaptive, doe, holdout = results.adaptive, results.doe, results.holdout
-    adaptive = adaptive or {}
-    n_runs = (doe or {}).get("n", 0) + (holdout or {}).get("n", 0)
+    adaptive = (results.get("adaptive") if isinstance(results, Mapping) else results.adaptive) or {}
+    n_runs = initial_runs(results)
     out: dict[str, list[tuple[int, float | None]]] = {}
     for objective, values in (adaptive.get("history") or {}).items():
         info = (adaptive.get("objectives") or {}).get(objective, {})

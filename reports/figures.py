@@ -9,7 +9,7 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-from doeflow.results import adaptive_steps
+from doeflow.results import adaptive_steps, initial_runs
 
 __all__ = ["Figure", "time_histories", "frequency_responses", "frequency_family", "contours", "parity", "pareto",
            "refinement", "adaptive_history", "route_costs", "design_styles", "PALETTE"]
@@ -334,7 +334,7 @@ def route_costs(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     """
     adaptive = results.get("adaptive") or {}
     designs = results.get("designs", {})
-    n_runs = (results.get("doe") or {}).get("n", 0) + ((results.get("holdout") or {}).get("n", 0))
+    n_runs = initial_runs(results)
     out: dict[str, dict[str, Any]] = {}
     for objective, steps in adaptive_steps(results).items():
         info = (adaptive.get("objectives") or {}).get(objective, {})
