@@ -100,7 +100,8 @@ noisy_cubic.PARAMETERS = {"x": 0.0, "y": 0.0}
 
 def tracking_error(params):
     """Branin with its value under a name the point tables keep for themselves (``error``)."""
-    return {"error": branin(params)["branin"], "distance": branin(params)["distance"]}
+    values = branin(params)
+    return {"error": values["branin"], "distance": values["distance"]}
 
 
 tracking_error.METRICS = ("error", "distance")
