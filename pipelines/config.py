@@ -233,11 +233,13 @@ def _cross_check(study: Study, simulator) -> None:
         except ConfigError as exc:
             raise ConfigError(f"designs.{d.name}.layout: {exc}") from None
         built.validate_params({**study.simulator.params, **d.params}, f"designs.{d.name}.params")
-    design_names = {d.name for d in study.designs} | reserved
+    # The optima a study makes: a report or reference may name only those (and the compared designs).
+    made = {"optimal": True, "direct": study.optimizer.direct.enabled, "adaptive": study.optimizer.adaptive.enabled}
+    design_names = {d.name for d in study.designs} | {f"{prefix}-{o.name}" for o in study.objectives
+                                                      for prefix, on in made.items() if on}
     _check_verification(study)
     if study.report.baseline is not None and study.report.baseline not in design_names:
-        raise ConfigError(f"report.baseline: unknown design {study.report.baseline!r}; "
-                          f"designs: {', '.join(sorted(design_names))}")
+        raise _unknown_design("report.baseline", study.report.baseline, design_names, reserved)
     if study.report.family is not None and study.report.family not in study.space.names:
         raise ConfigError(f"report.family: {study.report.family!r} is not a factor; "
                           f"factors: {', '.join(study.space.names)}")
@@ -247,7 +249,16 @@ def _cross_check(study: Study, simulator) -> None:
         for key in ("design", "baseline"):
             value = getattr(r, key)
             if value is not None and value not in design_names:
-                raise ConfigError(f"{path}.{key}: unknown design {value!r}; designs: {', '.join(sorted(design_names))}")
+                raise _unknown_design(f"{path}.{key}", value, design_names, reserved)
+
+
+def _unknown_design(path: str, value: str, design_names: set[str], reserved: set[str]) -> ConfigError:
+    """The error for a design name the study does not make (saying why, for an optimum that is switched off)."""
+    why = ""
+    if value in reserved:
+        table = "optimizer." + value.split("-", 1)[0]
+        why = f" (made only with [{table}] enabled = true)"
+    return ConfigError(f"{path}: unknown design {value!r}{why}; designs: {', '.join(sorted(design_names))}")
 
 
 def _check_verification(study: Study) -> None:

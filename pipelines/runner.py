@@ -163,7 +163,8 @@ class StudyRunner:
         if has_run and not self.options.resume:
             run = f" (MLflow run {state.run_id})" if state and state.run_id else ""
             raise ConfigError(
-                f"--out: {self.out_dir} holds an earlier run{run}; use --resume to continue it or choose another --out"
+                f"--out: {self.out_dir} holds an earlier run{run}; use --resume to continue it, --overwrite to "
+                "replace it, or choose another --out"
             )
         if self.options.resume and state is not None:
             if state.study_digest != self.study.digest:
@@ -172,7 +173,7 @@ class StudyRunner:
                 changes = _study_diff(tomllib.loads(state.study_text), self.study.canonical())
                 raise ConfigError(
                     "--resume: the study file changed since the run started: " + "; ".join(changes[:8])
-                    + ("; ..." if len(changes) > 8 else "") + " (run without --resume into another --out)"
+                    + ("; ..." if len(changes) > 8 else "") + " (run it without --resume: with --overwrite, or into another --out)"
                 )
             return state
         return RunState(self.study.name, self.study.digest, self.study.source)

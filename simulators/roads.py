@@ -34,6 +34,7 @@ __all__ = [
     "Iso8608",
     "CsvRoad",
     "make_road",
+    "refuse_level",
     "ISO8608_GD0",
     "iso8608_kappa",
 ]
@@ -307,6 +308,30 @@ class CsvRoad(Road):
     def height_at(self, t):
         time, height = self._table()
         return np.interp(np.asarray(t, dtype=float), time, height)
+
+
+def refuse_level(road: Road, t_end: float, path: str = "road", t_end_path: str = "t_end") -> None:
+    """Raise :class:`ConfigError` for ``road``, level over the whole simulated window ``[0, t_end]``.
+
+    The caller has found the road's samples all zero.  A ``flat`` road is meant to be level
+    (for the H2 indices alone); any other kind that is level there (a bump or step that
+    starts at or after ``t_end``, or one of no height) would leave every time-domain metric
+    at exactly 0, and a study would fit and optimise zeros.
+    """
+    if isinstance(road, Flat):
+        return
+    start, height = getattr(road, "start", None), getattr(road, "height", None)
+    if start is not None and start >= t_end:
+        field, why = join_path(path, "start"), f"{start:g} s is not before {t_end_path} = {t_end:g} s"
+        fix = f"start it before {t_end_path}"
+    elif height == 0:
+        field, why, fix = join_path(path, "height"), "must not be 0", "give it a height"
+    else:
+        field, why, fix = path, "the profile is 0 at every time step", "give it one that is not"
+    raise ConfigError(
+        f"{field}: {why}: the {road.kind} road stays level over the whole simulated window [0, {t_end:g}] s, "
+        f"so every time-domain metric would be 0; {fix}, or use kind = \"flat\" for the H2 indices alone"
+    )
 
 
 def make_road(settings: Mapping[str, Any] | Road | None, path: str = "road", default: Road | None = None) -> Road:

@@ -25,7 +25,7 @@ from doeflow.simulators.base import ParameterSpec, Pole, SimResult, pole_notes, 
 from doeflow.simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
 from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
 from doeflow.simulators.networks import Network, layout_name, resolve_layout
-from doeflow.simulators.roads import HalfSine, Iso8608, Road, Step, make_road
+from doeflow.simulators.roads import HalfSine, Iso8608, Road, Step, make_road, refuse_level
 
 __all__ = ["LinearVehicle", "QuarterCar", "HalfCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
 
@@ -119,6 +119,11 @@ class LinearVehicle:
             raise ConfigError(f"{name['dt']}: {round(ratio)} steps is too many (at most 2e7)")
         self.grid = TimeGrid(self.t_end, self.dt)
         self.roads = self._resolve_roads(road, road_left, road_right)
+        sides = ("road_left", "road_right") if road_left is not None or road_right is not None else ("road", "road")
+        plus, minus = self._road_samples
+        for j, given in enumerate(self.roads):
+            if given is not None and not (np.any(plus[:, j]) or np.any(minus[:, j])):
+                refuse_level(given, self.t_end, name[sides[j]], name["t_end"])
         self.h2_kappa = None if h2_kappa is None else as_float(h2_kappa, name["h2_kappa"], exclusive_minimum=0.0)
         self.h2_speed = None if h2_speed is None else as_float(h2_speed, name["h2_speed"], exclusive_minimum=0.0)
         self._parameters = self._parameter_specs()

@@ -71,6 +71,7 @@ def test_user_network_on_the_command_line(capsys):
         (["simulate", "quarter-car", "--road", "pothole"], "--road: unknown value 'pothole'"),
         (["simulate", "quarter-car", "--road-set", "height=inf"], "--road-set height: must be finite"),
         (["simulate", "quarter-car", "--t-end", "0"], "--t-end: must be > 0"),
+        (["simulate", "quarter-car", "--t-end", "0.5"], "--road-set start: 1 s is not before --t-end = 0.5 s"),
         (["simulate", "quarter-car", "--dt", "abc"], "--dt"),
         (["simulate", "half-car", "--road-set", "side=up"], "--road-set side: unknown value 'up'"),
         (["simulate"], "give MODEL"),

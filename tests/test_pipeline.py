@@ -373,7 +373,7 @@ def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):
     assert main(["run", str(study), "--quiet", "--no-report"]) == 0
     assert main(["run", str(study), "--quiet", "--no-report"]) == 2
     err = capsys.readouterr().err
-    assert "holds an earlier run" in err and "use --resume" in err
+    assert "holds an earlier run" in err and "use --resume" in err and "--overwrite" in err
     changed = write_study(workdir, BRANIN_STUDY.replace("n = 40", "n = 41"))
     assert main(["run", str(changed), "--resume", "--quiet", "--no-report"]) == 2
     err = capsys.readouterr().err
@@ -459,6 +459,11 @@ BAD_INPUTS = [
     (SMALL_STUDY + '\n[[reference]]\nlabel = "x"\nmetric = "rms_zs"\ndesign = "optimum"\nbaseline = "base"\npublished = 1.0\n',
      "reference[0].design: unknown design 'optimum'"),
     (SMALL_STUDY.replace("[factors]", "[simulator.params]\nk = 24000\n\n[factors]"), "factors.k: also fixed in simulator.params"),
+    # The loop is off: no adaptive optimum to compare with.
+    (SMALL_STUDY + '\n[[reference]]\nlabel = "x"\nmetric = "rms_zs"\ndesign = "adaptive-rms_zs"\nbaseline = "base"\npublished = 1.0\n',
+     "reference[0].design: unknown design 'adaptive-rms_zs' (made only with [optimizer.adaptive] enabled = true)"),
+    (SMALL_STUDY.replace("start = 0.5", "start = 3.0"),
+     "simulator.road.start: 3 s is not before simulator.t_end = 3 s: the half-sine road stays level"),
     (BRANIN_STUDY.replace('kind = "lhs"\nn = 40\ncriterion = "maximin"', 'kind = "box-behnken"'),
      "doe.kind: box-behnken needs at least 3 factors, got 2"),
     # design.csv keeps its own run and error columns: no factor or metric may take those names.

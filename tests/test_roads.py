@@ -125,3 +125,45 @@ def test_road_errors_name_the_field(settings, fragment):
 
 def test_registry_lists_every_kind():
     assert {"half-sine", "cosine", "step", "sine-sweep", "iso8608", "csv", "flat"} <= set(ROADS)
+
+
+@pytest.mark.parametrize(
+    "model, settings, fragment",
+    [
+        ("quarter-car", {"road": {"kind": "half-sine", "start": 2.0}, "t_end": 2.0},
+         "simulator.road.start: 2 s is not before simulator.t_end = 2 s"),
+        ("quarter-car", {"road": {"kind": "step", "start": 3.0}, "t_end": 2.0}, "simulator.road.start: 3 s"),
+        ("quarter-car", {"road": {"kind": "sine-sweep", "start": 2.5}, "t_end": 2.0}, "simulator.road.start: 2.5 s"),
+        ("quarter-car", {"road": {"kind": "cosine", "height": 0.0}}, "simulator.road.height: must not be 0"),
+        ("quarter-car-mechanism", {"road": {"kind": "half-sine", "start": 1.0}, "t_end": 0.5},
+         "simulator.road.start: 1 s is not before simulator.t_end = 0.5 s"),
+        ("half-car", {"road_left": {"kind": "step", "start": 9.0}, "road_right": {"kind": "step"}},
+         "simulator.road_left.start: 9 s"),
+        ("half-car", {"road": {"kind": "step", "start": 6.0, "side": "both"}}, "simulator.road.start: 6 s"),
+    ],
+)
+def test_a_road_level_over_the_whole_window_is_refused(model, settings, fragment):
+    # Every time-domain metric of such a study would be exactly 0: refused with the field.
+    from doeflow.simulators import make_simulator
+
+    names = {key: f"simulator.{key}" for key in ("road", "road_left", "road_right", "t_end", "dt")}
+    with pytest.raises(ConfigError) as info:
+        make_simulator(model, names=names, **settings)
+    assert fragment in str(info.value) and 'kind = "flat"' in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "model, settings, at_rest",
+    [
+        ("quarter-car", {"road": {"kind": "flat"}, "t_end": 0.5}, True),
+        ("quarter-car", {"road": {"kind": "half-sine", "start": 1.998}, "t_end": 2.0}, False),
+        ("quarter-car", {"road": {"kind": "step", "start": 2.0}, "t_end": 2.0}, False),  # jumps at the last sample
+        ("half-car", {"road_left": {"kind": "flat"}, "road_right": {"kind": "step", "start": 1.0}}, False),
+    ],
+)
+def test_a_road_that_is_meant_level_or_moves_inside_the_window_is_simulated(model, settings, at_rest):
+    from doeflow.simulators import make_simulator
+
+    metrics = make_simulator(model, **settings).simulate({}).metrics
+    largest_rms = max(abs(v) for name, v in metrics.items() if name.startswith("rms_"))
+    assert (largest_rms == 0.0) == at_rest, metrics
