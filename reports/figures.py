@@ -212,13 +212,14 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
                 ax.contourf(xs, ys, bad.astype(float), levels=[0.5, 1.5], colors="none", hatches=["///"])
                 ax.plot([], [], color=PALETTE[(2 + k) % len(PALETTE)],
                         label=f"{c['response']} {'>=' if side == 'lower' else '<='} {bound:.4g}")
+        # Not clipped: DOE runs and optima often lie on the box's bounds, the plot's edges.
         ax.scatter(g["doe"]["x"], g["doe"]["y"], s=14, c="white", edgecolors="black", lw=0.7, label="DOE runs",
-                   zorder=3)
+                   zorder=3, clip_on=False)
         if g.get("holdout"):
             ax.scatter(g["holdout"]["x"], g["holdout"]["y"], s=14, marker="^", c="#56B4E9", edgecolors="black",
-                       lw=0.5, label="hold-out runs", zorder=3)
+                       lw=0.5, label="hold-out runs", zorder=3, clip_on=False)
         ax.plot(g["optimum"]["x"], g["optimum"]["y"], "*", ms=15, color="#D55E00", mec="black", label="optimum",
-                zorder=4)
+                zorder=4, clip_on=False)
         ax.set_xlabel(label(g["x"]))
         ax.set_ylabel(label(g["y"]))
         ax.set_title(f"{objective} ({g['sense']}, {g['surrogate']})", fontsize=9)
@@ -299,17 +300,29 @@ def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: 
 
 
 def refinement(designs: Mapping[str, Any]) -> Figure | None:
-    series = {}
+    series, tolerances = {}, set()
     for name, entry in designs.items():
-        steps = ((entry.get("optimizer") or {}).get("refinement") or {}).get("iterations")
-        if steps:
-            series[name] = [max(s["error"], 1e-12) for s in steps]
+        refine = (entry.get("optimizer") or {}).get("refinement") or {}
+        if refine.get("iterations"):
+            series[name] = [max(s["error"], 1e-12) for s in refine["iterations"]]
+            if isinstance(refine.get("tolerance"), (int, float)) and refine["tolerance"] > 0:
+                tolerances.add(float(refine["tolerance"]))
     if not series or all(len(v) < 2 for v in series.values()):
         return None
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator
+
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3))
     for name, errors in series.items():
         ax.semilogy(range(len(errors)), np.array(errors) * 100, "o-", label=name)
+    for tolerance in sorted(tolerances):  # the study's one tolerance: where refinement stops
+        ax.axhline(tolerance * 100, color="0.4", ls="--", lw=1.0, label=f"tolerance {tolerance * 100:g} %")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations are whole numbers
+    # Errors span a decade or two: plain numbers read better than powers of ten.
+    plain = FuncFormatter(lambda value, _: f"{value:g}")
+    ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
     ax.set_xlabel("refinement iteration")
     ax.set_ylabel("confirmation error [% of range]")
     ax.legend(fontsize=7)
