@@ -81,12 +81,18 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
             lines.append(f"  note: {note}")
     if results.references:
         lines.append("beside the published numbers:")
-        lines.append(f"  {'result':<42} {'source':<10} {'published':>10} {'doeflow':>10}")
+        rows = []
         for r in results.references:
             unit = " %" if r.kind in ("improvement", "model-difference") else ""
             ours = "n/a" if r.doeflow is None else f"{r.doeflow:.2f}{unit}"
             flag = "  (uses an infeasible optimum)" if r.infeasible else ""
-            lines.append(f"  {r.label:<42} {r.source:<10} {r.published:>8.2f}{unit} {ours:>10}{flag}")
+            rows.append((r.label, r.source, f"{r.published:.2f}{unit}", ours, flag))
+        # Columns as wide as their longest entry: labels are the study's own.
+        label_width = max(len("result"), *(len(row[0]) for row in rows))
+        source_width = max(len("source"), *(len(row[1]) for row in rows))
+        lines.append(f"  {'result':<{label_width}} {'source':<{source_width}} {'published':>10} {'doeflow':>10}")
+        for label, source, published, ours, flag in rows:
+            lines.append(f"  {label:<{label_width}} {source:<{source_width}} {published:>10} {ours:>10}{flag}")
     for w in results.warnings:
         lines.append(f"warning: {w}")
     mlflow = results.mlflow

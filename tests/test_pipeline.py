@@ -53,6 +53,17 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
     assert set(results["mlflow"]) == {"tracking_uri", "experiment_id", "run_id"}
     run_id = results["mlflow"]["run_id"]
     assert f"MLflow run {run_id}" in out and "report: " in out
+    # The summary's table beside the published numbers keeps its columns whatever the labels' lengths.
+    from doeflow.pipelines.summary import summarize
+    from doeflow.results import StudyResults
+
+    longer = dict(results, references=[dict(results["references"][0], label="a label longer than the others " * 2),
+                                       *results["references"][1:]])
+    for text in (out, summarize(StudyResults.from_dict(longer), "x", folder, None)):
+        table = text.split("beside the published numbers:\n", 1)[1].splitlines()
+        rows = [line for line in table if "Table " in line]
+        assert len(rows) == len(results["references"]) and len({line.index("Table ") for line in rows}) == 1, table
+        assert len({len(line) for line in rows}) == 1, table  # the numbers end in one column
 
     # DOE: L27 on the columns the interaction form needs.
     assert results["doe"]["kind"] == "L27" and results["doe"]["n"] == 27
