@@ -12,8 +12,9 @@ doeflow as a library leaves the interpreter's collector alone.
 from __future__ import annotations
 
 import gc
+import signal
 
-__all__ = ["YOUNG_THRESHOLD", "tune_collector"]
+__all__ = ["YOUNG_THRESHOLD", "tune_collector", "leave_interrupts_to_the_study"]
 
 #: Net allocations of container objects between young-generation collections, in doeflow's
 #: own processes (CPython's default is 700).  The older generations keep their default
@@ -34,3 +35,20 @@ def tune_collector(freeze: bool = False) -> None:
         gc.set_threshold(max(YOUNG_THRESHOLD, young), middle, old)
     if freeze:
         gc.freeze()
+
+
+def leave_interrupts_to_the_study(end_on_sigterm: bool = False) -> None:
+    """In a helper process the study forked (figure server and workers, simulation workers):
+    leave Ctrl-C and SIGTERM to the study's own process.
+
+    A terminal sends SIGINT to its whole foreground process group, and a service manager or
+    ``kill -- -PGID`` sends SIGTERM to all of it.  A forked helper inherits the study's
+    handlers, so it would raise KeyboardInterrupt wherever it is: it prints a traceback, and
+    a helper that has workers of its own then waits for them forever while the study waits
+    for it.  Here SIGINT is ignored; the study's process handles the signal and stops its
+    helpers in order (and on Linux they die with it, however it ends).  SIGTERM is ignored
+    too, or with ``end_on_sigterm`` ends this process at once, as by default (a simulation
+    worker: an interrupted study need not wait for a long simulation to finish).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL if end_on_sigterm else signal.SIG_IGN)

@@ -221,8 +221,18 @@ class ProcessExecutor(Executor):
 
     def _ensure(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers)
+            from doeflow.runtime import leave_interrupts_to_the_study
+
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, initializer=leave_interrupts_to_the_study,
+                                             initargs=(True,))
         return self._pool
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is not None and issubclass(exc_type, KeyboardInterrupt) and self._pool is not None:
+            # An interrupted study does not wait for the simulations still running.
+            for process in list(self._pool._processes.values()):  # noqa: SLF001 - no public way before 3.14
+                process.terminate()
+        self.close()
 
     def map(self, fn, tasks):
         pool = self._ensure()

@@ -16,6 +16,8 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
+from doeflow.runtime import leave_interrupts_to_the_study
+
 if TYPE_CHECKING:
     from doeflow.reports.workers import FigureWorkers
 
@@ -71,7 +73,8 @@ def _draw_in_pool(builders, results, tables, workers: int) -> dict[str, tuple[st
     _JOB = (builders, results, tables)
     try:
         context = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                 initializer=leave_interrupts_to_the_study) as pool:
             futures = {name: pool.submit(_draw_inherited, name) for name in heaviest_first(builders)}
             return {name: future.result() for name, future in futures.items()}
     finally:

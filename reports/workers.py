@@ -22,7 +22,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any, Mapping
 
 from doeflow.reports.parallel import TABLE_NAMES, _draw_registered, default_workers, heaviest_first
-from doeflow.runtime import tune_collector
+from doeflow.runtime import leave_interrupts_to_the_study, tune_collector
 
 __all__ = ["FigureWorkers"]
 
@@ -32,7 +32,9 @@ _EARLY: dict[int, Future] = {}
 
 
 def _die_with(parent: int) -> None:
-    """End this process when ``parent`` ends (Linux; elsewhere the pool's shutdown does)."""
+    """End this process when ``parent`` ends (Linux; elsewhere the pool's shutdown does), and
+    leave Ctrl-C and SIGTERM to the study, which closes its figure workers itself."""
+    leave_interrupts_to_the_study()
     try:
         import ctypes
 
@@ -185,6 +187,7 @@ class FigureWorkers:
     def close(self) -> None:
         try:
             self._server.submit(_stop_server).result(timeout=30)
-        except Exception:  # noqa: BLE001 - a broken server: its workers die with it (PR_SET_PDEATHSIG)
-            pass
+        except Exception:  # noqa: BLE001 - broken or stuck: ended here; its workers die with it (PR_SET_PDEATHSIG)
+            for process in list((getattr(self._server, "_processes", None) or {}).values()):
+                process.kill()
         self._server.shutdown(wait=True, cancel_futures=True)

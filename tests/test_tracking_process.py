@@ -36,16 +36,20 @@ def _tracking_children() -> list[int]:
     return _tracking_processes(os.getpid())
 
 
-def _slow_study_with_an_open_run(workdir: Path, **popen) -> tuple[subprocess.Popen, Path]:
-    """``doeflow run`` on a Branin study of 0.05 s a point, once its run's id is in the state."""
+def _slow_study_with_an_open_run(workdir: Path, report: bool = False, args: tuple[str, ...] = (),
+                                 **popen) -> tuple[subprocess.Popen, Path]:
+    """``doeflow run`` on a Branin study of 0.05 s a point, once its run's id is in the state.
+
+    ``report``: with the report, so its figure server and two figure workers start too.
+    """
     text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
     study = write_study(workdir, text)
     env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", DOEFLOW_TEST_SLEEP="0.05",
-               DOEFLOW_TEST_LOG=str(workdir / "calls.jsonl"))
+               DOEFLOW_TEST_LOG=str(workdir / "calls.jsonl"), DOEFLOW_REPORT_WORKERS="2")
     env.pop("MLFLOW_TRACKING_URI", None)
     process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet",
-                                "--no-report"], cwd=workdir, env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, text=True, **popen)
+                                *([] if report else ["--no-report"]), *args], cwd=workdir, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **popen)
     state = workdir / "doeflow-out" / "branin" / ".doeflow" / "state.json"
     deadline = time.time() + 120
     while time.time() < deadline and not (state.exists() and json.loads(state.read_text()).get("run_id")):
@@ -146,6 +150,41 @@ def test_sigterm_closes_the_run_as_killed_through_the_tracking_process(workdir):
     run_id = json.loads(state.read_text())["run_id"]
     run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(run_id)
     assert run.info.status == "KILLED" and "interrupted" in run.data.tags["doeflow.error"]
+    assert not living(helpers)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig, args", [(signal.SIGINT, ()), (signal.SIGTERM, ()),
+                                       (signal.SIGINT, ("--executor", "process", "--workers", "2"))],
+                         ids=["ctrl-c", "sigterm", "ctrl-c-process-executor"])
+def test_a_signal_to_the_whole_group_ends_the_study_and_its_helpers_quietly(workdir, sig, args):
+    # A terminal's Ctrl-C reaches every process of its foreground group, the figure server
+    # and its workers (forked from the study) included, and the simulation workers; so does
+    # a scheduler's SIGTERM.
+    process, state = _slow_study_with_an_open_run(workdir, report=True, args=args, start_new_session=True)
+    deadline = time.time() + 60
+    forked: list[int] = []
+    while time.time() < deadline and len(forked) < 3:  # the figure server and its two workers
+        tracking = set(_tracking_processes(process.pid))
+        forked = [pid for pid in descendants(process.pid) if pid not in tracking]
+        time.sleep(0.1)
+    assert len(forked) >= 3 and process.poll() is None, "the figure workers start while the study simulates"
+    helpers = descendants(process.pid)
+    os.killpg(process.pid, sig)
+    try:
+        code = process.wait(timeout=60)
+    finally:
+        if process.poll() is None:  # hung: end the group so that the next tests run
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=30)
+    err = process.stderr.read()
+    assert code == 130 and "Traceback" not in err, err
+    assert [line for line in err.splitlines() if line.strip()] == ["doeflow: interrupted"], err
+    run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(json.loads(state.read_text())["run_id"])
+    assert run.info.status == "KILLED"
+    deadline = time.time() + 15
+    while time.time() < deadline and living(helpers):
+        time.sleep(0.2)
     assert not living(helpers)
 
 
