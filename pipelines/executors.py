@@ -184,6 +184,17 @@ def _warm_up() -> None:
     import doeflow.simulators  # noqa: F401
 
 
+def _leave_ctrl_c_to_the_study() -> None:
+    """On a worker of the study's own LocalCluster: Ctrl-C reaches the study's whole process
+    group, and the study closes its cluster itself (the worker would print tracebacks)."""
+    import signal
+
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the worker's main thread: leave it as it is
+        pass
+
+
 class Executor:
     """Runs tasks ``(fn, *args)`` and yields ``(index, result)`` as they complete."""
 
@@ -274,6 +285,7 @@ class DaskExecutor(Executor):
                     host="127.0.0.1", dashboard_address=None, silence_logs=40,
                 )
                 self._client = Client(self._cluster)
+                self._client.run(_leave_ctrl_c_to_the_study)
             # Workers import the simulator's modules the way the driver does, and import
             # doeflow's simulators now, once, rather than inside the first timed task.
             path = list(sys.path)
