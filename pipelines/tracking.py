@@ -23,14 +23,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Protocol, Sequence
 
-from doeflow.errors import TrackingError
+from doeflow.errors import ConfigError, TrackingError
 from doeflow.pipelines import store_template
 
 if TYPE_CHECKING:  # pandas is imported where a table is logged: the tracking process starts sooner
     import pandas as pd
 
 __all__ = ["Tracker", "MlflowTracker", "MemoryTracker", "default_tracking_uri", "RunInfo", "OpenedRun", "flatten",
-           "check_server", "open_study_run", "start_study_run", "sync_children"]
+           "check_server", "check_uri", "STORE_SCHEMES", "open_study_run", "start_study_run", "sync_children"]
 
 _MAX_PARAMS = 100
 _MAX_METRICS = 1000
@@ -76,8 +76,24 @@ class OpenedRun:
         return self._info
 
 
+#: The stores MLflow opens, by URI scheme (a database's may name its driver: ``postgresql+psycopg``).
+STORE_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "file", "databricks", "databricks-uc", "uc")
+
+
+def check_uri(tracking_uri: str) -> None:
+    """Raise :class:`ConfigError` for a URI of no store MLflow knows (before anything is simulated)."""
+    scheme, separator, _ = tracking_uri.partition(":")
+    if not separator or len(scheme) < 2 or not re.fullmatch(r"[A-Za-z][A-Za-z0-9+.-]*", scheme):
+        return  # a path (a file store), or a Windows drive letter
+    if scheme.split("+", 1)[0].lower() not in STORE_SCHEMES:
+        field = "MLFLOW_TRACKING_URI" if os.environ.get("MLFLOW_TRACKING_URI") == tracking_uri else "--tracking-uri"
+        raise ConfigError(f"{field}: unknown store scheme {scheme!r} in {tracking_uri!r}; valid: {', '.join(STORE_SCHEMES)}")
+
+
 def check_server(tracking_uri: str) -> None:
-    """Raise :class:`TrackingError` when ``tracking_uri`` is a server that does not answer ``/health``."""
+    """Raise :class:`ConfigError` for a URI of no known store (:func:`check_uri`) and
+    :class:`TrackingError` when ``tracking_uri`` is a server that does not answer ``/health``."""
+    check_uri(tracking_uri)
     if not tracking_uri.startswith(("http://", "https://")):
         return
     url = tracking_uri.rstrip("/") + "/health"

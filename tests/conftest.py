@@ -233,8 +233,9 @@ def free_port() -> int:
 
 
 def run_doeflow(*args, cwd: Path, timeout: float = 600, env=None):
-    environment = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true", **(env or {}))
-    environment.pop("MLFLOW_TRACKING_URI", None)
+    environment = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
+    environment.pop("MLFLOW_TRACKING_URI", None)  # the default store unless ``env`` names one
+    environment.update(env or {})
     return subprocess.run([sys.executable, "-m", "doeflow.pipelines.cli", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=timeout, env=environment)
 

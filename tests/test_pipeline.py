@@ -598,6 +598,18 @@ def test_unreachable_tracking_server_fails_before_any_simulation(workdir):
     assert not (workdir / "doeflow-out").exists()  # nothing written, nothing simulated
 
 
+@pytest.mark.parametrize("uri, field", [("bogus://somewhere", "--tracking-uri"), ("mlfow:x", "MLFLOW_TRACKING_URI")])
+def test_a_tracking_uri_of_no_known_store_is_an_input_error_before_anything_is_written(workdir, uri, field):
+    study = write_study(workdir, SMALL_STUDY)
+    args, env = (["--tracking-uri", uri], {}) if field == "--tracking-uri" else ([], {"MLFLOW_TRACKING_URI": uri})
+    result = run_doeflow("run", str(study), *args, cwd=workdir, env=env)
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"doeflow: error: {field}: unknown store scheme"), lines
+    assert "sqlite, postgresql" in lines[0]
+    assert not (workdir / "doeflow-out").exists() and not any(workdir.glob("*.db"))
+
+
 # ---------------------------------------------------------------------------- other commands
 
 
