@@ -158,6 +158,11 @@ class StudyRunner:
 
     def _prepare(self) -> RunState:
         """Check the output folder and the state for a fresh run or a resume (no side effects on error)."""
+        existing = self.out_dir.absolute()
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir():
+            raise ConfigError(f"--out: {existing} is a file, not a folder; choose another --out")
         state = RunState.load(self.state_dir / "state.json")
         has_run = state is not None or (self.state_dir / "points.jsonl").exists()
         if has_run and not self.options.resume:
@@ -290,7 +295,10 @@ class StudyRunner:
         notes: list[str] = []
         start = time.perf_counter()
         self.tracker.check()  # an unreachable server fails here, before anything is written
-        self.state_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.state_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out: cannot create {self.out_dir} ({exc.strerror or exc}); choose another --out") from None
         lock = FolderLock.take(self.state_dir)
         if isinstance(lock, str):
             holder = f" (process {lock})" if lock else ""

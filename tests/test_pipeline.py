@@ -610,6 +610,16 @@ def test_a_tracking_uri_of_no_known_store_is_an_input_error_before_anything_is_w
     assert not (workdir / "doeflow-out").exists() and not any(workdir.glob("*.db"))
 
 
+@pytest.mark.parametrize("out", ["a-file", "a-file/inside"])
+def test_an_output_folder_that_cannot_be_made_is_an_input_error_before_anything_is_written(workdir, capsys, out):
+    study = write_study(workdir, SMALL_STUDY)
+    (workdir / "a-file").write_text("not a folder")
+    assert main(["run", str(study), "--quiet", "--out", out]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert lines == [f"doeflow: error: --out: {workdir / 'a-file'} is a file, not a folder; choose another --out"]
+    assert not (workdir / "mlflow.db").exists() and (workdir / "a-file").read_text() == "not a folder"
+
+
 # ---------------------------------------------------------------------------- other commands
 
 
