@@ -120,9 +120,11 @@ class LinearVehicle:
         self.grid = TimeGrid(self.t_end, self.dt)
         self.roads = self._resolve_roads(road, road_left, road_right)
         sides = ("road_left", "road_right") if road_left is not None or road_right is not None else ("road", "road")
-        plus, minus = self._road_samples
         for j, given in enumerate(self.roads):
-            if given is not None and not (np.any(plus[:, j]) or np.any(minus[:, j])):
+            if given is None or isinstance(given, Iso8608):  # a random road is never level (and costly to sample)
+                continue
+            plus, minus = given.sample(self.grid.times)
+            if not (np.any(plus) or np.any(minus)):
                 refuse_level(given, self.t_end, name[sides[j]], name["t_end"])
         self.h2_kappa = None if h2_kappa is None else as_float(h2_kappa, name["h2_kappa"], exclusive_minimum=0.0)
         self.h2_speed = None if h2_speed is None else as_float(h2_speed, name["h2_speed"], exclusive_minimum=0.0)
