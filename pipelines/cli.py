@@ -177,6 +177,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         path = write_report(StudyResults.read(local / "results.json"), out)
         print(f"report: {path}")
         return 0
+    if local.is_dir() or "/" in args.run_id or os.sep in args.run_id:  # a folder, not a run id (32 hex digits)
+        raise ConfigError(f"FOLDER: {local} holds no results.json; give a study's output folder or an MLflow run id")
     tracker = MlflowTracker(args.tracking_uri)
     tracker.check()
     if tracker.status(args.run_id) is None:

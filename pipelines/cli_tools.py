@@ -258,8 +258,15 @@ def cmd_doe(args: argparse.Namespace) -> int:
 
         out = Path(args.out)
         tmp = out.with_name(out.name + ".tmp")
-        table.to_csv(tmp, index=False)
-        tmp.replace(out)  # never a half-written file
+        try:
+            table.to_csv(tmp, index=False)
+            tmp.replace(out)  # never a half-written file
+        except OSError as exc:
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:  # its folder does not exist either
+                pass
+            raise ConfigError(f"--out: cannot write {out} ({exc.strerror or exc})") from None
         print(info + f"; wrote {out}", file=sys.stderr)
     else:
         print(info, file=sys.stderr)

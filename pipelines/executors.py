@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from doeflow.errors import ConfigError, DoeflowError
+from doeflow.errors import ConfigError, DoeflowError, StudyError
 from doeflow.registry import Registry
 
 __all__ = ["EXECUTORS", "ChunkResult", "simulator_spec", "simulate_chunk", "make_executor"]
@@ -213,6 +213,9 @@ class Executor:
     def close(self) -> None:
         pass
 
+    def check(self) -> None:
+        """Fail before anything is written or simulated when the executor cannot work."""
+
     def map(self, fn, tasks: Sequence[tuple]) -> Iterator[tuple[int, Any]]:
         raise NotImplementedError
 
@@ -272,6 +275,30 @@ class DaskExecutor(Executor):
         super().__init__(workers, address)
         self._client = None
         self._cluster = None
+
+    def check(self):
+        """An existing scheduler must accept a connection now (a study with a wrong address
+        fails before its run and point store are made, not after the first stage)."""
+        if not self.address:
+            return
+        from urllib.parse import urlsplit
+
+        parts = urlsplit(self.address if "://" in self.address else f"tcp://{self.address}")
+        if parts.scheme not in ("tcp", "tls"):
+            return  # another transport (ucx, inproc): the client says what is wrong
+        try:
+            port = parts.port or 8786  # the scheduler's default port, as Dask takes it
+        except ValueError:
+            port = None
+        if not parts.hostname or port is None:
+            raise ConfigError(f"--dask-address: expected tcp://HOST:PORT, got {self.address!r}")
+        import socket
+
+        try:
+            socket.create_connection((parts.hostname, port), timeout=5).close()
+        except OSError as exc:
+            raise StudyError(f"--dask-address: no Dask scheduler answers at {self.address} "
+                             f"({exc.strerror or exc})") from None
 
     def _ensure(self):
         if self._client is None:

@@ -294,6 +294,7 @@ class StudyRunner:
         executor = make_executor(self.options.executor, self.options.workers, self.options.dask_address)
         notes: list[str] = []
         start = time.perf_counter()
+        executor.check()  # so does an unreachable Dask scheduler
         self.tracker.check()  # an unreachable server fails here, before anything is written
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)

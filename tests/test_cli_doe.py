@@ -24,6 +24,14 @@ def test_l27_for_the_interaction_form(tmp_path, capsys):
     assert sorted(table["b"].unique()) == [5.0, 20.0, 35.0]
 
 
+def test_an_out_file_that_cannot_be_written_is_an_input_error_and_leaves_nothing(tmp_path, capsys):
+    (tmp_path / "a-file").write_text("")
+    out = tmp_path / "a-file" / "design.csv"  # inside a file: the folder cannot exist
+    assert main(["doe", "lhs", "--factor", "x=0:1", "--n", "4", "--out", str(out)]) == 2
+    assert f"doeflow: error: --out: cannot write {out} (" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]
+
+
 def test_lhs_coded_on_stdout(capsys):
     assert main(["doe", "lhs", "--factor", "x=0:1", "--factor", "y=-5:5", "--n", "8", "--seed", "3", "--coded"]) == 0
     table = pd.read_csv(io.StringIO(capsys.readouterr().out))

@@ -229,6 +229,21 @@ def test_dask_address_of_an_existing_scheduler(workdir):
             assert remote["designs"][name]["metrics"][metric] == pytest.approx(value, rel=1e-12)
 
 
+@pytest.mark.parametrize("address, code, fragment", [
+    (None, 1, "--dask-address: no Dask scheduler answers at tcp://127.0.0.1:{port} (Connection refused)"),
+    ("tcp://:x", 2, "--dask-address: expected tcp://HOST:PORT, got 'tcp://:x'"),
+])
+def test_a_dask_address_that_does_not_answer_fails_before_anything_is_written(workdir, capsys, address, code,
+                                                                               fragment):
+    study = write_study(workdir, SMALL_STUDY)
+    port = free_port()  # nothing listens there
+    address = address or f"tcp://127.0.0.1:{port}"
+    assert main(["run", str(study), "--executor", "dask", "--dask-address", address, "--quiet"]) == code
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert lines == [f"doeflow: error: {fragment.format(port=port)}"]
+    assert not (workdir / "doeflow-out").exists() and not (workdir / "mlflow.db").exists()
+
+
 # ---------------------------------------------------------------------------- faults and resume
 
 

@@ -86,6 +86,13 @@ def test_report_rebuilds_from_mlflow_artifacts_alone(branin_run, monkeypatch, ca
 
     assert tables(rebuilt) == tables(original)
     assert main(["report", "no-such-run", "--out", "x"]) == 2
+    # A folder without results.json is not taken for a run id (and opens no store).
+    (folder / "not-a-study").mkdir()
+    before = {p.name for p in folder.iterdir()}
+    capsys.readouterr()
+    assert main(["report", "not-a-study"]) == 2
+    assert "FOLDER: not-a-study holds no results.json" in capsys.readouterr().err
+    assert {p.name for p in folder.iterdir()} == before
 
 
 def test_browser_renders_the_report(branin_run):
