@@ -247,6 +247,20 @@ def test_a_dask_address_that_does_not_answer_fails_before_anything_is_written(wo
 # ---------------------------------------------------------------------------- faults and resume
 
 
+def test_a_study_whose_every_doe_point_fails_says_why(workdir, capsys):
+    (workdir / "unlicensed.py").write_text("def solve(params):\n    raise RuntimeError('no licence')\n")
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:unlicensed:solve").replace(
+        "seed = 5", 'seed = 5\non_error = "skip"')
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 1
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("doeflow: error: every DOE point failed (40 of 40); the first: "
+                                                   "python:unlicensed:solve failed at {'x1': "), lines
+    assert lines[0].endswith("RuntimeError: no licence"), lines
+    state = workdir / "doeflow-out" / "branin" / ".doeflow"
+    assert json.loads((state / "state.json").read_text())["status"] == "FAILED"
+    assert len((state / "points.jsonl").read_text().splitlines()) == 40  # kept, errors and all
+
+
 def crash_study(folder: Path, on_error: str = "stop") -> Path:
     text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:counting_branin")
     text = text.replace('seed = 5', f'seed = 5\non_error = "{on_error}"')

@@ -73,6 +73,9 @@ class SimulateStage(Stage):
             return SimulatedDesign(points, metrics, errors)
 
         doe = simulated(design.points, "doe")
+        if len(doe.errors) and doe.n_failed == len(doe.errors):  # nothing to fit: say why, not what is missing
+            first = next(e for e in doe.errors if e is not None)
+            raise StudyError(f"every DOE point failed ({doe.n_failed} of {doe.n_failed}); the first: {first}")
         names = tuple(doe.metrics.columns)
         both = [name for name in names if name in design.points.columns]
         if both:  # undeclared metrics (a python: model without METRICS) are known only now
