@@ -155,7 +155,9 @@ class FigureWorkers:
             keys, table_names = FIGURE_INPUTS[name]
             if name in self._ahead or not all(k in results for k in keys) or not all(t in tables for t in table_names):
                 continue
-            part = json.loads(_signature(results, keys))  # plain data, as read from results.json
+            # Plain data, as read from results.json, in its order (the figures follow it: a
+            # sorted copy would draw the responses alphabetically, unlike the report's).
+            part = json.loads(json.dumps({key: results.get(key) for key in keys}, default=str))
             drawn_from = {t: tables[t] for t in table_names}
             key = len(self._ahead)
             self._server.submit(_ahead_in_server, key, name, part, {t: drawn_from.get(t) for t in TABLE_NAMES})

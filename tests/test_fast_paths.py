@@ -167,7 +167,10 @@ def test_figures_drawn_ahead_by_a_study_are_the_ones_its_report_would_draw(workd
     from .conftest import BRANIN_STUDY, write_study
 
     monkeypatch.setenv("DOEFLOW_REPORT_WORKERS", "2")  # figure workers even on one core
-    runner = StudyRunner(load_study(write_study(workdir, BRANIN_STUDY)), RunOptions(quiet=True))
+    # Responses out of alphabetical order: the figures drawn ahead follow the results' order too.
+    text = BRANIN_STUDY.replace('responses = ["branin", "distance"]', 'responses = ["distance", "branin"]')
+    assert text != BRANIN_STUDY
+    runner = StudyRunner(load_study(write_study(workdir, text)), RunOptions(quiet=True))
     runner.run()
     report = next(stage for stage in runner.stages if stage.name == "report")
     # Every figure that can be drawn from the DOE and the fit alone was, and was used.
