@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from scipy.linalg import cho_solve
+from scipy.linalg import cho_solve, solve_triangular
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Exponentiation, Matern, Sum, WhiteKernel
@@ -268,14 +268,22 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         return GaussianProcessRegressor(kernel=kernel, alpha=self.alpha, normalize_y=False,
                                         n_restarts_optimizer=self.n_restarts_optimizer, random_state=self.random_state)
 
-    def predict_array(self, X: np.ndarray) -> np.ndarray:
-        """Posterior mean at many points given as a plain array in the training columns' order.
+    def predict_array(self, X: np.ndarray, return_std: bool = False):
+        """:meth:`predict` for a plain array in the training columns' order.
 
         The optimisers call this thousands of times with a few points each: it skips
-        scikit-learn's input validation and evaluates the fitted kernel directly.
+        scikit-learn's input validation, most of a prediction's time, and evaluates the
+        fitted kernel directly, with the same operations as
+        :meth:`sklearn.gaussian_process.GaussianProcessRegressor.predict`.
         """
         S = (np.atleast_2d(np.asarray(X, dtype=float)) - self.lower_) / self.span_
-        return self.y_mean_ + self.y_scale_ * (self.kernel_(S, self.X_train_scaled_) @ self._alpha_vector)
+        K_trans = self.kernel_(S, self.X_train_scaled_)
+        mean = self.y_mean_ + self.y_scale_ * (K_trans @ self._alpha_vector)
+        if not return_std:
+            return mean
+        V = solve_triangular(self.gpr_.L_, K_trans.T, lower=True, check_finite=False)
+        variance = self.kernel_.diag(S) - np.einsum("ij,ji->i", V.T, V)
+        return mean, self.y_scale_ * np.sqrt(np.maximum(variance, 0.0))
 
     # ------------------------------------------------------------------ kernel parts
 

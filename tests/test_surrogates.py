@@ -405,6 +405,15 @@ def test_gp_array_predictions_equal_the_validated_ones():
     U = np.random.default_rng(0).uniform(-1, 1, size=(7, 2))
     natural = space.to_natural(U)
     np.testing.assert_allclose(gp.predict_array(natural.to_numpy()), gp.predict(natural), rtol=1e-12, atol=1e-12)
+    # With the standard deviation (the adaptive loop's acquisitions): the same numbers to
+    # the last bit, also at a training point, where the variance is round-off about 0.
+    at = np.vstack([natural.to_numpy(), X.to_numpy()[:3]])
+    mean, std = gp.predict_array(at, return_std=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # scikit-learn's "variances smaller than 0"
+        expected_mean, expected_std = gp.predict(pd.DataFrame(at, columns=X.columns), return_std=True)
+    np.testing.assert_array_equal(mean, expected_mean)
+    np.testing.assert_array_equal(std, expected_std)
     response = SurrogateResponse("y", gp, space)
     np.testing.assert_allclose(response.values(U), gp.predict(natural), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(response.gradients(U), gp.predict_gradient(natural) * space.half_ranges, rtol=1e-10)

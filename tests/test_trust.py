@@ -313,3 +313,31 @@ def test_gp_fit_warnings_are_recorded_not_silenced(workdir):
     assert len(recorded) == len(set(recorded))
     html = (workdir / "doeflow-out" / "bowl" / "report.html").read_text()
     assert "close to the specified upper bound" in html
+
+
+def test_a_warning_of_several_stages_is_listed_once(workdir):
+    # The fit stage and every round of the adaptive loop fit GPs on the same noiseless
+    # quadratic, and each warns that the signal variance sits at its bound.
+    text = BOWL_STUDY.replace('kinds = ["quadratic"]', 'kinds = ["quadratic", "gp"]').replace(
+        "[optimizer.direct]", "[optimizer.adaptive]\nenabled = true\nbudget = 4\n\n[optimizer.direct]")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    recorded = _results(workdir)["warnings"]
+    assert any("close to the specified upper bound" in w for w in recorded)
+    assert len(recorded) == len(set(recorded))
+
+
+def test_an_unconverged_hyperparameter_start_is_said_in_plain_words():
+    from scipy.optimize import OptimizeResult
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.utils.optimize import _check_optimize_result
+
+    from doeflow.pipelines.stages.fit import _plain
+
+    # scikit-learn's own text for L-BFGS-B's line-search failure (SciPy's "ABNORMAL: ").
+    with pytest.warns(ConvergenceWarning) as caught:
+        _check_optimize_result("lbfgs", OptimizeResult(status=2, message="ABNORMAL: ", nit=7), max_iter=15000)
+    message = _plain(str(caught[0].message))
+    assert message == ("the hyperparameter search (L-BFGS-B) stopped before converging from one of its starts "
+                       "(status 2, ABNORMAL); the fit keeps the best hyperparameters found")
+    other = "The optimal value found for dimension 0 of parameter k1__constant_value is close to the bound."
+    assert _plain(other) == other

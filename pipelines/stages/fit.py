@@ -118,6 +118,13 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
 def _plain(message: str) -> str:
     """A warning on one line, without the counts and advice that make repeats look distinct."""
     message = " ".join(message.split()).split(" You might also want", 1)[0]
+    # scikit-learn's "lbfgs failed to converge after 7 iteration(s) (status=2): ABNORMAL:"
+    # is about one start of the hyperparameter search, not the fit.
+    stopped = re.fullmatch(r"lbfgs failed to converge after \d+ iteration\(s\) \(status=(\d+)\): ?(.*?)[\s:.]*", message)
+    if stopped:
+        reason = f"status {stopped[1]}" + (f", {stopped[2]}" if stopped[2] else "")
+        return (f"the hyperparameter search (L-BFGS-B) stopped before converging from one of its starts ({reason}); "
+                "the fit keeps the best hyperparameters found")
     return re.sub(r"after \d+ iteration\(s\)", "after some iterations", message)
 
 

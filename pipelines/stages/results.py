@@ -92,7 +92,7 @@ class ResultsStage(Stage):
             alpha_sweep_summary=sweep.summary if sweep is not None else None,
             references=tuple(references),
             simulations={**counts, "failures": failures[:50]},
-            warnings=tuple(warnings),
+            warnings=tuple(dict.fromkeys(warnings)),  # stages refit the same models: each warning once
             timings=dict(inputs.get("_timings", {})),
             infeasible=tuple(name for name, d in compare.designs.items() if (d.optimizer or {}).get("infeasible")),
             baseline=study.baseline if study.baseline in compare.designs else None,
