@@ -63,15 +63,17 @@ class Scorer:
 
     @cached_property
     def _arrays(self) -> bool:
-        """Every model predicts from plain arrays (skipping input validation, most of a GP's
-        prediction time) and no factor snaps to levels: natural = centre + half range x coded."""
-        return all(hasattr(m, "predict_array") for m in self.models.values()) and not any(
-            f.levels for f in self.space.factors)
+        """Every model predicts from plain arrays, skipping input validation (most of a GP's
+        prediction time)."""
+        return all(hasattr(m, "predict_array") for m in self.models.values())
 
     def _frame(self, Uc: np.ndarray) -> pd.DataFrame | np.ndarray:
-        """Coded points in the models' inputs: a natural-unit array or frame."""
-        Uc = np.clip(Uc, -1, 1)
-        return self.space.centers + self.space.half_ranges * Uc if self._arrays else self.space.to_natural(Uc)
+        """Coded points in the models' inputs: natural units (snapped to a factor's levels), as
+        an array or a frame with the same numbers."""
+        Uc = np.atleast_2d(np.clip(Uc, -1, 1))
+        if not self._arrays:
+            return self.space.to_natural(Uc)
+        return np.column_stack([f.to_natural(Uc[:, i]) for i, f in enumerate(self.space.factors)])
 
     def _predict(self, response: str, frame, return_std: bool = False):
         model = self.models[response]

@@ -262,6 +262,40 @@ def test_the_capped_refit_keeps_every_length_scale_within_the_cap():
     np.testing.assert_array_equal(capped.gpr_.X_train_, subset.gpr_.X_train_)
 
 
+class _FrameOnly:
+    """A model seen only through ``predict`` (frames, with scikit-learn's input validation)."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def predict(self, X, return_std=False):
+        return self.model.predict(X, return_std=return_std)
+
+
+@pytest.mark.parametrize("levels", [None, (-5.0, -1.0, 2.5, 7.0, 10.0)], ids=["continuous", "levels"])
+@pytest.mark.parametrize("acquisition", ["ei", "lcb", "sego"])
+def test_the_acquisition_is_the_same_from_arrays_as_from_frames(start, levels, acquisition):
+    from doeflow.doe import Factor
+    from doeflow.optimizers.acquisition import Scorer
+
+    space = DesignSpace((Factor("x1", -5, 10, levels=levels), Factor("x2", 0, 15)))
+    X0, Y0 = start
+    models = fit(X0, Y0)
+    U = np.random.default_rng(3).uniform(-1.2, 1.2, size=(64, 2))  # also outside the box: clipped
+    scores = {}
+    for label, seen in (("arrays", models), ("frames", {r: _FrameOnly(m) for r, m in models.items()})):
+        scorer = Scorer(space, seen, "branin", (("distance", None, 6.0),), {"branin": 300.0, "distance": 10.0},
+                        1.0, 300.0, float(Y0["branin"].min()), acquisition, 2.0, 0.01)
+        scores[label] = (*scorer.terms(U), scorer.margins(U), scorer.score(U, gate=True, sego=acquisition == "sego"))
+    # The same numbers to the last bit: the loop's choices do not depend on the path.
+    for from_arrays, from_frames in zip(scores["arrays"], scores["frames"]):
+        np.testing.assert_array_equal(from_arrays, from_frames)
+    # ... at the points the simulator would see: within the box, on the levels.
+    seen_points = space.to_coded(space.to_natural(np.clip(U, -1, 1)))
+    mu_seen = Scorer(space, models, "branin", (), {}, 1.0, 300.0, None, acquisition, 2.0).terms(seen_points)[0]
+    np.testing.assert_allclose(scores["arrays"][0], mu_seen, rtol=1e-12)
+
+
 ADAPTIVE_STUDY = BRANIN_STUDY.replace("tests.toy_models:branin", "tests.toy_models:counting_branin").replace(
     'n = 40\ncriterion = "maximin"', 'n = 10\ncriterion = "maximin"').replace(
     "[optimizer.direct]\nmaxiter = 60\nn_starts = 3", "[optimizer.adaptive]\nenabled = true\nbudget = 8\nbatch = 2\n"
