@@ -303,6 +303,25 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         nu = math.inf if isinstance(base, RBF) and not isinstance(base, Matern) else base.nu
         return float(constant.constant_value), np.atleast_1d(base.length_scale).astype(float), nu
 
+    def hyperparameter_label(self, name: str, dimension: int = 0) -> str:
+        """What the kernel hyperparameter ``name`` (scikit-learn's, e.g. ``k1__k2__length_scale``)
+        is, in a user's words: "the length scale of x2 (in units of its range)", ...
+
+        Named from the path alone, since a fit with ``kernel`` or ``trend = "auto"`` warns about
+        candidates other than the kernel it keeps: the stationary part is always the first
+        operand of every sum (``k1`` all the way), the trend's amplitude is not.
+        """
+        parts = name.split("__")
+        if parts[-1] == "length_scale":
+            features = getattr(self, "feature_names_in_", None)
+            factor = str(features[dimension]) if features is not None and dimension < len(features) else f"input {dimension}"
+            return f"the length scale of {factor} (in units of its range)"
+        if parts[-1] == "constant_value":
+            kind = "signal variance" if all(p == "k1" for p in parts[:-1]) else "trend amplitude"
+            return f"the {kind} (in units of the response's variance)"
+        return {"noise_level": "the noise level (in units of the response's variance)",
+                "sigma_0": "the trend's offset"}.get(parts[-1], f"the kernel parameter {name}")
+
     @property
     def length_scales_(self) -> np.ndarray:
         check_is_fitted(self)

@@ -394,6 +394,41 @@ def test_gp_trend_names_its_valid_values():
         GaussianProcessSurrogate(trend="cubic").fit(np.eye(3), np.arange(3.0))
 
 
+@pytest.mark.parametrize("trend", ["constant", "linear", "quadratic"])
+@pytest.mark.parametrize("noise", [False, True])
+def test_gp_hyperparameters_are_named_as_users_know_them(trend, noise):
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Matern
+
+    X = pd.DataFrame({"k": np.linspace(0, 1, 8), "c": np.linspace(0, 1, 8)[::-1] ** 2})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gp = GaussianProcessSurrogate(trend=trend, noise=noise, n_restarts_optimizer=0, random_state=0).fit(
+            X, X["k"] + X["c"] ** 2)
+    params = gp.kernel_.get_params()
+    labels = set()
+    for hyperparameter in gp.kernel_.hyperparameters:
+        path, _, leaf = hyperparameter.name.rpartition("__")
+        if leaf == "length_scale":
+            expected = [f"the length scale of {f} (in units of its range)" for f in ("k", "c")]
+            assert [gp.hyperparameter_label(hyperparameter.name, d) for d in range(2)] == expected
+            labels.add("length scale")
+            continue
+        label = gp.hyperparameter_label(hyperparameter.name)
+        if leaf == "constant_value":
+            # The oracle: the kernel the constant multiplies, found in the fitted kernel itself.
+            partner = params[path.rpartition("__")[0] + "__k2" if "__" in path else "k2"]
+            kind = "signal variance" if isinstance(partner, (Matern, RBF)) else "trend amplitude"
+            assert isinstance(params[path], ConstantKernel)
+            assert label == f"the {kind} (in units of the response's variance)"
+            labels.add(kind)
+        else:
+            assert label == {"noise_level": "the noise level (in units of the response's variance)",
+                             "sigma_0": "the trend's offset"}[leaf]
+            labels.add(leaf)
+    assert labels == {"length scale", "signal variance"} | ({"trend amplitude", "sigma_0"} if trend != "constant"
+                                                             else set()) | ({"noise_level"} if noise else set())
+
+
 def test_gp_array_predictions_equal_the_validated_ones():
     from doeflow.optimizers import SurrogateResponse
 

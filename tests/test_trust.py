@@ -308,11 +308,13 @@ def test_gp_fit_warnings_are_recorded_not_silenced(workdir):
     assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 0
     results = _results(workdir)
     recorded = [w for w in results["warnings"] if w.startswith("surrogate gp for ")]
-    # A noiseless quadratic drives the GP's signal variance to its bound: sklearn warns.
-    assert any("close to the specified upper bound" in w for w in recorded)
+    # A noiseless quadratic drives the GP's signal variance to its bound: sklearn warns, and
+    # the warning names the hyperparameter as a user knows it.
+    assert "surrogate gp for f: the signal variance (in units of the response's variance) is at its upper bound, " \
+           "1000.0" in recorded
     assert len(recorded) == len(set(recorded))
     html = (workdir / "doeflow-out" / "bowl" / "report.html").read_text()
-    assert "close to the specified upper bound" in html
+    assert "the signal variance (in units of the response&#39;s variance) is at its upper bound" in html
 
 
 def test_a_warning_of_several_stages_is_listed_once(workdir):
@@ -322,7 +324,7 @@ def test_a_warning_of_several_stages_is_listed_once(workdir):
         "[optimizer.direct]", "[optimizer.adaptive]\nenabled = true\nbudget = 4\n\n[optimizer.direct]")
     assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
     recorded = _results(workdir)["warnings"]
-    assert any("close to the specified upper bound" in w for w in recorded)
+    assert any("is at its upper bound" in w for w in recorded)
     assert len(recorded) == len(set(recorded))
 
 

@@ -110,14 +110,20 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
             raise StudyError(f"surrogate {kind} for {y.name}: {exc} (after failed points were skipped)") from None
     if notes is not None:
         # Recorded, not silenced: one line per distinct warning (restarts repeat them).
-        for message in dict.fromkeys(_plain(str(w.message)) for w in caught):
+        for message in dict.fromkeys(_plain(str(w.message), model) for w in caught):
             notes.append(f"surrogate {kind} for {y.name}: {message}")
     return model
 
 
-def _plain(message: str) -> str:
-    """A warning on one line, without the counts and advice that make repeats look distinct."""
+def _plain(message: str, model=None) -> str:
+    """A warning on one line, without the counts and advice that make repeats look distinct,
+    and a GP's hyperparameter at its bound in the model's words (``hyperparameter_label``)."""
     message = " ".join(message.split()).split(" You might also want", 1)[0]
+    at_bound = re.fullmatch(r"The optimal value found for dimension (\d+) of parameter (\S+) is close to the "
+                            r"specified (upper|lower) bound (\S+?)\.? (Increasing|Decreasing) the bound .*", message)
+    label = getattr(model, "hyperparameter_label", None)
+    if at_bound and callable(label):
+        return f"{label(at_bound[2], int(at_bound[1]))} is at its {at_bound[3]} bound, {at_bound[4]}"
     # scikit-learn's "lbfgs failed to converge after 7 iteration(s) (status=2): ABNORMAL:"
     # is about one start of the hyperparameter search, not the fit.
     stopped = re.fullmatch(r"lbfgs failed to converge after \d+ iteration\(s\) \(status=(\d+)\): ?(.*?)[\s:.]*", message)
