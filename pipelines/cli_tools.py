@@ -53,6 +53,14 @@ def _cli_simulator(args: argparse.Namespace):
         fixed.update({f.name: f.center for f in midrange})
         notes = ["factors not given with --set took the middle of their study range: "
                  + ", ".join(f"{f.name} = {f.center:g}" for f in midrange)] if midrange else []
+        values = assignments(args.sets, "--set")
+        for f in study.space.factors:  # simulated as asked, but not a point the study could choose
+            value = values.get(f.name)
+            if isinstance(value, (int, float)) and not f.low <= value <= f.high:
+                notes.append(f"{f.name} = {value:g} is outside the study's range [{f.low:g}, {f.high:g}]")
+            elif isinstance(value, (int, float)) and f.levels and value not in f.levels:
+                notes.append(f"{f.name} = {value:g} is not one of its levels in the study ("
+                             + ", ".join(f"{level:g}" for level in f.levels) + ")")
         return simulator, fixed, notes
     if not args.model:
         raise ConfigError("simulate: give MODEL (quarter-car, half-car, quarter-car-mechanism, python:pkg.module:function, fmu:FILE) or --study FILE")

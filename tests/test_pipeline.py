@@ -662,6 +662,12 @@ def test_validate_and_simulate_with_a_study(workdir, capsys):
     assert payload["params"]["ms"] == 63.0
     # The study's parallel design through simulate equals the pipeline's model.
     assert payload["metrics"]["rms_zs"] == pytest.approx(0.005371065, rel=1e-6)
+    assert not any("outside" in note for note in payload["notes"])
+    # A point the study could not choose is simulated as asked, and said to be one.
+    assert main(["simulate", "--study", str(FLAGSHIP), "--set", "b=40", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["params"]["b"] == 40.0
+    assert "b = 40 is outside the study's range [5, 35]" in payload["notes"]
     assert not (workdir / "mlflow.db").exists()
 
 
