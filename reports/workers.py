@@ -6,10 +6,12 @@ workers (one per core): those inherit a warm matplotlib instead of each loading 
 (about 0.4 s of a core apiece).  The study talks to the server only; the server hands the
 figures to its workers, heaviest first, and sends back their PNGs.
 
-Every one of these processes runs below the study's priority (``DOEFLOW_REPORT_NICE``,
-default 19): while the study computes they take only what it leaves idle, and when the
-report is drawn the study's process only waits for them.  On Linux each is killed when the
-process that started it ends, however it ends (``PR_SET_PDEATHSIG``).
+These processes run at the study's priority.  ``DOEFLOW_REPORT_NICE=N`` lowers theirs by
+``N``, which an unprivileged process can never undo: while the study computes they would take
+only what it leaves idle, but once it waits for them any other busy program on the machine
+takes their share (at 19 a flagship's report waited 11-210 s instead of 2 s behind one
+benchmark; on a quiet host the study lost 0.3 s of 4.7 to them at 0).  On Linux each is killed when the process that started it ends, however it
+ends (``PR_SET_PDEATHSIG``).
 """
 
 from __future__ import annotations
@@ -62,11 +64,13 @@ def _warm() -> None:
 
 
 def _serve(workers: int, parent: int) -> None:
-    """The figure server's start: lower priority, warm up, then fork the workers."""
+    """The figure server's start: its priority (``DOEFLOW_REPORT_NICE``), warm up, then fork the workers."""
     global _INNER
     _die_with(parent)
     try:
-        os.nice(int(os.environ.get("DOEFLOW_REPORT_NICE", "19")))
+        nice = int(os.environ.get("DOEFLOW_REPORT_NICE", "0"))
+        if nice > 0:
+            os.nice(nice)
     except (OSError, ValueError):
         pass
     _warm()

@@ -136,14 +136,32 @@ def test_figure_workers_started_ahead_draw_the_reports_figures_as_drawn_here(wor
     try:
         pids = workers.pids()  # the server, then its two workers: started (and warmed up) before any figure
         assert len(set(pids)) == 3 and os.getpid() not in pids
-        # Below the study's priority, so their warm-up never slows the study's own stages.
-        assert {os.getpriority(os.PRIO_PROCESS, pid) for pid in pids} == {19}
+        # At the study's priority: a lower one could not be raised again when the study waits
+        # for them, and any other busy program would starve the report.
+        assert {os.getpriority(os.PRIO_PROCESS, pid) for pid in pids} == {os.getpriority(os.PRIO_PROCESS, 0)}
         _, pooled = render_report(record, folder, [], pool=workers)
     finally:
         workers.close()
     _, here = render_report(record, folder, [], workers=1)
     assert len(here) >= 5 and {f.name for f in here} <= set(FIGURES)
     assert [(f.name, f.png) for f in pooled] == [(f.name, f.png) for f in here]
+    assert not living(pids)
+
+
+def test_report_nice_lowers_the_figure_workers_priority_on_request(monkeypatch):
+    from doeflow.reports.workers import FigureWorkers
+
+    from .conftest import living
+
+    monkeypatch.setenv("DOEFLOW_REPORT_NICE", "3")
+    workers = FigureWorkers.start(2)
+    assert workers is not None
+    try:
+        pids = workers.pids()
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        assert {os.getpriority(os.PRIO_PROCESS, pid) for pid in pids} == {min(own + 3, 19)}
+    finally:
+        workers.close()
     assert not living(pids)
 
 

@@ -23,8 +23,8 @@ class ReportStage(Stage):
     name = "report"
     timer = "report"
     requires = ("results",)
-    # The figure workers run below the study's priority: started once the first figures can
-    # be drawn ahead (the DOE's and the fit's), they warm up on what the study leaves idle.
+    # The figure workers start once the first figures can be drawn ahead (the DOE's and the
+    # fit's): they warm up and draw those while the study optimises.
     prepare_after = "fit"
 
     def __init__(self) -> None:
