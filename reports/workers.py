@@ -9,9 +9,9 @@ figures to its workers, heaviest first, and sends back their PNGs.
 These processes run at the study's priority.  ``DOEFLOW_REPORT_NICE=N`` lowers theirs by
 ``N``, which an unprivileged process can never undo: while the study computes they would take
 only what it leaves idle, but once it waits for them any other busy program on the machine
-takes their share (at 19 a flagship's report waited 11-210 s instead of 2 s behind one
-benchmark; on a quiet host the study lost 0.3 s of 4.7 to them at 0).  On Linux each is killed when the process that started it ends, however it
-ends (``PR_SET_PDEATHSIG``).
+takes their share.  At 19, a flagship's report waited 11-210 s instead of about 2 s behind
+one benchmark; on a quiet host the flagship gained 0.3 s of 4.7.  On Linux each process is
+killed when the process that started it ends, however it ends (``PR_SET_PDEATHSIG``).
 """
 
 from __future__ import annotations
