@@ -361,7 +361,8 @@ class StudyRunner:
             results = records["results"].output.results
             report = records.get("report")
             late = tuple(report.output.warnings) if report is not None else ()
-            results = results.replace(timings=self._timings(records, timings), warnings=tuple(dict.fromkeys(results.warnings + late)))
+            results = results.replace(timings=self._timings(records, timings),
+                                      warnings=tuple(dict.fromkeys(results.warnings + late)))
             write_results(self.out_dir, results)  # the final timings include the report and tracking
             self.tracker.close(info.run_id, "FINISHED")
             status = "FINISHED"

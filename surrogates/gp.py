@@ -314,7 +314,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         parts = name.split("__")
         if parts[-1] == "length_scale":
             features = getattr(self, "feature_names_in_", None)
-            factor = str(features[dimension]) if features is not None and dimension < len(features) else f"input {dimension}"
+            known = features is not None and dimension < len(features)
+            factor = str(features[dimension]) if known else f"input {dimension}"
             return f"the length scale of {factor} (in units of its range)"
         if parts[-1] == "constant_value":
             kind = "signal variance" if all(p == "k1" for p in parts[:-1]) else "trend amplitude"

@@ -126,7 +126,8 @@ def _plain(message: str, model=None) -> str:
         return f"{label(at_bound[2], int(at_bound[1]))} is at its {at_bound[3]} bound, {at_bound[4]}"
     # scikit-learn's "lbfgs failed to converge after 7 iteration(s) (status=2): ABNORMAL:"
     # is about one start of the hyperparameter search, not the fit.
-    stopped = re.fullmatch(r"lbfgs failed to converge after \d+ iteration\(s\) \(status=(\d+)\): ?(.*?)[\s:.]*", message)
+    stopped = re.fullmatch(r"lbfgs failed to converge after \d+ iteration\(s\) \(status=(\d+)\): ?(.*?)[\s:.]*",
+                           message)
     if stopped:
         reason = f"status {stopped[1]}" + (f", {stopped[2]}" if stopped[2] else "")
         return (f"the hyperparameter search (L-BFGS-B) stopped before converging from one of its starts ({reason}); "
