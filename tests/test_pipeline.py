@@ -639,6 +639,32 @@ def test_a_tracking_uri_of_no_known_store_is_an_input_error_before_anything_is_w
     assert not (workdir / "doeflow-out").exists() and not any(workdir.glob("*.db"))
 
 
+def _missing_database_driver() -> str:
+    """A SQLAlchemy database URI whose Python driver is not installed here."""
+    import importlib.util
+
+    for uri, module in (("postgresql+pg8000", "pg8000"), ("mysql+pymysql", "pymysql"),
+                        ("postgresql+psycopg2", "psycopg2"), ("mssql+pymssql", "pymssql")):
+        if importlib.util.find_spec(module) is None:
+            return f"{uri}://user@127.0.0.1:1/db"
+    raise AssertionError("every candidate database driver is installed: add one that is not")
+
+
+def test_a_database_store_without_its_driver_fails_before_anything_is_written(workdir):
+    study = write_study(workdir, SMALL_STUDY)
+    uri = _missing_database_driver()
+    result = run_doeflow("run", str(study), "--tracking-uri", uri, cwd=workdir)
+    assert result.returncode == 1
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    driver = uri.split("+", 1)[1].split(":", 1)[0]
+    assert len(lines) == 1 and lines[0].startswith("doeflow: error: --tracking-uri: the "), lines
+    assert f"needs the Python driver '{driver}', which is not installed" in lines[0]
+    assert not (workdir / "doeflow-out").exists() and not any(workdir.glob("*.db"))
+    # A driver SQLAlchemy does not know is bad input.
+    result = run_doeflow("run", str(study), "--tracking-uri", "postgresql+nonsense://x/db", cwd=workdir)
+    assert result.returncode == 2 and "no database driver 'postgresql+nonsense'" in result.stderr
+
+
 @pytest.mark.parametrize("out", ["a-file", "a-file/inside"])
 def test_an_output_folder_that_cannot_be_made_is_an_input_error_before_anything_is_written(workdir, capsys, out):
     study = write_study(workdir, SMALL_STUDY)
