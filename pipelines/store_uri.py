@@ -50,8 +50,9 @@ def _check_driver(tracking_uri: str) -> None:
 
 
 def check_server(tracking_uri: str) -> None:
-    """Raise :class:`ConfigError` for a URI of no known store (:func:`check_uri`) and
-    :class:`TrackingError` when ``tracking_uri`` is a server that does not answer ``/health``."""
+    """Raise :class:`ConfigError` for a URI of no known store (:func:`check_uri`) or database
+    driver, and :class:`TrackingError` when a database store's driver is not installed or
+    ``tracking_uri`` is a server that does not answer ``/health``."""
     check_uri(tracking_uri)
     _check_driver(tracking_uri)
     if not tracking_uri.startswith(("http://", "https://")):
