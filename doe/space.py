@@ -161,13 +161,22 @@ class DesignSpace:
         """Natural units (array, DataFrame or mapping by name) -> coded array ``(n, dim)``."""
         return (self._matrix(X) - self.centers) / self.half_ranges
 
-    def to_natural(self, U: Sequence | np.ndarray) -> pd.DataFrame:
-        """Coded array ``(n, dim)`` -> DataFrame in natural units with factor columns."""
+    def _coded(self, U: Sequence | np.ndarray) -> np.ndarray:
         U = np.asarray(U, dtype=float)
         U = U.reshape(1, -1) if U.ndim == 1 else U
         if U.shape[1] != self.dim:
             raise ConfigError(f"design: expected {self.dim} coded columns, got {U.shape[1]}")
+        return U
+
+    def to_natural(self, U: Sequence | np.ndarray) -> pd.DataFrame:
+        """Coded array ``(n, dim)`` -> DataFrame in natural units with factor columns."""
+        U = self._coded(U)
         return pd.DataFrame({f.name: f.to_natural(U[:, i]) for i, f in enumerate(self.factors)})
+
+    def to_natural_array(self, U: Sequence | np.ndarray) -> np.ndarray:
+        """:meth:`to_natural`'s numbers as an array ``(n, dim)``, for optimisers' many small calls."""
+        U = self._coded(U)
+        return np.column_stack([f.to_natural(U[:, i]) for i, f in enumerate(self.factors)])
 
     def contains(self, X, tol: float = 1e-9) -> np.ndarray:
         """Which rows lie within the bounds (coded |u| <= 1 + tol)."""

@@ -70,10 +70,8 @@ class Scorer:
     def _frame(self, Uc: np.ndarray) -> pd.DataFrame | np.ndarray:
         """Coded points in the models' inputs: natural units (snapped to a factor's levels), as
         an array or a frame with the same numbers."""
-        Uc = np.atleast_2d(np.clip(Uc, -1, 1))
-        if not self._arrays:
-            return self.space.to_natural(Uc)
-        return np.column_stack([f.to_natural(Uc[:, i]) for i, f in enumerate(self.space.factors)])
+        Uc = np.clip(Uc, -1, 1)
+        return self.space.to_natural_array(Uc) if self._arrays else self.space.to_natural(Uc)
 
     def _predict(self, response: str, frame, return_std: bool = False):
         model = self.models[response]

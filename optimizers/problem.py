@@ -140,22 +140,17 @@ class SurrogateResponse(Response):
         if poly is not None:
             return poly(U)
         fast = getattr(self.estimator, "predict_array", None)
-        if fast is not None and self._continuous:  # no DataFrame and no input validation per call
-            return np.asarray(fast(self.space.centers + self.space.half_ranges * np.atleast_2d(U)), dtype=float)
+        if fast is not None:  # no DataFrame and no input validation per call
+            return np.asarray(fast(self.space.to_natural_array(U)), dtype=float)
         return np.asarray(self.estimator.predict(self._natural(U)), dtype=float)
-
-    @property
-    def _continuous(self) -> bool:
-        """No factor snaps to discrete levels (natural = centre + half range * coded)."""
-        return not any(f.levels for f in self.space.factors)
 
     def gradients(self, U):
         poly = self._fast()
         if poly is not None:
             return poly.gradient(U)
         fast = getattr(self.estimator, "predict_gradient_array", None)
-        if fast is not None and self._continuous:
-            return np.asarray(fast(self.space.centers + self.space.half_ranges * np.atleast_2d(U))) * self.space.half_ranges
+        if fast is not None:
+            return np.asarray(fast(self.space.to_natural_array(U))) * self.space.half_ranges
         return np.asarray(self.estimator.predict_gradient(self._natural(U))) * self.space.half_ranges
 
     def polynomial(self):
