@@ -48,17 +48,18 @@ def _cli_simulator(args: argparse.Namespace):
         simulator = study.simulator.build(**_flag_settings(args, road_sets))
         fixed = dict(study.simulator.params)
         # Factors not given with --set take the middle of their range (said in the notes).
-        given = {item.partition("=")[0].strip() for item in args.sets}
-        midrange = [f for f in study.space.factors if f.name not in given]
+        values = assignments(args.sets, "--set")
+        midrange = [f for f in study.space.factors if f.name not in values]
         fixed.update({f.name: f.center for f in midrange})
         notes = ["factors not given with --set took the middle of their study range: "
                  + ", ".join(f"{f.name} = {f.center:g}" for f in midrange)] if midrange else []
-        values = assignments(args.sets, "--set")
         for f in study.space.factors:  # simulated as asked, but not a point the study could choose
             value = values.get(f.name)
-            if isinstance(value, (int, float)) and not f.low <= value <= f.high:
+            if not isinstance(value, (int, float)):
+                continue
+            if not f.low <= value <= f.high:
                 notes.append(f"{f.name} = {value:g} is outside the study's range [{f.low:g}, {f.high:g}]")
-            elif isinstance(value, (int, float)) and f.levels and value not in f.levels:
+            elif f.levels and value not in f.levels:
                 notes.append(f"{f.name} = {value:g} is not one of its levels in the study ("
                              + ", ".join(f"{level:g}" for level in f.levels) + ")")
         return simulator, fixed, notes

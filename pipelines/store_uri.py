@@ -15,14 +15,18 @@ __all__ = ["STORE_SCHEMES", "check_uri", "check_server"]
 STORE_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "file", "databricks", "databricks-uc", "uc")
 
 
+def _field(tracking_uri: str) -> str:
+    """Where the URI came from, for an error's first words."""
+    return "MLFLOW_TRACKING_URI" if os.environ.get("MLFLOW_TRACKING_URI") == tracking_uri else "--tracking-uri"
+
+
 def check_uri(tracking_uri: str) -> None:
     """Raise :class:`ConfigError` for a URI of no store MLflow knows (before anything is simulated)."""
     scheme, separator, _ = tracking_uri.partition(":")
     if not separator or len(scheme) < 2 or not re.fullmatch(r"[A-Za-z][A-Za-z0-9+.-]*", scheme):
         return  # a path (a file store), or a Windows drive letter
     if scheme.split("+", 1)[0].lower() not in STORE_SCHEMES:
-        field = "MLFLOW_TRACKING_URI" if os.environ.get("MLFLOW_TRACKING_URI") == tracking_uri else "--tracking-uri"
-        raise ConfigError(f"{field}: unknown store scheme {scheme!r} in {tracking_uri!r}; valid: {', '.join(STORE_SCHEMES)}")
+        raise ConfigError(f"{_field(tracking_uri)}: unknown store scheme {scheme!r} in {tracking_uri!r}; valid: {', '.join(STORE_SCHEMES)}")
 
 
 def _check_driver(tracking_uri: str) -> None:
@@ -31,7 +35,7 @@ def _check_driver(tracking_uri: str) -> None:
     scheme = tracking_uri.partition(":")[0].lower()
     if scheme.split("+", 1)[0] not in ("postgresql", "mysql", "mssql"):
         return
-    field = "MLFLOW_TRACKING_URI" if os.environ.get("MLFLOW_TRACKING_URI") == tracking_uri else "--tracking-uri"
+    field = _field(tracking_uri)
     from sqlalchemy.engine.url import make_url
     from sqlalchemy.exc import ArgumentError, NoSuchModuleError
 
