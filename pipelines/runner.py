@@ -414,7 +414,10 @@ class StudyRunner:
         service = ctx.service
         before, n_failures = dict(service.counts), len(service.failures)
         start = time.perf_counter()
-        output = stage.run(ctx, self._inputs(stage, records))
+        try:
+            output = stage.run(ctx, self._inputs(stage, records))
+        finally:
+            service.store.sync()  # the stage's points are on disk, also if it failed
         seconds = time.perf_counter() - start
         counts = {k: service.counts[k] - before[k] for k in before}
         return _Persisted(key, output, seconds, counts, list(service.failures[n_failures:]))

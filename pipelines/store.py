@@ -1,7 +1,10 @@
 """What a run keeps on disk so that nothing finished is lost.
 
 ``DIR/.doeflow/points.jsonl``
-    One line per simulated point, appended (and fsynced) as each batch completes:
+    One line per simulated point, appended as each batch completes (handed to the operating
+    system at once, so a crash or kill of doeflow loses nothing; fsynced once the points
+    written since the last fsync took :data:`SYNC_AFTER_SECONDS` to simulate, and at the end
+    of every stage, so a power cut loses at most about that much simulation work):
     ``{"key", "params", "metrics" | null, "error" | null, "seconds"}``.  The key is a hash
     of the simulator's settings and the point's parameters, so a point is never simulated
     twice for the same settings.  A torn last line (a kill mid-write) is ignored.
@@ -28,7 +31,12 @@ if TYPE_CHECKING:
     from doeflow.pipelines.executors import ChunkResult
 
 __all__ = ["PointRecord", "PointStore", "RunState", "point_key", "point_keys", "matrix_keys", "atomic_write",
-           "FolderLock"]
+           "FolderLock", "SYNC_AFTER_SECONDS"]
+
+#: Simulation seconds the store may hold unsynced.  An fsync costs a few milliseconds; one
+#: per batch made the direct optimiser's ~100 small batches of a cheap model 0.3 s slower.
+#: Points that take longer than this each are fsynced batch by batch.
+SYNC_AFTER_SECONDS = 1.0
 
 
 def _canonical(value: Any) -> Any:
@@ -158,6 +166,8 @@ class PointStore:
         self._tables: list[_Table] = []
         self._table_of: dict[tuple[str, ...], int] = {}
         self._failed: dict[str, PointRecord] = {}
+        self._unsynced = 0.0  # simulation seconds written since the last fsync
+        self._dirty = False
         if path.exists():
             self._load()
 
@@ -225,25 +235,41 @@ class PointStore:
         return out
 
     def add(self, records: Iterable[PointRecord]) -> None:
-        """Append ``records`` to the file (fsynced: on disk when this returns), then keep them."""
+        """Append ``records`` to the file (with the operating system when this returns; see
+        :meth:`sync`), then keep them."""
         records = list(records)
         if not records:
             return
-        self._write([_line(r) for r in records])
+        self._write([_line(r) for r in records], sum(r.seconds for r in records))
         for record in records:
             self._keep(record)
 
-    def _write(self, lines: list[str]) -> None:
+    def _write(self, lines: list[str], seconds: float) -> None:
+        """Append ``lines`` (points that took ``seconds`` to simulate); fsync when the
+        unsynced points are worth :data:`SYNC_AFTER_SECONDS` of simulation."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._unsynced += seconds
         with self.path.open("a", encoding="utf-8") as fh:
             fh.write("".join(lines))
             fh.flush()
+            if self._unsynced >= SYNC_AFTER_SECONDS:
+                os.fsync(fh.fileno())
+                self._unsynced, self._dirty = 0.0, False
+            else:
+                self._dirty = True
+
+    def sync(self) -> None:
+        """fsync what was written since the last fsync (the runner calls it after every stage)."""
+        if not self._dirty:
+            return
+        with self.path.open("a", encoding="utf-8") as fh:
             os.fsync(fh.fileno())
+        self._unsynced, self._dirty = 0.0, False
 
     def add_chunk(self, keys: Sequence[str], texts: Sequence[str], result: ChunkResult,
                   params_of: Callable[[int], dict[str, float]]) -> None:
         """Append a task's :class:`ChunkResult` (point ``i`` is ``keys[i]``, its parameters'
-        JSON ``texts[i]``), fsynced, then keep it; ``params_of(i)`` gives the parameters of
+        JSON ``texts[i]``), written as :meth:`add` writes, then keep it; ``params_of(i)`` gives the parameters of
         the points kept whole (failed ones)."""
         finished = np.array([e is None for e in result.errors], dtype=bool)
         if result.names:
@@ -261,7 +287,7 @@ class PointStore:
         lines += [_line(r) for r in others]
         if not lines:
             return
-        self._write(lines)
+        self._write(lines, float(result.seconds.sum()))
         if len(rows):
             table = self._table_id(result.names)
             base = (table << 40) | self._tables[table].extend(values, seconds)

@@ -103,3 +103,37 @@ def test_a_chunk_result_is_stored_row_by_row_as_records_would_be(tmp_path):
     assert keys == [point_key({}, {"x%d": 2.0})] and json.loads(texts[0]) == {"x%d": 2.0}
     store.add_chunk(keys, texts, odd, lambda i: {"x%d": 2.0})
     assert PointStore(tmp_path / "points.jsonl").get(keys[0]).metrics == {"share_%": 0.5, "f": 1.0}
+
+
+def test_cheap_points_are_fsynced_together_and_expensive_ones_batch_by_batch(tmp_path, monkeypatch):
+    from doeflow.pipelines import store as store_module
+    from doeflow.pipelines.executors import ChunkResult
+
+    synced: list[int] = []
+    real_fsync = store_module.os.fsync
+    monkeypatch.setattr(store_module.os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd))[1])
+    path = tmp_path / "points.jsonl"
+    store = PointStore(path)
+
+    def chunk(i: int, seconds: float) -> None:
+        result = ChunkResult(("f",), np.array([[float(i)]]), (None,), np.array([seconds]))
+        store.add_chunk([f"k{i}"], [json.dumps({"x": float(i)})], result, lambda _: {"x": float(i)})
+
+    cheap = store_module.SYNC_AFTER_SECONDS / 8
+    for i in range(7):  # 7/8 of the allowance: written, not yet fsynced
+        chunk(i, cheap)
+    assert synced == []
+    # Each chunk is with the operating system at once: a killed doeflow loses none of them.
+    assert PointStore(path).keys() == {f"k{i}" for i in range(7)}
+    chunk(7, cheap)  # the allowance reached
+    assert len(synced) == 1
+    store.sync()  # nothing new since: no fsync
+    assert len(synced) == 1
+    chunk(8, cheap)
+    store.sync()  # the end of a stage
+    assert len(synced) == 2
+    for i in range(9, 12):  # points that cost more than the allowance each
+        chunk(i, 2 * store_module.SYNC_AFTER_SECONDS)
+    assert len(synced) == 5
+    store.add([PointRecord("slow-failure", {"x": 0.0}, None, "diverged", store_module.SYNC_AFTER_SECONDS)])
+    assert len(synced) == 6 and not PointStore(path).finished("slow-failure")
