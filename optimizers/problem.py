@@ -196,8 +196,9 @@ class BatchEvaluator:
             frame = self.evaluate(self.space.to_natural(np.array(rows)))
             self.n_simulations += len(rows)
             self.n_batches += 1
-            for key, (_, row) in zip(unique, frame.iterrows()):
-                self.cache[key] = {k: float(v) for k, v in row.items()}
+            names = [str(c) for c in frame.columns]
+            for key, row in zip(unique, frame.to_numpy(dtype=float).tolist()):
+                self.cache[key] = dict(zip(names, row))
         return [self.cache[k] for k in keys]
 
     def response(self, metric: str, step: float = 1e-5) -> EvaluatorResponse:

@@ -369,6 +369,40 @@ def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):
     assert any("failed and were skipped" in w for w in results["warnings"])
 
 
+def test_the_optimisers_simulate_function_stores_the_same_points_and_names_a_failure(workdir):
+    from doeflow.errors import SimulationError
+    from doeflow.pipelines.config import load_study
+    from doeflow.pipelines.executors import make_executor
+    from doeflow.pipelines.simulation import SimulationService
+    from doeflow.pipelines.stages.base import StageContext, variant_of
+    from doeflow.pipelines.store import PointStore
+    from tests.toy_models import flaky
+
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:flaky").replace(
+        "seed = 5", 'seed = 5\non_error = "skip"')
+    study = load_study(write_study(workdir, text))
+    simulator = study.simulator.build()
+    points = pd.DataFrame({"x2": [1.0, 2.0, 3.0], "x1": [0.5, 9.0, -2.0]})  # x1 > 8: the model raises
+    with make_executor("serial") as executor:
+        service = SimulationService(PointStore(workdir / "points.jsonl"), executor, "skip")
+        ctx = StageContext(study, workdir, workdir, simulator, {}, variant_of(simulator, study.simulator.kwargs()),
+                           None, service=service)
+        with pytest.raises(SimulationError, match=r"^direct: simulation failed at \{'x1': 9.0, 'x2': 2.0\}: .*"
+                                                  r"RuntimeError: solver diverged$"):
+            ctx.simulate_fn("direct")(points)
+        metrics = ctx.simulate_fn("refine", strict=False)(points)  # the columns in any order
+        # The finished points are not simulated again; the failed one is tried again.
+        assert service.counts == {"simulated": 2, "cached": 0, "reused": 2, "failed": 2}
+        assert list(metrics.columns) == ["branin", "distance"] and metrics.iloc[1].isna().all()
+        for i in (0, 2):
+            expected = flaky({"x1": points["x1"][i], "x2": points["x2"][i]})
+            assert metrics.iloc[i].to_dict() == pytest.approx(expected, rel=1e-15)
+        # The points are those a stage simulating parameter dicts would find in the store.
+        records = ctx.simulate_points(points.iloc[[0, 2]], "confirm")
+        assert service.counts["simulated"] == 2 and service.counts["reused"] == 4 and [r.metrics for r in records] == [
+            metrics.iloc[i].to_dict() for i in (0, 2)]
+
+
 def test_a_point_that_hangs_times_out_and_is_recorded(workdir):
     import threading
 

@@ -116,12 +116,19 @@ class StageContext:
     def simulate_fn(self, stage: str, strict: bool = True):
         """``points -> metrics`` for the optimisers; with ``strict=False`` failed points are NaN rows."""
 
+        names = list(self.space.names)
+
         def simulate(points: pd.DataFrame) -> pd.DataFrame:
-            records = self.simulate_points(points[list(self.space.names)], stage)
-            bad = [r for r in records if not r.ok]
-            if bad and strict:
-                raise SimulationError(f"{stage}: simulation failed at {bad[0].params}: {bad[0].error}")
-            return SimulationService.frame(records, list(self.variant.metric_names) or None)
+            # Rows of a float matrix all the way (run_table): an optimiser's small batches
+            # would spend more on pandas' dict <-> frame conversions than on a cheap model.
+            points = points[names] if list(points.columns) != names else points
+            metrics, errors = self.service.run_table(self.variant, points, self.fixed, stage)
+            if strict:
+                bad = next((i for i, error in enumerate(errors) if error is not None), None)
+                if bad is not None:
+                    params = {**self.fixed, **{k: float(v) for k, v in points.iloc[bad].items()}}
+                    raise SimulationError(f"{stage}: simulation failed at {params}: {errors[bad]}")
+            return metrics
 
         return simulate
 
