@@ -246,17 +246,44 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _interrupt(signum, frame):  # noqa: ARG001 - signal handler signature
-    raise KeyboardInterrupt  # SIGTERM ends a run like Ctrl-C: workers stop, the run is marked KILLED
+    """SIGTERM ends a run like Ctrl-C (workers stop, the run is marked KILLED); either way the
+    libraries' logging is muted at once.  The same signal reaches the whole process group, so
+    Dask's scheduler and event loop see the workers it ended go away and would log each of
+    them; once the study is interrupted, ``doeflow: interrupted`` is all there is to say."""
+    import logging
+
+    logging.disable(logging.CRITICAL)
+    raise KeyboardInterrupt
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``doeflow`` console script; returns the exit code."""
+    """Entry point of the ``doeflow`` console script; returns the exit code.
+
+    In the main thread SIGTERM and (unless it is ignored or handled by the caller) SIGINT
+    raise :class:`KeyboardInterrupt` through :func:`_interrupt`; the caller's handlers and
+    logging are restored on return.
+    """
+    import logging
     import signal
     import threading
 
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    handlers: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _interrupt)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            previous = signal.getsignal(sig)
+            if sig == signal.SIGTERM or previous is signal.default_int_handler:
+                handlers[sig] = signal.signal(sig, _interrupt)
+    muted = logging.root.manager.disable
+    try:
+        return _main(argv)
+    finally:
+        for sig, previous in handlers.items():
+            signal.signal(sig, previous)
+        logging.disable(muted)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -299,6 +326,10 @@ def console() -> int:
 
     tune_collector()  # a short, import-heavy process (doeflow.runtime)
     code = main()
+    if code == 130:  # interrupted: the exit's own clean-up (atexit handlers) is not news either
+        import logging
+
+        logging.disable(logging.CRITICAL)
     sys.stdout.flush()
     sys.stderr.flush()
     gc.freeze()

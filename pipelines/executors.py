@@ -14,6 +14,7 @@ import os
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Callable, Iterator, Sequence
@@ -184,14 +185,22 @@ def _warm_up() -> None:
     import doeflow.simulators  # noqa: F401
 
 
+_STUDY_SIGNALS = ("SIGINT", "SIGTERM")
+
+
 def _leave_ctrl_c_to_the_study() -> None:
     """On a worker of the study's own LocalCluster: Ctrl-C reaches the study's whole process
-    group, and the study closes its cluster itself (the worker would print tracebacks)."""
+    group, and the study closes its cluster itself (the worker would print tracebacks).
+
+    The worker was started with the study's signals blocked (:meth:`DaskExecutor._ensure`);
+    here SIGINT is ignored and both are unblocked again, so a SIGTERM ends it as before.
+    """
     import signal
 
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-    except ValueError:  # not the worker's main thread: leave it as it is
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {getattr(signal, name) for name in _STUDY_SIGNALS})
+    except (ValueError, AttributeError):  # not the worker's main thread, or no POSIX signals
         pass
 
 
@@ -267,6 +276,63 @@ class ProcessExecutor(Executor):
             self._pool = None
 
 
+@contextmanager
+def _signals_held():
+    """Hold Ctrl-C and SIGTERM back while the study's LocalCluster starts; they take effect
+    as soon as it has (a second or two), and the study then closes it as usual.
+
+    A terminal's Ctrl-C or a scheduler's SIGTERM reaches the whole process group, the
+    worker processes being started too: those died in their interpreter's start-up, and the
+    worker, the scheduler and Dask's exit handler printed tracebacks and errors.  The signal
+    mask is inherited by the threads the cluster starts and by its worker processes, which
+    unblock the signals once they leave Ctrl-C to the study (:func:`_leave_ctrl_c_to_the_study`).
+    Off the main thread, or without POSIX signals, nothing is held.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    # Started now, not by the cluster: starting it unblocks SIGINT and SIGTERM in the
+    # thread that does (CPython's resource_tracker), which would undo the hold there.
+    resource_tracker.ensure_running()
+    held = {getattr(signal, name) for name in _STUDY_SIGNALS}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a held signal is delivered here
+
+
+def _local_cluster(workers: int):
+    """A LocalCluster of ``workers`` single-threaded processes on 127.0.0.1."""
+    from distributed import LocalCluster
+    from distributed.deploy.spec import SpecCluster
+
+    before = set(SpecCluster._instances)
+    try:
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address=None, silence_logs=40)
+    except BaseException:
+        # A cluster that failed to start: close what was made, or Dask's exit handler
+        # fails on it with a traceback.
+        for cluster in set(SpecCluster._instances) - before:
+            _close_quietly(cluster)
+            SpecCluster._instances.discard(cluster)
+        raise
+
+
+def _close_quietly(cluster) -> None:
+    """Close a cluster that may be half started; its failures are not the study's."""
+    try:
+        cluster.close(timeout=5)
+    except BaseException:  # noqa: BLE001 - workers already gone, a timeout, a second interrupt
+        pass
+
+
 @EXECUTORS.register("dask")
 class DaskExecutor(Executor):
     """A ``distributed`` client: a LocalCluster on 127.0.0.1, or ``address`` of a scheduler."""
@@ -302,17 +368,15 @@ class DaskExecutor(Executor):
 
     def _ensure(self):
         if self._client is None:
-            from distributed import Client, LocalCluster
+            from distributed import Client
 
             if self.address:
                 self._client = Client(self.address, timeout="10s")
             else:
-                self._cluster = LocalCluster(
-                    n_workers=self.workers, threads_per_worker=1, processes=True,
-                    host="127.0.0.1", dashboard_address=None, silence_logs=40,
-                )
-                self._client = Client(self._cluster)
-                self._client.run(_leave_ctrl_c_to_the_study)
+                with _signals_held():
+                    self._cluster = _local_cluster(self.workers)
+                    self._client = Client(self._cluster)
+                    self._client.run(_leave_ctrl_c_to_the_study)
             # Workers import the simulator's modules the way the driver does, and import
             # doeflow's simulators now, once, rather than inside the first timed task.
             path = list(sys.path)

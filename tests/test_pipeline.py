@@ -244,6 +244,26 @@ def test_a_dask_address_that_does_not_answer_fails_before_anything_is_written(wo
     assert not (workdir / "doeflow-out").exists() and not (workdir / "mlflow.db").exists()
 
 
+def test_an_interrupted_study_exits_130_and_gives_the_caller_back_its_handlers_and_logging(workdir, capsys):
+    import logging
+
+    (workdir / "selfterm.py").write_text(
+        "import os, signal\n\ndef solve(params):\n    os.kill(os.getpid(), signal.SIGTERM)\n    return {'f': 1.0}\n")
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:selfterm:solve")
+    mine = lambda signum, frame: None  # noqa: E731 - a caller's own handler
+    previous = signal.signal(signal.SIGTERM, mine)
+    sigint = signal.getsignal(signal.SIGINT)
+    try:
+        assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 130
+        assert signal.getsignal(signal.SIGTERM) is mine and signal.getsignal(signal.SIGINT) is sigint
+        assert logging.root.manager.disable == logging.NOTSET  # muted while interrupted, not after
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert capsys.readouterr().err.strip() == "doeflow: interrupted"
+    state = json.loads((workdir / "doeflow-out" / "branin" / ".doeflow" / "state.json").read_text())
+    assert state["status"] == "KILLED"
+
+
 # ---------------------------------------------------------------------------- faults and resume
 
 

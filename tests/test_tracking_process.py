@@ -188,6 +188,44 @@ def test_a_signal_to_the_whole_group_ends_the_study_and_its_helpers_quietly(work
     assert not living(helpers)
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["sigterm", "ctrl-c"])
+def test_a_signal_while_the_dask_cluster_starts_ends_the_study_quietly(workdir, sig):
+    # The group's signal also ends the Dask workers being started: the scheduler, its event
+    # loop and Dask's exit handler would each report that with a log line or a traceback.
+    process, state = _slow_study_with_an_open_run(workdir, args=("--executor", "dask", "--workers", "2"),
+                                                  start_new_session=True)
+    deadline = time.time() + 60
+    starting: list[int] = []
+    while time.time() < deadline and not starting and process.poll() is None:
+        starting = [pid for pid in descendants(process.pid) if "spawn_main" in _cmdline(pid)]
+        time.sleep(0.01)
+    assert starting, "the LocalCluster starts its worker processes once the run is open"
+    helpers = descendants(process.pid)
+    os.killpg(process.pid, sig)  # a worker is starting: it has not yet been told to leave signals to the study
+    try:
+        code = process.wait(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=30)
+    err = process.stderr.read()
+    assert code == 130 and [line for line in err.splitlines() if line.strip()] == ["doeflow: interrupted"], err
+    run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(json.loads(state.read_text())["run_id"])
+    assert run.info.status == "KILLED"
+    deadline = time.time() + 15
+    while time.time() < deadline and living(helpers):
+        time.sleep(0.2)
+    assert not living(helpers)
+
+
 @pytest.mark.slow
 def test_a_tracking_process_that_dies_fails_the_study_in_one_line_and_keeps_its_points(workdir):
     process, state = _slow_study_with_an_open_run(workdir)
