@@ -247,7 +247,7 @@ class LatinHypercube(Generator):
             )
         iterations = self.settings.get("iterations")
         if iterations is not None and (not isinstance(iterations, int) or iterations < 1):
-            raise ConfigError(f"{self.path('iterations')}: must be an integer >= 1")
+            raise ConfigError(f"{self.path('iterations')}: must be an integer >= 1, got {iterations!r}")
 
     def generate(self) -> np.ndarray:
         import pyDOE3
@@ -327,7 +327,7 @@ class CentralComposite(Generator):
             raise ConfigError(f"{self.path('variant')}: unknown value {variant!r}; valid: {', '.join(CCD_VARIANTS)}")
         center = self.settings.get("center", 1)
         if isinstance(center, bool) or not isinstance(center, int) or center < 0:
-            raise ConfigError(f"{self.path('center')}: must be an integer >= 0")
+            raise ConfigError(f"{self.path('center')}: must be an integer >= 0, got {center!r}")
         if variant == "face":
             D = pyDOE3.ccdesign(self.n_factors, center=(center, 0), alpha="orthogonal", face="faced")
         else:
@@ -355,7 +355,7 @@ class BoxBehnken(Generator):
             raise self.too_few_factors(3)
         center = self.settings.get("center", 1)
         if isinstance(center, bool) or not isinstance(center, int) or center < 1:
-            raise ConfigError(f"{self.path('center')}: must be an integer >= 1")
+            raise ConfigError(f"{self.path('center')}: must be an integer >= 1, got {center!r}")
         return np.asarray(pyDOE3.bbdesign(self.n_factors, center=center), dtype=float)
 
 

@@ -192,7 +192,7 @@ def _leave_ctrl_c_to_the_study() -> None:
     """On a worker of the study's own LocalCluster: Ctrl-C reaches the study's whole process
     group, and the study closes its cluster itself (the worker would print tracebacks).
 
-    The worker was started with the study's signals blocked (:meth:`DaskExecutor._ensure`);
+    The worker was started with the study's signals blocked (:func:`_signals_held`);
     here SIGINT is ignored and both are unblocked again, so a SIGTERM ends it as before.
     """
     import signal

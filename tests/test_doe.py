@@ -296,3 +296,16 @@ def test_monomials_and_their_gradient_are_the_products_of_powers(shape):
     gradient = np.column_stack([-1.0 + 3.0 * 2 * x * y - 0.25 * 4 * x**3 * y**2,
                                 2.0 * 3 * y**2 + 3.0 * x**2 - 0.25 * 2 * x**4 * y])  # by hand
     np.testing.assert_allclose(monomial_gradient(points, powers, coefficients), gradient, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind, settings, fragment", [
+    ("box-behnken", {"center": 0}, r"center: must be an integer >= 1, got 0"),
+    ("box-behnken", {"center": 2.5}, r"center: must be an integer >= 1, got 2\.5"),
+    ("ccd", {"center": -1}, r"center: must be an integer >= 0, got -1"),
+    ("ccd", {"center": True}, r"center: must be an integer >= 0, got True"),
+    ("lhs", {"n": 6, "iterations": 0}, r"iterations: must be an integer >= 1, got 0"),
+])
+def test_generator_settings_errors_name_the_value(kind, settings, fragment):
+    space = DesignSpace(tuple(Factor(name, 0.0, 1.0) for name in ("a", "b", "c")))
+    with pytest.raises(ConfigError, match=fragment):
+        make_design(space, kind, **settings)
