@@ -193,13 +193,16 @@ def _leave_ctrl_c_to_the_study() -> None:
     group, and the study closes its cluster itself (the worker would print tracebacks).
 
     The worker was started with the study's signals blocked (:func:`_signals_held`);
-    here SIGINT is ignored and both are unblocked again, so a SIGTERM ends it as before.
+    here SIGINT is ignored and both are unblocked again, so a later SIGTERM ends it as
+    before.  A SIGTERM that came while it started stays blocked: the study got it too and is
+    closing the cluster, and a worker that died now would have Dask's scheduler log errors.
     """
     import signal
 
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {getattr(signal, name) for name in _STUDY_SIGNALS})
+        release = {getattr(signal, name) for name in _STUDY_SIGNALS} - signal.sigpending()
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, release | {signal.SIGINT})
     except (ValueError, AttributeError):  # not the worker's main thread, or no POSIX signals
         pass
 
