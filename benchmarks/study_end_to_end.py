@@ -51,7 +51,7 @@ print(json.dumps({"import": imported}))
 # the study's modules (the two then load at once).
 _STUDY = r"""
 import sys
-from doeflow.pipelines.cli import console
+from doeflow.pipelines.console import console
 sys.argv = ["doeflow", "run", sys.argv[1], "--quiet"]
 code = console()
 sys.stdout.flush()

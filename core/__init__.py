@@ -8,8 +8,6 @@ each importing only those before it.
 
 from __future__ import annotations
 
-from importlib import metadata as _metadata
-
 from doeflow.errors import (
     ConfigError,
     DesignError,
@@ -19,10 +17,21 @@ from doeflow.errors import (
     TrackingError,
 )
 
-try:
-    __version__ = _metadata.version("doeflow")
-except _metadata.PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+unknown"
+
+
+def __getattr__(name: str):
+    # The version is read from the installed metadata on first use: importlib.metadata
+    # costs the ``doeflow`` command a few tens of milliseconds before it can handle Ctrl-C.
+    if name != "__version__":
+        raise AttributeError(f"module 'doeflow' has no attribute {name!r}")
+    from importlib import metadata
+
+    try:
+        version = metadata.version("doeflow")
+    except metadata.PackageNotFoundError:  # running from a source tree that is not installed
+        version = "0.0.0+unknown"
+    globals()["__version__"] = version
+    return version
 
 __all__ = [
     "ConfigError",

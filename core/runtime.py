@@ -13,8 +13,15 @@ from __future__ import annotations
 
 import gc
 import signal
+import threading
+from contextlib import contextmanager
+from typing import Iterator
 
-__all__ = ["YOUNG_THRESHOLD", "tune_collector", "leave_interrupts_to_the_study"]
+__all__ = ["YOUNG_THRESHOLD", "tune_collector", "leave_interrupts_to_the_study", "signals_held",
+           "release_held_signals", "note_interrupt", "clear_interrupt", "raise_if_interrupted"]
+
+#: The signals a study handles and its helper processes leave to it: Ctrl-C and SIGTERM.
+STUDY_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 #: Net allocations of container objects between young-generation collections, in doeflow's
 #: own processes (CPython's default is 700).  The older generations keep their default
@@ -52,3 +59,71 @@ def leave_interrupts_to_the_study(end_on_sigterm: bool = False) -> None:
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL if end_on_sigterm else signal.SIG_IGN)
+    release_held_signals()
+
+
+@contextmanager
+def signals_held() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM back in this thread while it starts helper processes; a
+    signal that came meanwhile takes effect when the block ends.
+
+    A terminal's Ctrl-C or a scheduler's SIGTERM reaches the whole process group, helper
+    processes still starting included: an interpreter stopped in its start-up prints
+    ``Fatal Python error`` and a traceback before it could leave the signal to the study.
+    The signal mask is inherited by the threads started here and by the processes they
+    start (through ``exec`` too), which call :func:`release_held_signals` once they have
+    set their own dispositions.  Off the main thread, or without POSIX signal masks,
+    nothing is held.
+    """
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STUDY_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a held signal is delivered here
+
+
+def release_held_signals() -> None:
+    """In a helper started under :func:`signals_held`: unblock the study's signals, now that
+    this process ignores them or may be ended by them.
+
+    A SIGTERM that came while the helper started, and would end it now, stays blocked: the
+    study got it too and stops its helpers itself, in order.  A no-op in a process that
+    holds nothing, off the main thread, or without POSIX signal masks.
+    """
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        return
+    release = set(STUDY_SIGNALS)
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL and signal.SIGTERM in signal.sigpending():
+        release.discard(signal.SIGTERM)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, release)
+
+
+_interrupted = False
+
+
+def note_interrupt() -> None:
+    """Remember that the command was interrupted (its signal handler calls this, then raises
+    KeyboardInterrupt).
+
+    The KeyboardInterrupt can be lost: one raised while a library's compiled module loads
+    (SciPy's, in the first second of ``doeflow run``) may come out as an ImportError that
+    the library catches and retries.  :func:`raise_if_interrupted` raises it again at the
+    next point that checks.
+    """
+    global _interrupted
+    _interrupted = True
+
+
+def clear_interrupt() -> None:
+    """Forget an earlier interrupt (a command starting in the same process)."""
+    global _interrupted
+    _interrupted = False
+
+
+def raise_if_interrupted() -> None:
+    """KeyboardInterrupt if the command was interrupted and the exception did not get through."""
+    if _interrupted:
+        raise KeyboardInterrupt

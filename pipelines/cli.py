@@ -61,8 +61,10 @@ def _run(args: argparse.Namespace, tracker) -> int:
     from doeflow.pipelines.config import load_study
     from doeflow.pipelines.executors import EXECUTORS
     from doeflow.pipelines.study import RunOptions, default_out_dir, run_study
+    from doeflow.runtime import raise_if_interrupted
 
     study = load_study(args.study)
+    raise_if_interrupted()  # a Ctrl-C while the study's modules loaded
     if args.overwrite and args.resume:
         raise ConfigError("--overwrite: cannot be combined with --resume (one continues the earlier run, "
                           "the other replaces it)")
@@ -252,6 +254,9 @@ def _interrupt(signum, frame):  # noqa: ARG001 - signal handler signature
     them; once the study is interrupted, ``doeflow: interrupted`` is all there is to say."""
     import logging
 
+    from doeflow.runtime import note_interrupt
+
+    note_interrupt()  # raised again between stages if a library swallows the KeyboardInterrupt
     logging.disable(logging.CRITICAL)
     raise KeyboardInterrupt
 
@@ -274,13 +279,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             previous = signal.getsignal(sig)
             if sig == signal.SIGTERM or previous is signal.default_int_handler:
                 handlers[sig] = signal.signal(sig, _interrupt)
+    from doeflow.runtime import clear_interrupt
+
     muted = logging.root.manager.disable
+    clear_interrupt()
     try:
         return _main(argv)
     finally:
         for sig, previous in handlers.items():
             signal.signal(sig, previous)
         logging.disable(muted)
+        clear_interrupt()
 
 
 def _main(argv: Sequence[str] | None) -> int:

@@ -185,26 +185,22 @@ def _warm_up() -> None:
     import doeflow.simulators  # noqa: F401
 
 
-_STUDY_SIGNALS = ("SIGINT", "SIGTERM")
-
-
 def _leave_ctrl_c_to_the_study() -> None:
     """On a worker of the study's own LocalCluster: Ctrl-C reaches the study's whole process
     group, and the study closes its cluster itself (the worker would print tracebacks).
 
-    The worker was started with the study's signals blocked (:func:`_signals_held`);
-    here SIGINT is ignored and both are unblocked again, so a later SIGTERM ends it as
-    before.  A SIGTERM that came while it started stays blocked: the study got it too and is
-    closing the cluster, and a worker that died now would have Dask's scheduler log errors.
+    SIGTERM keeps its disposition.  The worker was started with both signals held
+    (:func:`doeflow.runtime.signals_held`); they are released here.
     """
     import signal
 
+    from doeflow.runtime import release_held_signals
+
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        release = {getattr(signal, name) for name in _STUDY_SIGNALS} - signal.sigpending()
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, release | {signal.SIGINT})
-    except (ValueError, AttributeError):  # not the worker's main thread, or no POSIX signals
-        pass
+    except ValueError:  # not the worker's main thread: leave it as it is
+        return
+    release_held_signals()
 
 
 class Executor:
@@ -281,33 +277,20 @@ class ProcessExecutor(Executor):
 
 @contextmanager
 def _signals_held():
-    """Hold Ctrl-C and SIGTERM back while the study's LocalCluster starts; they take effect
-    as soon as it has (a second or two), and the study then closes it as usual.
-
-    A terminal's Ctrl-C or a scheduler's SIGTERM reaches the whole process group, the
-    worker processes being started too: those died in their interpreter's start-up, and the
-    worker, the scheduler and Dask's exit handler printed tracebacks and errors.  The signal
-    mask is inherited by the threads the cluster starts and by its worker processes, which
-    unblock the signals once they leave Ctrl-C to the study (:func:`_leave_ctrl_c_to_the_study`).
-    Off the main thread, or without POSIX signals, nothing is held.
-    """
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
+    """:func:`doeflow.runtime.signals_held` while the study's LocalCluster starts (a second or
+    two): its workers start with Ctrl-C and SIGTERM held, and the study closes the cluster
+    once it has started.  Without it a group's signal ended the workers in their
+    interpreter's start-up, and the worker, the scheduler and Dask's exit handler printed
+    tracebacks and errors."""
     from multiprocessing import resource_tracker
+
+    from doeflow.runtime import signals_held
 
     # Started now, not by the cluster: starting it unblocks SIGINT and SIGTERM in the
     # thread that does (CPython's resource_tracker), which would undo the hold there.
     resource_tracker.ensure_running()
-    held = {getattr(signal, name) for name in _STUDY_SIGNALS}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    try:
+    with signals_held():
         yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a held signal is delivered here
 
 
 def _local_cluster(workers: int):

@@ -32,6 +32,7 @@ from doeflow.pipelines.stages.base import variant_of
 from doeflow.pipelines.stages.results import write_results
 from doeflow.pipelines.store import FolderLock, PointStore, RunState, atomic_write
 from doeflow.pipelines.summary import summarize
+from doeflow.runtime import raise_if_interrupted
 from doeflow.pipelines.tracking import RunInfo, flatten, start_study_run
 from doeflow.pipelines.tracking_process import default_tracker
 from doeflow.results import StudyResults
@@ -337,6 +338,7 @@ class StudyRunner:
         try:
             with executor:
                 for position, stage in enumerate(self.stages[1:], start=1):
+                    raise_if_interrupted()  # a KeyboardInterrupt a library swallowed
                     if not stage.applies(ctx):
                         continue
                     if ctx.run is None:

@@ -41,7 +41,7 @@ from doeflow import errors
 from doeflow.errors import DoeflowError, TrackingError
 from doeflow.pipelines.tracking import (MlflowTracker, RunInfo, check_server, default_tracking_uri, open_study_run,
                                        sync_children)
-from doeflow.runtime import tune_collector
+from doeflow.runtime import release_held_signals, signals_held, tune_collector
 
 __all__ = ["TrackingProcess", "PendingRun", "default_tracker"]
 
@@ -79,6 +79,7 @@ def _serve(conn, tracking_uri: str, artifact_root: str) -> None:
     """The tracking process: import MLflow at once, then answer requests until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the study decides when tracking ends
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    release_held_signals()  # held by the study while this interpreter started (start)
     tune_collector()  # MLflow's import: the collector runs 1/14 as often (doeflow.runtime)
     _warm(tracking_uri)  # while the study loads and plans; nothing is created before ``check``
     tune_collector(freeze=True)  # MLflow's modules, imported for good
@@ -167,11 +168,14 @@ class TrackingProcess:
         # import the caller's main script again), talking over a socket pair.
         ours, theirs = socket.socketpair()
         try:
-            process = subprocess.Popen(
-                # -P: the study's folder is not put on the child's module path.
-                [sys.executable, "-P", "-m", __name__, str(theirs.fileno()), self.tracking_uri,
-                 str(self.artifact_root)],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+            # Started with Ctrl-C and SIGTERM held: one that came during the interpreter's
+            # start-up would stop it with "Fatal Python error" before it ignores them.
+            with signals_held():
+                process = subprocess.Popen(
+                    # -P: the study's folder is not put on the child's module path.
+                    [sys.executable, "-P", "-m", __name__, str(theirs.fileno()), self.tracking_uri,
+                     str(self.artifact_root)],
+                    pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
         except OSError as exc:
             ours.close()
             raise TrackingError(f"cannot start the tracking process: {exc}") from None

@@ -264,6 +264,30 @@ def test_an_interrupted_study_exits_130_and_gives_the_caller_back_its_handlers_a
     assert state["status"] == "KILLED"
 
 
+def test_an_interrupt_that_a_library_swallows_still_ends_the_study_at_the_next_stage(workdir, capsys):
+    # A KeyboardInterrupt raised inside library code can be caught there (one raised while
+    # a compiled module loads may come out as an ImportError that is retried).
+    (workdir / "swallowing.py").write_text(
+        "import os, signal, time\nfrom tests.toy_models import branin\n\n"
+        "def solve(params):\n"
+        "    if not os.path.exists('signalled'):\n"
+        "        open('signalled', 'w').close()\n"
+        "        try:\n"
+        "            os.kill(os.getpid(), signal.SIGTERM)\n"
+        "            time.sleep(1)  # the handler raises KeyboardInterrupt here\n"
+        "        except KeyboardInterrupt:\n"
+        "            pass  # ... and the library drops it\n"
+        "    return branin(params)\n")
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:swallowing:solve")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 130
+    assert capsys.readouterr().err.strip() == "doeflow: interrupted"
+    state = workdir / "doeflow-out" / "branin" / ".doeflow"
+    assert json.loads((state / "state.json").read_text())["status"] == "KILLED"
+    assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
+    # The simulate stage (40 DOE and 10 hold-out runs) finished; the study ended before the next.
+    assert len((state / "points.jsonl").read_text().splitlines()) == 50
+
+
 # ---------------------------------------------------------------------------- faults and resume
 
 

@@ -226,6 +226,73 @@ def test_a_signal_while_the_dask_cluster_starts_ends_the_study_quietly(workdir, 
     assert not living(helpers)
 
 
+# The console script, with the command line's import slowed down and announced on stdout.
+_SLOW_IMPORT = r"""
+import importlib.abc, sys, time
+
+class Slow(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "doeflow.pipelines.cli":
+            print("importing", flush=True)
+            time.sleep(30)
+        return None
+
+sys.meta_path.insert(0, Slow())
+from doeflow.pipelines.console import console
+sys.exit(console())
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_signal_while_the_command_loads_ends_it_in_one_line(workdir, sig):
+    process = subprocess.Popen([sys.executable, "-c", _SLOW_IMPORT, "--version"], cwd=workdir,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout.readline().strip() == "importing"
+        process.send_signal(sig)
+        code = process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=30)
+    err = process.stderr.read()
+    assert code == 130 and err.strip() == "doeflow: interrupted", err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize("delay", [0.01, 0.03, 0.05])
+def test_a_signal_while_the_tracking_process_starts_ends_the_study_quietly(workdir, sig, delay):
+    study = write_study(workdir, BRANIN_STUDY)
+    env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true")
+    env.pop("MLFLOW_TRACKING_URI", None)
+    process = subprocess.Popen([sys.executable, "-c", "import sys; from doeflow.pipelines.console import console; "
+                                "sys.exit(console())", "run", str(study), "--quiet"], cwd=workdir, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 60
+    helpers: list[int] = []
+    while time.time() < deadline and not helpers and process.poll() is None:
+        helpers = _tracking_processes(process.pid)
+        time.sleep(0.002)
+    assert helpers, "doeflow run starts its tracking process first"
+    # ``delay`` after its exec the new interpreter is still starting (its site module, then
+    # doeflow's modules): it has not yet ignored the signal.
+    time.sleep(delay)
+    os.killpg(process.pid, sig)
+    try:
+        code = process.wait(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=30)
+    err = process.stderr.read()
+    assert code == 130 and [line for line in err.splitlines() if line.strip()] == ["doeflow: interrupted"], err
+    deadline = time.time() + 15
+    while time.time() < deadline and living(helpers):
+        time.sleep(0.2)
+    assert not living(helpers)
+
+
 @pytest.mark.slow
 def test_a_tracking_process_that_dies_fails_the_study_in_one_line_and_keeps_its_points(workdir):
     process, state = _slow_study_with_an_open_run(workdir)
