@@ -46,9 +46,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from doeflow.pipelines.tracking_process import default_tracker
 
     tracker = default_tracker(args.tracking_uri)
-    if hasattr(tracker, "start"):
-        tracker.start()  # first: the tracking process imports MLflow (about 2 s) while the study loads and runs
     try:
+        if hasattr(tracker, "start"):
+            tracker.start()  # first: the tracking process imports MLflow (about 2 s) while the study loads and runs
         return _run(args, tracker)
     finally:
         if hasattr(tracker, "stop"):

@@ -167,21 +167,22 @@ class TrackingProcess:
         # A new interpreter running this module (not multiprocessing's spawn, which would
         # import the caller's main script again), talking over a socket pair.
         ours, theirs = socket.socketpair()
-        try:
-            # Started with Ctrl-C and SIGTERM held: one that came during the interpreter's
-            # start-up would stop it with "Fatal Python error" before it ignores them.
-            with signals_held():
+        # Started with Ctrl-C and SIGTERM held: one that came during the interpreter's
+        # start-up would stop it with "Fatal Python error" before it ignores them.  A held
+        # signal is raised when the block ends, once the process is ours to stop.
+        with signals_held():
+            try:
                 process = subprocess.Popen(
                     # -P: the study's folder is not put on the child's module path.
                     [sys.executable, "-P", "-m", __name__, str(theirs.fileno()), self.tracking_uri,
                      str(self.artifact_root)],
                     pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        except OSError as exc:
-            ours.close()
-            raise TrackingError(f"cannot start the tracking process: {exc}") from None
-        finally:
-            theirs.close()
-        self._process, self._conn = process, Connection(ours.detach())
+            except OSError as exc:
+                ours.close()
+                raise TrackingError(f"cannot start the tracking process: {exc}") from None
+            finally:
+                theirs.close()
+            self._process, self._conn = process, Connection(ours.detach())
 
     def stop(self, timeout: float = 60.0) -> None:
         """Let the process finish what it was asked, then end it (terminated after ``timeout`` s)."""
