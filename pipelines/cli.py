@@ -272,19 +272,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     import signal
     import threading
 
-    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    handlers: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            previous = signal.getsignal(sig)
-            if sig == signal.SIGTERM or previous is signal.default_int_handler:
-                handlers[sig] = signal.signal(sig, _interrupt)
     from doeflow.runtime import clear_interrupt
 
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    handlers: dict[int, Any] = {}
     muted = logging.root.manager.disable
     clear_interrupt()
     try:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                previous = signal.getsignal(sig)
+                if sig == signal.SIGTERM or previous is signal.default_int_handler:
+                    handlers[sig] = signal.signal(sig, _interrupt)
         return _main(argv)
+    except KeyboardInterrupt:  # one that came before the command started (or after it returned)
+        print("doeflow: interrupted", file=sys.stderr)
+        return 130
     finally:
         for sig, previous in handlers.items():
             signal.signal(sig, previous)
