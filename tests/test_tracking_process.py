@@ -57,6 +57,29 @@ def _slow_study_with_an_open_run(workdir: Path, report: bool = False, args: tupl
     return process, state
 
 
+def _signal_the_group(process: subprocess.Popen, sig: int, helpers: list[int]) -> None:
+    """Send ``sig`` to the study's whole process group, as a terminal or a scheduler does; the
+    study must end with exit code 130 and one line, and ``helpers`` with it."""
+    os.killpg(process.pid, sig)
+    try:
+        code = process.wait(timeout=60)
+    finally:
+        if process.poll() is None:  # hung: end the group so that the next tests run
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=30)
+    err = process.stderr.read()
+    assert code == 130 and [line for line in err.splitlines() if line.strip()] == ["doeflow: interrupted"], err
+    deadline = time.time() + 15
+    while time.time() < deadline and living(helpers):
+        time.sleep(0.2)
+    assert not living(helpers)
+
+
+def _run_status(workdir: Path, state: Path) -> str:
+    run_id = json.loads(state.read_text())["run_id"]
+    return MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(run_id).info.status
+
+
 def test_calls_and_errors_cross_the_process(tmp_path):
     tracker = TrackingProcess(f"sqlite:///{tmp_path / 'mlflow.db'}", artifact_root=tmp_path / "mlartifacts")
     tracker.check()
@@ -170,22 +193,8 @@ def test_a_signal_to_the_whole_group_ends_the_study_and_its_helpers_quietly(work
         time.sleep(0.1)
     assert len(forked) >= 3 and process.poll() is None, "the figure workers start while the study simulates"
     helpers = descendants(process.pid)
-    os.killpg(process.pid, sig)
-    try:
-        code = process.wait(timeout=60)
-    finally:
-        if process.poll() is None:  # hung: end the group so that the next tests run
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=30)
-    err = process.stderr.read()
-    assert code == 130 and "Traceback" not in err, err
-    assert [line for line in err.splitlines() if line.strip()] == ["doeflow: interrupted"], err
-    run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(json.loads(state.read_text())["run_id"])
-    assert run.info.status == "KILLED"
-    deadline = time.time() + 15
-    while time.time() < deadline and living(helpers):
-        time.sleep(0.2)
-    assert not living(helpers)
+    _signal_the_group(process, sig, helpers)
+    assert _run_status(workdir, state) == "KILLED"
 
 
 def _cmdline(pid: int) -> str:
@@ -209,21 +218,8 @@ def test_a_signal_while_the_dask_cluster_starts_ends_the_study_quietly(workdir, 
         time.sleep(0.01)
     assert starting, "the LocalCluster starts its worker processes once the run is open"
     helpers = descendants(process.pid)
-    os.killpg(process.pid, sig)  # a worker is starting: it has not yet been told to leave signals to the study
-    try:
-        code = process.wait(timeout=60)
-    finally:
-        if process.poll() is None:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=30)
-    err = process.stderr.read()
-    assert code == 130 and [line for line in err.splitlines() if line.strip()] == ["doeflow: interrupted"], err
-    run = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}").get_run(json.loads(state.read_text())["run_id"])
-    assert run.info.status == "KILLED"
-    deadline = time.time() + 15
-    while time.time() < deadline and living(helpers):
-        time.sleep(0.2)
-    assert not living(helpers)
+    _signal_the_group(process, sig, helpers)  # a worker is starting: it has not yet left signals to the study
+    assert _run_status(workdir, state) == "KILLED"
 
 
 # The console script, with the command line's import slowed down and announced on stdout.
@@ -278,19 +274,7 @@ def test_a_signal_while_the_tracking_process_starts_ends_the_study_quietly(workd
     # ``delay`` after its exec the new interpreter is still starting (its site module, then
     # doeflow's modules): it has not yet ignored the signal.
     time.sleep(delay)
-    os.killpg(process.pid, sig)
-    try:
-        code = process.wait(timeout=60)
-    finally:
-        if process.poll() is None:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=30)
-    err = process.stderr.read()
-    assert code == 130 and [line for line in err.splitlines() if line.strip()] == ["doeflow: interrupted"], err
-    deadline = time.time() + 15
-    while time.time() < deadline and living(helpers):
-        time.sleep(0.2)
-    assert not living(helpers)
+    _signal_the_group(process, sig, helpers)
 
 
 @pytest.mark.slow
