@@ -85,18 +85,22 @@ def signals_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a held signal is delivered here
 
 
-def release_held_signals() -> None:
+def release_held_signals(keep_pending_sigterm: bool = False) -> None:
     """In a helper started under :func:`signals_held`: unblock the study's signals, now that
-    this process ignores them or may be ended by them.
+    this process ignores them or may be ended by them (a pending one takes effect now).
 
-    A SIGTERM that came while the helper started, and would end it now, stays blocked: the
-    study got it too and stops its helpers itself, in order.  A no-op in a process that
-    holds nothing, off the main thread, or without POSIX signal masks.
+    With ``keep_pending_sigterm``, a SIGTERM that came while the helper started, and would
+    end it now, stays blocked: for a helper the study stops without SIGTERM (a Dask
+    worker, which its nanny stops, killing it if need be), whose death now would only be
+    noise.  A helper the study terminates must not keep it: SIGTERM could not end it then.
+    A no-op in a process that holds nothing, off the main thread, or without POSIX signal
+    masks.
     """
     if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
         return
     release = set(STUDY_SIGNALS)
-    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL and signal.SIGTERM in signal.sigpending():
+    if (keep_pending_sigterm and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+            and signal.SIGTERM in signal.sigpending()):
         release.discard(signal.SIGTERM)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, release)
 

@@ -190,7 +190,10 @@ def _leave_ctrl_c_to_the_study() -> None:
     group, and the study closes its cluster itself (the worker would print tracebacks).
 
     SIGTERM keeps its disposition.  The worker was started with both signals held
-    (:func:`doeflow.runtime.signals_held`); they are released here.
+    (:func:`doeflow.runtime.signals_held`); they are released here, but a SIGTERM that came
+    meanwhile stays blocked: the study got it too and closes the cluster (the nanny stops
+    its worker, killing it if need be), and a worker that died now would have the
+    scheduler log errors.
     """
     import signal
 
@@ -200,7 +203,7 @@ def _leave_ctrl_c_to_the_study() -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     except ValueError:  # not the worker's main thread: leave it as it is
         return
-    release_held_signals()
+    release_held_signals(keep_pending_sigterm=True)
 
 
 class Executor:
@@ -247,6 +250,10 @@ class ProcessExecutor(Executor):
 
             self._pool = ProcessPoolExecutor(max_workers=self.workers, initializer=leave_interrupts_to_the_study,
                                              initargs=(True,))
+            from doeflow.runtime import signals_held
+
+            with signals_held():  # forked now (the first task starts every worker), with the signals held
+                self._pool.submit(int)
         return self._pool
 
     def __exit__(self, exc_type, *exc):

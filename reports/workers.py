@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import multiprocessing.util
 import os
 import signal
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any, Mapping
 
 from doeflow.reports.parallel import TABLE_NAMES, _draw_registered, default_workers, heaviest_first
-from doeflow.runtime import leave_interrupts_to_the_study, tune_collector
+from doeflow.runtime import leave_interrupts_to_the_study, signals_held, tune_collector
 
 __all__ = ["FigureWorkers"]
 
@@ -77,6 +78,10 @@ def _serve(workers: int, parent: int) -> None:
     tune_collector(freeze=True)  # matplotlib's objects, out of the collector's view in every worker
     _INNER = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
                                  initializer=_die_with, initargs=(os.getpid(),))
+    # A server that leaves its loop without _stop_server (the study's exit stopping a pool it
+    # lost the handle of) stops its workers before multiprocessing joins them, which would
+    # otherwise wait for ever on workers waiting for work.
+    multiprocessing.util.Finalize(None, _stop_server, exitpriority=10)
     _INNER.submit(int).result()  # with fork, the first task starts every worker
 
 
@@ -112,6 +117,15 @@ def _same_tables(drawn_from: Mapping[str, Any], tables: Mapping[str, Any]) -> bo
     return all(tables.get(name) is not None and tables[name].equals(table) for name, table in drawn_from.items())
 
 
+def _abandon(server: ProcessPoolExecutor | None) -> None:
+    """End a figure server that never became a :class:`FigureWorkers` (its workers die with it)."""
+    if server is None:
+        return
+    for process in list((getattr(server, "_processes", None) or {}).values()):  # noqa: SLF001
+        process.kill()
+    server.shutdown(wait=False, cancel_futures=True)
+
+
 class FigureWorkers:
     """Processes that will draw a report's figures, started and warmed up ahead of it.
 
@@ -134,12 +148,20 @@ class FigureWorkers:
         workers = default_workers(len(FIGURES)) if workers is None else max(1, int(workers))
         if workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
             return None
+        server = None
         try:
-            server = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
-                                         initializer=_serve, initargs=(workers, os.getpid()))
-            server.submit(int)  # starts the server (which warms up, then forks its workers)
+            # Forked with Ctrl-C and SIGTERM held, which it leaves to the study (_die_with); a
+            # signal that came meanwhile is raised when the block ends, and the server is stopped.
+            with signals_held():
+                server = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
+                                             initializer=_serve, initargs=(workers, os.getpid()))
+                server.submit(int)  # starts the server (which warms up, then forks its workers)
         except (OSError, AssertionError, RuntimeError):  # AssertionError: a daemonic process may not fork
+            _abandon(server)
             return None
+        except BaseException:
+            _abandon(server)
+            raise
         return cls(server)
 
     def pids(self) -> list[int]:

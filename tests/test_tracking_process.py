@@ -197,6 +197,24 @@ def test_a_signal_to_the_whole_group_ends_the_study_and_its_helpers_quietly(work
     assert _run_status(workdir, state) == "KILLED"
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize("args", [(), ("--executor", "process", "--workers", "2")], ids=["serial", "process"])
+def test_a_signal_while_helper_processes_are_forked_ends_the_study_quietly(workdir, sig, args):
+    # The moment the study forks its first helper (the simulation pool, or the figure server
+    # after the fit): an interrupted fork must neither print tracebacks nor hang the exit.
+    process, state = _slow_study_with_an_open_run(workdir, report=True, args=args, start_new_session=True)
+    deadline = time.time() + 60
+    forked: list[int] = []
+    while time.time() < deadline and not forked and process.poll() is None:
+        tracking = set(_tracking_processes(process.pid))
+        forked = [pid for pid in descendants(process.pid) if pid not in tracking]
+        time.sleep(0.002)
+    assert forked, "the study forks its helpers while it runs"
+    _signal_the_group(process, sig, descendants(process.pid))
+    assert _run_status(workdir, state) == "KILLED"
+
+
 def _cmdline(pid: int) -> str:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
