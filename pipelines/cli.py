@@ -278,6 +278,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     handlers: dict[int, Any] = {}
     muted = logging.root.manager.disable
     clear_interrupt()
+    unraisable = sys.unraisablehook
+
+    def quiet_interrupts(info) -> None:
+        # A KeyboardInterrupt Python could not raise (the signal came while a finaliser or an
+        # import lock's weakref callback ran) is not printed: it is remembered, and raised
+        # again at the next stage (doeflow.runtime.note_interrupt).
+        if info.exc_type is not None and issubclass(info.exc_type, KeyboardInterrupt):
+            return
+        unraisable(info)
+
+    sys.unraisablehook = quiet_interrupts
     try:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -291,6 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         for sig, previous in handlers.items():
             signal.signal(sig, previous)
+        sys.unraisablehook = unraisable
         logging.disable(muted)
         clear_interrupt()
 

@@ -288,6 +288,34 @@ def test_an_interrupt_that_a_library_swallows_still_ends_the_study_at_the_next_s
     assert len((state / "points.jsonl").read_text().splitlines()) == 50
 
 
+def test_an_interrupt_that_python_cannot_raise_is_not_printed_and_ends_the_study(workdir):
+    # A signal while a finaliser runs: Python reports the KeyboardInterrupt as "Exception
+    # ignored in ..." and goes on (an import lock's weakref callback did so in CI).
+    (workdir / "finalising.py").write_text(
+        "import os, signal, time\nfrom tests.toy_models import branin\n\n"
+        "class Handle:\n"
+        "    def __del__(self):\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        time.sleep(1)  # the handler raises KeyboardInterrupt here, which cannot propagate\n\n"
+        "def solve(params):\n"
+        "    if not os.path.exists('signalled'):\n"
+        "        open('signalled', 'w').close()\n"
+        "        Handle()\n"
+        "    return branin(params)\n")
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:finalising:solve")
+    study = write_study(workdir, text)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
+    env.pop("MLFLOW_TRACKING_URI", None)
+    # In a process of its own: pytest replaces the hook that prints "Exception ignored".
+    done = subprocess.run([sys.executable, "-m", "doeflow.pipelines.cli", "run", str(study), "--quiet", "--no-report"],
+                          cwd=workdir, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 130 and done.stderr.strip() == "doeflow: interrupted", done.stderr
+    hook = sys.unraisablehook
+    assert main(["validate", str(study)]) == 0 and sys.unraisablehook is hook  # main() gives the caller's back
+    state = workdir / "doeflow-out" / "branin" / ".doeflow"
+    assert json.loads((state / "state.json").read_text())["status"] == "KILLED"
+
+
 # ---------------------------------------------------------------------------- faults and resume
 
 
