@@ -62,6 +62,11 @@ def leave_interrupts_to_the_study(end_on_sigterm: bool = False) -> None:
     release_held_signals()
 
 
+def _can_hold() -> bool:
+    """Signal masks apply here: the main thread, on a platform that has them."""
+    return threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
+
+
 @contextmanager
 def signals_held() -> Iterator[None]:
     """Hold Ctrl-C and SIGTERM back in this thread while it starts helper processes; a
@@ -75,7 +80,7 @@ def signals_held() -> Iterator[None]:
     set their own dispositions.  Off the main thread, or without POSIX signal masks,
     nothing is held.
     """
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    if not _can_hold():
         yield
         return
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, STUDY_SIGNALS)
@@ -96,7 +101,7 @@ def release_held_signals(keep_pending_sigterm: bool = False) -> None:
     A no-op in a process that holds nothing, off the main thread, or without POSIX signal
     masks.
     """
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    if not _can_hold():
         return
     release = set(STUDY_SIGNALS)
     if (keep_pending_sigterm and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

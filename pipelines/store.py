@@ -251,12 +251,9 @@ class PointStore:
         self._unsynced += seconds
         with self.path.open("a", encoding="utf-8") as fh:
             fh.write("".join(lines))
-            fh.flush()
-            if self._unsynced >= SYNC_AFTER_SECONDS:
-                os.fsync(fh.fileno())
-                self._unsynced, self._dirty = 0.0, False
-            else:
-                self._dirty = True
+        self._dirty = True
+        if self._unsynced >= SYNC_AFTER_SECONDS:
+            self.sync()
 
     def sync(self) -> None:
         """fsync what was written since the last fsync (the runner calls it after every stage)."""
