@@ -435,7 +435,14 @@ class StudyRunner:
     def _outcome(self, results: StudyResults, info: RunInfo, records, ran, no_work: bool = False) -> StudyOutcome:
         report = records.get("report")
         report_path = report.output.path if report is not None else None
-        summary = summarize(results, self.study.experiment, self.out_dir, report_path, no_work)
+        # A resumed run: which stages came from the earlier attempt, and what this one simulated.
+        restored = tuple(name for name in records if name not in ran and name != self.stages[0].name)
+        run_counts = empty_counts()
+        for name in ran:
+            for key in run_counts:
+                run_counts[key] += records[name].counts.get(key, 0)
+        summary = summarize(results, self.study.experiment, self.out_dir, report_path, no_work,
+                            restored if ran else (), run_counts)
         return StudyOutcome(results.to_dict(), self.out_dir, info, report_path, summary, dict(results.timings),
                             list(results.warnings), results, ran)
 

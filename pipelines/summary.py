@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Mapping
 
 from doeflow.results import StudyResults
 
@@ -25,8 +26,14 @@ def _certificate_text(cert) -> str:
 
 
 def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path: Path | None,
-              resumed_without_work: bool = False) -> str:
-    """A few lines: the DOE, the simulations, the surrogates, every design, the sweep."""
+              resumed_without_work: bool = False, restored: tuple[str, ...] = (),
+              run_counts: Mapping[str, int] | None = None) -> str:
+    """A few lines: the DOE, the simulations, the surrogates, every design, the sweep.
+
+    ``restored`` names the stages a resumed run took from its earlier attempt, and
+    ``run_counts`` what the stages that ran this time simulated: the study's counts add
+    both attempts together.
+    """
     lines = []
     doe = results.doe
     cols = f", columns {', '.join(map(str, doe['columns']))}" if doe.get("columns") else ""
@@ -41,6 +48,10 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
     sims = results.simulations
     stored = f", {sims['cached']} from the store" if sims["cached"] else ""
     lines.append(f"simulations: {sims['simulated']} new{stored}, {sims['failed']} failed")
+    if restored and run_counts is not None:
+        failed = f", {run_counts['failed']} failed" if run_counts.get("failed") else ""
+        lines.append(f"resumed: {', '.join(restored)} restored from the earlier attempt; this run simulated "
+                     f"{run_counts['simulated']} and took {run_counts['cached']} from the store{failed}")
     lines.append("surrogates (R^2 / Q^2 LOO / hold-out RMSE):")
     for response, kinds in results.surrogates.items():
         parts = [f"{kind} {_f(d.get('r2'), '.4f')} / {_f(d.get('q2_loo'), '.4f')} / {_f(d.get('rmse_holdout'), '.3g')}"

@@ -312,8 +312,13 @@ def test_a_study_killed_mid_loop_resumes_without_repeating_a_simulation(workdir,
     before = log.read_text().splitlines()
     assert len(before) == 25
     monkeypatch.delenv("DOEFLOW_TEST_CRASH_AFTER")
-    assert main(["run", str(study), "--quiet", "--no-report", "--resume"]) == 0
+    capsys.readouterr()
+    assert main(["run", str(study), "--no-report", "--resume"]) == 0
     calls = log.read_text().splitlines()
+    # The summary tells this run's work from the earlier attempt's: the 21 points before the
+    # loop came with their stages; the loop's 3 finished points came from the store.
+    assert (f"resumed: simulate, fit, optimise restored from the earlier attempt; this run simulated "
+            f"{len(calls) - len(before)} and took {len(before) - 1 - 21} from the store") in capsys.readouterr().out
     # Only the point the crash interrupted runs again; every finished one came from the store.
     repeated = [c for c in set(calls) if calls.count(c) > 1]
     assert repeated == [before[-1]] and calls.count(before[-1]) == 2

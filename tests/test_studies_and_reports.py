@@ -21,8 +21,11 @@ STUDIES = sorted((ROOT / "studies").glob("*.toml"))
 def test_every_shipped_study_validates(path, capsys):
     assert main(["validate", str(path)]) == 0
     assert "valid" in capsys.readouterr().out
-    design, _ = plan_designs(load_study(path))
-    assert design.n_runs >= 20
+    study = load_study(path)
+    design, _ = plan_designs(study)
+    # Enough runs for the surrogates; an adaptive study starts from 2 d + 1 and adds its own.
+    least = 2 * len(study.space.factors) + 1 if study.optimizer.adaptive.enabled else 20
+    assert design.n_runs >= least
 
 
 def test_half_car_l27_reproduces_the_source_range_of_peak_body_displacement():
@@ -48,6 +51,33 @@ def test_half_car_study_end_to_end(workdir):
     assert optimum["metrics"]["peak_roll"] < designs["source-optimum"]["metrics"]["peak_roll"]
     lo, hi = results["doe_range"]["peak_z2"]
     assert lo * 0.99 <= optimum["metrics"]["peak_z2"] <= hi * 1.01
+
+
+@pytest.mark.slow
+def test_adaptive_study_reaches_the_direct_optimum_with_a_tenth_of_its_simulations(workdir):
+    # The reference is the other route in the same study: SLSQP on the simulator itself.
+    path = ROOT / "studies" / "quarter_car_adaptive.toml"
+    assert main(["run", str(path), "--quiet"]) == 0
+    out = workdir / "doeflow-out" / "quarter_car_adaptive"
+    results = json.loads((out / "results.json").read_text())
+    study = load_study(path)
+    assert results["doe"]["n"] == 9
+    for objective in study.objectives:
+        name, band = objective.response, objective.constraints[0]
+        adaptive, direct = results["designs"][f"adaptive-{name}"], results["designs"][f"direct-{name}"]
+        spent = adaptive["optimizer"]["n_simulations"]
+        assert adaptive["optimizer"]["success"] and 1 <= spent <= study.optimizer.adaptive.budget
+        stroke = adaptive["metrics"]["rms_suspension_deflection"]
+        assert band.lower <= stroke <= band.upper  # feasible on the simulator
+        low, high = results["doe_range"][name]
+        assert adaptive["metrics"][name] <= direct["metrics"][name] + 0.01 * (high - low)
+        assert direct["optimizer"]["n_simulations"] >= 10 * spent
+        history = results["adaptive"]["history"][name]
+        assert len(history) == spent and history[-1] == pytest.approx(adaptive["metrics"][name], rel=1e-12)
+        assert all(later <= earlier for earlier, later in zip(history, history[1:]))
+    assert (out / "figures" / "adaptive_history.png").exists()
+    # 9 runs leave the GPs flat along some factors: one line says so, not one per response.
+    assert len([w for w in results["warnings"] if "length scale" in w and "upper bound" in w]) <= 1
 
 
 @pytest.fixture(scope="module")

@@ -317,6 +317,23 @@ def test_gp_fit_warnings_are_recorded_not_silenced(workdir):
     assert "the signal variance (in units of the response&#39;s variance) is at its upper bound" in html
 
 
+def test_length_scales_at_a_bound_are_one_line_per_surrogate_kind_and_bound():
+    from doeflow.pipelines.stages.fit import merge_bound_warnings
+
+    def at(response, factor, side="upper", bound="100.0"):
+        return f"surrogate gp for {response}: the length scale of {factor} (in units of its range) is at its {side} " \
+               f"bound, {bound}"
+
+    messages = [at("zt", "c"), "simulation of 2 points failed", at("stroke", "k"), at("zt", "k"), at("zt", "c"),
+                at("zs", "b", "lower", "0.01")]
+    assert merge_bound_warnings(messages) == [
+        "surrogate gp: length scales at their upper bound (100.0, in units of each factor's range), where the "
+        "response hardly changes along that factor over these runs: zt: c, k; stroke: k",
+        "simulation of 2 points failed",
+        at("zs", "b", "lower", "0.01"),  # alone at its bound: as it was
+    ]
+
+
 def test_a_warning_of_several_stages_is_listed_once(workdir):
     # The fit stage and every round of the adaptive loop fit GPs on the same noiseless
     # quadratic, and each warns that the signal variance sits at its bound.

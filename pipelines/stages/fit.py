@@ -17,7 +17,7 @@ from doeflow.optimizers import lasso_select
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.surrogates import SURROGATES
 
-__all__ = ["FitOutput", "FitStage", "fit_surrogate"]
+__all__ = ["FitOutput", "FitStage", "fit_surrogate", "merge_bound_warnings"]
 
 #: Fits on at most this many rows run with one BLAS thread.
 _ONE_THREAD_ROWS = 1000
@@ -113,6 +113,47 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
         for message in dict.fromkeys(_plain(str(w.message), model) for w in caught):
             notes.append(f"surrogate {kind} for {y.name}: {message}")
     return model
+
+
+_LENGTH_AT_BOUND = re.compile(r"surrogate (?P<kind>\S+) for (?P<response>\S+): the length scale of (?P<factor>.+?) "
+                              r"\(in units of its range\) is at its (?P<side>upper|lower) bound, (?P<bound>\S+)")
+_BOUND_MEANING = {"upper": "the response hardly changes along that factor over these runs",
+                  "lower": "the response changes faster along that factor than these runs resolve"}
+
+
+def merge_bound_warnings(messages) -> list[str]:
+    """The warnings, with the length scales at one bound merged into one line per surrogate
+    kind and bound (at the first one's place): on few runs every response's GP warns about
+    its own factors, and a line each buries the other warnings."""
+    groups: dict[tuple[str, str, str], dict[str, list[str]]] = {}
+    slots: list[Any] = []
+    for message in messages:
+        found = _LENGTH_AT_BOUND.fullmatch(message)
+        if found is None:
+            slots.append(message)
+            continue
+        group = (found["kind"], found["side"], found["bound"])
+        if group not in groups:
+            groups[group] = {}
+            slots.append(group)
+        factors = groups[group].setdefault(found["response"], [])
+        if found["factor"] not in factors:
+            factors.append(found["factor"])
+    merged = []
+    for slot in slots:
+        if isinstance(slot, str):
+            merged.append(slot)
+            continue
+        (kind, side, bound), by_response = slot, groups[slot]
+        if sum(map(len, by_response.values())) == 1:
+            response, (factor,) = next(iter(by_response.items()))
+            merged.append(f"surrogate {kind} for {response}: the length scale of {factor} (in units of its range) "
+                          f"is at its {side} bound, {bound}")
+            continue
+        listed = "; ".join(f"{response}: {', '.join(factors)}" for response, factors in by_response.items())
+        merged.append(f"surrogate {kind}: length scales at their {side} bound ({bound}, in units of each factor's "
+                      f"range), where {_BOUND_MEANING[side]}: {listed}")
+    return merged
 
 
 def _plain(message: str, model=None) -> str:
