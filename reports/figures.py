@@ -197,6 +197,8 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
     def label(name: str) -> str:
         return f"{name} [{units[name]}]" if units.get(name) else name
 
+    from matplotlib.ticker import MaxNLocator
+
     fig, axes = plt.subplots(1, len(grids), figsize=(5.0 * len(grids), 4.2), squeeze=False)
     for ax, (objective, g) in zip(axes[0], grids.items()):
         xs, ys, z = np.asarray(g["x_values"]), np.asarray(g["y_values"]), np.asarray(g["z"])
@@ -222,8 +224,15 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
                 zorder=4, clip_on=False)
         ax.set_xlabel(label(g["x"]))
         ax.set_ylabel(label(g["y"]))
+        # At most seven ticks: the colour bar leaves the panel narrow, and five-digit factors
+        # (a tyre stiffness in N/m) at matplotlib's default spacing run into each other.
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
         ax.set_title(f"{objective} ({g['sense']}, {g['surrogate']})", fontsize=9)
-        ax.legend(fontsize=6, loc="upper right", framealpha=0.85)
+        # The legend in the corner opposite the optimum, which it would otherwise hide.
+        across = [(value - values[0]) / ((values[-1] - values[0]) or 1.0)
+                  for value, values in ((g["optimum"]["x"], xs), (g["optimum"]["y"], ys))]
+        corner = ("lower " if across[1] > 0.5 else "upper ") + ("left" if across[0] > 0.5 else "right")
+        ax.legend(fontsize=6, loc=corner, framealpha=0.85)
     return _render(fig, "contours", "Response surfaces of the objectives over their two most influential factors, "
                    "other factors at the optimum (hatched: a constraint is violated on the surrogate)")
 

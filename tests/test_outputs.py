@@ -165,6 +165,39 @@ def test_an_epsilon_sweep_bounds_the_second_objective(small_run):
             assert p["predicted"][f2] <= top - p["alpha"] * (top - bottom) + 1e-6 * (top - bottom)
 
 
+@pytest.mark.parametrize("low, high, corner", [(50000.0, 90000.0, (1, 1)), (18000.0, 30000.0, (1, 1)),
+                                               (18000.0, 30000.0, (0, 1)), (0.5, 3.5, (1, 0)), (0.5, 3.5, (0, 0))])
+def test_contour_tick_labels_never_overlap_nor_the_legend_the_optimum(monkeypatch, low, high, corner):
+    # Two panels, each beside a colour bar of RMS values in metres (long tick labels), with a
+    # tyre stiffness (N/m) along x.
+    from doeflow.reports import figures
+
+    xs, ys = np.linspace(low, high, 21), np.linspace(5.0, 35.0, 21)
+    z = (0.0049 + 1e-3 * np.add.outer(ys / 35.0, xs / high) / 2).tolist()
+    grid = {"response": "rms_tire_deflection", "sense": "min", "surrogate": "gp", "x": "kt", "y": "b",
+            "x_values": xs.tolist(),
+            "y_values": ys.tolist(), "z": z, "constraints": [], "doe": {"x": [low, high], "y": [5.0, 35.0]},
+            "holdout": None,  # the optimum near a corner, as on a bound it would be at the legend's edge
+            "optimum": {"x": low + (0.05, 0.93)[corner[0]] * (high - low), "y": 5.0 + (0.05, 0.93)[corner[1]] * 30.0}}
+    seen = []
+
+    def measure(fig, name, title):
+        fig.tight_layout()
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        for ax in [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]:
+            boxes = sorted((t.get_window_extent(renderer) for t in ax.get_xticklabels()
+                            if t.get_visible() and t.get_text()), key=lambda b: b.x0)
+            seen.append(len(boxes))
+            assert all(left.x1 < right.x0 for left, right in zip(boxes, boxes[1:]))
+            star = ax.transData.transform((grid["optimum"]["x"], grid["optimum"]["y"]))
+            assert not ax.get_legend().get_window_extent(renderer).contains(*star)
+
+    monkeypatch.setattr(figures, "_render", measure)
+    figures.contours({"f": grid, "g": grid}, {"kt": "N/m", "b": "kg", "rms_tire_deflection": "m"})
+    assert seen and min(seen) >= 3  # still a readable scale
+
+
 def test_contours_show_the_optimum_as_the_best_feasible_point_of_the_slice(small_run):
     _, _, results = small_run
     for objective, g in results["contours"].items():

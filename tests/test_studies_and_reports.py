@@ -76,6 +76,7 @@ def test_adaptive_study_reaches_the_direct_optimum_with_a_tenth_of_its_simulatio
         assert len(history) == spent and history[-1] == pytest.approx(adaptive["metrics"][name], rel=1e-12)
         assert all(later <= earlier for earlier, later in zip(history, history[1:]))
     assert (out / "figures" / "adaptive_history.png").exists()
+    assert "<summary>Refinement:" not in (out / "report.html").read_text()  # refinement is off here
     # 9 runs leave the GPs flat along some factors: one line says so, not one per response.
     assert len([w for w in results["warnings"] if "length scale" in w and "upper bound" in w]) <= 1
 
@@ -97,6 +98,7 @@ def test_report_holds_every_design_and_the_run(branin_run):
     assert "data:image/png;base64," in html
     assert not re.search(r'src="(?!data:)', html)
     assert (out / "figures" / "parity.png").exists()
+    assert "<summary>Refinement:" in html  # the refinement's iterations, where it is on
 
 
 def test_report_rebuilds_from_mlflow_artifacts_alone(branin_run, monkeypatch, capsys):
