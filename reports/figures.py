@@ -269,7 +269,7 @@ def parity(surrogates: Mapping[str, Mapping[str, Any]], units: Mapping[str, str]
 
 def _spread_labels(ax, points: list[tuple[float, float, str]], min_pixels: float = 14.0) -> None:
     """Annotate points, leaving out a label that would land on one already drawn."""
-    ax.figure.canvas.draw()  # the transforms below need the final axis limits
+    ax.get_xlim(), ax.get_ylim()  # the transforms below need the final axis limits (autoscaled now)
     placed: list[np.ndarray] = []
     for x, y, text in points:
         where = ax.transData.transform((x, y))
@@ -279,32 +279,61 @@ def _spread_labels(ax, points: list[tuple[float, float, str]], min_pixels: float
         ax.annotate(text, (x, y), fontsize=6, xytext=(4, 4), textcoords="offset points")
 
 
+#: The front is enlarged in a panel of its own when it spans less than this share of the
+#: plotted range along either objective (a base design far from every optimum).
+PARETO_ZOOM_BELOW = 0.3
+
+
+def _front_box(points: np.ndarray, everything: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The padded box of ``points`` when it is small beside that of ``everything``, else None."""
+    low, high = points.min(axis=0), points.max(axis=0)
+    span, full = high - low, everything.max(axis=0) - everything.min(axis=0)
+    if not np.all(full > 0) or np.all(span >= PARETO_ZOOM_BELOW * full):
+        return None
+    pad = 0.08 * np.maximum(span, 0.02 * full)  # a front flat along one objective still gets a height
+    return low - pad, high + pad
+
+
 def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: Mapping[str, Any],
            units: Mapping[str, str] | None = None) -> Figure | None:
+    """The alpha sweep (predicted and simulated) and the compared designs on the two
+    objectives; where the designs lie far from the front, a second panel enlarges it."""
     if not sweep or not summary:
         return None
     plt = _pyplot()
     units = units or {}
     a, b = summary["objectives"]
-    fig, ax = plt.subplots(figsize=(6.4, 4.6))
     pred = np.array([[p["predicted"][a], p["predicted"][b]] for p in sweep])
     sim = np.array([[p["metrics"][a], p["metrics"][b]] for p in sweep if p.get("metrics")])
-    ax.plot(pred[:, 0], pred[:, 1], "o--", color="#E69F00", ms=4, lw=0.8, label="alpha sweep (predicted)")
-    if len(sim):
-        ax.plot(sim[:, 0], sim[:, 1], "s-", color="#009E73", ms=4, lw=0.8, label="alpha sweep (simulated)")
     shown = [name for name, entry in designs.items()
              if a in (entry.get("metrics") or {}) and b in (entry.get("metrics") or {}) and not name.startswith("source-")]
     styles = design_styles(shown)
     markers = {"optimal-": "*", "direct-": "P"}
-    for name in shown:
-        metrics = designs[name]["metrics"]
-        marker = next((m for prefix, m in markers.items() if name.startswith(prefix)), "D")
-        ax.plot(metrics[a], metrics[b], marker, ms=9 if marker == "*" else 7, color=styles[name]["color"],
-                mec="black", mew=0.5, ls="none", label=name)
-    _spread_labels(ax, [(p["metrics"][a], p["metrics"][b], f"α={p['alpha']:.2g}") for p in sweep if p.get("metrics")])
-    ax.set_xlabel(f"{a} [{units[a]}]" if units.get(a) else a)
-    ax.set_ylabel(f"{b} [{units[b]}]" if units.get(b) else b)
-    ax.legend(fontsize=7, loc="best")
+    placed = {name: np.array([designs[name]["metrics"][a], designs[name]["metrics"][b]]) for name in shown}
+    front = [pred, sim.reshape(-1, 2)] + [placed[n][None] for n in shown if n.startswith(tuple(markers))]
+    box = _front_box(np.vstack(front), np.vstack(front + [placed[n][None] for n in shown]))
+    fig, axes = plt.subplots(1, 1 if box is None else 2, figsize=(6.4 if box is None else 11.5, 4.6), squeeze=False)
+    for ax in axes[0]:
+        ax.plot(pred[:, 0], pred[:, 1], "o--", color="#E69F00", ms=4, lw=0.8, label="alpha sweep (predicted)")
+        if len(sim):
+            ax.plot(sim[:, 0], sim[:, 1], "s-", color="#009E73", ms=4, lw=0.8, label="alpha sweep (simulated)")
+        for name in shown:
+            marker = next((m for prefix, m in markers.items() if name.startswith(prefix)), "D")
+            ax.plot(*placed[name], marker, ms=9 if marker == "*" else 7, color=styles[name]["color"],
+                    mec="black", mew=0.5, ls="none", label=name)
+        ax.set_xlabel(f"{a} [{units[a]}]" if units.get(a) else a)
+        ax.set_ylabel(f"{b} [{units[b]}]" if units.get(b) else b)
+    if box is not None:
+        zoom = axes[0, 1]
+        zoom.set_xlim(box[0][0], box[1][0])
+        zoom.set_ylim(box[0][1], box[1][1])
+        zoom.set_title("the front, enlarged (the box on the left)", fontsize=8)
+        from matplotlib.patches import Rectangle
+
+        axes[0, 0].add_patch(Rectangle(box[0], *(box[1] - box[0]), fill=False, ec="0.3", lw=0.8, ls=":"))
+    _spread_labels(axes[0, -1], [(p["metrics"][a], p["metrics"][b], f"α={p['alpha']:.2g}") for p in sweep
+                                 if p.get("metrics")])
+    axes[0, 0].legend(fontsize=7, loc="best")
     return _render(fig, "pareto", "Trade-off between the two objectives: the alpha sweep and the compared designs")
 
 

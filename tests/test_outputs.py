@@ -192,10 +192,37 @@ def test_contour_tick_labels_never_overlap_nor_the_legend_the_optimum(monkeypatc
             assert all(left.x1 < right.x0 for left, right in zip(boxes, boxes[1:]))
             star = ax.transData.transform((grid["optimum"]["x"], grid["optimum"]["y"]))
             assert not ax.get_legend().get_window_extent(renderer).contains(*star)
+        figures._pyplot().close(fig)
 
     monkeypatch.setattr(figures, "_render", measure)
     figures.contours({"f": grid, "g": grid}, {"kt": "N/m", "b": "kg", "rms_tire_deflection": "m"})
     assert seen and min(seen) >= 3  # still a readable scale
+
+
+@pytest.mark.parametrize("base_at, panels", [((4.4, 340.0), 2), ((3.3, 275.0), 1)])
+def test_the_trade_off_plot_enlarges_a_front_the_compared_designs_squeeze(monkeypatch, base_at, panels):
+    # A front over 3.1-3.2 x 265-282 (a random road's H2 indices); a base design far from it
+    # leaves it a few pixels wide, one near it does not.
+    from doeflow.reports import figures
+
+    alphas = np.linspace(0.0, 1.0, 6)
+    front = np.column_stack([3.1 + 0.1 * alphas, 282.0 - 17.0 * np.sqrt(alphas)])
+    sweep = [{"alpha": float(t), "predicted": {"f1": x, "f2": y}, "metrics": {"f1": x + 0.002, "f2": y + 0.2}}
+             for t, (x, y) in zip(alphas, front)]
+    designs = {"base": {"metrics": {"f1": base_at[0], "f2": base_at[1]}},
+               "optimal-f1": {"metrics": {"f1": 3.1, "f2": 282.0}}, "optimal-f2": {"metrics": {"f1": 3.2, "f2": 265.0}}}
+    drawn = []
+    monkeypatch.setattr(figures, "_render", lambda fig, name, title: drawn.append(fig.axes) or figures._pyplot().close(fig))
+    figures.pareto(sweep, {"objectives": ["f1", "f2"]}, designs)
+    (axes,) = drawn
+    assert len(axes) == panels
+    zoom = axes[-1]
+    (x0, x1), (y0, y1) = zoom.get_xlim(), zoom.get_ylim()
+    points = [(p[k]["f1"], p[k]["f2"]) for p in sweep for k in ("predicted", "metrics")]
+    assert all(x0 <= x <= x1 and y0 <= y <= y1 for x, y in points)
+    if panels == 2:  # the enlarged front fills its panel, and the far base design is off it
+        assert not (x0 <= base_at[0] <= x1 and y0 <= base_at[1] <= y1)
+        assert (x1 - x0) < 0.2 * np.ptp(axes[0].get_xlim())
 
 
 def test_contours_show_the_optimum_as_the_best_feasible_point_of_the_slice(small_run):
