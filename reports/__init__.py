@@ -81,8 +81,10 @@ FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None
                                            r.get("designs", {}), _units(r)),
     "refinement": lambda r, t: _figures.refinement(r.get("designs", {})),
     "adaptive_history": lambda r, t: _figures.adaptive_history(r, _units(r)),
-    "main_effects": lambda r, t: _analytics.main_effects(t["design"], r.get("factors", {}), r.get("responses", [])),
-    "interactions": lambda r, t: _analytics.interactions(t["design"], r.get("factors", {}), r.get("responses", [])),
+    "main_effects": lambda r, t: _analytics.main_effects(t["design"], r.get("factors", {}), r.get("responses", []),
+                                                         _units(r)),
+    "interactions": lambda r, t: _analytics.interactions(t["design"], r.get("factors", {}), r.get("responses", []),
+                                                         _units(r)),
     "effects_pareto": lambda r, t: _analytics.effects_pareto(r.get("surrogates", {})),
     "residuals": lambda r, t: _analytics.residuals(r.get("surrogates", {})),
 }
@@ -102,8 +104,8 @@ FIGURE_COST: dict[str, float] = {
 #: those figures while it optimises; the report uses such a figure only when the final
 #: results hold the same parts, and draws it again otherwise.
 FIGURE_INPUTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "main_effects": (("factors", "responses"), ("design",)),
-    "interactions": (("factors", "responses"), ("design",)),
+    "main_effects": (("factors", "responses", "simulator"), ("design",)),
+    "interactions": (("factors", "responses", "simulator"), ("design",)),
     "effects_pareto": (("surrogates",), ()),
     "residuals": (("surrogates",), ()),
     "parity": (("surrogates", "simulator", "factors"), ()),

@@ -35,7 +35,20 @@ def _succeeded(doe: pd.DataFrame) -> pd.DataFrame:
     return doe[error.isna() | (error.astype(str) == "")]
 
 
-def main_effects(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses: Sequence[str]) -> Figure | None:
+def _unit_label(name: str, factors: Mapping[str, Any], units: Mapping[str, str] | None) -> str:
+    """``name [unit]``: the study's unit for the factor, else the simulator's."""
+    unit = ((factors.get(name) or {}).get("unit") if name in factors else None) or (units or {}).get(name)
+    return f"{name} [{unit}]" if unit else name
+
+
+def _compact_x(ax) -> None:
+    """Five-digit factor values (a stiffness in N/m) as 2.4 with a x10^4 at the axis end:
+    the narrow panels have no room for 24000 beside 26000."""
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4), useMathText=True)
+
+
+def main_effects(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses: Sequence[str],
+                 units: Mapping[str, str] | None = None) -> Figure | None:
     """Mean response per factor level (Taguchi style), natural units, one row per response."""
     if doe is None or not factors or not responses:
         return None
@@ -54,11 +67,11 @@ def main_effects(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses
             means = ok.groupby(_levels(ok[name]))[response].mean()
             ax.plot(means.index, means.to_numpy(), "o-", color="#0072B2")
             ax.axhline(grand, color="0.5", lw=0.8, ls="--")
-            unit = (factors[name] or {}).get("unit")
             if i == len(responses) - 1:
-                ax.set_xlabel(f"{name} [{unit}]" if unit else name)
+                ax.set_xlabel(_unit_label(name, factors, units))
+                _compact_x(ax)
             if j == 0:
-                ax.set_ylabel(response, fontsize=7)
+                ax.set_ylabel(_unit_label(response, {}, units), fontsize=7)
     return _render(fig, "main_effects", "Main effects: the mean of each response per factor level over the DOE runs "
                    "(dashed: the grand mean)")
 
@@ -68,7 +81,8 @@ def _plain(value: float) -> str:
     return f"{value:.0f}" if abs(value) >= 1000 else f"{value:.4g}"
 
 
-def interactions(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses: Sequence[str]) -> Figure | None:
+def interactions(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses: Sequence[str],
+                 units: Mapping[str, str] | None = None) -> Figure | None:
     """Interaction plots: the mean response per level of one factor, a line per level of another
     (parallel lines: no interaction), for every pair of factors, one row per response."""
     if doe is None or not factors or not responses:
@@ -92,11 +106,11 @@ def interactions(doe: pd.DataFrame | None, factors: Mapping[str, Any], responses
                 line = means.loc[level]
                 ax.plot(line.index, line.to_numpy(), "o-", ms=3, lw=1.1, color=colours[k % len(colours)],
                         label=f"{b} = {_plain(level)}")
-            unit = (factors[a] or {}).get("unit")
             if i == len(responses) - 1:
-                ax.set_xlabel(f"{a} [{unit}]" if unit else a, fontsize=7)
+                ax.set_xlabel(_unit_label(a, factors, units), fontsize=7)
+                _compact_x(ax)
             if j == 0:
-                ax.set_ylabel(response, fontsize=7)
+                ax.set_ylabel(_unit_label(response, {}, units), fontsize=7)
             if i == 0:
                 ax.legend(fontsize=5, loc="best")
     return _render(fig, "interactions", "Interaction plots: the mean of each response per level of one factor, "

@@ -216,13 +216,15 @@ def test_a_figure_drawn_ahead_from_other_inputs_is_drawn_again(workdir):
     assert workers is not None
     try:
         changed = design.assign(branin=design["branin"] * 2.0)  # another DOE table
-        assert set(workers.draw_ahead({"factors": final["factors"], "responses": final["responses"],
-                                       "surrogates": final["surrogates"]}, {"design": changed})) == {
-            "main_effects", "interactions", "effects_pareto", "residuals"}  # parity also needs "simulator"
+        part = {key: final[key] for key in ("factors", "responses", "surrogates")}
+        assert set(workers.draw_ahead(part, {"design": changed})) == {
+            "effects_pareto", "residuals"}  # the others also need "simulator" (its units)
+        assert set(workers.draw_ahead({**part, "simulator": final["simulator"]}, {"design": changed})) == {
+            "main_effects", "interactions", "parity"}
         _, pooled = render_report(record, folder, [], pool=workers)
     finally:
         workers.close()
-    assert workers.reused == {"effects_pareto", "residuals"}  # same inputs; the DOE's figures were redrawn
+    assert workers.reused == {"effects_pareto", "residuals", "parity"}  # same inputs; the DOE's were redrawn
     _, here = render_report(record, folder, [], workers=1)
     assert [(f.name, f.png) for f in pooled] == [(f.name, f.png) for f in here]
 

@@ -165,6 +165,49 @@ def test_an_epsilon_sweep_bounds_the_second_objective(small_run):
             assert p["predicted"][f2] <= top - p["alpha"] * (top - bottom) + 1e-6 * (top - bottom)
 
 
+def _tick_labels_apart(fig, seen: list[int]):
+    """Lay ``fig`` out and draw it as the report does, and check that the x tick labels of
+    every panel stand apart: by a third of their font size at least, or "20000 22000" reads
+    as one number (their counts are appended to ``seen``); returns the renderer."""
+    fig.tight_layout()
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]:
+        shown = [t for t in ax.get_xticklabels() if t.get_visible() and t.get_text()]
+        boxes = sorted((t.get_window_extent(renderer) for t in shown), key=lambda b: b.x0)
+        if boxes:
+            seen.append(len(boxes))
+            least = shown[0].get_fontsize() * fig.dpi / 72 / 3
+            assert all(right.x0 - left.x1 >= least for left, right in zip(boxes, boxes[1:])), [t.get_text() for t in shown]
+    return renderer
+
+
+@pytest.mark.parametrize("figure", ["main_effects", "interactions"])
+def test_doe_panels_keep_five_digit_factor_values_apart_and_label_units(monkeypatch, figure):
+    # Tertiles of a 10,000-point LHS over k in 18000-30000 N/m: the narrow panels ran
+    # "20000 22000 24000" together. The units come from the simulator where the study has none.
+    from doeflow.reports import analytics
+
+    rng = np.random.default_rng(3)
+    doe = pd.DataFrame({"k": rng.uniform(18000, 30000, 300), "c": rng.uniform(600, 1800, 300),
+                        "b": rng.uniform(5, 35, 300), "kt": rng.uniform(50000, 90000, 300)})
+    doe["rms_zs"] = 1e-6 * doe["k"] - 1e-7 * doe["kt"] + 1e-4 * np.sin(doe["c"] / 300)
+    seen, labels = [], []
+
+    def measure(fig, name, title):
+        _tick_labels_apart(fig, seen)
+        labels.extend(ax.get_xlabel() for ax in fig.axes)
+        labels.extend(ax.get_ylabel() for ax in fig.axes)
+        analytics._pyplot().close(fig)
+
+    monkeypatch.setattr(analytics, "_render", measure)
+    factors = {name: {"low": float(doe[name].min()), "high": float(doe[name].max())} for name in ("k", "c", "b", "kt")}
+    getattr(analytics, figure)(doe, factors, ["rms_zs"], {"k": "N/m", "kt": "N/m", "c": "N s/m", "b": "kg",
+                                                          "rms_zs": "m"})
+    assert seen and min(seen) >= 2
+    assert "k [N/m]" in labels and "rms_zs [m]" in labels
+
+
 @pytest.mark.parametrize("low, high, corner", [(50000.0, 90000.0, (1, 1)), (18000.0, 30000.0, (1, 1)),
                                                (18000.0, 30000.0, (0, 1)), (0.5, 3.5, (1, 0)), (0.5, 3.5, (0, 0))])
 def test_contour_tick_labels_never_overlap_nor_the_legend_the_optimum(monkeypatch, low, high, corner):
@@ -182,14 +225,8 @@ def test_contour_tick_labels_never_overlap_nor_the_legend_the_optimum(monkeypatc
     seen = []
 
     def measure(fig, name, title):
-        fig.tight_layout()
-        fig.canvas.draw()
-        renderer = fig.canvas.get_renderer()
+        renderer = _tick_labels_apart(fig, seen)
         for ax in [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]:
-            boxes = sorted((t.get_window_extent(renderer) for t in ax.get_xticklabels()
-                            if t.get_visible() and t.get_text()), key=lambda b: b.x0)
-            seen.append(len(boxes))
-            assert all(left.x1 < right.x0 for left, right in zip(boxes, boxes[1:]))
             star = ax.transData.transform((grid["optimum"]["x"], grid["optimum"]["y"]))
             assert not ax.get_legend().get_window_extent(renderer).contains(*star)
         figures._pyplot().close(fig)

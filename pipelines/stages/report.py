@@ -57,10 +57,11 @@ class ReportStage(Stage):
         simulated, fitted = outputs.get("simulate"), outputs.get("fit")
         try:
             if simulated is not None and "design" not in self._tables:
-                self._part.update(factors=ctx.space.to_dict(), responses=list(ctx.study.responses))
+                self._part.update(factors=ctx.space.to_dict(), responses=list(ctx.study.responses),
+                                  simulator=simulator_record(ctx))  # its units label the axes
                 self._tables["design"] = pd.read_csv(io.StringIO(design_csv(simulated)))  # as the report reads it
             if fitted is not None and "surrogates" not in self._part:
-                self._part.update(surrogates=fitted.diagnostics, simulator=simulator_record(ctx))
+                self._part.update(surrogates=fitted.diagnostics, simulator=simulator_record(ctx))  # (after a resume)
             self._workers.draw_ahead(self._part, self._tables)
         except Exception:  # noqa: BLE001 - only a head start: the report draws what is missing
             pass
