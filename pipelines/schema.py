@@ -287,6 +287,11 @@ class AdaptiveConfig:
             "wherever a probability of feasibility is asked (its fallback to ei, the search for a first feasible "
             "point): a GP that interpolates a deterministic simulator is over-confident near its points; 0 trusts it")
 
+    def __post_init__(self) -> None:
+        if self.batch > self.budget:
+            raise FieldError("batch", f"must be at most budget ({self.budget}), got {self.batch}: a round "
+                                      "cannot simulate more points than the loop may spend")
+
 
 @dataclass(frozen=True)
 class OptimizerConfig:

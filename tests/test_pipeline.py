@@ -608,6 +608,9 @@ BAD_INPUTS = [
     # The loop is off: no adaptive optimum to compare with.
     (SMALL_STUDY + '\n[[reference]]\nlabel = "x"\nmetric = "rms_zs"\ndesign = "adaptive-rms_zs"\nbaseline = "base"\npublished = 1.0\n',
      "reference[0].design: unknown design 'adaptive-rms_zs' (made only with [optimizer.adaptive] enabled = true)"),
+    (BRANIN_STUDY.replace("[optimizer.direct]", "[optimizer.adaptive]\nenabled = true\nbudget = 6\nbatch = 8\n\n"
+                                                  "[optimizer.direct]"),
+     "optimizer.adaptive.batch: must be at most budget (6), got 8"),
     (SMALL_STUDY.replace("start = 0.5", "start = 3.0"),
      "simulator.road.start: 3 s is not before simulator.t_end = 3 s: the half-sine road stays level"),
     (BRANIN_STUDY.replace('kind = "lhs"\nn = 40\ncriterion = "maximin"', 'kind = "box-behnken"'),
