@@ -37,7 +37,7 @@ def _succeeded(doe: pd.DataFrame) -> pd.DataFrame:
 
 def _unit_label(name: str, factors: Mapping[str, Any], units: Mapping[str, str] | None) -> str:
     """``name [unit]``: the study's unit for the factor, else the simulator's."""
-    unit = ((factors.get(name) or {}).get("unit") if name in factors else None) or (units or {}).get(name)
+    unit = (factors.get(name) or {}).get("unit") or (units or {}).get(name)
     return f"{name} [{unit}]" if unit else name
 
 

@@ -126,6 +126,7 @@ def merge_bound_warnings(messages) -> list[str]:
     kind and bound (at the first one's place): on few runs every response's GP warns about
     its own factors, and a line each buries the other warnings."""
     groups: dict[tuple[str, str, str], dict[str, list[str]]] = {}
+    firsts: dict[tuple[str, str, str], str] = {}
     slots: list[Any] = []
     for message in messages:
         found = _LENGTH_AT_BOUND.fullmatch(message)
@@ -134,22 +135,17 @@ def merge_bound_warnings(messages) -> list[str]:
             continue
         group = (found["kind"], found["side"], found["bound"])
         if group not in groups:
-            groups[group] = {}
+            groups[group], firsts[group] = {}, message
             slots.append(group)
         factors = groups[group].setdefault(found["response"], [])
         if found["factor"] not in factors:
             factors.append(found["factor"])
     merged = []
     for slot in slots:
-        if isinstance(slot, str):
-            merged.append(slot)
+        if isinstance(slot, str) or sum(map(len, groups[slot].values())) == 1:
+            merged.append(slot if isinstance(slot, str) else firsts[slot])  # a lone one stays as it was
             continue
         (kind, side, bound), by_response = slot, groups[slot]
-        if sum(map(len, by_response.values())) == 1:
-            response, (factor,) = next(iter(by_response.items()))
-            merged.append(f"surrogate {kind} for {response}: the length scale of {factor} (in units of its range) "
-                          f"is at its {side} bound, {bound}")
-            continue
         listed = "; ".join(f"{response}: {', '.join(factors)}" for response, factors in by_response.items())
         merged.append(f"surrogate {kind}: length scales at their {side} bound ({bound}, in units of each factor's "
                       f"range), where {_BOUND_MEANING[side]}: {listed}")

@@ -61,7 +61,7 @@ class ReportStage(Stage):
                                   simulator=simulator_record(ctx))  # its units label the axes
                 self._tables["design"] = pd.read_csv(io.StringIO(design_csv(simulated)))  # as the report reads it
             if fitted is not None and "surrogates" not in self._part:
-                self._part.update(surrogates=fitted.diagnostics, simulator=simulator_record(ctx))  # (after a resume)
+                self._part.update(surrogates=fitted.diagnostics)
             self._workers.draw_ahead(self._part, self._tables)
         except Exception:  # noqa: BLE001 - only a head start: the report draws what is missing
             pass
