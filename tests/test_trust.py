@@ -310,27 +310,33 @@ def test_gp_fit_warnings_are_recorded_not_silenced(workdir):
     recorded = [w for w in results["warnings"] if w.startswith("surrogate gp for ")]
     # A noiseless quadratic drives the GP's signal variance to its bound: sklearn warns, and
     # the warning names the hyperparameter as a user knows it.
-    assert "surrogate gp for f: the signal variance (in units of the response's variance) is at its upper bound, " \
-           "1000.0" in recorded
+    # One line names every response whose GP warns the same (f, and here g too).
+    variance = ": the signal variance (in units of the response's variance) is at its upper bound, 1000.0"
+    assert any(w.startswith(("surrogate gp for f:", "surrogate gp for f and")) and w.endswith(variance)
+               for w in recorded), recorded
     assert len(recorded) == len(set(recorded))
     html = (workdir / "doeflow-out" / "bowl" / "report.html").read_text()
     assert "the signal variance (in units of the response&#39;s variance) is at its upper bound" in html
 
 
-def test_length_scales_at_a_bound_are_one_line_per_surrogate_kind_and_bound():
-    from doeflow.pipelines.stages.fit import merge_bound_warnings
+def test_surrogate_warnings_shared_by_responses_are_one_line_each():
+    from doeflow.pipelines.stages.fit import merge_surrogate_warnings
 
     def at(response, factor, side="upper", bound="100.0"):
         return f"surrogate gp for {response}: the length scale of {factor} (in units of its range) is at its {side} " \
                f"bound, {bound}"
 
+    variance = "the signal variance (in units of the response's variance) is at its upper bound, 1000.0"
     messages = [at("zt", "c"), "simulation of 2 points failed", at("stroke", "k"), at("zt", "k"), at("zt", "c"),
-                at("zs", "b", "lower", "0.01")]
-    assert merge_bound_warnings(messages) == [
+                f"surrogate gp for zs: {variance}", at("zs", "b", "lower", "0.01"), f"surrogate gp for zt: {variance}",
+                f"surrogate quadratic for zt: {variance}", f"surrogate gp for stroke: {variance}"]
+    assert merge_surrogate_warnings(messages) == [
         "surrogate gp: length scales at their upper bound (100.0, in units of each factor's range), where the "
         "response hardly changes along that factor over these runs: zt: c, k; stroke: k",
         "simulation of 2 points failed",
-        at("zs", "b", "lower", "0.01"),  # alone at its bound: as it was
+        f"surrogate gp for zs, zt and stroke: {variance}",
+        at("zs", "b", "lower", "0.01"),  # alone: as it was
+        f"surrogate quadratic for zt: {variance}",  # another kind
     ]
 
 

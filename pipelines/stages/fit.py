@@ -17,7 +17,7 @@ from doeflow.optimizers import lasso_select
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.surrogates import SURROGATES
 
-__all__ = ["FitOutput", "FitStage", "fit_surrogate", "merge_bound_warnings"]
+__all__ = ["FitOutput", "FitStage", "fit_surrogate", "merge_surrogate_warnings"]
 
 #: Fits on at most this many rows run with one BLAS thread.
 _ONE_THREAD_ROWS = 1000
@@ -119,37 +119,56 @@ _LENGTH_AT_BOUND = re.compile(r"surrogate (?P<kind>\S+) for (?P<response>\S+): t
                               r"\(in units of its range\) is at its (?P<side>upper|lower) bound, (?P<bound>\S+)")
 _BOUND_MEANING = {"upper": "the response hardly changes along that factor over these runs",
                   "lower": "the response changes faster along that factor than these runs resolve"}
+_SURROGATE_NOTE = re.compile(r"surrogate (?P<kind>\S+) for (?P<response>\S+): (?P<rest>.+)")
 
 
-def merge_bound_warnings(messages) -> list[str]:
-    """The warnings, with the length scales at one bound merged into one line per surrogate
-    kind and bound (at the first one's place): on few runs every response's GP warns about
-    its own factors, and a line each buries the other warnings."""
-    groups: dict[tuple[str, str, str], dict[str, list[str]]] = {}
-    firsts: dict[tuple[str, str, str], str] = {}
+def _grouped(messages, pattern: re.Pattern, group_of, item_of) -> list[Any]:
+    """``messages`` in order, those matching ``pattern`` replaced (at the first of each
+    group's place) by ``(group, {response: [items]}, first message)``."""
+    groups: dict[Any, tuple[dict[str, list[str]], str]] = {}
     slots: list[Any] = []
     for message in messages:
-        found = _LENGTH_AT_BOUND.fullmatch(message)
+        found = pattern.fullmatch(message)
         if found is None:
             slots.append(message)
             continue
-        group = (found["kind"], found["side"], found["bound"])
+        group = group_of(found)
         if group not in groups:
-            groups[group], firsts[group] = {}, message
+            groups[group] = ({}, message)
             slots.append(group)
-        factors = groups[group].setdefault(found["response"], [])
-        if found["factor"] not in factors:
-            factors.append(found["factor"])
+        items = groups[group][0].setdefault(found["response"], [])
+        if item_of(found) not in items:
+            items.append(item_of(found))
+    return [slot if isinstance(slot, str) else (slot, *groups[slot]) for slot in slots]
+
+
+def merge_surrogate_warnings(messages) -> list[str]:
+    """The study's warnings with the surrogates' repeats merged (at the first one's place):
+    on few runs each response's GP warns about its own factors, and a line each buries the
+    other warnings.  Length scales at one bound become one line per surrogate kind and bound,
+    naming each response's factors; any other warning that several responses share becomes
+    one line naming them.  A warning of one response stays as it was written."""
     merged = []
-    for slot in slots:
-        if isinstance(slot, str) or sum(map(len, groups[slot].values())) == 1:
-            merged.append(slot if isinstance(slot, str) else firsts[slot])  # a lone one stays as it was
+    for slot in _grouped(messages, _LENGTH_AT_BOUND, lambda m: (m["kind"], m["side"], m["bound"]), lambda m: m["factor"]):
+        if isinstance(slot, str):
+            merged.append(slot)
             continue
-        (kind, side, bound), by_response = slot, groups[slot]
+        (kind, side, bound), by_response, first = slot
+        if sum(map(len, by_response.values())) == 1:
+            merged.append(first)
+            continue
         listed = "; ".join(f"{response}: {', '.join(factors)}" for response, factors in by_response.items())
         merged.append(f"surrogate {kind}: length scales at their {side} bound ({bound}, in units of each factor's "
                       f"range), where {_BOUND_MEANING[side]}: {listed}")
-    return merged
+    shared = []
+    for slot in _grouped(merged, _SURROGATE_NOTE, lambda m: (m["kind"], m["rest"]), lambda m: m["response"]):
+        if isinstance(slot, str) or len(slot[1]) == 1:
+            shared.append(slot if isinstance(slot, str) else slot[2])
+            continue
+        (kind, rest), by_response, _ = slot
+        names = list(by_response)
+        shared.append(f"surrogate {kind} for {', '.join(names[:-1])} and {names[-1]}: {rest}")
+    return shared
 
 
 def _plain(message: str, model=None) -> str:

@@ -11,7 +11,7 @@ from doeflow import __version__
 from doeflow.pipelines.simulation import empty_counts
 from doeflow.pipelines.store import atomic_write
 from doeflow.pipelines.stages.base import Stage, StageContext
-from doeflow.pipelines.stages.fit import merge_bound_warnings
+from doeflow.pipelines.stages.fit import merge_surrogate_warnings
 from doeflow.results import StudyResults
 
 __all__ = ["ResultsOutput", "ResultsStage", "design_csv", "simulator_record", "write_results"]
@@ -93,7 +93,7 @@ class ResultsStage(Stage):
             alpha_sweep_summary=sweep.summary if sweep is not None else None,
             references=tuple(references),
             simulations={**counts, "failures": failures[:50]},
-            warnings=tuple(merge_bound_warnings(dict.fromkeys(warnings))),  # stages refit the same models: each once
+            warnings=tuple(merge_surrogate_warnings(dict.fromkeys(warnings))),  # stages refit the same models: each once
             timings=dict(inputs.get("_timings", {})),
             infeasible=tuple(name for name, d in compare.designs.items() if (d.optimizer or {}).get("infeasible")),
             baseline=study.baseline if study.baseline in compare.designs else None,
