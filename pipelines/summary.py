@@ -78,6 +78,8 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
                 err = max((opt.get("confirmation_error") or {}).values(), default=None)
                 if err is not None:
                     status += f", confirmation error {100 * err:.2g} % of range"
+                    if not (opt.get("refinement") or {}).get("enabled", True):
+                        status += " (refinement off)"
                 status += _certificate_text(opt.get("certificate") or {})
             if name.startswith(("direct-", "adaptive-")) and opt.get("n_simulations") is not None:
                 status += f", {opt['n_simulations']} simulations"

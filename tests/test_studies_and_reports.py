@@ -54,10 +54,11 @@ def test_half_car_study_end_to_end(workdir):
 
 
 @pytest.mark.slow
-def test_adaptive_study_reaches_the_direct_optimum_with_a_tenth_of_its_simulations(workdir):
+def test_adaptive_study_reaches_the_direct_optimum_with_a_tenth_of_its_simulations(workdir, capsys):
     # The reference is the other route in the same study: SLSQP on the simulator itself.
     path = ROOT / "studies" / "quarter_car_adaptive.toml"
-    assert main(["run", str(path), "--quiet"]) == 0
+    assert main(["run", str(path)]) == 0
+    printed = capsys.readouterr().out
     out = workdir / "doeflow-out" / "quarter_car_adaptive"
     results = json.loads((out / "results.json").read_text())
     study = load_study(path)
@@ -77,6 +78,7 @@ def test_adaptive_study_reaches_the_direct_optimum_with_a_tenth_of_its_simulatio
         assert all(later <= earlier for earlier, later in zip(history, history[1:]))
     assert (out / "figures" / "adaptive_history.png").exists()
     assert "<summary>Refinement:" not in (out / "report.html").read_text()  # refinement is off here
+    assert "% of range (refinement off)" in printed  # the surrogate optima's error stands as it is
     # 9 runs leave the GPs flat along some factors: one line says so, not one per response.
     assert len([w for w in results["warnings"] if "length scale" in w and "upper bound" in w]) <= 1
 
