@@ -234,7 +234,7 @@ def alpha_sweep(
         )
     uneven = [g for g in gaps if g not in {(a, b) for a, b, _, _ in nonconvex}]
     if uneven and scalarisation == "weighted":
-        pairs = ", ".join(f"alpha {a:g} to {b:g}" for a, b in uneven)
+        pairs = ", ".join(f"alpha {a:g} and {b:g}" for a, b in uneven)
         notes.append(f"the points are spaced unevenly between {pairs}; an epsilon-constraint solve there found no "
                      "point that a weighted sum cannot reach")
     if any(d is not None for d in duplicate_of):
