@@ -71,13 +71,13 @@ def choose_kind(use: str, diagnostics: Mapping[str, Mapping[str, Any]]) -> dict[
         return {"kind": use, "by": "surrogates.use"}
     holdout = {k: d.get("rmse_holdout") for k, d in diagnostics.items()}
     if all(v is not None and np.isfinite(v) for v in holdout.values()):
-        return {"kind": min(holdout, key=holdout.get), "by": "hold-out RMSE (lowest)", "scores": holdout}
+        return {"kind": min(holdout, key=holdout.get), "by": "lowest hold-out RMSE", "scores": holdout}
     q2 = {k: d.get("q2_loo") for k, d in diagnostics.items()}
     usable = {k: v for k, v in q2.items() if v is not None and np.isfinite(v)}
     if not usable:
         first = next(iter(diagnostics))
         return {"kind": first, "by": "first of surrogates.kinds (no hold-out and no Q^2 to compare)", "scores": {}}
-    return {"kind": max(usable, key=usable.get), "by": "leave-one-out Q^2 (highest)", "scores": q2}
+    return {"kind": max(usable, key=usable.get), "by": "highest leave-one-out Q^2", "scores": q2}
 
 
 def _training_subset(model, n: int) -> np.ndarray | None:
