@@ -18,7 +18,6 @@ from doeflow.errors import (
 )
 
 
-
 def __getattr__(name: str):
     # The version is read from the installed metadata on first use: importlib.metadata
     # costs the ``doeflow`` command a few tens of milliseconds before it can handle Ctrl-C.

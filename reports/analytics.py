@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from doeflow.reports.figures import Figure, _pyplot, _render
+from doeflow.reports.figures import Figure, _pyplot, _render, with_unit
 
 __all__ = ["main_effects", "interactions", "effects_pareto", "residuals"]
 
@@ -37,8 +37,7 @@ def _succeeded(doe: pd.DataFrame) -> pd.DataFrame:
 
 def _unit_label(name: str, factors: Mapping[str, Any], units: Mapping[str, str] | None) -> str:
     """``name [unit]``: the study's unit for the factor, else the simulator's."""
-    unit = (factors.get(name) or {}).get("unit") or (units or {}).get(name)
-    return f"{name} [{unit}]" if unit else name
+    return with_unit(name, {name: (factors.get(name) or {}).get("unit") or (units or {}).get(name)})
 
 
 def _compact_x(ax) -> None:

@@ -106,6 +106,12 @@ def _gain_unit(unit: str | None) -> str:
     return "1/s^2" if unit in ("m/s^2", "m/s²") else f"{unit}/m"
 
 
+def with_unit(name: str, units: Mapping[str, str] | None) -> str:
+    """An axis label: ``name [unit]``, or the name alone where ``units`` has none for it."""
+    unit = (units or {}).get(name)
+    return f"{name} [{unit}]" if unit else name
+
+
 def _minor_ticks_2_5(ax) -> None:
     """Minor ticks of a log-log plot at 2 and 5 of each decade (not 2..9): as readable, and a
     third of the tick artists, which are most of such a figure's drawing time."""
@@ -192,18 +198,13 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
     if not grids:
         return None
     plt = _pyplot()
-    units = units or {}
-
-    def label(name: str) -> str:
-        return f"{name} [{units[name]}]" if units.get(name) else name
-
     from matplotlib.ticker import MaxNLocator
 
     fig, axes = plt.subplots(1, len(grids), figsize=(5.0 * len(grids), 4.2), squeeze=False)
     for ax, (objective, g) in zip(axes[0], grids.items()):
         xs, ys, z = np.asarray(g["x_values"]), np.asarray(g["y_values"]), np.asarray(g["z"])
         filled = ax.contourf(xs, ys, z, levels=14, cmap="cividis")
-        fig.colorbar(filled, ax=ax, label=label(g["response"]) + " (surrogate)")
+        fig.colorbar(filled, ax=ax, label=with_unit(g["response"], units) + " (surrogate)")
         for k, c in enumerate(g.get("constraints") or []):
             cz = np.asarray(c["z"])
             for side, bound in (("lower", c.get("lower")), ("upper", c.get("upper"))):
@@ -222,8 +223,8 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
                        lw=0.5, label="hold-out runs", zorder=3, clip_on=False)
         ax.plot(g["optimum"]["x"], g["optimum"]["y"], "*", ms=15, color="#D55E00", mec="black", label="optimum",
                 zorder=4, clip_on=False)
-        ax.set_xlabel(label(g["x"]))
-        ax.set_ylabel(label(g["y"]))
+        ax.set_xlabel(with_unit(g["x"], units))
+        ax.set_ylabel(with_unit(g["y"], units))
         # At most seven ticks: the colour bar leaves the panel narrow, and five-digit factors
         # (a tyre stiffness in N/m) at matplotlib's default spacing run into each other.
         ax.xaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
@@ -301,7 +302,6 @@ def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: 
     if not sweep or not summary:
         return None
     plt = _pyplot()
-    units = units or {}
     a, b = summary["objectives"]
     pred = np.array([[p["predicted"][a], p["predicted"][b]] for p in sweep])
     sim = np.array([[p["metrics"][a], p["metrics"][b]] for p in sweep if p.get("metrics")])
@@ -321,8 +321,8 @@ def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: 
             marker = next((m for prefix, m in markers.items() if name.startswith(prefix)), "D")
             ax.plot(*placed[name], marker, ms=9 if marker == "*" else 7, color=styles[name]["color"],
                     mec="black", mew=0.5, ls="none", label=name)
-        ax.set_xlabel(f"{a} [{units[a]}]" if units.get(a) else a)
-        ax.set_ylabel(f"{b} [{units[b]}]" if units.get(b) else b)
+        ax.set_xlabel(with_unit(a, units))
+        ax.set_ylabel(with_unit(b, units))
     if box is not None:
         zoom = axes[0, 1]
         zoom.set_xlim(box[0][0], box[1][0])
