@@ -24,8 +24,8 @@ __all__ = ["SimulationService", "SimulatorVariant", "empty_counts"]
 
 
 def empty_counts() -> dict[str, int]:
-    """Simulation counts: ``cached`` finished by an earlier attempt, ``reused`` already
-    simulated in this run."""
+    """Simulation counts: ``cached`` the points finished by an earlier attempt (each once),
+    ``reused`` the requests for points this run already has."""
     return {"simulated": 0, "cached": 0, "reused": 0, "failed": 0}
 
 
@@ -138,9 +138,12 @@ class SimulationService:
             if key not in todo and not finished(key):
                 todo[key] = i
         done = [k for k in keys if finished(k)]
-        earlier = sum(1 for k in done if k in self._initial)
-        self.counts["cached"] += earlier
-        self.counts["reused"] += len(done) - earlier
+        # A point an earlier attempt finished counts once, where this run first takes it;
+        # asked for again, it is reused like any point this run simulated itself.
+        earlier = {k for k in done if k in self._initial}
+        self._initial -= earlier
+        self.counts["cached"] += len(earlier)
+        self.counts["reused"] += len(done) - len(earlier)
         if todo:
             self._simulate(variant, list(todo), [texts[i] for i in todo.values()], list(todo.values()),
                            payload, row_of, stage)

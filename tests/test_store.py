@@ -78,6 +78,8 @@ def test_streamed_simulation_equals_the_simulator_and_resumes_from_the_store(tmp
         # A point streamed as a matrix row is the same point as its dict elsewhere in a study.
         (record,) = again.run(variant, [{**table.iloc[7].to_dict(), "kt": 70000.0}], "test")
         assert again.counts["simulated"] == 0 and record.metrics == pytest.approx(metrics.iloc[7].to_dict(), rel=0)
+        # A stored point asked for twice was taken from the store once: `cached` counts points.
+        assert again.counts["cached"] == n and again.counts["reused"] == 1
     assert sum(1 for _ in (tmp_path / "points.jsonl").open()) == n
 
 
