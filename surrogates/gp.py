@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import math
 import typing
+import warnings
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from scipy.linalg import cho_solve, solve_triangular
+from scipy.optimize import minimize as scipy_minimize
 from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Exponentiation, Matern, Sum, WhiteKernel
 from sklearn.utils import check_random_state
@@ -19,10 +22,48 @@ from doeflow.surrogates.base import Surrogate
 from doeflow.surrogates.diagnostics import SurrogateDiagnostics, fit_statistics
 from doeflow.validation import FieldError, as_choice, setting
 
-__all__ = ["GaussianProcessSurrogate", "GPOptions"]
+__all__ = ["GaussianProcessSurrogate", "GPOptions", "LikelihoodSearch"]
 
 Trend = Literal["constant", "linear", "quadratic", "auto"]
 TRENDS: tuple[str, ...] = typing.get_args(Trend)
+
+
+class LikelihoodSearch:
+    """scikit-learn's search of the log marginal likelihood (its own L-BFGS-B call, one per
+    start), remembering how each start ended.
+
+    scikit-learn warns about every start that stops early, also where another start's
+    hyperparameters are the ones kept; a start that stopped early matters only when it is
+    the one kept, so :meth:`kept_start_warning` says only that.
+
+    Attributes
+    ----------
+    starts : list of (float, int, str, int)
+        Per start, in scikit-learn's order (the kernel's own hyperparameters, then the
+        random restarts): the negative log marginal likelihood reached, L-BFGS-B's status
+        (0: converged), its message and its iterations.
+    """
+
+    def __init__(self) -> None:
+        self.starts: list[tuple[float, int, str, int]] = []
+
+    def __call__(self, obj_func, initial_theta, bounds):
+        # Exactly GaussianProcessRegressor._constrained_optimization's "fmin_l_bfgs_b" branch.
+        result = scipy_minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds)
+        message = result.message.decode("latin1") if isinstance(result.message, bytes) else str(result.message)
+        self.starts.append((float(result.fun), int(result.status), message, int(result.nit)))
+        return result.x, result.fun
+
+    def kept_start_warning(self) -> str | None:
+        """Why the start whose hyperparameters scikit-learn kept (the lowest value, the first
+        of equals) did not converge; None when it did."""
+        if not self.starts:
+            return None
+        value, status, message, iterations = self.starts[int(np.argmin([start[0] for start in self.starts]))]
+        if status == 0:
+            return None
+        return (f"lbfgs stopped the kept start of the hyperparameter search after {iterations} iteration(s) "
+                f"(status={status}): {message.strip().rstrip(':.').strip()}")
 
 
 @dataclass(frozen=True)
@@ -244,6 +285,9 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
                 first = previous.get(label)
                 self.gpr_ = self._regressor(first if first is not None else self._kernel(X.shape[1], kernel, nu, trend))
                 self.gpr_.fit(S, target)
+                stopped = self.gpr_.optimizer.kept_start_warning()
+                if stopped is not None:
+                    warnings.warn(stopped, ConvergenceWarning, stacklevel=2)
                 score = float(np.sqrt(np.mean(self.loo_residuals() ** 2))) if several else 0.0
                 fits[label] = (score, self.gpr_, kernel_label, trend)
         self.kernel_scores_ = {label: fit[0] for label, fit in fits.items()} if several else {}
@@ -265,7 +309,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         return np.sort(np.random.default_rng(seed).choice(n, int(self.max_points), replace=False))
 
     def _regressor(self, kernel) -> GaussianProcessRegressor:
-        return GaussianProcessRegressor(kernel=kernel, alpha=self.alpha, normalize_y=False,
+        return GaussianProcessRegressor(kernel=kernel, alpha=self.alpha, normalize_y=False, optimizer=LikelihoodSearch(),
                                         n_restarts_optimizer=self.n_restarts_optimizer, random_state=self.random_state)
 
     def predict_array(self, X: np.ndarray, return_std: bool = False):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from doeflow.pipelines.cli import main
@@ -351,18 +352,34 @@ def test_a_warning_of_several_stages_is_listed_once(workdir):
     assert len(recorded) == len(set(recorded))
 
 
-def test_an_unconverged_hyperparameter_start_is_said_in_plain_words():
-    from scipy.optimize import OptimizeResult
-    from sklearn.exceptions import ConvergenceWarning
-    from sklearn.utils.optimize import _check_optimize_result
-
+def test_only_the_kept_start_of_the_hyperparameter_search_is_worth_a_warning():
     from doeflow.pipelines.stages.fit import _plain
+    from doeflow.surrogates.gp import GaussianProcessSurrogate, LikelihoodSearch
 
-    # scikit-learn's own text for L-BFGS-B's line-search failure (SciPy's "ABNORMAL: ").
-    with pytest.warns(ConvergenceWarning) as caught:
-        _check_optimize_result("lbfgs", OptimizeResult(status=2, message="ABNORMAL: ", nit=7), max_iter=15000)
-    message = _plain(str(caught[0].message))
-    assert message == ("the hyperparameter search (L-BFGS-B) stopped before converging from one of its starts "
-                       "(status 2, ABNORMAL); the fit keeps the best hyperparameters found")
+    def bowl(offset, sign):
+        # L-BFGS-B converges on x'x + offset; with the gradient's sign flipped its line search
+        # fails at the start (status 2, ABNORMAL), as on a likelihood with a wrong slope.
+        return lambda x: (float(x @ x) + offset, sign * 2 * x)
+
+    bounds = [(-2.0, 2.0)] * 2
+    search = LikelihoodSearch()
+    search(bowl(0.0, 1), np.array([1.0, 1.0]), bounds)  # converges to 0: kept
+    search(bowl(0.0, -1), np.array([0.5, 0.5]), bounds)  # stops at 0.5
+    assert [status for _, status, _, _ in search.starts] == [0, 2]
+    assert search.kept_start_warning() is None  # scikit-learn itself would have warned here
+    search = LikelihoodSearch()
+    search(bowl(1.0, 1), np.array([1.0, 1.0]), bounds)  # converges to 1
+    search(bowl(0.0, -1), np.array([0.5, 0.5]), bounds)  # stops at 0.5, the lower value: kept
+    message = _plain(search.kept_start_warning())
+    assert message == ("the hyperparameter search (L-BFGS-B) ended without converging (status 2, ABNORMAL) at the "
+                       "hyperparameters the fit keeps, which may fall short of the likelihood's maximum (more starts: "
+                       "[surrogates.gp] n_restarts_optimizer)")
+    # In a fit, the starts recorded are scikit-learn's, and the one it kept is the lowest.
+    rng = np.random.default_rng(4)
+    X = rng.uniform(size=(12, 2))
+    gp = GaussianProcessSurrogate(n_restarts_optimizer=2, random_state=0).fit(X, np.sin(3 * X[:, 0]) + X[:, 1])
+    starts = gp.gpr_.optimizer.starts
+    assert len(starts) == 3
+    assert -gp.gpr_.log_marginal_likelihood_value_ == min(value for value, _, _, _ in starts)
     other = "The optimal value found for dimension 0 of parameter k1__constant_value is close to the bound."
     assert _plain(other) == other
