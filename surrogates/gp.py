@@ -285,13 +285,13 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
                 first = previous.get(label)
                 self.gpr_ = self._regressor(first if first is not None else self._kernel(X.shape[1], kernel, nu, trend))
                 self.gpr_.fit(S, target)
-                stopped = self.gpr_.optimizer.kept_start_warning()
-                if stopped is not None:
-                    warnings.warn(stopped, ConvergenceWarning, stacklevel=2)
                 score = float(np.sqrt(np.mean(self.loo_residuals() ** 2))) if several else 0.0
                 fits[label] = (score, self.gpr_, kernel_label, trend)
         self.kernel_scores_ = {label: fit[0] for label, fit in fits.items()} if several else {}
         _, self.gpr_, self.kernel_choice_, self.trend_choice_ = min(fits.values(), key=lambda fit: fit[0])
+        stopped = self.gpr_.optimizer.kept_start_warning()  # of the candidate kept, as of its start kept
+        if stopped is not None:
+            warnings.warn(stopped, ConvergenceWarning, stacklevel=2)
         self.candidate_kernels_ = {label: fit[1].kernel_ for label, fit in fits.items()}
         self.kernel_ = self.gpr_.kernel_
         self._alpha_vector = np.asarray(self.gpr_.alpha_).ravel()
