@@ -191,7 +191,7 @@ class SimulationService:
                 bar.close()
 
     def __post_init__(self) -> None:
-        self._initial = self.store.keys()  # what earlier attempts left in the store
+        self._initial = self.store.keys()  # what earlier attempts left in the store, until this run takes it
 
     def _note(self, message: str) -> None:
         """Say ``message`` once: on stderr now, and in the results' warnings."""

@@ -55,15 +55,18 @@ class LikelihoodSearch:
         return result.x, result.fun
 
     def kept_start_warning(self) -> str | None:
-        """Why the start whose hyperparameters scikit-learn kept (the lowest value, the first
-        of equals) did not converge; None when it did."""
+        """That the start whose hyperparameters scikit-learn kept (the lowest value, the first
+        of equals) did not converge, in plain words; None when it did."""
         if not self.starts:
             return None
-        value, status, message, iterations = self.starts[int(np.argmin([start[0] for start in self.starts]))]
+        _, status, message, _ = self.starts[int(np.argmin([start[0] for start in self.starts]))]
         if status == 0:
             return None
-        return (f"lbfgs stopped the kept start of the hyperparameter search after {iterations} iteration(s) "
-                f"(status={status}): {message.strip().rstrip(':.').strip()}")
+        text = message.strip().rstrip(":.").strip()  # SciPy's "ABNORMAL: "
+        reason = f"status {status}" + (f", {text}" if text else "")
+        return (f"the hyperparameter search (L-BFGS-B) ended without converging ({reason}) at the hyperparameters "
+                "the fit keeps, which may fall short of the likelihood's maximum (more starts: "
+                "[surrogates.gp] n_restarts_optimizer)")
 
 
 @dataclass(frozen=True)

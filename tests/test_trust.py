@@ -370,8 +370,8 @@ def test_only_the_kept_start_of_the_hyperparameter_search_is_worth_a_warning():
     search = LikelihoodSearch()
     search(bowl(1.0, 1), np.array([1.0, 1.0]), bounds)  # converges to 1
     search(bowl(0.0, -1), np.array([0.5, 0.5]), bounds)  # stops at 0.5, the lower value: kept
-    message = _plain(search.kept_start_warning())
-    assert message == ("the hyperparameter search (L-BFGS-B) ended without converging (status 2, ABNORMAL) at the "
+    message = search.kept_start_warning()
+    assert _plain(message) == message == ("the hyperparameter search (L-BFGS-B) ended without converging (status 2, ABNORMAL) at the "
                        "hyperparameters the fit keeps, which may fall short of the likelihood's maximum (more starts: "
                        "[surrogates.gp] n_restarts_optimizer)")
     # In a fit, the starts recorded are scikit-learn's, and the one it kept is the lowest.

@@ -180,15 +180,6 @@ def _plain(message: str, model=None) -> str:
     label = getattr(model, "hyperparameter_label", None)
     if at_bound and callable(label):
         return f"{label(at_bound[2], int(at_bound[1]))} is at its {at_bound[3]} bound, {at_bound[4]}"
-    # doeflow.surrogates.gp.LikelihoodSearch: the start whose hyperparameters the fit keeps
-    # stopped early (a start that stopped early and was not kept is not worth a word).
-    stopped = re.fullmatch(r"lbfgs stopped the kept start of the hyperparameter search after \d+ iteration\(s\) "
-                           r"\(status=(\d+)\): ?(.*?)[\s:.]*", message)
-    if stopped:
-        reason = f"status {stopped[1]}" + (f", {stopped[2]}" if stopped[2] else "")
-        return (f"the hyperparameter search (L-BFGS-B) ended without converging ({reason}) at the hyperparameters "
-                "the fit keeps, which may fall short of the likelihood's maximum (more starts: "
-                "[surrogates.gp] n_restarts_optimizer)")
     return re.sub(r"after \d+ iteration\(s\)", "after some iterations", message)
 
 
