@@ -34,7 +34,8 @@ class LikelihoodSearch:
 
     scikit-learn warns about every start that stops early, also where another start's
     hyperparameters are the ones kept; a start that stopped early matters only when it is
-    the one kept, so :meth:`kept_start_warning` says only that.
+    the one kept, and no other start reached the same likelihood, so
+    :meth:`kept_start_warning` says only that.
 
     Attributes
     ----------
@@ -54,13 +55,27 @@ class LikelihoodSearch:
         self.starts.append((float(result.fun), int(result.status), message, int(result.nit)))
         return result.x, result.fun
 
+    #: Two starts whose log marginal likelihoods differ by less than this (nats: a likelihood
+    #: ratio of 1.01) found the same maximum, whether or not their line searches converged.
+    AGREEING_NATS = 0.01
+
     def kept_start_warning(self) -> str | None:
         """That the start whose hyperparameters scikit-learn kept (the lowest value, the first
-        of equals) did not converge, in plain words; None when it did."""
+        of equals) did not converge, in plain words; None when it did.
+
+        Also None where another start, from other hyperparameters, ended within
+        :attr:`AGREEING_NATS` of it: on a likelihood whose numerical noise ends every line
+        search (noise-free data, a flat top), starts that agree have found its maximum.
+        """
         if not self.starts:
             return None
-        _, status, message, _ = self.starts[int(np.argmin([start[0] for start in self.starts]))]
+        values = np.array([start[0] for start in self.starts])
+        kept = int(np.argmin(values))
+        _, status, message, _ = self.starts[kept]
         if status == 0:
+            return None
+        others = np.delete(values, kept)
+        if others.size and float(np.min(others - values[kept])) < self.AGREEING_NATS:
             return None
         text = message.strip().rstrip(":.").strip()  # SciPy's "ABNORMAL: "
         reason = f"status {status}" + (f", {text}" if text else "")

@@ -374,6 +374,15 @@ def test_only_the_kept_start_of_the_hyperparameter_search_is_worth_a_warning():
     assert _plain(message) == message == ("the hyperparameter search (L-BFGS-B) ended without converging (status 2, ABNORMAL) at the "
                        "hyperparameters the fit keeps, which may fall short of the likelihood's maximum (more starts: "
                        "[surrogates.gp] n_restarts_optimizer)")
+    # Two starts from other hyperparameters that stop at the same likelihood (to 0.01 nats)
+    # have found its top, as on noise-free data, where every line search ends ABNORMAL.
+    search = LikelihoodSearch()
+    search(bowl(0.0, -1), np.array([0.5, 0.5]), bounds)  # stops at 0.5
+    search(bowl(0.0, -1), np.array([-0.5, 0.5]), bounds)  # stops at 0.5 too
+    assert [status for _, status, _, _ in search.starts] == [2, 2]
+    assert search.kept_start_warning() is None
+    search(bowl(0.0, -1), np.array([0.3, 0.3]), bounds)  # stops at 0.18, alone: kept
+    assert search.kept_start_warning() == message
     # In a fit, the starts recorded are scikit-learn's, and the one it kept is the lowest.
     rng = np.random.default_rng(4)
     X = rng.uniform(size=(12, 2))
