@@ -65,6 +65,8 @@ def _cli_simulator(args: argparse.Namespace):
         return simulator, fixed, notes
     if not args.model:
         raise ConfigError("simulate: give MODEL (quarter-car, half-car, quarter-car-mechanism, python:pkg.module:function, fmu:FILE) or --study FILE")
+    if args.model.endswith(".toml"):
+        raise ConfigError(f"MODEL: {args.model!r} is a study file; give it as --study {args.model}")
     if args.model.startswith("python:"):
         for flag, value in (("--layout", args.layout), ("--road", args.road), ("--t-end", args.t_end), ("--dt", args.dt)):
             if value is not None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from doeflow.errors import ConfigError
-from doeflow.registry import Registry
+from doeflow.registry import Registry, unknown_choice
 from doeflow.simulators.base import (RESERVED_NAMES, ParameterSpec, Pole, SimResult, Simulator, reserved_reason,
                                     validate_parameter_table)
 from doeflow.simulators.networks import LAYOUTS, Damper, Inerter, Network, Parallel, Series, Spring, parse_network, resolve_layout
@@ -70,7 +70,8 @@ def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
     Parameters
     ----------
     model : str
-        ``quarter-car``, ``half-car``, ``quarter-car-mechanism`` or ``python:package.module:function``.
+        ``quarter-car``, ``half-car``, ``quarter-car-mechanism``, ``python:package.module:function``
+        or ``fmu:FILE.fmu``.
     settings
         Model settings (``layout``, ``road``, ``t_end``, ``dt``, ...).
     """
@@ -78,7 +79,9 @@ def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
     if separator and prefix in BACKENDS:
         names = {"model": field, **(settings.pop("names", None) or {})}  # how messages name the model's field
         return BACKENDS[prefix].from_address(address, names=names, **settings)
-    cls = MODELS.lookup(model, field)
+    if not isinstance(model, str) or model not in MODELS:  # the valid names include the backends' address forms
+        raise unknown_choice(field, model, sorted(MODELS) + [f"{name}:{BACKENDS[name].ADDRESS}" for name in BACKENDS])
+    cls = MODELS[model]
     if "fmu" in settings:
         raise ConfigError(f"{(settings.get('names') or {}).get('fmu', 'simulator.fmu')}: applies to fmu: models only")
     return cls(**settings)

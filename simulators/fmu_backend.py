@@ -57,6 +57,9 @@ class FmuSimulator:
         How to name settings in messages.
     """
 
+    #: What follows ``fmu:`` in a model's name (error messages list it).
+    ADDRESS = "FILE.fmu"
+
     @classmethod
     def from_address(cls, address: str, names: Mapping[str, str] | None = None, **settings: Any) -> FmuSimulator:
         names = dict(names or {})

@@ -63,6 +63,9 @@ class PythonSimulator:
         ``package.module:function``.
     """
 
+    #: What follows ``python:`` in a model's name (error messages list it).
+    ADDRESS = "pkg.module:function"
+
     @classmethod
     def from_address(cls, address: str, names: dict[str, str] | None = None, **settings: Any) -> PythonSimulator:
         """The backend for ``python:ADDRESS``; a Python model takes no simulator settings."""

@@ -64,6 +64,9 @@ def test_user_network_on_the_command_line(capsys):
     "args, fragment",
     [
         (["simulate", "quarter-carr"], "MODEL: unknown value 'quarter-carr'"),
+        (["simulate", "quarter-carr"], "valid: half-car, quarter-car, quarter-car-mechanism, "
+                                       "python:pkg.module:function, fmu:FILE.fmu"),
+        (["simulate", "studies/quarter_car_inerter.toml"], "a study file; give it as --study studies/quarter_car_inerter.toml"),
         (["simulate", "quarter-car", "--set", "k=-1"], "--set k: must be >= 0"),
         (["simulate", "quarter-car", "--set", "k"], "--set: expected NAME=VALUE"),
         (["simulate", "quarter-car", "--set", "zeta=1"], "--set zeta: unknown parameter"),
