@@ -132,6 +132,7 @@ def _ui_parser(sub) -> None:
     p.add_argument("--port", type=int, default=5000)
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback only)")
     p.add_argument("--tracking-uri", help="store to browse (default as for run)")
+    p.add_argument("--workers", type=int, default=1, help="the server's request workers (default 1)")
 
 
 @command("ui")
@@ -141,10 +142,12 @@ def cmd_ui(args: argparse.Namespace) -> int:
 
     if not 0 < args.port < 65536:
         raise ConfigError(f"--port: must be between 1 and 65535, got {args.port}")
+    if args.workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
     if args.host not in LOOPBACK:
         print(f"doeflow: warning: --host {args.host} exposes the MLflow UI (and the study store) beyond this "
               "machine, without authentication", file=sys.stderr)
-    return serve(args.tracking_uri or default_tracking_uri(), args.host, args.port)
+    return serve(args.tracking_uri or default_tracking_uri(), args.host, args.port, workers=args.workers)
 
 
 # ---------------------------------------------------------------------------- report

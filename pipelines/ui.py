@@ -2,7 +2,15 @@
 
 The server runs in its own process group; SIGTERM, SIGINT and SIGHUP to doeflow stop the
 whole group (the server and its workers), so nothing is left holding the port.  The
-address is printed once ``/health`` answers.
+address is printed once ``/health`` answers, with the runs page of each recent study: in
+a new browser MLflow 3 opens experiments in its GenAI view (an overview asking for traces),
+whatever kind the experiment has, while a study's ``/runs`` page is its table of runs.
+
+A dashboard for one person needs neither MLflow's four request workers nor its job runner
+(eight more processes, for GenAI scorer jobs that a design study never submits): on two
+cores they made the dashboard answer after about 20 s instead of about 8.  So the server
+runs one worker by default (``doeflow ui --workers N``), and without the job runner unless
+``MLFLOW_SERVER_ENABLE_JOB_EXECUTION`` says otherwise.
 """
 
 from __future__ import annotations
@@ -12,10 +20,12 @@ import signal
 import subprocess
 import sys
 import time
+import json
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
-__all__ = ["serve", "LOOPBACK"]
+__all__ = ["serve", "study_pages", "LOOPBACK", "LISTED_STUDIES"]
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
@@ -47,13 +57,35 @@ def _healthy(url: str) -> bool:
         return False
 
 
-def serve(uri: str, host: str, port: int, startup_timeout: float = 120.0) -> int:
+#: How many studies' runs pages ``doeflow ui`` lists (the most recently updated).
+LISTED_STUDIES = 10
+
+
+def study_pages(url: str, limit: int = LISTED_STUDIES) -> tuple[list[tuple[str, str]], bool]:
+    """``([(study, runs page URL)], more)``: the studies (model-development experiments) in the
+    server's store, most recently updated first, and whether there are more than ``limit``.
+
+    Empty on any failure: the list is a convenience beside a dashboard that works without it.
+    """
+    query = urllib.parse.urlencode({"max_results": limit, "order_by": "last_update_time DESC",
+                                    "filter": "tags.`mlflow.experimentKind` = 'custom_model_development'"})
+    try:
+        with urllib.request.urlopen(f"{url}/api/2.0/mlflow/experiments/search?{query}", timeout=10) as response:
+            found = json.load(response)
+        pages = [(str(e["name"]), f"{url}/#/experiments/{e['experiment_id']}/runs") for e in found.get("experiments", [])]
+    except (OSError, ValueError, KeyError, TypeError):
+        return [], False
+    return pages, bool(found.get("next_page_token"))
+
+
+def serve(uri: str, host: str, port: int, startup_timeout: float = 120.0, workers: int = 1) -> int:
     """Run the MLflow server until it exits or doeflow is told to stop; returns the exit code."""
     command = [sys.executable, "-m", "mlflow", "server", "--host", host, "--port", str(port),
-               "--backend-store-uri", uri]
+               "--backend-store-uri", uri, "--workers", str(workers)]
     if not uri.startswith(("http://", "https://")):
         command += ["--default-artifact-root", (Path.cwd() / "mlartifacts").as_uri()]
     env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true")
+    env.setdefault("MLFLOW_SERVER_ENABLE_JOB_EXECUTION", "false")
     process = subprocess.Popen(command, start_new_session=True, env=env)
     stopping = []
 
@@ -67,7 +99,14 @@ def serve(uri: str, host: str, port: int, startup_timeout: float = 120.0) -> int
         deadline = time.monotonic() + startup_timeout
         while process.poll() is None and not stopping and time.monotonic() < deadline:
             if _healthy(url):
-                print(f"MLflow UI on {url} ({uri}); Ctrl-C stops it", file=sys.stderr, flush=True)
+                pages, more = study_pages(url)
+                lines = [f"MLflow UI on {url} ({uri}); Ctrl-C stops it"]
+                if pages:
+                    width = max(len(name) for name, _ in pages)
+                    lines.append("runs of each study:" if not more else
+                                 f"runs of the {len(pages)} studies updated last (the others: Experiments):")
+                    lines += [f"  {name:<{width}}  {page}" for name, page in pages]
+                print("\n".join(lines), file=sys.stderr, flush=True)
                 break
             time.sleep(0.3)
         code = process.wait()

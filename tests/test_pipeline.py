@@ -818,6 +818,16 @@ def test_point_runs_log_one_child_per_doe_point(workdir):
     assert all("branin" in c.data.metrics for c in points)
 
 
+@pytest.mark.parametrize("args, fragment", [
+    (["--workers", "0"], "--workers: must be >= 1, got 0"),
+    (["--port", "0"], "--port: must be between 1 and 65535, got 0"),
+])
+def test_bad_ui_flags_exit_2_before_any_server_starts(workdir, capsys, args, fragment):
+    assert main(["ui", *args]) == 2
+    assert fragment in capsys.readouterr().err
+    assert not (workdir / "mlflow.db").exists()
+
+
 @pytest.mark.slow
 def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
     import signal
@@ -826,6 +836,9 @@ def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
 
     from tests.conftest import descendants, living
 
+    study = write_study(workdir, BRANIN_STUDY)
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    experiment_id = read_results(workdir / "doeflow-out" / "branin")["mlflow"]["experiment_id"]
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), MLFLOW_DISABLE_TELEMETRY="true")
     process = subprocess.Popen([sys.executable, "-m", "doeflow.pipelines.cli", "ui", "--port", str(port)], cwd=workdir,
@@ -850,8 +863,17 @@ def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
         while time.time() < deadline and not any(address in line for line in lines):
             time.sleep(0.2)
         assert any(address in line for line in lines), "the address is printed once /health answers"
+        # With the study's runs page: a new browser would open the experiment in MLflow's GenAI view.
+        deadline = time.time() + 10
+        page = f"http://127.0.0.1:{port}/#/experiments/{experiment_id}/runs"
+        while time.time() < deadline and not any(line.split() == ["branin", page] for line in lines):
+            time.sleep(0.2)
+        assert any(line.split() == ["branin", page] for line in lines), lines
         server = descendants(process.pid)
         assert server, "the MLflow server runs as a child of doeflow ui"
+        # One request worker and no job runner: the server and uvicorn, not MLflow's default
+        # sixteen processes (four workers, eight job consumers and their parents).
+        assert len(server) <= 3, server
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=30) == 0
         # The server and its workers are gone, and the port is free again.
