@@ -95,9 +95,12 @@ def _run(args: argparse.Namespace, tracker) -> int:
 
 
 def _remove_earlier_run(folder) -> None:
-    """Delete an earlier run's output folder for ``--overwrite`` (only one doeflow made)."""
+    """Delete an earlier run's output folder for ``--overwrite`` (only one doeflow made, and
+    only while no other doeflow run works in it: that run holds the folder's lock)."""
     import shutil
     from pathlib import Path
+
+    from doeflow.pipelines.store import FolderLock
 
     folder = Path(folder)
     if not folder.exists():
@@ -105,7 +108,16 @@ def _remove_earlier_run(folder) -> None:
     if not ((folder / ".doeflow").is_dir() or (folder / "results.json").is_file()):
         raise ConfigError(f"--overwrite: {folder} is not a doeflow output folder; remove it by hand or choose "
                           "another --out")
-    shutil.rmtree(folder)
+    lock = FolderLock.take(folder / ".doeflow") if (folder / ".doeflow").is_dir() else None
+    if isinstance(lock, str):
+        holder = f" (process {lock})" if lock else ""
+        raise ConfigError(f"--overwrite: {folder} is in use by another doeflow run{holder}; wait for it to end, "
+                          "or choose another --out")
+    try:
+        shutil.rmtree(folder)
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 def _validate_parser(sub) -> None:

@@ -662,6 +662,11 @@ def test_a_folder_another_run_works_in_is_refused_and_left_as_it_is(workdir, cap
         err = capsys.readouterr().err
         assert f"is in use by another doeflow run (process {os.getpid()})" in err and "Traceback" not in err
         assert sorted(p.name for p in state_dir.iterdir()) == ["lock"]  # no state, no points
+        # Nor may --overwrite delete the folder under the run that works in it.
+        assert main(["run", str(study), "--quiet", "--no-report", "--overwrite"]) == 2
+        err = capsys.readouterr().err
+        assert f"--overwrite: {Path('doeflow-out') / 'branin'} is in use by another doeflow run (process {os.getpid()})" in err
+        assert sorted(p.name for p in state_dir.iterdir()) == ["lock"]
         if (workdir / "mlflow.db").exists():
             assert not sqlite_client(workdir).search_runs([e.experiment_id for e in
                                                           sqlite_client(workdir).search_experiments()])
