@@ -7,8 +7,11 @@ are checked and the defaults filled in; otherwise every name is accepted.
 
 from __future__ import annotations
 
+import ast
 import importlib
 import math
+import os
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -40,18 +43,84 @@ def load_function(address: str, field: str = "simulator.model") -> Callable[[dic
     return target
 
 
+def _imported_names(tree: ast.AST, package: str) -> list[str]:
+    """Every module name a module's code imports (anywhere in it, also inside functions),
+    relative imports made absolute from ``package``; for ``from M import N``, both M and M.N
+    (N may be a submodule)."""
+    names: list[str] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".") if package else []
+                parts = parts[:len(parts) - (node.level - 1)] if node.level > 1 else parts
+                base = ".".join(parts + ([node.module] if node.module else []))
+            names += [base] + [f"{base}.{alias.name}" if base else alias.name for alias in node.names]
+    return [name for name in names if name]
+
+
+def _local_modules(module) -> list[Path]:
+    """The files of the modules the model's module imports from its own folder, and those
+    they import, read from the code (not from what happens to be imported at the time).
+
+    The folder is the one the model's top package (or module) lies in: ``import helper``
+    beside the model, or ``from .tyre import ...`` in its package.  Installed packages are
+    not in it, so they are not the model's.
+    """
+    own = getattr(module, "__file__", None)
+    if not own or not own.endswith(".py"):
+        return []
+    own_path = Path(own).resolve()
+    depth = module.__name__.count(".") + (own_path.name == "__init__.py")
+    if depth >= len(own_path.parents):  # a module whose name does not follow its path
+        return []
+    root = own_path.parents[depth]
+    seen, todo = {own_path}, [(own_path, module.__name__)]
+    while todo:
+        path, name = todo.pop()
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        try:
+            tree = ast.parse(path.read_bytes())
+        except (OSError, SyntaxError, ValueError):
+            continue
+        for dotted in _imported_names(tree, package):
+            parts = dotted.split(".")
+            for i in range(1, len(parts) + 1):  # the packages on the way, then the module
+                stem = root.joinpath(*parts[:i])
+                for candidate in (stem.parent / f"{stem.name}.py", stem / "__init__.py"):
+                    if candidate.is_file() and candidate.resolve() not in seen:
+                        seen.add(candidate.resolve())
+                        todo.append((candidate.resolve(), ".".join(parts[:i])))
+    seen.discard(own_path)
+    return sorted(seen)
+
+
 def _source_digest(module, function) -> str:
-    """SHA-256 of the model's module file (or, without a file, of the function's source)."""
+    """SHA-256 of the model's module file (or, without a file, of the function's source),
+    and of every module it imports from its own folder (:func:`_local_modules`): a model
+    split over several files changes its points' keys when any of them is edited.  A model
+    of one file keeps the digest of that file alone."""
     import hashlib
     import inspect
-    from pathlib import Path
 
     path = getattr(module, "__file__", None)
     try:
         data = Path(path).read_bytes() if path else inspect.getsource(function).encode()
     except (OSError, TypeError):
         data = repr(function).encode()
-    return hashlib.sha256(data).hexdigest()[:16]
+    digest = hashlib.sha256(data)
+    if path:
+        root = Path(path).resolve().parent
+        for helper in _local_modules(module):
+            try:
+                content = helper.read_bytes()
+            except OSError:
+                continue
+            name = os.path.relpath(helper, root)
+            digest.update(b"\0" + name.encode() + b"\0" + content)
+    return digest.hexdigest()[:16]
 
 
 class PythonSimulator:

@@ -173,16 +173,26 @@ def _cli(workdir, *args):
                           capture_output=True, text=True, timeout=300)
 
 
-def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir):
+@pytest.mark.parametrize("edited", ["edited_model.py", "edited_helper.py"])
+def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir, edited):
     import pandas as pd
 
-    (workdir / "edited_model.py").write_text(MODEL_V1)
+    # The model imports a module of its own folder (inside the function, as some do): an edit
+    # of either file is an edit of the model.
+    files = {"edited_model.py": MODEL_V1.replace('params["y"] ** 2,', 'params["y"] ** 2 + _offset(),') + (
+                 "\n\ndef _offset():\n    from edited_helper import OFFSET\n\n    return OFFSET\n"),
+             "edited_helper.py": "OFFSET = 0.0\n"}
+    for name, text in files.items():
+        (workdir / name).write_text(text)
     study = write_study(workdir, EDITED_STUDY)
     first = _cli(workdir, "run", str(study), "--quiet", "--no-report")
     assert first.returncode == 0, first.stderr
     out = workdir / "doeflow-out" / "edited"
     before = pd.read_csv(out / "design.csv")
-    (workdir / "edited_model.py").write_text(MODEL_V1.replace('params["y"] ** 2,', 'params["y"] ** 2 + 1.0,'))
+    if edited == "edited_model.py":
+        (workdir / edited).write_text(files[edited].replace("+ _offset(),", "+ _offset() + 1.0,"))
+    else:
+        (workdir / edited).write_text("OFFSET = 1.0\n")
     second = _cli(workdir, "run", str(study), "--quiet", "--no-report", "--resume")
     assert second.returncode == 0, second.stderr
     assert "changed since the run started" in second.stderr and "stored point(s) are not reused" in second.stderr
