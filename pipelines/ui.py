@@ -15,12 +15,12 @@ runs one worker by default (``doeflow ui --workers N``), and without the job run
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import sys
 import time
-import json
 import urllib.parse
 import urllib.request
 from pathlib import Path
