@@ -73,7 +73,8 @@ class StudySection:
 
     def __post_init__(self) -> None:
         if not _NAME.match(self.name):
-            raise FieldError("name", f"use letters, digits, '_', '-' and '.', got {self.name!r}")
+            raise FieldError("name", f"use ASCII letters, digits, '_', '-' and '.', starting with a letter or digit, "
+                                     f"got {self.name!r}")
 
 
 @dataclass(frozen=True)
