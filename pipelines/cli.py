@@ -150,12 +150,15 @@ def _ui_parser(sub) -> None:
 @command("ui")
 def cmd_ui(args: argparse.Namespace) -> int:
     from doeflow.pipelines.tracking import default_tracking_uri
-    from doeflow.pipelines.ui import LOOPBACK, serve
+    from doeflow.pipelines.ui import LOOPBACK, port_taken, serve
 
     if not 0 < args.port < 65536:
         raise ConfigError(f"--port: must be between 1 and 65535, got {args.port}")
     if args.workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    if port_taken(args.host, args.port):
+        raise ConfigError(f"--port: {args.port} on {args.host} is in use by another program (an MLflow UI "
+                          "started earlier?); choose another --port")
     if args.host not in LOOPBACK:
         print(f"doeflow: warning: --host {args.host} exposes the MLflow UI (and the study store) beyond this "
               "machine, without authentication", file=sys.stderr)

@@ -15,9 +15,11 @@ runs one worker by default (``doeflow ui --workers N``), and without the job run
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -25,7 +27,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
-__all__ = ["serve", "study_pages", "LOOPBACK", "LISTED_STUDIES"]
+__all__ = ["serve", "study_pages", "port_taken", "LOOPBACK", "LISTED_STUDIES"]
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
@@ -47,6 +49,20 @@ def _stop_group(process: subprocess.Popen, grace: float = 10.0) -> None:
         except (ProcessLookupError, PermissionError):
             pass
         return
+
+
+def port_taken(host: str, port: int) -> bool:
+    """Whether another program listens on ``host:port`` (the server would fail to bind, after
+    seconds of start-up, with the reason among its log lines)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        # As the server binds: a port whose old connections linger (TIME_WAIT) is free.
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
 
 
 def _healthy(url: str) -> bool:

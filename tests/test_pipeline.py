@@ -834,6 +834,20 @@ def test_bad_ui_flags_exit_2_before_any_server_starts(workdir, capsys, args, fra
     assert not (workdir / "mlflow.db").exists()
 
 
+def test_ui_on_a_port_another_program_listens_on_exits_2_at_once(workdir, capsys):
+    import socket
+
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        start = time.monotonic()
+        assert main(["ui", "--port", str(port)]) == 2
+        assert time.monotonic() - start < 5  # not after the server's start-up
+    assert f"--port: {port} on 127.0.0.1 is in use by another program" in capsys.readouterr().err
+    assert not (workdir / "mlflow.db").exists()
+
+
 @pytest.mark.slow
 def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
     import signal
