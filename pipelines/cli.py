@@ -141,7 +141,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def _ui_parser(sub) -> None:
     p = sub.add_parser("ui", help="the MLflow UI on the default store (127.0.0.1)")
-    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--port", type=int, default=5000, help="port to serve on (default 5000)")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback only)")
     p.add_argument("--tracking-uri", help="store to browse (default as for run)")
     p.add_argument("--workers", type=int, default=1, help="the server's request workers (default 1)")
