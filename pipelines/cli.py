@@ -110,9 +110,7 @@ def _remove_earlier_run(folder) -> None:
                           "another --out")
     lock = FolderLock.take(folder / ".doeflow") if (folder / ".doeflow").is_dir() else None
     if isinstance(lock, str):
-        holder = f" (process {lock})" if lock else ""
-        raise ConfigError(f"--overwrite: {folder} is in use by another doeflow run{holder}; wait for it to end, "
-                          "or choose another --out")
+        raise ConfigError(FolderLock.held_elsewhere("--overwrite", folder, lock))
     try:
         shutil.rmtree(folder)
     finally:

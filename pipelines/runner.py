@@ -303,9 +303,7 @@ class StudyRunner:
             raise ConfigError(f"--out: cannot create {self.out_dir} ({exc.strerror or exc}); choose another --out") from None
         lock = FolderLock.take(self.state_dir)
         if isinstance(lock, str):
-            holder = f" (process {lock})" if lock else ""
-            raise ConfigError(f"--out: {self.out_dir} is in use by another doeflow run{holder}; "
-                              "wait for it to end, or choose another --out")
+            raise ConfigError(FolderLock.held_elsewhere("--out", self.out_dir, lock))
         self._lock = lock
         state = self._prepare()  # again, holding the lock: another run may have started and ended meanwhile
         pending = self._open_run(state, notes, ctx.simulator)

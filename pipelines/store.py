@@ -439,6 +439,12 @@ class FolderLock:
         _HELD.add(fd)
         return cls(fd, path)
 
+    @staticmethod
+    def held_elsewhere(flag: str, folder: Path, holder: str) -> str:
+        """The message for a folder whose lock another process holds (``holder``, from :meth:`take`)."""
+        process = f" (process {holder})" if holder else ""
+        return f"{flag}: {folder} is in use by another doeflow run{process}; wait for it to end, or choose another --out"
+
     def release(self) -> None:
         if self._fd is not None:
             _HELD.discard(self._fd)
