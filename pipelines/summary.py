@@ -54,7 +54,9 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
                      f"{run_counts['simulated']} and took {run_counts['cached']} from the store{failed}")
     lines.append("surrogates (R^2 / Q^2 LOO / hold-out RMSE):")
     for response, kinds in results.surrogates.items():
+        # A saturated fit's R^2 is 1 by construction and its Q^2 does not exist: say why.
         parts = [f"{kind} {_f(d.get('r2'), '.4f')} / {_f(d.get('q2_loo'), '.4f')} / {_f(d.get('rmse_holdout'), '.3g')}"
+                 + (f" (saturated: {d.get('n_terms')} terms on {d.get('n_samples')} runs)" if d.get("saturated") else "")
                  for kind, d in kinds.items()]
         lines.append(f"  {response:<28} " + "   ".join(parts))
         choice = (results.surrogate_choice or {}).get(response) or {}

@@ -824,6 +824,20 @@ def test_point_runs_log_one_child_per_doe_point(workdir):
     assert all("branin" in c.data.metrics for c in points)
 
 
+def test_the_summary_says_when_a_surrogate_is_saturated(workdir, capsys):
+    # Six runs for the six terms of a quadratic in two factors: R^2 = 1 by construction, no Q^2.
+    text = BRANIN_STUDY.replace("n = 40", "n = 6").replace('kinds = ["gp", "quadratic"]\nuse = "gp"',
+                                                           'kinds = ["quadratic"]').replace(
+        "[optimizer.direct]\nmaxiter = 60\nn_starts = 3", "[optimizer.direct]\nenabled = false")
+    assert main(["run", str(write_study(workdir, text)), "--no-report"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.strip().startswith(("branin ", "distance "))]
+    assert len(lines) == 2 and all(line.endswith("(saturated: 6 terms on 6 runs)") for line in lines), lines
+    assert all(" / n/a / " in line for line in lines)
+    text = text.replace("n = 6\ncriterion", "n = 9\ncriterion")
+    assert main(["run", str(write_study(workdir, text)), "--no-report", "--out", "nine"]) == 0
+    assert "saturated" not in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("args, fragment", [
     (["--workers", "0"], "--workers: must be >= 1, got 0"),
     (["--port", "0"], "--port: must be between 1 and 65535, got 0"),
