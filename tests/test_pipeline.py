@@ -438,7 +438,11 @@ def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):
     # Exactly the points where the flaky model fails (x1 > 8 raises, x2 > 13 gives NaN) failed.
     faulty = (design["x1"] > 8) | (design["x2"] > 13)
     assert (faulty == (design["error"] != "")).all()
-    assert any("failed and were skipped" in w for w in results["warnings"])
+    # The warning gives the reason: the error most failed points gave, and that there were others.
+    (warning,) = [w for w in results["warnings"] if "DOE point(s) failed and were skipped" in w]
+    top_error, top_count = failed["error"].value_counts().index[0], int(failed["error"].value_counts().iloc[0])
+    assert warning == (f"{len(failed)} DOE point(s) failed and were skipped ({top_count} of them: {top_error}; "
+                       f"{failed['error'].nunique() - 1} other error(s); each point's error: design.csv, column error)")
 
 
 def test_the_optimisers_simulate_function_stores_the_same_points_and_names_a_failure(workdir):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -84,9 +85,22 @@ class SimulateStage(Stage):
         for name in ctx.study.responses:
             if name not in doe.metrics.columns:
                 raise StudyError(f"the simulator returned no metric {name!r}; it returned {', '.join(names)}")
-        warnings = (f"{doe.n_failed} DOE point(s) failed and were skipped",) if doe.n_failed else ()
+        warnings = [_skipped("DOE", doe, "design.csv")]
         hold = None
         if holdout is not None:
             hold = simulated(holdout.points, "holdout")
             hold = SimulatedDesign(hold.points, hold.metrics.reindex(columns=list(names)), hold.errors)
-        return SimulateOutput(doe, hold, names, warnings)
+            warnings.append(_skipped("hold-out", hold, "holdout.csv"))
+        return SimulateOutput(doe, hold, names, tuple(w for w in warnings if w))
+
+
+def _skipped(label: str, design: SimulatedDesign, table: str) -> str | None:
+    """The warning for a design's failed points (``on_error = "skip"``), with the reason: the
+    error most of them gave, and how many other errors there were."""
+    if not design.n_failed:
+        return None
+    counts = Counter(e for e in design.errors if e is not None)
+    error, n = counts.most_common(1)[0]
+    reason = error if len(counts) == 1 else f"{n} of them: {error}; {len(counts) - 1} other error(s)"
+    return (f"{design.n_failed} {label} point(s) failed and were skipped ({reason}; each point's error: "
+            f"{table}, column error)")
