@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.doe.space import DesignSpace
-from doeflow.errors import ConfigError
+from doeflow.errors import ConfigError, SimulationError
 from doeflow.optimizers.polynomial import Polynomial
 
 __all__ = [
@@ -325,19 +325,20 @@ class Problem:
                 rows.append(sign * grad)
         return np.vstack(rows) if rows else np.zeros((0, self.dim))
 
-    def constraint_scales(self) -> np.ndarray:
+    def constraint_scales(self, skip_failed: bool = False) -> np.ndarray:
         """Typical size of each constraint row, to judge violations and activity relatively.
 
         The larger of ``|bound|`` and the response's magnitude at the centre and the axis
         points of the space (probed once, then cached), so a bound of zero still has a
-        meaningful scale.
+        meaningful scale.  On a simulator a probe point may fail
+        (:class:`~doeflow.errors.SimulationError`, raised); with ``skip_failed`` it is left out.
         """
         if self._scales is None:
             d = self.dim
             probe = np.vstack([np.zeros(d), np.eye(d), -np.eye(d)])
             scales = []
             for c in self.constraints:
-                magnitude = float(np.max(np.abs(c.response.values(probe)))) if c.response is not None else 0.0
+                magnitude = _magnitude(c.response, probe, skip_failed) if c.response is not None else 0.0
                 for _, _, bound in c.parts():
                     scale = max(abs(bound), magnitude)
                     scales.append(scale if scale > 0 else 1.0)
@@ -349,3 +350,20 @@ class Problem:
         problem = Problem(self.space, objective, tuple(self.constraints), name or self.name)
         problem._scales = self._scales
         return problem
+
+
+def _magnitude(response: Response, probe: np.ndarray, skip_failed: bool) -> float:
+    """The largest ``|value|`` of ``response`` at the probe points: in one batch, or, when a
+    simulation in it failed and ``skip_failed``, point by point without the failed ones."""
+    try:
+        return float(np.max(np.abs(response.values(probe))))
+    except SimulationError:
+        if not skip_failed:
+            raise
+    values = []
+    for u in probe:
+        try:
+            values.append(abs(float(response.values(u[None, :])[0])))
+        except SimulationError:
+            continue
+    return max(values, default=0.0)

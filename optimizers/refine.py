@@ -262,19 +262,35 @@ def direct_optimize(
     *,
     method: str = "slsqp",
     maxiter: int = 60,
+    skip_failed_starts: bool = False,
 ) -> OptResult:
     """Optimise the simulator itself from the given starts (natural units).
 
     The problem's responses should be :class:`~optimizers.problem.EvaluatorResponse` of
     ``evaluator``; the result's ``extra`` records how many simulations it cost.
+
+    A simulation that fails (:class:`~doeflow.errors.SimulationError`) ends the search; with
+    ``skip_failed_starts`` it ends only the start it happened in, and the others go on (a
+    simulator that fails in one corner of the box need not cost the route), and a failed
+    point of the constraints' probe (:meth:`Problem.constraint_scales`) is left out of it.
+    The starts that ended so are in ``extra["failed_starts"]`` (their errors); when every
+    start failed, the first one's error is raised.
     """
     if not starts:
         raise ValueError("direct_optimize needs at least one start")
     before = evaluator.n_simulations
     best: OptResult | None = None
     total_nfev = total_nit = 0
+    failed: list[SimulationError] = []
+    problem.constraint_scales(skip_failed=skip_failed_starts)  # probed once here: a failed probe point is no start's
     for start in starts:
-        result = minimize(problem, method, x0=dict(start), n_starts=0, maxiter=maxiter)
+        try:
+            result = minimize(problem, method, x0=dict(start), n_starts=0, maxiter=maxiter)
+        except SimulationError as exc:
+            if not skip_failed_starts:
+                raise
+            failed.append(exc)
+            continue
         total_nfev += result.nfev
         total_nit += result.nit
         better = best is None or (result.success and (not best.success or result.fun < best.fun)) or (
@@ -282,5 +298,9 @@ def direct_optimize(
         )
         if better:
             best = result
+    if best is None:
+        raise failed[0]
     extra = dict(best.extra, n_simulations=evaluator.n_simulations - before, n_starts=len(starts))
+    if failed:
+        extra["failed_starts"] = [str(exc) for exc in failed]
     return OptResult(**{**best.__dict__, "nfev": total_nfev, "nit": total_nit, "extra": extra})

@@ -450,6 +450,36 @@ def test_direct_optimisation_on_the_simulator():
     assert result.kkt_residual < 1e-4
 
 
+def test_a_start_that_hits_a_failing_simulation_ends_alone_when_failures_are_skipped():
+    from doeflow.errors import SimulationError
+
+    # The simulator fails where x < -0.6: the first start lies there, the second reaches the
+    # optimum; so does one of the constraint's probe points, (-1, 0), which is left out.
+    def fragile(points):
+        if (points["x"] < -0.6).any():
+            raise SimulationError("solver diverged")
+        return _toy_simulator(points)
+
+    space = DesignSpace((Factor("x", -1.0, 1.0), Factor("y", -1.0, 1.0)))
+    starts = [{"x": -0.9, "y": 0.0}, {"x": 0.0, "y": 0.0}]
+
+    def problem_of(evaluator):
+        return Problem(space, evaluator.response("f"), (Constraint(evaluator.response("g"), upper=0.0),))
+
+    evaluator = BatchEvaluator(fragile, space)
+    with pytest.raises(SimulationError, match="solver diverged"):  # the default: a failure ends the search
+        direct_optimize(problem_of(evaluator), evaluator, starts)
+    evaluator = BatchEvaluator(fragile, space)
+    result = direct_optimize(problem_of(evaluator), evaluator, starts, skip_failed_starts=True)
+    reference = direct_optimize(problem_of(BatchEvaluator(_toy_simulator, space)),
+                                BatchEvaluator(_toy_simulator, space), starts[1:])
+    assert result.success and result.x == pytest.approx(reference.x, abs=1e-9)
+    assert result.extra["failed_starts"] == ["solver diverged"] and result.extra["n_starts"] == 2
+    evaluator = BatchEvaluator(fragile, space)
+    with pytest.raises(SimulationError):  # every start failed: the first one's error
+        direct_optimize(problem_of(evaluator), evaluator, [starts[0], {"x": -0.8, "y": 0.5}], skip_failed_starts=True)
+
+
 @pytest.mark.parametrize("u0, expected", [(1.0, 3.0 + 2.0), (-1.0, 3.0 - 2.0), (0.3, 3.0 + 0.6)])
 def test_finite_differences_on_the_simulator_keep_the_slope_at_a_bound(u0, expected):
     # f = 3 u0 + u0^2 + u1: the derivative in u0 is 3 + 2 u0, also at the bounds u0 = +/-1,

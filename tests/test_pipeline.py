@@ -439,10 +439,15 @@ def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):
     faulty = (design["x1"] > 8) | (design["x2"] > 13)
     assert (faulty == (design["error"] != "")).all()
     # The warning gives the reason: the error most failed points gave, and that there were others.
+    # The warning gives the reason most failed points share (the point each error names left
+    # out), and that there was one other: the model raises where x1 > 8, else is NaN where x2 > 13.
     (warning,) = [w for w in results["warnings"] if "DOE point(s) failed and were skipped" in w]
-    top_error, top_count = failed["error"].value_counts().index[0], int(failed["error"].value_counts().iloc[0])
-    assert warning == (f"{len(failed)} DOE point(s) failed and were skipped ({top_count} of them: {top_error}; "
-                       f"{failed['error'].nunique() - 1} other error(s); each point's error: design.csv, column error)")
+    raised = int((design["x1"] > 8).sum())
+    nan = int(((design["x2"] > 13) & (design["x1"] <= 8)).sum())
+    top = "RuntimeError: solver diverged" if raised >= nan else "metric 'branin' is nan"
+    assert warning.startswith(f"{len(failed)} DOE point(s) failed and were skipped ({max(raised, nan)} of them: ")
+    assert top in warning and "{" not in warning
+    assert warning.endswith("; 1 other error(s); each point's error: design.csv, column error)")
 
 
 def test_the_optimisers_simulate_function_stores_the_same_points_and_names_a_failure(workdir):

@@ -46,7 +46,7 @@ def _direct(ctx: StageContext, objective, X, Y, ranges, optimum, notes: list[str
         starts.append({k: float(v) for k, v in X.iloc[i].items()})
     try:
         result = direct_optimize(problem, evaluator, starts, method=study.optimizer.method,
-                                 maxiter=study.optimizer.direct.maxiter)
+                                 maxiter=study.optimizer.direct.maxiter, skip_failed_starts=ctx.skipping)
     except (SimulationError, StudyError) as exc:
         if not ctx.skipping:
             raise
@@ -59,6 +59,10 @@ def _direct(ctx: StageContext, objective, X, Y, ranges, optimum, notes: list[str
     gap = improvement(surrogate_fun, metrics[objective.response]) if confirmed and objective.sense == "min" else None
     if not result.success:
         notes.append(f"direct-{objective.name}: {result.message}")
+    failed_starts = result.extra.get("failed_starts") or []
+    if failed_starts:
+        notes.append(f"direct-{objective.name}: {len(failed_starts)} of {len(starts)} start(s) ended at a failed "
+                     f"simulation, the others went on (the first: {failed_starts[0]})")
     optimizer = {
         **result.to_dict(),
         "infeasible": result.status == 2,

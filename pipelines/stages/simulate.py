@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -94,12 +95,21 @@ class SimulateStage(Stage):
         return SimulateOutput(doe, hold, names, tuple(w for w in warnings if w))
 
 
+#: Where an error names its point ("MODEL failed at {params}: ...", "... is nan at {params}"):
+#: left out to tell the errors apart, since the point differs from error to error.
+_AT_POINT = (re.compile(r"^.*? failed at \{[^{}]*\}: "), re.compile(r" at \{[^{}]*\}"))
+
+
+def _reason(error: str) -> str:
+    return _AT_POINT[1].sub("", _AT_POINT[0].sub("", error))
+
+
 def _skipped(label: str, design: SimulatedDesign, table: str) -> str | None:
     """The warning for a design's failed points (``on_error = "skip"``), with the reason: the
-    error most of them gave, and how many other errors there were."""
+    error most of them gave (without the point it names), and how many other errors there were."""
     if not design.n_failed:
         return None
-    counts = Counter(e for e in design.errors if e is not None)
+    counts = Counter(_reason(e) for e in design.errors if e is not None)
     error, n = counts.most_common(1)[0]
     reason = error if len(counts) == 1 else f"{n} of them: {error}; {len(counts) - 1} other error(s)"
     return (f"{design.n_failed} {label} point(s) failed and were skipped ({reason}; each point's error: "
