@@ -36,7 +36,7 @@ def simulate_parser(sub) -> None:
 
 def _cli_simulator(args: argparse.Namespace):
     """The simulator, fixed parameters and notes described by ``simulate``'s flags."""
-    from doeflow.simulators import make_simulator
+    from doeflow.simulators import make_simulator, model_forms
 
     road_sets = assignments(args.road_sets, "--road-set")
     if args.study:
@@ -64,7 +64,7 @@ def _cli_simulator(args: argparse.Namespace):
                              + ", ".join(f"{level:g}" for level in f.levels) + ")")
         return simulator, fixed, notes
     if not args.model:
-        raise ConfigError("simulate: give MODEL (quarter-car, half-car, quarter-car-mechanism, python:pkg.module:function, fmu:FILE) or --study FILE")
+        raise ConfigError(f"simulate: give MODEL ({', '.join(model_forms())}) or --study FILE")
     if args.model.endswith(".toml"):
         raise ConfigError(f"MODEL: {args.model!r} is a study file; give it as --study {args.model}")
     if args.model.startswith("python:"):

@@ -35,6 +35,7 @@ __all__ = [
     "MODELS",
     "BACKENDS",
     "make_simulator",
+    "model_forms",
     "Simulator",
     "SimResult",
     "ParameterSpec",
@@ -64,6 +65,11 @@ __all__ = [
 ]
 
 
+def model_forms() -> list[str]:
+    """Every valid ``model``: the registered models, then each backend's address form (``python:pkg.module:function``)."""
+    return sorted(MODELS) + [f"{name}:{BACKENDS[name].ADDRESS}" for name in BACKENDS]
+
+
 def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
     """Build a simulator by registry name or backend address.
 
@@ -80,7 +86,7 @@ def make_simulator(model: str, field: str = "simulator.model", **settings: Any):
         names = {"model": field, **(settings.pop("names", None) or {})}  # how messages name the model's field
         return BACKENDS[prefix].from_address(address, names=names, **settings)
     if not isinstance(model, str) or model not in MODELS:  # the valid names include the backends' address forms
-        raise unknown_choice(field, model, sorted(MODELS) + [f"{name}:{BACKENDS[name].ADDRESS}" for name in BACKENDS])
+        raise unknown_choice(field, model, model_forms())
     cls = MODELS[model]
     if "fmu" in settings:
         raise ConfigError(f"{(settings.get('names') or {}).get('fmu', 'simulator.fmu')}: applies to fmu: models only")

@@ -90,9 +90,9 @@ def _local_modules(module) -> list[Path]:
             for i in range(1, len(parts) + 1):  # the packages on the way, then the module
                 stem = root.joinpath(*parts[:i])
                 for candidate in (stem.parent / f"{stem.name}.py", stem / "__init__.py"):
-                    if candidate.is_file() and candidate.resolve() not in seen:
-                        seen.add(candidate.resolve())
-                        todo.append((candidate.resolve(), ".".join(parts[:i])))
+                    if candidate.is_file() and (resolved := candidate.resolve()) not in seen:
+                        seen.add(resolved)
+                        todo.append((resolved, ".".join(parts[:i])))
     seen.discard(own_path)
     return sorted(seen)
 

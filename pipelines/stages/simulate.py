@@ -97,11 +97,12 @@ class SimulateStage(Stage):
 
 #: Where an error names its point ("MODEL failed at {params}: ...", "... is nan at {params}"):
 #: left out to tell the errors apart, since the point differs from error to error.
-_AT_POINT = (re.compile(r"^.*? failed at \{[^{}]*\}: "), re.compile(r" at \{[^{}]*\}"))
+_FAILED_AT_POINT = re.compile(r"^.*? failed at \{[^{}]*\}: ")
+_AT_POINT = re.compile(r" at \{[^{}]*\}")
 
 
 def _reason(error: str) -> str:
-    return _AT_POINT[1].sub("", _AT_POINT[0].sub("", error))
+    return _AT_POINT.sub("", _FAILED_AT_POINT.sub("", error))
 
 
 def _skipped(label: str, design: SimulatedDesign, table: str) -> str | None:
