@@ -167,10 +167,13 @@ class SurrogatesConfig:
 
     responses: tuple[str, ...] = setting((), doc="responses to model (default: those the objectives use)")
     kinds: tuple[str, ...] = setting(("quadratic", "gp"), choices=_surrogate_kinds, doc="surrogate kinds to fit")
-    use: str | None = setting(None, doc='the kind the optimisers use (default: the first of kinds); "auto": per '
-                                        "response the kind with the lower hold-out RMSE (else the higher Q^2)")
+    use: str | None = setting(None, doc='the kind the optimisers use (default: the first of kinds, with a warning '
+                                        "where another predicts at least twice as well); \"auto\": per response the "
+                                        "kind with the lower hold-out RMSE (else the higher Q^2)")
     sparse: bool = setting(False, doc="also fit lasso-selected sparse polynomials")
     options_by_kind: Mapping[str, Any] = field(default_factory=dict, metadata={"internal": True})
+    #: Whether the study file named ``use`` (False: it defaulted to the first of ``kinds``).
+    use_given: bool = field(default=True, metadata={"internal": True})
 
     #: ``[surrogates.KIND]`` tables, one per registered kind, go to ``options_by_kind``.
     dynamic_field = "options_by_kind"
@@ -188,6 +191,7 @@ class SurrogatesConfig:
             raise FieldError("kinds", "a kind is listed twice")
         if self.use is None:
             object.__setattr__(self, "use", self.kinds[0])
+            object.__setattr__(self, "use_given", False)
         elif self.use != "auto" and self.use not in self.kinds:
             raise FieldError("use", f"unknown value {self.use!r}; valid: {', '.join(self.kinds)}, auto")
         if not self.options_by_kind:

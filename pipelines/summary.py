@@ -25,6 +25,14 @@ def _certificate_text(cert) -> str:
     return ""
 
 
+def _outside_text(checks) -> str:
+    """The constraints a confirmed optimum satisfies only within the tolerance: the
+    simulator puts it outside the bound, by less than the tolerance of the bound's scale."""
+    outside = [c for c in checks if c.get("satisfied") and c.get("outside")]
+    return "".join(f", {c['constraint']} exceeded by {c['absolute']:.3g} ({100 * c['relative']:.2g} % of its scale, "
+                   f"within the {100 * c['tolerance']:g} % tolerance)" for c in outside)
+
+
 def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path: Path | None,
               resumed_without_work: bool = False, restored: tuple[str, ...] = (),
               run_counts: Mapping[str, int] | None = None) -> str:
@@ -82,6 +90,7 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
                     status += f", confirmation error {100 * err:.2g} % of range"
                     if not (opt.get("refinement") or {}).get("enabled", True):
                         status += " (refinement off)"
+                status += _outside_text(opt.get("constraint_check") or ())
                 status += _certificate_text(opt.get("certificate") or {})
             if name.startswith(("direct-", "adaptive-")) and opt.get("n_simulations") is not None:
                 status += f", {opt['n_simulations']} simulations"

@@ -402,3 +402,78 @@ def test_only_the_kept_start_of_the_hyperparameter_search_is_worth_a_warning():
     assert -gp.gpr_.log_marginal_likelihood_value_ == min(value for value, _, _, _ in starts)
     other = "The optimal value found for dimension 0 of parameter k1__constant_value is close to the bound."
     assert _plain(other) == other
+
+
+BULGE_STUDY = """
+[study]
+name = "bulge"
+
+[simulator]
+model = "python:tests.toy_models:bulge"
+
+[simulator.params]
+bulge = BULGE
+
+[factors]
+x = { low = -1, high = 1 }
+y = { low = -1, high = 1 }
+
+[doe]
+kind = "full-factorial"
+levels = 3
+
+[surrogates]
+responses = ["f", "g"]
+kinds = ["quadratic"]
+
+[objectives.f]
+constraints = [{ response = "g", upper = 0.25 }]
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+@pytest.mark.parametrize("bulge", [0.0, 0.02])
+def test_an_optimum_outside_a_bound_within_the_tolerance_says_by_how_much(workdir, capsys, bulge):
+    # The quadratic of g is x^2 on the DOE, so the optimum is x = 0.5; there the simulator
+    # gives g = 0.25 + bulge * 0.1875, which the 1 % tolerance on g's range (1) accepts.
+    assert main(["run", str(write_study(workdir, BULGE_STUDY.replace("BULGE", str(bulge))))]) == 0
+    summary = capsys.readouterr().out
+    results = json.loads((workdir / "doeflow-out" / "bulge" / "results.json").read_text())
+    optimum = results["designs"]["optimal-f"]
+    assert optimum["params"]["x"] == pytest.approx(0.5, abs=1e-6)
+    (check,) = optimum["optimizer"]["constraint_check"]
+    excess = bulge * (0.25 - 0.0625)
+    assert check["value"] == pytest.approx(0.25 + excess, abs=1e-6) and check["satisfied"]
+    assert check["outside"] is (bulge > 0)
+    html = (workdir / "doeflow-out" / "bulge" / "report.html").read_text()
+    line = f"g <= 0.25 exceeded by {excess:.3g} ({100 * excess:.2g} % of its scale, within the 1 % tolerance)"
+    if bulge:
+        assert line in summary and "within the 1 % tolerance</td>" in html
+        assert f"{excess:.3g} ({100 * excess:.2g} % of 1)" in html
+    else:
+        assert "exceeded by" not in summary and "within the 1 % tolerance" not in html
+
+
+@pytest.mark.parametrize("use", [None, "quadratic", "auto"])
+def test_the_default_kind_is_questioned_where_another_predicts_clearly_better(workdir, use):
+    from tests.conftest import BRANIN_STUDY
+
+    # Branin is a quartic in x2 with a cosine in x1: on 40 runs a quadratic misses it, a GP
+    # does not. Only the kind the study did not choose (the first of kinds) gets a warning.
+    text = BRANIN_STUDY.replace('kinds = ["gp", "quadratic"]\nuse = "gp"', 'kinds = ["quadratic", "gp"]'
+                                + (f'\nuse = "{use}"' if use else "")).replace(
+        "[optimizer.direct]", "[optimizer.direct]\nenabled = false")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
+    hints = [w for w in results["warnings"] if "the first of [surrogates] kinds" in w]
+    q2 = {kind: d["q2_loo"] for kind, d in results["surrogates"]["branin"].items()}
+    rmse = {kind: d["rmse_holdout"] for kind, d in results["surrogates"]["branin"].items()}
+    assert q2["gp"] > 0.99 > q2["quadratic"] and rmse["gp"] < 0.5 * rmse["quadratic"]
+    if use is None:
+        (hint,) = hints
+        assert f"branin: gp's hold-out RMSE {rmse['gp']:.3g} against {rmse['quadratic']:.3g}" in hint
+        assert 'use = "auto"' in hint
+    else:
+        assert hints == []

@@ -24,6 +24,21 @@ def quadratic(params):
     return {"f": (x - 1.0) ** 2 + 2.0 * (y + 2.0) ** 2 + 0.5 * x * y, "g": x + y}
 
 
+def bulge(params):
+    """``f = -x + 0.1 y^2`` and ``g = x^2 + bulge (x^2 - x^4)``.
+
+    The bulge vanishes on the levels -1, 0 and 1 of x, so a quadratic fitted to g on a
+    3-level factorial is exactly x^2: the surrogate optimum of ``min f, g <= 0.25`` is
+    x = 0.5, where the simulated g lies above the bound by ``bulge * (0.25 - 0.0625)``.
+    """
+    x, y = params["x"], params["y"]
+    return {"f": -x + 0.1 * y**2, "g": x**2 + params["bulge"] * (x**2 - x**4)}
+
+
+bulge.PARAMETERS = {"x": 0.0, "y": 0.0, "bulge": 0.0}
+bulge.METRICS = ("f", "g")
+
+
 def flaky(params):
     """Fails for x1 > 8 (an exception) and returns NaN for x2 > 13."""
     if params["x1"] > 8:

@@ -17,7 +17,7 @@ from doeflow.optimizers import lasso_select
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.surrogates import SURROGATES
 
-__all__ = ["FitOutput", "FitStage", "fit_surrogate", "merge_surrogate_warnings"]
+__all__ = ["FitOutput", "FitStage", "default_kind_hint", "fit_surrogate", "merge_surrogate_warnings"]
 
 #: Fits on at most this many rows run with one BLAS thread.
 _ONE_THREAD_ROWS = 1000
@@ -78,6 +78,47 @@ def choose_kind(use: str, diagnostics: Mapping[str, Mapping[str, Any]]) -> dict[
         first = next(iter(diagnostics))
         return {"kind": first, "by": "first of surrogates.kinds (no hold-out and no Q^2 to compare)", "scores": {}}
     return {"kind": max(usable, key=usable.get), "by": "highest leave-one-out Q^2", "scores": q2}
+
+
+#: Another fitted kind predicts clearly better than the one the optimisers use when its
+#: prediction error is at most this fraction of the used kind's.
+_CLEARLY_BETTER = 0.5
+
+
+def _prediction_errors(by_kind: Mapping[str, Mapping[str, Any]]) -> tuple[dict[str, float], str]:
+    """Each kind's prediction error for one response: the hold-out RMSE where every kind has
+    one, else the leave-one-out RMSE (from PRESS, on the same points for every kind)."""
+    holdout = {k: d.get("rmse_holdout") for k, d in by_kind.items()}
+    if all(v is not None and np.isfinite(v) for v in holdout.values()):
+        return holdout, "hold-out RMSE"
+    loo = {k: float(np.sqrt(d["press"] / d["n_samples"])) for k, d in by_kind.items()
+           if d.get("press") is not None and np.isfinite(d["press"]) and d.get("n_samples")}
+    return loo, "leave-one-out RMSE"
+
+
+def default_kind_hint(surrogates, diagnostics: Mapping[str, Mapping[str, Mapping[str, Any]]],
+                      scales: Mapping[str, float]) -> str | None:
+    """A warning when the kind the optimisers use by default (the first of ``kinds``, the
+    study file naming none) predicts a response clearly worse than another fitted kind.
+
+    A kind the study names is its choice and gets no warning; nor do errors below 0.1 % of
+    the response's range, where both kinds are as good as the optimisers can use.
+    """
+    if surrogates.use_given or len(surrogates.kinds) < 2:
+        return None
+    used, worse = surrogates.use, []
+    for response, by_kind in diagnostics.items():
+        errors, label = _prediction_errors(by_kind)
+        others = {k: v for k, v in errors.items() if k != used}
+        if used not in errors or not others:
+            continue
+        best = min(others, key=others.get)
+        if errors[best] <= _CLEARLY_BETTER * errors[used] and errors[used] > 1e-3 * scales.get(response, 0.0):
+            worse.append(f"{response}: {best}'s {label} {errors[best]:.3g} against {errors[used]:.3g}")
+    if not worse:
+        return None
+    return (f"the optimisers use {used}, the first of [surrogates] kinds, where another kind predicts clearly "
+            f"better ({'; '.join(worse)}); [surrogates] use = \"auto\" takes the better kind for each response")
 
 
 def _training_subset(model, n: int) -> np.ndarray | None:
@@ -237,4 +278,7 @@ class FitStage(Stage):
         ranges = {r: (float(Y[r].min()), float(Y[r].max())) for r in study.responses}
         every = Y if Yh is None else pd.concat([Y, Yh], ignore_index=True)
         scales = {r: float(np.nanmax(every[r]) - np.nanmin(every[r])) for r in study.responses}
+        hint = default_kind_hint(study.surrogates, diagnostics, scales)
+        if hint:
+            notes.append(hint)
         return FitOutput(models, diagnostics, sparse, ranges, tuple(notes), scales=scales, choice=choice)

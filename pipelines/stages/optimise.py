@@ -11,6 +11,7 @@ import pandas as pd
 from doeflow.errors import SimulationError, StudyError
 from doeflow.optimizers import OptResult, certify, refine
 from doeflow.optimizers.refine import error_scale
+from doeflow.optimizers.sqp import FEAS_TOL
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.pipelines.stages.fit import fit_surrogate
 from doeflow.results import DesignResult
@@ -54,6 +55,8 @@ def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float],
 
     A violation is measured on the larger of the response's range and the bound's size
     (a bound of zero is normal); a bound is satisfied within ``tolerance`` of that scale.
+    ``outside`` marks a value beyond the bound by more than the optimisers' feasibility
+    tolerance (``FEAS_TOL`` of the scale: less is round-off), satisfied or not.
     """
     out = []
     for c in objective.constraints:
@@ -69,6 +72,7 @@ def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float],
                 "constraint": f"{c.response} {'>=' if side == 'lower' else '<='} {bound:.6g}",
                 "value": value, "bound": bound, "satisfied": violation / scale <= tolerance,
                 "absolute": violation, "scale": scale, "relative": violation / scale, "tolerance": tolerance,
+                "outside": violation / scale > FEAS_TOL,
             })
     return out
 
