@@ -77,10 +77,15 @@ class Factor:
         return 0.5 * (self.high - self.low)
 
     def to_coded(self, x):
-        return (np.asarray(x, dtype=float) - self.center) / self.half_range
+        x = np.asarray(x, dtype=float)
+        # The bounds code to -1 and 1 exactly ((0.05 - 0.175) / 0.125 is -0.9999999999999999).
+        return np.where(x == self.low, -1.0, np.where(x == self.high, 1.0, (x - self.center) / self.half_range))[()]
 
     def to_natural(self, u):
-        x = self.center + self.half_range * np.asarray(u, dtype=float)
+        u = np.asarray(u, dtype=float)
+        # The bounds are the study file's numbers, not centre -/+ half range (0.175 - 0.125
+        # is 0.04999999999999999): a design's runs at the bounds carry them exactly.
+        x = np.where(u == -1.0, self.low, np.where(u == 1.0, self.high, self.center + self.half_range * u))[()]
         if self.levels is not None:
             levels = np.asarray(self.levels)
             x = levels[np.argmin(np.abs(np.subtract.outer(x, levels)), axis=-1)]
@@ -159,7 +164,10 @@ class DesignSpace:
 
     def to_coded(self, X) -> np.ndarray:
         """Natural units (array, DataFrame or mapping by name) -> coded array ``(n, dim)``."""
-        return (self._matrix(X) - self.centers) / self.half_ranges
+        X = self._matrix(X)
+        coded = (X - self.centers) / self.half_ranges
+        # The bounds code to -1 and 1 exactly, as in Factor.to_coded.
+        return np.where(X == self.lows, -1.0, np.where(X == self.highs, 1.0, coded))
 
     def _coded(self, U: Sequence | np.ndarray) -> np.ndarray:
         U = np.asarray(U, dtype=float)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 from doeflow.results import StudyResults
 
@@ -31,6 +31,17 @@ def _outside_text(checks) -> str:
     outside = [c for c in checks if c.get("satisfied") and c.get("outside")]
     return "".join(f", {c['constraint']} exceeded by {c['absolute']:.3g} ({100 * c['relative']:.2g} % of its scale, "
                    f"within the {100 * c['tolerance']:g} % tolerance)" for c in outside)
+
+
+def _undefined_q2(diagnostics: Mapping[str, Any]) -> str:
+    """Why a polynomial has no Q^2: it is saturated (R^2 is 1 by construction), or runs of
+    leverage 1 leave a term unestimable when they are left out."""
+    if diagnostics.get("saturated"):
+        return f" (saturated: {diagnostics.get('n_terms')} terms on {diagnostics.get('n_samples')} runs)"
+    runs = diagnostics.get("leverage_one_runs") or ()
+    if runs:
+        return f" (no Q^2: run{'s' if len(runs) > 1 else ''} {', '.join(str(i + 1) for i in runs)} of leverage 1)"
+    return ""
 
 
 def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path: Path | None,
@@ -62,10 +73,8 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
                      f"{run_counts['simulated']} and took {run_counts['cached']} from the store{failed}")
     lines.append("surrogates (R^2 / Q^2 LOO / hold-out RMSE):")
     for response, kinds in results.surrogates.items():
-        # A saturated fit's R^2 is 1 by construction and its Q^2 does not exist: say why.
         parts = [f"{kind} {_f(d.get('r2'), '.4f')} / {_f(d.get('q2_loo'), '.4f')} / {_f(d.get('rmse_holdout'), '.3g')}"
-                 + (f" (saturated: {d.get('n_terms')} terms on {d.get('n_samples')} runs)" if d.get("saturated") else "")
-                 for kind, d in kinds.items()]
+                 + _undefined_q2(d) for kind, d in kinds.items()]
         lines.append(f"  {response:<28} " + "   ".join(parts))
         choice = (results.surrogate_choice or {}).get(response) or {}
         if choice.get("scores"):

@@ -49,6 +49,9 @@ class SurrogateDiagnostics:
     residual_dof: int | None = None
     adj_r2: float | None = None
     saturated: bool = False
+    #: Runs (0-based) the polynomial passes through whatever their value (leverage 1): with
+    #: any, leave-one-out is undefined.
+    leverage_one_runs: tuple[int, ...] = ()
     coefficients: tuple[CoefficientRow, ...] = ()
     notes: tuple[str, ...] = field(default_factory=tuple)
     anova: tuple[dict, ...] | None = None  # polynomial surrogates (see doeflow.surrogates.anova)
@@ -113,6 +116,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
     hat = qr_fit(design).leverage
     notes = []
     saturated = dof <= 0
+    leverage_one_runs: tuple[int, ...] = ()
     if saturated:
         press, q2, adj = float("nan"), float("nan"), None
         notes.append(
@@ -122,9 +126,13 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         rows: tuple[CoefficientRow, ...] = ()
     else:
         leverage_one = hat >= 1 - 1e-10
-        if leverage_one.any():
+        leverage_one_runs = tuple(int(i) for i in np.flatnonzero(leverage_one))
+        if leverage_one_runs:
             press, q2 = float("inf"), float("-inf")
-            notes.append(f"{int(leverage_one.sum())} runs have leverage 1: leaving one out loses a term")
+            runs = ", ".join(str(i + 1) for i in leverage_one_runs)
+            notes.append(f"run(s) {runs} have leverage 1 (the fit passes through them whatever their values, as "
+                         "through a lone centre run of a Box-Behnken design): leaving one out loses a term, so "
+                         "PRESS and Q^2 are undefined")
         else:
             press = float(np.sum((residuals / (1 - hat)) ** 2))
             q2 = 1.0 - press / total if total > 0 else float("nan")
@@ -157,6 +165,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         residual_dof=dof,
         adj_r2=adj,
         saturated=saturated,
+        leverage_one_runs=leverage_one_runs,
         coefficients=rows,
         notes=tuple(notes),
         anova=table,

@@ -222,6 +222,21 @@ def test_generator_input_errors(kind, options, fragment):
     assert fragment in str(info.value)
 
 
+@pytest.mark.parametrize("kind", sorted(k for k in GENERATORS if not GENERATORS[k].seeded))
+def test_runs_at_the_bounds_carry_the_bounds_exactly(kind):
+    # 0.05 and 0.3 are not centre -/+ half range in floating point (0.175 - 0.125 != 0.05).
+    cls = GENERATORS[kind]
+    options = dict(GENERATOR_OPTIONS.get(kind, {}))
+    if issubclass(cls, OrthogonalArrayGenerator):
+        options["model"] = PolynomialModel("linear", 3)
+    space = DesignSpace(tuple(Factor(f"x{i}", 0.05, 0.3) for i in range(3)))
+    design = make_design(space, kind, **options)
+    points = design.points.to_numpy()
+    at_low, at_high = design.coded == -1.0, design.coded == 1.0
+    assert at_low.any() and at_high.any()
+    assert np.all(points[at_low] == 0.05) and np.all(points[at_high] == 0.3)
+
+
 # ------------------------------------------------------------------ spaces
 
 

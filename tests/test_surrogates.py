@@ -476,3 +476,27 @@ def test_gp_warm_start_begins_at_the_previous_optimum(kernel):
             # New data of another width starts cold instead of failing.
             assert warm.set_params(warm_start=True).fit(X[:, :1], y).n_features_in_ == 1
     assert worse_cold >= 1
+
+
+@pytest.mark.parametrize("center", [1, 2])
+def test_runs_of_leverage_one_are_named_and_leave_q2_undefined(center):
+    # A Box-Behnken design's lone centre run is the only one that fixes the intercept apart
+    # from the squares: the full quadratic passes through it (leverage 1). A second centre run
+    # shares that. The hat matrix comes from NumPy's least squares, not the surrogate.
+    space = DesignSpace.from_bounds({"a": (0, 1), "b": (-2, 2), "c": (10, 20)})
+    design = make_design(space, "box-behnken", center=center)
+    X = design.points
+    y = np.exp(X["a"]) + X["b"] ** 3 + np.sin(X["c"])
+    U = design.coded
+    columns = [np.ones(len(U))] + [U[:, i] for i in range(3)] + [U[:, i] ** 2 for i in range(3)] + [
+        U[:, i] * U[:, j] for i in range(3) for j in range(i + 1, 3)]
+    M = np.column_stack(columns)
+    hat = np.diag(M @ np.linalg.pinv(M))
+    expected = tuple(int(i) for i in np.flatnonzero(hat > 1 - 1e-9))
+    diagnostics = QuadraticSurrogate().fit(X, y).diagnose(X, y)
+    assert diagnostics.leverage_one_runs == expected
+    if center == 1:
+        assert expected == (len(X) - 1,) and not np.isfinite(diagnostics.q2_loo)
+        assert f"run(s) {len(X)} have leverage 1" in " ".join(diagnostics.notes)
+    else:
+        assert expected == () and np.isfinite(diagnostics.q2_loo)

@@ -477,3 +477,19 @@ def test_the_default_kind_is_questioned_where_another_predicts_clearly_better(wo
         assert 'use = "auto"' in hint
     else:
         assert hints == []
+
+
+@pytest.mark.parametrize("center", [1, 3])
+def test_the_summary_says_why_a_quadratic_has_no_q2(workdir, capsys, center):
+    # Box-Behnken in three factors: 12 edge runs and the centre runs; a lone centre run
+    # (the 13th) has leverage 1 for the quadratic, so leave-one-out is undefined.
+    text = BULGE_STUDY.replace("[simulator.params]\nbulge = BULGE\n", "").replace(
+        "y = { low = -1, high = 1 }", "y = { low = -1, high = 1 }\nbulge = { low = 0, high = 0.02 }").replace(
+        'kind = "full-factorial"\nlevels = 3', f'kind = "box-behnken"\ncenter = {center}')
+    assert main(["run", str(write_study(workdir, text)), "--no-report"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.strip().startswith(("f ", "g "))]
+    assert len(lines) == 2
+    if center == 1:
+        assert all(line.endswith(" / n/a / n/a (no Q^2: run 13 of leverage 1)") for line in lines), lines
+    else:  # f and g are quadratics in x and y: Q^2 is 1
+        assert all(line.endswith("quadratic 1.0000 / 1.0000 / n/a") for line in lines), lines
