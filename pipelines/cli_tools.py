@@ -162,9 +162,13 @@ def doe_parser(sub) -> None:
     p = sub.add_parser(
         "doe",
         help="generate a design of experiments as CSV",
-        description="Generate a design. KIND: L27 (or another orthogonal array), lhs, full-factorial, ccd, box-behnken.",
+        description="Generate a design. KIND: L27 (or another orthogonal array), lhs, full-factorial, ccd, box-behnken; "
+                    "or --study STUDY.toml: the design that study runs.",
     )
-    p.add_argument("kind", metavar="KIND")
+    p.add_argument("kind", metavar="KIND", nargs="?")
+    p.add_argument("--study", metavar="STUDY.toml", help="the design a study file runs: its [doe] (the factors, "
+                   "kind and options come from the file)")
+    p.add_argument("--holdout", action="store_true", help="with --study: its [holdout] design instead")
     p.add_argument("--factor", action="append", default=[], metavar="NAME=LOW:HIGH", help="a design variable (repeat)")
     p.add_argument("--n", type=int, help="number of points (sampling kinds: lhs)")
     p.add_argument("--seed", type=int, help="random seed (lhs)")
@@ -216,6 +220,15 @@ def cmd_doe(args: argparse.Namespace) -> int:
     from doeflow.doe.models import FORMS
     from doeflow.validation import FieldError
 
+    if args.study is not None:
+        return _study_design(args)
+    if args.holdout:
+        raise ConfigError("--holdout: applies only with --study")
+    if args.kind is None:
+        raise ConfigError("KIND: give a design kind (L27 or another orthogonal array, lhs, full-factorial, ccd, "
+                          "box-behnken) or --study STUDY.toml")
+    if args.kind.endswith(".toml"):
+        raise ConfigError(f"KIND: {args.kind} is a study file; give it as --study {args.kind}")
     if not args.factor:
         raise ConfigError("--factor: give at least one NAME=LOW:HIGH")
     try:
@@ -254,20 +267,50 @@ def cmd_doe(args: argparse.Namespace) -> int:
             features = tuple(space.names.index(n) for n in names)
         options["model"] = PolynomialModel(form, space.dim, features)
     design = make_design(space, args.kind, n=args.n, seed=args.seed, field="--", **options)
-    table = (
-        __import__("pandas").DataFrame(design.coded, columns=list(space.names)) if args.coded else design.points
-    )
-    summary = design.diagnostics(options.get("model"))
-    info = f"# {args.kind}: {design.n_runs} runs"
+    return _write_design(design, options.get("model"), args.coded, args.out)
+
+
+#: The generator flags of ``doeflow doe``, which a study file's design takes from the file.
+_GENERATOR_FLAGS = ("factor", "n", "seed", "criterion", "iterations", "levels", "variant", "center", "replicates",
+                    "model", "interaction_features", "columns")
+
+
+def _study_design(args: argparse.Namespace) -> int:
+    """``doeflow doe --study STUDY.toml``: the DOE (or hold-out) the study runs, as the run builds it."""
+    from doeflow.pipelines.config import load_study
+    from doeflow.pipelines.stages.design import plan_designs
+
+    if args.kind is not None:
+        raise ConfigError(f"KIND: give a design kind or --study, not both (got {args.kind!r} and --study)")
+    for name in _GENERATOR_FLAGS:
+        if getattr(args, name) not in (None, []):
+            flag = "--" + name.replace("_", "-")
+            raise ConfigError(f"{flag}: does not apply with --study (the study file gives its design)")
+    study = load_study(args.study)
+    design, holdout = plan_designs(study)
+    if args.holdout:
+        if holdout is None:
+            raise ConfigError(f"--holdout: {args.study} has no hold-out design ([holdout] missing or enabled = false)")
+        design = holdout
+    model = study.surrogate_model() if study.polynomial_surrogate_kinds() and not args.holdout else None
+    return _write_design(design, model, args.coded, args.out)
+
+
+def _write_design(design, model, coded: bool, out: str | None) -> int:
+    """The design as CSV on stdout or in ``out`` (never half-written), its diagnostics on stderr."""
+    space = design.space
+    table = __import__("pandas").DataFrame(design.coded, columns=list(space.names)) if coded else design.points
+    summary = design.diagnostics(model)
+    info = f"# {design.kind}: {design.n_runs} runs"
     if design.columns:
         info += f", columns {', '.join(map(str, design.columns))}"
     if summary.d_efficiency is not None:
         info += f", D-efficiency {summary.d_efficiency:.4f} for the {summary.model} model ({summary.n_terms} terms)"
     info += f", max |correlation| {summary.max_abs_correlation:.3g}, min distance {summary.min_distance:.3g} (coded)"
-    if args.out:
+    if out:
         from pathlib import Path
 
-        out = Path(args.out)
+        out = Path(out)
         tmp = out.with_name(out.name + ".tmp")
         try:
             table.to_csv(tmp, index=False)

@@ -9,7 +9,10 @@ import pandas as pd
 import pytest
 
 from doeflow.pipelines.cli import main
+from tests.conftest import ROOT
 from tests.test_cli_simulate import run_cli
+
+FLAGSHIP = str(ROOT / "studies" / "quarter_car_inerter.toml")
 
 FACTORS = ["--factor", "k=18000:30000", "--factor", "c=600:1800", "--factor", "b=5:35", "--factor", "kt=50000:90000"]
 
@@ -39,6 +42,27 @@ def test_lhs_coded_on_stdout(capsys):
     assert main(["doe", "lhs", "--factor", "x=0:1", "--factor", "y=-5:5", "--n", "8", "--seed", "3", "--coded"]) == 0
     again = pd.read_csv(io.StringIO(capsys.readouterr().out))
     pd.testing.assert_frame_equal(table, again)
+
+
+def test_a_study_files_design_is_the_one_its_run_uses(capsys):
+    # The flagship's DOE: L27 columns 1, 2, 5, 9 at the three levels of Table 6-1.
+    assert main(["doe", "--study", FLAGSHIP]) == 0
+    captured = capsys.readouterr()
+    table = pd.read_csv(io.StringIO(captured.out))
+    assert list(table.columns) == ["k", "c", "b", "kt"] and len(table) == 27
+    assert "# L27: 27 runs, columns 1, 2, 5, 9" in captured.err
+    levels = {"k": [18000, 24000, 30000], "c": [600, 1200, 1800], "b": [5, 20, 35], "kt": [50000, 70000, 90000]}
+    for name, values in levels.items():
+        assert sorted(table[name].unique()) == values
+    for a in levels:  # strength two: every pair of levels of every pair of factors, three times
+        for b in levels:
+            if a < b:
+                assert table.groupby([a, b]).size().tolist() == [3] * 9
+    # Its hold-out: the maximin LHS of 20 points from study.seed + 1, as doeflow doe builds it.
+    assert main(["doe", "--study", FLAGSHIP, "--holdout"]) == 0
+    holdout = pd.read_csv(io.StringIO(capsys.readouterr().out))
+    assert main(["doe", "lhs", *FACTORS, "--n", "20", "--seed", "2", "--criterion", "maximin"]) == 0
+    pd.testing.assert_frame_equal(holdout, pd.read_csv(io.StringIO(capsys.readouterr().out)))
 
 
 def test_full_factorial_and_ccd(capsys):
@@ -71,6 +95,14 @@ def test_full_factorial_and_ccd(capsys):
         (["doe", "full-factorial", "--factor", "k=0:1", "--levels", "x"], "--levels: expected integers"),
         (["doe", "ccd", "--factor", "k=0:1"], "--factor: ccd needs at least 2 factors, got 1"),
         (["doe", "box-behnken", "--factor", "k=0:1", "--factor", "c=0:1"], "--factor: box-behnken needs at least 3 factors"),
+        (["doe"], "KIND: give a design kind (L27 or another orthogonal array, lhs, full-factorial, ccd, box-behnken) "
+                  "or --study STUDY.toml"),
+        (["doe", FLAGSHIP], f"KIND: {FLAGSHIP} is a study file; give it as --study {FLAGSHIP}"),
+        (["doe", "lhs", "--study", FLAGSHIP], "KIND: give a design kind or --study, not both"),
+        (["doe", "--study", FLAGSHIP, "--n", "5"], "--n: does not apply with --study"),
+        (["doe", "--study", FLAGSHIP, "--factor", "k=0:1"], "--factor: does not apply with --study"),
+        (["doe", "lhs", "--factor", "k=0:1", "--n", "4", "--holdout"], "--holdout: applies only with --study"),
+        (["doe", "--study", str(ROOT / "studies" / "quarter_car_adaptive.toml"), "--holdout"], "has no hold-out design"),
     ],
 )
 def test_flag_errors_exit_2(args, fragment):
