@@ -49,6 +49,9 @@ class DesignDiagnostics:
     n_terms: int | None = None
     rank: int | None = None
     d_efficiency: float | None = None
+    #: Runs (0-based) of leverage 1 for the model: its fit passes through them whatever
+    #: their values, and leave-one-out (PRESS, Q^2) is undefined.
+    leverage_one_runs: tuple[int, ...] | None = None
 
     @property
     def estimable(self) -> bool | None:
@@ -72,5 +75,8 @@ def diagnose_design(U: np.ndarray, model: PolynomialModel | None = None) -> Desi
     min_dist = float(np.min(pdist(U))) if n > 1 else float("nan")
     if model is None:
         return DesignDiagnostics(n, d, max_corr, min_dist)
-    rank, d_eff = d_efficiency(U, model)
-    return DesignDiagnostics(n, d, max_corr, min_dist, model.form, model.n_terms, rank, d_eff)
+    X = model.matrix(U)
+    rank, d_eff = rank_and_d_efficiency(X)
+    leverage = np.einsum("ij,ji->i", X, np.linalg.pinv(X))  # the hat matrix's diagonal
+    leverage_one = tuple(int(i) for i in np.flatnonzero(leverage >= 1 - 1e-9)) if n > rank else None
+    return DesignDiagnostics(n, d, max_corr, min_dist, model.form, model.n_terms, int(rank), float(d_eff), leverage_one)

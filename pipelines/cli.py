@@ -134,6 +134,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"{args.study}: valid; {design.n_runs} {study.doe.kind} runs{cols}"
           + (f" + {holdout.n_runs} hold-out" if holdout is not None else "")
           + f", {len(study.objectives)} objective(s), responses: {', '.join(study.responses)}")
+    if study.polynomial_surrogate_kinds():
+        model = study.surrogate_model()
+        runs = design.diagnostics(model).leverage_one_runs
+        if runs:
+            check = ("the hold-out design measures its prediction error" if holdout is not None
+                     else "a [holdout] design would measure its prediction error")
+            print(f"note: run(s) {', '.join(str(i + 1) for i in runs)} of the DOE have leverage 1 for the "
+                  f"{model.description(study.space.names)}: its fit passes through them, so its leave-one-out "
+                  f"Q^2 will be undefined; {check}")
     return 0
 
 

@@ -306,6 +306,9 @@ def _write_design(design, model, coded: bool, out: str | None) -> int:
         info += f", columns {', '.join(map(str, design.columns))}"
     if summary.d_efficiency is not None:
         info += f", D-efficiency {summary.d_efficiency:.4f} for the {summary.model} model ({summary.n_terms} terms)"
+        if summary.leverage_one_runs:
+            info += (f", run(s) {', '.join(str(i + 1) for i in summary.leverage_one_runs)} of leverage 1 "
+                     "(no leave-one-out Q^2)")
     info += f", max |correlation| {summary.max_abs_correlation:.3g}, min distance {summary.min_distance:.3g} (coded)"
     if out:
         from pathlib import Path

@@ -110,3 +110,22 @@ def test_flag_errors_exit_2(args, fragment):
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert fragment in result.stderr, result.stderr
     assert result.stdout == ""
+
+
+def test_runs_of_leverage_one_are_named_before_anything_is_simulated(capsys):
+    # The full quadratic on L27: its D-optimal columns leave one run that the fit passes
+    # through (leverage 1, from NumPy's pseudo-inverse here), so Q^2 cannot exist.
+    study = str(ROOT / "studies" / "quarter_car_random_road.toml")
+    assert main(["doe", "--study", study, "--coded"]) == 0
+    captured = capsys.readouterr()
+    U = pd.read_csv(io.StringIO(captured.out)).to_numpy()
+    M = np.column_stack([np.ones(len(U))] + [U[:, i] for i in range(4)] + [U[:, i] ** 2 for i in range(4)]
+                        + [U[:, i] * U[:, j] for i in range(4) for j in range(i + 1, 4)])
+    hat = np.diag(M @ np.linalg.pinv(M))
+    (run,) = np.flatnonzero(hat > 1 - 1e-9) + 1
+    assert f"run(s) {run} of leverage 1 (no leave-one-out Q^2)" in captured.err
+    assert main(["validate", study]) == 0
+    assert (f"note: run(s) {run} of the DOE have leverage 1 for the quadratic (15 terms): its fit passes through "
+            "them, so its leave-one-out Q^2 will be undefined; the hold-out design measures") in capsys.readouterr().out
+    assert main(["validate", FLAGSHIP]) == 0  # the interaction form on the same array: no such run
+    assert "leverage" not in capsys.readouterr().out

@@ -486,9 +486,13 @@ def test_the_summary_says_why_a_quadratic_has_no_q2(workdir, capsys, center):
     text = BULGE_STUDY.replace("[simulator.params]\nbulge = BULGE\n", "").replace(
         "y = { low = -1, high = 1 }", "y = { low = -1, high = 1 }\nbulge = { low = 0, high = 0.02 }").replace(
         'kind = "full-factorial"\nlevels = 3', f'kind = "box-behnken"\ncenter = {center}')
-    assert main(["run", str(write_study(workdir, text)), "--no-report"]) == 0
+    assert main(["run", str(write_study(workdir, text))]) == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.strip().startswith(("f ", "g "))]
     assert len(lines) == 2
+    results = json.loads((workdir / "doeflow-out" / "bulge" / "results.json").read_text())
+    html = (workdir / "doeflow-out" / "bulge" / "report.html").read_text()
+    assert results["doe"]["diagnostics"]["leverage_one_runs"] == ([12] if center == 1 else [])
+    assert ("Run(s) 13 have leverage 1 for that model" in html) is (center == 1)
     if center == 1:
         assert all(line.endswith(" / n/a / n/a (no Q^2: run 13 of leverage 1)") for line in lines), lines
     else:  # f and g are quadratics in x and y: Q^2 is 1
