@@ -251,11 +251,15 @@ def parity(surrogates: Mapping[str, Mapping[str, Any]], units: Mapping[str, str]
             ax = axes[i, j]
             d = surrogates[r].get(kind) or {}
             values = []
-            for key, marker, label in (("fitted", "o", "DOE (fitted)"), ("holdout", "^", "hold-out")):
+            # Fitted values show R^2 (an interpolating GP's lie on the line by construction);
+            # leave-one-out predictions show Q^2, the error at a run the fit did not see.
+            for key, marker, label, colour in (("fitted", "o", "DOE (fitted)", "#0072B2"),
+                                               ("leave_one_out", "x", "DOE (leave-one-out)", "#009E73"),
+                                               ("holdout", "^", "hold-out", "#D55E00")):
                 data = d.get(key)
                 if data:
                     ax.scatter(data["simulated"], data["predicted"], s=14, marker=marker, label=label, alpha=0.8,
-                               color="#0072B2" if key == "fitted" else "#D55E00")
+                               color=colour)
                     values += list(data["simulated"]) + list(data["predicted"])
             if values:
                 lo, hi = min(values), max(values)

@@ -56,9 +56,14 @@ class SurrogateDiagnostics:
     notes: tuple[str, ...] = field(default_factory=tuple)
     anova: tuple[dict, ...] | None = None  # polynomial surrogates (see doeflow.surrogates.anova)
     anova_type: str | None = None
+    #: Leave-one-out residuals ``y_i - prediction without run i`` in training order (what
+    #: PRESS sums the squares of); empty where leave-one-out is undefined. Not in
+    #: :meth:`to_dict`: the pipeline records them as predictions beside the fitted ones.
+    loo_residuals: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         data = asdict(self)
+        data.pop("loo_residuals")
         data["coefficients"] = [asdict(row) for row in self.coefficients]
         data["notes"] = list(self.notes)
         if self.anova is None:
@@ -117,6 +122,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
     notes = []
     saturated = dof <= 0
     leverage_one_runs: tuple[int, ...] = ()
+    loo = np.empty(0)
     if saturated:
         press, q2, adj = float("nan"), float("nan"), None
         notes.append(
@@ -134,7 +140,8 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
                          "through a lone centre run of a Box-Behnken design): leaving one out loses a term, so "
                          "PRESS and Q^2 are undefined")
         else:
-            press = float(np.sum((residuals / (1 - hat)) ** 2))
+            loo = residuals / (1 - hat)
+            press = float(np.sum(loo**2))
             q2 = 1.0 - press / total if total > 0 else float("nan")
         adj = 1.0 - (1.0 - r2) * (n - 1) / dof if np.isfinite(r2) and n > 1 else None
         sigma2 = float(residuals @ residuals) / dof
@@ -166,6 +173,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         adj_r2=adj,
         saturated=saturated,
         leverage_one_runs=leverage_one_runs,
+        loo_residuals=tuple(float(v) for v in loo),
         coefficients=rows,
         notes=tuple(notes),
         anova=table,

@@ -465,12 +465,14 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
 
     def diagnose(self, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
         stats = fit_statistics(self, X, y, X_holdout, y_holdout)
-        press = float(np.sum(self.loo_residuals() ** 2))
+        loo = self.loo_residuals()
+        press = float(np.sum(loo**2))
         total = stats["total"]
         q2 = 1.0 - press / total if total > 0 else float("nan")
         notes = ("leave-one-out at the fitted hyperparameters (not refitted per point)",)
         return SurrogateDiagnostics(self.name, stats["n"], stats["r2"], press, q2, stats["rmse"], stats["max_error"],
-                                    stats["n_holdout"], notes=notes)
+                                    stats["n_holdout"], notes=notes,
+                                    loo_residuals=tuple(float(v) for v in loo) if len(loo) == stats["n"] else ())
 
     def describe(self, response: str) -> dict[str, Any]:
         return {"length_scales": self.length_scales_.tolist(), "kernel_choice": self.kernel_choice_,

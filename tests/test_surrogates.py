@@ -208,6 +208,7 @@ def test_press_and_q2_match_brute_force_leave_one_out():
         loo.append(y.iloc[i] - refit.predict(X.iloc[[i]])[0])
     press = float(np.sum(np.square(loo)))
     assert report.press == pytest.approx(press, rel=1e-8)
+    np.testing.assert_allclose(report.loo_residuals, loo, rtol=1e-7, atol=1e-12)
     assert report.q2_loo == pytest.approx(1 - press / np.sum((y - y.mean()) ** 2), rel=1e-8)
     # R^2 and adjusted R^2 from their definitions.
     rss = np.sum((y - est.predict(X)) ** 2)
@@ -264,6 +265,7 @@ def test_gp_loo_matches_refits_at_fixed_hyperparameters():
         gpr = GaussianProcessRegressor(kernel=est.kernel_, optimizer=None, alpha=est.alpha).fit(S[keep], target[keep])
         expected = y.iloc[i] - (est.y_mean_ + est.y_scale_ * gpr.predict(S[[i]])[0])
         assert residuals[i] == pytest.approx(expected, rel=1e-5, abs=1e-9)
+    np.testing.assert_array_equal(est.diagnose(X, y).loo_residuals, residuals)
 
 
 def test_holdout_errors():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from doeflow.pipelines.cli import main
@@ -471,6 +472,19 @@ def test_the_default_kind_is_questioned_where_another_predicts_clearly_better(wo
     q2 = {kind: d["q2_loo"] for kind, d in results["surrogates"]["branin"].items()}
     rmse = {kind: d["rmse_holdout"] for kind, d in results["surrogates"]["branin"].items()}
     assert q2["gp"] > 0.99 > q2["quadratic"] and rmse["gp"] < 0.5 * rmse["quadratic"]
+    # The parity figure's leave-one-out predictions: the quadratic refitted without each run
+    # (NumPy's least squares on the coded full quadratic) predicts it.
+    runs = pd.read_csv(workdir / "doeflow-out" / "branin" / "design.csv")
+    U = 2 * (runs[["x1", "x2"]].to_numpy() - [-5, 0]) / 15 - 1
+    M = np.column_stack([np.ones(len(U)), U, U**2, U[:, 0] * U[:, 1]])
+    expected = []
+    for i in range(len(U)):
+        keep = np.arange(len(U)) != i
+        beta, *_ = np.linalg.lstsq(M[keep], runs["branin"].to_numpy()[keep], rcond=None)
+        expected.append(M[i] @ beta)
+    loo = results["surrogates"]["branin"]["quadratic"]["leave_one_out"]
+    np.testing.assert_allclose(loo["simulated"], runs["branin"])
+    np.testing.assert_allclose(loo["predicted"], expected, rtol=1e-8, atol=1e-8 * np.ptp(runs["branin"]))
     if use is None:
         (hint,) = hints
         assert f"branin: gp's hold-out RMSE {rmse['gp']:.3g} against {rmse['quadratic']:.3g}" in hint
@@ -497,3 +511,28 @@ def test_the_summary_says_why_a_quadratic_has_no_q2(workdir, capsys, center):
         assert all(line.endswith(" / n/a / n/a (no Q^2: run 13 of leverage 1)") for line in lines), lines
     else:  # f and g are quadratics in x and y: Q^2 is 1
         assert all(line.endswith("quadratic 1.0000 / 1.0000 / n/a") for line in lines), lines
+
+
+@pytest.mark.parametrize("model", ["bowl", "branin"])
+def test_the_sweep_says_when_its_surrogate_front_is_off_the_simulations(workdir, capsys, model):
+    # The bowl's f and g are a quadratic and a plane: the quadratic surrogates are exact, and
+    # so is their front. Branin is no quadratic: its surrogate front is off the simulations.
+    from tests.conftest import BRANIN_STUDY
+
+    if model == "bowl":
+        text = BOWL_STUDY + '\n[objectives.g]\n\n[alpha_sweep]\nobjectives = ["f", "g"]\nalphas = 5\n'
+    else:
+        text = BRANIN_STUDY.replace('kinds = ["gp", "quadratic"]\nuse = "gp"', 'kinds = ["quadratic"]').replace(
+            "[optimizer]", '[objectives.distance]\n\n[alpha_sweep]\nobjectives = ["branin", "distance"]\nalphas = 5\n\n'
+            "[optimizer.refine]\nenabled = false\n\n[optimizer]").replace(
+            "[optimizer.refine]\nmax_iter = 2\ntolerance = 0.0005  # of the range of branin over the DOE (~300): ~0.15\n",
+            "").replace("[optimizer.direct]\nmaxiter = 60\nn_starts = 3", "[optimizer.direct]\nenabled = false")
+    assert main(["run", str(write_study(workdir, text)), "--no-report"]) == 0
+    notes = [line for line in capsys.readouterr().out.splitlines() if "front is off its simulations" in line]
+    if model == "bowl":
+        assert notes == []
+    else:
+        (note,) = notes
+        assert "% of branin's range" in note or "% of distance's range" in note
+        assert "tolerance 0.1 %)" in note  # refinement off: the optima's 0.1 %
+        assert float(note.split("by up to ")[1].split(" %")[0]) > 0.1

@@ -251,15 +251,21 @@ class FitStage(Stage):
                 models[response][kind] = model
                 keep = _training_subset(model, len(X))
                 if keep is None:
-                    entry = model.diagnose(X, Y[response], Xh, yh).to_dict()
+                    found = model.diagnose(X, Y[response], Xh, yh)
+                    entry = found.to_dict()
                 else:
                     # Q^2 on the points the model was fitted on; the rest are an extra hold-out.
                     left = np.setdiff1d(np.arange(len(X)), keep)
-                    entry = model.diagnose(X.iloc[keep], Y[response].iloc[keep], Xh, yh).to_dict()
+                    found = model.diagnose(X.iloc[keep], Y[response].iloc[keep], Xh, yh)
+                    entry = found.to_dict()
                     error = Y[response].iloc[left].to_numpy() - model.predict(X.iloc[left])
                     entry["left_out"] = {"n": int(len(left)), "rmse": float(np.sqrt(np.mean(error**2))),
                                          "max_error": float(np.max(np.abs(error)))}
                 entry["fitted"] = {"simulated": Y[response].tolist(), "predicted": model.predict(X).tolist()}
+                if found.loo_residuals:  # each training run predicted by the fit without it
+                    trained = Y[response] if keep is None else Y[response].iloc[keep]
+                    entry["leave_one_out"] = {"simulated": trained.tolist(),
+                                              "predicted": (trained.to_numpy() - np.asarray(found.loo_residuals)).tolist()}
                 if Xh is not None and len(Xh):
                     entry["holdout"] = {"simulated": yh.tolist(), "predicted": model.predict(Xh).tolist()}
                 entry.update(model.describe(response))

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.optimizers import SurrogateResponse, alpha_sweep, hypervolume_2d
+from doeflow.optimizers.refine import error_scale
 from doeflow.pipelines.stages.base import Stage, StageContext, as_target
 from doeflow.results import SweepPoint
 
@@ -77,7 +78,10 @@ class SweepStage(Stage):
                 error=record.error,
             ))
         tolerance = study.optimizer.refine.tolerance if study.optimizer.refine.enabled else 1e-3
+        # The sweep's own predictions, before a confirmed optimum replaces an endpoint.
+        off = _prediction_note(points, (a.response, b.response), fit.scales, tolerance)
         points, notes = _not_dominated_by_optima(ctx, points, (a, b), optima, fit.scales, tolerance)
+        notes += off
         summary: dict[str, Any] = {
             "objectives": list(sweep.objectives), "method": study.alpha_sweep.method,
             "utopia": list(sweep.utopia), "nadir": list(sweep.nadir),
@@ -92,6 +96,25 @@ class SweepStage(Stage):
         simulated = np.array([[p.metrics[names[0]], p.metrics[names[1]]] for p in points if p.metrics])
         summary["hypervolume_simulated"] = hypervolume_2d(simulated, sweep.reference) if len(simulated) else None
         return SweepOutput(tuple(points), summary)
+
+
+def _prediction_note(points: list[SweepPoint], responses, scales, tolerance: float) -> list[str]:
+    """A note when the surrogates' front is off its simulations by more than ``tolerance``
+    of an objective's range (the largest such error, and where)."""
+    worst = (0.0, None, None)
+    for point in points:
+        if not point.metrics:
+            continue
+        for r in responses:
+            scale = error_scale(scales.get(r), point.metrics[r])
+            error = abs(point.metrics[r] - point.predicted[r]) / scale
+            if error > worst[0]:
+                worst = (error, r, point.alpha)
+    error, response, alpha = worst
+    if error <= tolerance:
+        return []
+    return [f"the surrogates' front is off its simulations by up to {100 * error:.2g} % of {response}'s range "
+            f"(alpha {alpha:g}; tolerance {100 * tolerance:g} %): the simulated points are the trade-off"]
 
 
 def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):
