@@ -29,7 +29,8 @@ def unknown_choice(field: str, value: object, choices: list[str] | tuple[str, ..
     choices : sequence of str
         The valid values, listed in the message.
     """
-    close = difflib.get_close_matches(str(value), list(choices), n=1)
+    same_but_case = [c for c in choices if c.casefold() == str(value).casefold()]
+    close = same_but_case or difflib.get_close_matches(str(value), list(choices), n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return ConfigError(f"{field}: unknown value {value!r}{hint}; valid: {', '.join(choices)}")
 

@@ -579,6 +579,8 @@ BAD_INPUTS = [
     (SMALL_STUDY.replace("low = 18000, high = 30000", "low = 30000, high = 30000"), "factors.k.low: must be < high"),
     (SMALL_STUDY.replace("low = 18000, high = 30000", "low = nan, high = 30000"), "factors.k.low: must be finite"),
     (SMALL_STUDY.replace("low = 18000, high = 30000", "lo = 18000, high = 30000"), "factors.k.lo: unknown key (did you mean 'low'?)"),
+    (SMALL_STUDY.replace('kind = "full-factorial"', 'kind = "Full-Factorial"'),
+     "doe.kind: unknown value 'Full-Factorial' (did you mean 'full-factorial'?)"),
     (SMALL_STUDY.replace("k = { low = 18000", "zeta = { low = 18000"), "factors.zeta: not a parameter of quarter-car"),
     (SMALL_STUDY.replace("low = 5, high = 35", "low = -5, high = 35"), "factors.b.low: must be >= 0"),
     (SMALL_STUDY.replace("[simulator.road]", "[simulator.params]\nms = -63\n\n[simulator.road]"), "simulator.params.ms: must be > 0"),
