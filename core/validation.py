@@ -16,6 +16,7 @@ import typing
 from typing import Any, Callable, Iterable, Mapping, TypeVar
 
 from doeflow.errors import ConfigError
+from doeflow.registry import unknown_choice
 
 __all__ = [
     "FieldError",
@@ -116,9 +117,7 @@ def as_str(value: Any, path: str) -> str:
 def as_choice(value: Any, path: str, choices: Iterable[str]) -> str:
     choices = list(choices)
     if value not in choices:
-        close = difflib.get_close_matches(str(value), choices, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ConfigError(f"{path}: unknown value {value!r}{hint}; valid: {', '.join(choices)}")
+        raise unknown_choice(path, value, choices)
     return value
 
 
