@@ -536,3 +536,52 @@ def test_the_sweep_says_when_its_surrogate_front_is_off_the_simulations(workdir,
         assert "% of branin's range" in note or "% of distance's range" in note
         assert "tolerance 0.1 %)" in note  # refinement off: the optima's 0.1 %
         assert float(note.split("by up to ")[1].split(" %")[0]) > 0.1
+
+
+CANTILEVER_STUDY = """
+[study]
+name = "cantilever"
+
+[simulator]
+model = "python:tests.toy_models:cantilever"
+
+[factors]
+width = { low = 0.02, high = 0.1 }
+height = { low = 0.05, high = 0.3 }
+
+[doe]
+kind = "lhs"
+n = 12
+
+[surrogates.gp]
+trend = "auto"
+
+[objectives.mass]
+constraints = [{ response = "deflection", upper = 5.0 }, { response = "stress", upper = 150.0 }]
+
+[optimizer.direct]
+enabled = false
+
+[optimizer.adaptive]
+enabled = true
+budget = 15
+"""
+
+
+def test_the_adaptive_loop_counts_only_simulations_that_meet_the_bounds_as_feasible(workdir):
+    # The least mass lies on deflection = 5 mm. The loop's points near that bound are
+    # simulations: one 0.3 mm over it (0.5 % of deflection's range) is not feasible, whatever
+    # tolerance the surrogate optima's confirmation is allowed (1 % here).
+    assert main(["run", str(write_study(workdir, CANTILEVER_STUDY)), "--no-report", "--quiet"]) == 0
+    out = workdir / "doeflow-out" / "cantilever"
+    results = json.loads((out / "results.json").read_text())
+    infill = pd.read_csv(out / "adaptive.csv")
+    doe = pd.read_csv(out / "design.csv")
+    every = pd.concat([doe, infill], ignore_index=True)
+    # Each bound's scale: the larger of its size and the response's range over the DOE.
+    scale = {r: max(np.ptp(doe[r]), bound) for r, bound in (("deflection", 5.0), ("stress", 150.0))}
+    meets = (every["deflection"] <= 5.0 + 1e-6 * scale["deflection"]) & (every["stress"] <= 150.0 + 1e-6 * scale["stress"])
+    assert len(infill) > 0 and (infill["feasible"] == meets[len(doe):].to_numpy()).all()
+    best = results["designs"]["adaptive-mass"]["metrics"]
+    assert best["deflection"] <= 5.0 + 1e-6 * scale["deflection"] and best["stress"] <= 150.0
+    assert best["mass"] == pytest.approx(every.loc[meets, "mass"].min(), rel=1e-12)

@@ -146,3 +146,16 @@ echoing_branin.METRICS = ("branin", "distance", "x1")
 def undeclared_echo(params):
     """:func:`echoing_branin` without declared metrics."""
     return echoing_branin(params)
+
+
+def cantilever(params):
+    """A steel cantilever of width x height under a tip load: mass [kg], tip deflection [mm]
+    and root stress [MPa] (Euler-Bernoulli). Deflection goes as 1 / (b h^3): no quadratic."""
+    b, h, length, load = params["width"], params["height"], 2.0, 5000.0
+    inertia = b * h**3 / 12
+    return {"mass": 7850 * b * h * length, "deflection": 1e3 * load * length**3 / (3 * 210e9 * inertia),
+            "stress": 1e-6 * load * length * (h / 2) / inertia}
+
+
+cantilever.PARAMETERS = {"width": 0.05, "height": 0.1}
+cantilever.METRICS = ("mass", "deflection", "stress")

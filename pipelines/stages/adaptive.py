@@ -17,6 +17,7 @@ from typing import Any, Mapping
 import pandas as pd
 
 from doeflow.optimizers import adaptive_infill
+from doeflow.optimizers.sqp import FEAS_TOL
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.results import DesignResult
 
@@ -75,7 +76,10 @@ class AdaptiveStage(Stage):
             X, Y = pd.concat([X, sim.holdout.X], ignore_index=True), pd.concat([Y, sim.holdout.Y], ignore_index=True)
         ok = Y.notna().all(axis=1).to_numpy()
         X, Y = X[ok].reset_index(drop=True), Y[ok].reset_index(drop=True)
-        tolerance = ctx.study.optimizer.refine.tolerance if ctx.study.optimizer.refine.enabled else 1e-3
+        # The loop's values are simulations, with no surrogate error to allow for: a point is
+        # feasible when it meets every bound to the optimisers' round-off (FEAS_TOL of the
+        # constraint's scale), not within the confirmation tolerance of the surrogate optima.
+        tolerance = FEAS_TOL
         study_gp = ctx.study.surrogates.options("gp")
         # The study's nu is set only for its own Matern kernel; it carries over to the loop's.
         gp_options = replace(study_gp, kernel=options.kernel, nu=study_gp.nu if options.kernel == "matern" else None)
