@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial.distance import pdist
 
 from doeflow.doe.models import PolynomialModel
+from doeflow.doe.polynomial import qr_fit
 
 __all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency"]
 
@@ -77,6 +78,5 @@ def diagnose_design(U: np.ndarray, model: PolynomialModel | None = None) -> Desi
         return DesignDiagnostics(n, d, max_corr, min_dist)
     X = model.matrix(U)
     rank, d_eff = rank_and_d_efficiency(X)
-    leverage = np.einsum("ij,ji->i", X, np.linalg.pinv(X))  # the hat matrix's diagonal
-    leverage_one = tuple(int(i) for i in np.flatnonzero(leverage >= 1 - 1e-9)) if n > rank else None
+    leverage_one = qr_fit(X).leverage_one_runs if n > rank else None  # saturated: every run
     return DesignDiagnostics(n, d, max_corr, min_dist, model.form, model.n_terms, int(rank), float(d_eff), leverage_one)

@@ -149,6 +149,12 @@ class QRFit:
     def unscaled_cov_diag(self) -> np.ndarray:
         return np.diag(self.unscaled_cov)
 
+    @property
+    def leverage_one_runs(self) -> tuple[int, ...]:
+        """Rows (0-based) of leverage 1, to round-off: the fit passes through them whatever
+        their values, and leaving one out loses a term (PRESS is undefined)."""
+        return tuple(int(i) for i in np.flatnonzero(self.leverage >= 1 - 1e-10))
+
 
 def qr_fit(X: np.ndarray) -> QRFit:
     """Rank, leverages and unscaled coefficient variances of the model matrix ``X``."""

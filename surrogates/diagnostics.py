@@ -118,7 +118,8 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
     n, p = design.shape
     dof = n - est.rank_
     residuals = y - fitted
-    hat = qr_fit(design).leverage
+    qr = qr_fit(design)
+    hat = qr.leverage
     notes = []
     saturated = dof <= 0
     leverage_one_runs: tuple[int, ...] = ()
@@ -131,8 +132,7 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         )
         rows: tuple[CoefficientRow, ...] = ()
     else:
-        leverage_one = hat >= 1 - 1e-10
-        leverage_one_runs = tuple(int(i) for i in np.flatnonzero(leverage_one))
+        leverage_one_runs = qr.leverage_one_runs
         if leverage_one_runs:
             press, q2 = float("inf"), float("-inf")
             runs = ", ".join(str(i + 1) for i in leverage_one_runs)
