@@ -405,34 +405,12 @@ def test_only_the_kept_start_of_the_hyperparameter_search_is_worth_a_warning():
     assert _plain(other) == other
 
 
-BULGE_STUDY = """
-[study]
-name = "bulge"
-
-[simulator]
-model = "python:tests.toy_models:bulge"
-
-[simulator.params]
-bulge = BULGE
-
-[factors]
-x = { low = -1, high = 1 }
-y = { low = -1, high = 1 }
-
-[doe]
-kind = "full-factorial"
-levels = 3
-
-[surrogates]
-responses = ["f", "g"]
-kinds = ["quadratic"]
-
-[objectives.f]
-constraints = [{ response = "g", upper = 0.25 }]
-
-[optimizer.direct]
-enabled = false
-"""
+# The bowl's study with the bulge model on [-1, 1]^2 and the default refinement (1 %).
+BULGE_STUDY = BOWL_STUDY.replace('name = "bowl"\nseed = 2', 'name = "bulge"').replace(
+    'toy_models:bowl"', 'toy_models:bulge"\n\n[simulator.params]\nbulge = BULGE').replace(
+    "x = { low = -2, high = 3 }\ny = { low = -4, high = 1 }", "x = { low = -1, high = 1 }\ny = { low = -1, high = 1 }").replace(
+    "levels = 4", "levels = 3").replace('{ response = "g", lower = 0.0 }', '{ response = "g", upper = 0.25 }').replace(
+    "[optimizer]\nn_starts = 4\n\n[optimizer.refine]\nmax_iter = 2\ntolerance = 0.001\n\n", "")
 
 
 @pytest.mark.parametrize("bulge", [0.0, 0.02])
