@@ -64,6 +64,11 @@ def check_keys(data: Mapping[str, Any], allowed: Iterable[str], path: str) -> No
         if key not in allowed:
             close = difflib.get_close_matches(str(key), allowed, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
+            value = data[key]
+            if "params" in allowed and isinstance(value, (int, float)) and not isinstance(value, bool):
+                # A number beside a params table is most likely a parameter given one level up.
+                where = f"a parameter's value belongs in {join_path(path, 'params')}: {key} = {value!r}"
+                hint = f" (did you mean {close[0]!r}? {where})" if close else f" ({where})"
             valid = ", ".join(allowed) if allowed else "none"
             raise ConfigError(f"{join_path(path, str(key))}: unknown key{hint}; valid keys: {valid}")
 

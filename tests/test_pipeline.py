@@ -580,6 +580,10 @@ BAD_INPUTS = [
     (SMALL_STUDY.replace("low = 18000, high = 30000", "low = nan, high = 30000"), "factors.k.low: must be finite"),
     (SMALL_STUDY.replace("low = 18000, high = 30000", "lo = 18000, high = 30000"), "factors.k.lo: unknown key (did you mean 'low'?)"),
     (SMALL_STUDY.replace('kind = "lhs"', 'kind = "LHS"'), "holdout.kind: unknown value 'LHS' (did you mean 'lhs'?)"),
+    (SMALL_STUDY.replace("dt = 0.002", "dt = 0.002\nms = 63"),
+     "simulator.ms: unknown key (a parameter's value belongs in simulator.params: ms = 63)"),
+    (SMALL_STUDY + "\n[designs.other]\nb = 0\n", "designs.other.b: unknown key (a parameter's value belongs in "
+     "designs.other.params: b = 0)"),
     (SMALL_STUDY.replace("k = { low = 18000", "zeta = { low = 18000"), "factors.zeta: not a parameter of quarter-car"),
     (SMALL_STUDY.replace("low = 5, high = 35", "low = -5, high = 35"), "factors.b.low: must be >= 0"),
     (SMALL_STUDY.replace("[simulator.road]", "[simulator.params]\nms = -63\n\n[simulator.road]"), "simulator.params.ms: must be > 0"),
