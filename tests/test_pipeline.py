@@ -580,6 +580,8 @@ BAD_INPUTS = [
     (SMALL_STUDY.replace("low = 18000, high = 30000", "low = nan, high = 30000"), "factors.k.low: must be finite"),
     (SMALL_STUDY.replace("low = 18000, high = 30000", "lo = 18000, high = 30000"), "factors.k.lo: unknown key (did you mean 'low'?)"),
     (SMALL_STUDY.replace('kind = "lhs"', 'kind = "LHS"'), "holdout.kind: unknown value 'LHS' (did you mean 'lhs'?)"),
+    (SMALL_STUDY.replace("levels = 3", "levels = [3, 3, 2]"), "rank 9 < 10 terms (b takes 2 value(s) (5, 35): a "
+     'square needs three; give the factor a third level, or fit the linear form, [surrogates.quadratic] form = "linear")'),
     (SMALL_STUDY.replace("dt = 0.002", "dt = 0.002\nms = 63"),
      "simulator.ms: unknown key (a parameter's value belongs in simulator.params: ms = 63)"),
     (SMALL_STUDY + "\n[designs.other]\nb = 0\n", "designs.other.b: unknown key (a parameter's value belongs in "

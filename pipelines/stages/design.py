@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+import numpy as np
+
 from doeflow.doe import Design, make_design
 from doeflow.doe.diagnostics import d_efficiency
 from doeflow.doe.generators import GENERATORS
@@ -47,6 +49,7 @@ def plan_designs(study: Study) -> tuple[Design, Design | None]:
             raise DesignError(
                 f"doe: the {doe.kind} design ({design.n_runs} runs) cannot estimate the "
                 f"{model.description(study.space.names)}: rank {rank} < {model.n_terms} terms"
+                + _too_few_levels(design, model)
             )
     holdout = None
     h = study.holdout
@@ -55,6 +58,20 @@ def plan_designs(study: Study) -> tuple[Design, Design | None]:
         hseed = h.seed if h.seed is not None else (study.study.seed + 1 if hcls.seeded else None)
         holdout = make_design(study.space, h.kind, n=h.n, seed=hseed, field="holdout", **h.options)
     return design, holdout
+
+
+def _too_few_levels(design: Design, model) -> str:
+    """Why a square cannot be estimated: its factor takes fewer than three values."""
+    squared = np.any(model.powers >= 2, axis=0)
+    short = [(f, np.unique(design.points[f.name]))
+             for j, f in enumerate(design.space.factors) if squared[j]]
+    short = [(f, values) for f, values in short if len(values) < 3]
+    if not short:
+        return ""
+    named = "; ".join(f"{f.name} takes {len(values)} value(s) ({', '.join(f'{v:g}' for v in values)})"
+                      for f, values in short)
+    return (f" ({named}: a square needs three; give the factor a third level, or fit the linear form, "
+            "[surrogates.quadratic] form = \"linear\")")
 
 
 class DesignStage(Stage):
