@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -417,6 +418,22 @@ def test_a_hard_kill_is_closed_as_failed_and_resumed(workdir, killed):
     assert any("left RUNNING" in w and "FAILED" in w for w in results["warnings"]) == (killed == "group")
     assert client.get_run(state["run_id"]).info.status == "FINISHED"
     assert len(json.loads(state_file.read_text())["attempts"]) == 2
+
+
+def test_a_fit_that_skipped_points_left_unestimable_names_them(workdir, capsys):
+    # A 3-level factorial of the flaky model: x1 = 10 raises and x2 = 15 is NaN, which leaves
+    # two levels of each factor: no square can be estimated, and the runs that failed are named.
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:tests.toy_models:flaky").replace(
+        'kind = "lhs"\nn = 40\ncriterion = "maximin"', 'kind = "full-factorial"\nlevels = 3').replace(
+        'kinds = ["gp", "quadratic"]\nuse = "gp"', 'kinds = ["quadratic"]').replace("seed = 5", 'seed = 5\non_error = "skip"')
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert main(["doe", "--study", str(workdir / "study.toml")]) == 0
+    design = pd.read_csv(io.StringIO(capsys.readouterr().out))
+    failed = (design.index[(design["x1"] > 8) | (design["x2"] > 13)] + 1).tolist()
+    assert len(failed) == 5
+    assert f"(after 5 of the 9 DOE runs failed and were skipped: run(s) {', '.join(map(str, failed))}; the first: " in err
+    assert "solver diverged" in err or "is nan" in err
 
 
 def test_failed_points_are_skipped_or_stop_the_study(workdir, capsys):

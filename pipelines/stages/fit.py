@@ -128,13 +128,16 @@ def _training_subset(model, n: int) -> np.ndarray | None:
 
 
 def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, weights=None,
-                  notes: list[str] | None = None, previous=None, options=None):
+                  notes: list[str] | None = None, previous=None, options=None,
+                  skipped: str = "after failed points were skipped"):
     """A fitted surrogate of ``kind`` (the registry's class, built from its study options).
 
     What the fit warns about (a GP hyperparameter at its bound, ...) is appended to ``notes``.
     ``previous``, a model of the same kind fitted on fewer points, is refitted with a warm
     start where the model has one (``warm_start``: the GP's hyperparameters).  ``options``,
-    when given, replace the study's ``[surrogates.KIND]`` options.
+    when given, replace the study's ``[surrogates.KIND]`` options.  ``skipped`` says which
+    failed points left the design unable to estimate the model (the design stage checked
+    the full design), should that happen.
     """
     cls = SURROGATES.lookup(kind, "surrogates.kinds")
     if previous is not None and "warm_start" in previous.get_params():
@@ -148,7 +151,7 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
         try:
             model.fit(X, y, **kwargs)
         except DesignError as exc:
-            raise StudyError(f"surrogate {kind} for {y.name}: {exc} (after failed points were skipped)") from None
+            raise StudyError(f"surrogate {kind} for {y.name}: {exc} ({skipped})") from None
     if notes is not None:
         # Recorded, not silenced: one line per distinct warning (restarts repeat them).
         for message in dict.fromkeys(_plain(str(w.message), model) for w in caught):
@@ -234,10 +237,15 @@ class FitStage(Stage):
         X, Y = sim.doe.X, sim.doe.Y
         Xh = sim.holdout.X if sim.holdout is not None else None
         Yh = sim.holdout.Y if sim.holdout is not None else None
+        failed = np.flatnonzero(~np.asarray(sim.doe.ok))
+        first = next((sim.doe.errors[i] for i in failed if sim.doe.errors[i]), "")
+        skipped = (f"after {len(failed)} of the {len(failed) + len(X)} DOE runs failed and were skipped: "
+                   f"run(s) {', '.join(str(i + 1) for i in failed[:10])}{', ...' if len(failed) > 10 else ''}"
+                   + (f"; the first: {first}" if first else ""))
         with blas_threads_for(len(X)):  # the diagnostics (leave-one-out refits) too
-            return self._fit(ctx, X, Y, Xh, Yh)
+            return self._fit(ctx, X, Y, Xh, Yh, skipped)
 
-    def _fit(self, ctx: StageContext, X, Y, Xh, Yh) -> FitOutput:
+    def _fit(self, ctx: StageContext, X, Y, Xh, Yh, skipped: str) -> FitOutput:
         study = ctx.study
         models: dict[str, dict[str, Any]] = {}
         diagnostics: dict[str, dict[str, Any]] = {}
@@ -247,7 +255,7 @@ class FitStage(Stage):
             models[response], diagnostics[response] = {}, {}
             yh = None if Yh is None else Yh[response]
             for kind in study.surrogates.kinds:
-                model = fit_surrogate(ctx, kind, X, Y[response], notes=notes)
+                model = fit_surrogate(ctx, kind, X, Y[response], notes=notes, skipped=skipped)
                 models[response][kind] = model
                 keep = _training_subset(model, len(X))
                 if keep is None:
