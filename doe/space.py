@@ -165,9 +165,7 @@ class DesignSpace:
     def to_coded(self, X) -> np.ndarray:
         """Natural units (array, DataFrame or mapping by name) -> coded array ``(n, dim)``."""
         X = self._matrix(X)
-        coded = (X - self.centers) / self.half_ranges
-        # The bounds code to -1 and 1 exactly, as in Factor.to_coded.
-        return np.where(X == self.lows, -1.0, np.where(X == self.highs, 1.0, coded))
+        return np.column_stack([f.to_coded(X[:, i]) for i, f in enumerate(self.factors)])
 
     def _coded(self, U: Sequence | np.ndarray) -> np.ndarray:
         U = np.asarray(U, dtype=float)

@@ -63,14 +63,14 @@ def plan_designs(study: Study) -> tuple[Design, Design | None]:
 def _too_few_levels(design: Design, model) -> str:
     """Why a square cannot be estimated: its factor takes fewer than three values."""
     squared = np.any(model.powers >= 2, axis=0)
-    short = [(f, np.unique(design.points[f.name]))
-             for j, f in enumerate(design.space.factors) if squared[j]]
-    short = [(f, values) for f, values in short if len(values) < 3]
+    short = []
+    for factor, has_square in zip(design.space.factors, squared):
+        values = np.unique(design.points[factor.name])
+        if has_square and len(values) < 3:
+            short.append(f"{factor.name} takes {len(values)} value(s) ({', '.join(f'{v:g}' for v in values)})")
     if not short:
         return ""
-    named = "; ".join(f"{f.name} takes {len(values)} value(s) ({', '.join(f'{v:g}' for v in values)})"
-                      for f, values in short)
-    return (f" ({named}: a square needs three; give the factor a third level, or fit the linear form, "
+    return (f" ({'; '.join(short)}: a square needs three; give the factor a third level, or fit the linear form, "
             "[surrogates.quadratic] form = \"linear\")")
 
 
