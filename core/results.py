@@ -120,6 +120,11 @@ class SweepPoint(_Record):
     dominated: bool
     duplicate_of: int | None
     error: str | None = None
+    #: Each bound of the sweep's constraints against the simulation (as an optimum's
+    #: ``constraint_check``); ``feasible`` is whether every one holds within the tolerance
+    #: (None: not simulated).
+    constraint_check: tuple[Mapping[str, Any], ...] = ()
+    feasible: bool | None = None
 
 
 @dataclass(frozen=True)

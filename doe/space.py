@@ -38,7 +38,8 @@ class Factor:
     low: float = setting(doc="lower bound, natural units")
     high: float = setting(doc="upper bound, natural units")
     unit: str | None = setting(None, doc="unit, for tables and axes (e.g. N/m)")
-    levels: tuple[float, ...] | None = setting(None, doc="discrete settings; the factor takes only these")
+    levels: tuple[float, ...] | None = setting(
+        None, doc="discrete settings; the factor takes only these (in the DOE and every optimiser)")
 
     #: In a study file the factor's name is its key: ``[factors] k = { low = 1, high = 2 }``.
     key_field = "name"

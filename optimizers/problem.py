@@ -50,6 +50,11 @@ class Response:
     def gradients(self, U: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def gradients_along(self, U: np.ndarray, columns: np.ndarray) -> np.ndarray:
+        """The gradient's ``columns`` only, shape ``(n, len(columns))`` (finite differences
+        then cost only those evaluations)."""
+        return self.gradients(U)[:, columns]
+
     def polynomial(self) -> Polynomial | None:
         """The exact polynomial in coded units, if the response is one."""
         return None
@@ -77,11 +82,18 @@ class FunctionResponse(Response):
             return np.asarray(self.grad(U), dtype=float).reshape(U.shape)
         return _central_difference(self.values, U, self.step)
 
+    def gradients_along(self, U, columns):
+        U = np.atleast_2d(U)
+        if self.grad is not None:
+            return self.gradients(U)[:, columns]
+        return _central_difference(self.values, U, self.step, columns)
+
     def polynomial(self):
         return self.poly
 
 
-def _central_difference(values: Callable[[np.ndarray], np.ndarray], U: np.ndarray, step: float) -> np.ndarray:
+def _central_difference(values: Callable[[np.ndarray], np.ndarray], U: np.ndarray, step: float,
+                        columns: Sequence[int] | None = None) -> np.ndarray:
     """Gradients by finite differences in one batch of evaluations, respecting the box.
 
     Central differences where ``u +/- step`` stays within ``[-1, 1]``; at a bound the
@@ -89,9 +101,10 @@ def _central_difference(values: Callable[[np.ndarray], np.ndarray], U: np.ndarra
     (a central difference there would evaluate a clipped point and halve the slope).
     """
     n, d = U.shape
+    columns = range(d) if columns is None else [int(j) for j in columns]
     points, plan = [], []
     for i in range(n):
-        for j in range(d):
+        for j in columns:
             e = np.zeros(d)
             e[j] = step
             u = U[i]
@@ -102,13 +115,15 @@ def _central_difference(values: Callable[[np.ndarray], np.ndarray], U: np.ndarra
                 direction = -1.0 if u[j] + step > 1.0 else 1.0
                 plan.append(((-3.0, 4.0, -1.0), 2 * step * direction))
                 points += [u, u + direction * e, u + 2 * direction * e]
+    if not plan:
+        return np.zeros((n, len(columns)))
     f = values(np.array(points))
-    grad = np.empty(n * d)
+    grad = np.empty(len(plan))
     k = 0
     for index, (weights, denominator) in enumerate(plan):
         grad[index] = sum(w * f[k + m] for m, w in enumerate(weights)) / denominator
         k += len(weights)
-    return grad.reshape(n, d)
+    return grad.reshape(n, len(columns))
 
 
 @dataclass
@@ -218,6 +233,9 @@ class EvaluatorResponse(Response):
 
     def gradients(self, U):
         return _central_difference(self.values, np.atleast_2d(U), self.step)
+
+    def gradients_along(self, U, columns):
+        return _central_difference(self.values, np.atleast_2d(U), self.step, columns)
 
 
 @dataclass

@@ -41,7 +41,7 @@ from doeflow.optimizers.sqp import minimize
 
 __all__ = [
     "Confirmation", "RefinementStep", "Refinement", "confirm", "refine", "direct_optimize", "relative_error",
-    "error_scale",
+    "error_scale", "bound_scale", "BOUND_SCALE_FLOOR",
 ]
 
 
@@ -52,6 +52,42 @@ def error_scale(scale: float | None, *values: float) -> float:
         return float(scale)
     magnitude = max((abs(v) for v in values if np.isfinite(v)), default=0.0)
     return magnitude if magnitude > 0 else 1.0
+
+
+#: A bound's scale is at least this share of the response's range (see :func:`bound_scale`).
+BOUND_SCALE_FLOOR = 1e-3
+
+
+def bound_scale(bound: float, side: str, extent: tuple[float, float] | None, *values: float) -> float:
+    """The scale a bound's violation is measured on: the response's span on the bound's feasible side.
+
+    From the bound to the furthest value the runs reached on its feasible side (``extent``
+    is the response's ``(min, max)`` over the runs), at most the response's range and at
+    least :data:`BOUND_SCALE_FLOOR` of it.  The range alone is lax where the runs' extreme
+    values lie on the infeasible side: a pressure drop that grows a hundredfold as a gap
+    closes gives a range of 12 800 Pa beside a limit of 40 Pa, and 1 % of that range would
+    accept 128 Pa over the limit.  The bound's own size is no scale either: zero is arbitrary
+    in most units (an offset, degrees Celsius), and ``g <= 0`` is normal.
+
+    Parameters
+    ----------
+    bound : float
+    side : {"lower", "upper"}
+        Which side the bound limits: ``value >= bound`` or ``value <= bound``.
+    extent : (float, float) or None
+        The response's least and largest value over the runs; without it, the scale is
+        :func:`error_scale` of ``bound`` and ``values``.
+    *values : float
+        Further values (the simulated one) for the scale of a constant response.
+    """
+    if side not in ("lower", "upper"):
+        raise ValueError(f"side must be 'lower' or 'upper', got {side!r}")
+    if extent is None:
+        return error_scale(None, bound, *values)
+    low, high = extent
+    span = error_scale(high - low, bound, *values)
+    feasible = (bound - low) if side == "upper" else (high - bound)
+    return float(min(span, max(feasible, BOUND_SCALE_FLOOR * span)))
 
 
 def relative_error(predicted: float, simulated: float, scale: float | None = None) -> float:
@@ -120,6 +156,7 @@ class RefinementStep:
     ratio: float | None = None  # actual / predicted improvement from the trust centre
     radius: float | None = None  # trust radius the step was taken in (coded units)
     accepted: bool = True
+    violation: float | None = None  # the simulated optimum's largest bound violation, relative to its scale
 
 
 @dataclass(frozen=True)
@@ -136,6 +173,11 @@ class Refinement:
     @property
     def n_added(self) -> int:
         return len(self.X) - self.steps[0].n_points if self.steps else 0
+
+
+def _confirmed(step: RefinementStep, tolerance: float) -> bool:
+    """Predictions within ``tolerance`` of the simulation, and no bound broken by more."""
+    return step.error <= tolerance and (step.violation is None or step.violation <= tolerance)
 
 
 def _local_points(space: DesignSpace, center: np.ndarray, radius: float, n: int, seed: int) -> pd.DataFrame:
@@ -166,6 +208,7 @@ def refine(
     optimize_options: Mapping[str, Any] | None = None,
     scales: Mapping[str, float] | None = None,
     objective_of: Callable[[Mapping[str, float]], float] | None = None,
+    violation_of: Callable[[Mapping[str, float]], float] | None = None,
 ) -> Refinement:
     """Optimise on surrogates, confirm, and refine until the confirmation error is small.
 
@@ -189,6 +232,11 @@ def refine(
     objective_of : callable, optional
         The minimised objective from simulated metrics (default ``metrics[check[0]]``; the
         pipeline negates it for ``sense = "max"``), for the trust-region ratio.
+    violation_of : callable, optional
+        The largest violation of a bound by simulated metrics, relative to that bound's
+        scale (0 when every bound holds).  Refinement also goes on while it exceeds
+        ``tolerance``: an optimum the simulator puts past a bound is not confirmed, even
+        where the error is small on the response's range.
     """
     options = dict(optimize_options or {})
     objective_of = objective_of or (lambda metrics: float(metrics[check[0]]))
@@ -207,6 +255,7 @@ def refine(
         result = minimize(problem, doe_points=X, seed=seed + iteration, **options)
         confirmation = confirm(result.x, models, simulate, check, scales)
         error = confirmation.max_error
+        violation = None if violation_of is None else float(violation_of(confirmation.simulated))
         value = objective_of(confirmation.simulated)
         ratio, accepted, step_radius = None, True, (trust if center is not None else None)
         if center is not None:
@@ -222,10 +271,10 @@ def refine(
             else:
                 accepted = ratio >= 0.25
         steps.append(RefinementStep(iteration, result.x, confirmation.predicted, confirmation.simulated,
-                                    error, len(X), result.success, ratio, step_radius, accepted))
+                                    error, len(X), result.success, ratio, step_radius, accepted, violation))
         if accepted:
             kept = (result, models, confirmation, steps[-1])  # the design the refinement stands on
-        if error <= tolerance or iteration == max_iter:
+        if _confirmed(steps[-1], tolerance) or iteration == max_iter:
             break
         if ratio is not None:
             trust = min(2.0 * trust, radius) if accepted and abs(ratio - 1.0) <= 0.25 else 0.5 * trust
@@ -242,14 +291,16 @@ def refine(
     # is, with the models it came from and its own confirmation.
     result, models, confirmation, final = kept
     error = final.error
-    converged = error <= tolerance
+    converged = _confirmed(final, tolerance)
     of = "of each response's range" if scales else "of the simulated value's size"
-    message = (
-        f"confirmed within {100 * tolerance:g} % {of} after {len(steps) - 1} refinement iteration(s)"
-        if converged
-        else f"confirmation error {100 * error:.3g} % ({of}) still above "
-             f"{100 * tolerance:g} % after {len(steps) - 1} iteration(s)"
-    )
+    if converged:
+        message = f"confirmed within {100 * tolerance:g} % {of} after {len(steps) - 1} refinement iteration(s)"
+    elif error > tolerance:
+        message = (f"confirmation error {100 * error:.3g} % ({of}) still above "
+                   f"{100 * tolerance:g} % after {len(steps) - 1} iteration(s)")
+    else:
+        message = (f"the simulated optimum is still past a bound by {100 * final.violation:.3g} % of its scale, "
+                   f"above {100 * tolerance:g} %, after {len(steps) - 1} iteration(s)")
     if final is not steps[-1]:
         message += f"; the last step was rejected, so the optimum is that of iteration {final.iteration}"
     return Refinement(tuple(steps), converged, result, models, X, Y, message, confirmation)

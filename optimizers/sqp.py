@@ -16,6 +16,7 @@ from scipy import optimize
 
 from doeflow.doe.design import make_design
 from doeflow.registry import Registry
+from doeflow.optimizers.discrete import discrete_columns, fixed_levels, level_search
 from doeflow.optimizers.method import LocalRun, Method
 from doeflow.optimizers.problem import Problem
 from doeflow.optimizers.result import STATUS, OptResult, StartSpread
@@ -197,6 +198,13 @@ def minimize(
     seed : int
     maxiter : int
         Iterations per start.
+
+    Notes
+    -----
+    Factors with discrete ``levels`` are never moved continuously: each start searches the
+    lattice of levels, the continuous factors optimised at each (:mod:`~doeflow.optimizers.discrete`).
+    Multipliers and the KKT residual are then those of the continuous factors at the
+    levels found (NaN when every factor is discrete).
     """
     solver = METHODS.lookup(method, "optimizer.method")(maxiter=maxiter)
     starts = _starts(problem, x0, doe_points, n_starts, seed, n_doe_starts)
@@ -204,13 +212,32 @@ def minimize(
     f_scale = float(np.max(np.abs(f_start))) if np.all(np.isfinite(f_start)) else 1.0
     f_scale = f_scale if f_scale > 0 else 1.0
     scales = problem.constraint_scales()
-    runs: list[LocalRun] = []
-    for u0 in starts:
-        run = solver.run(problem, u0, f_scale)
+
+    def judged(run: LocalRun) -> LocalRun:
         run.fun = float(problem.objective.values(run.u[None, :])[0])
         v = problem.violations(run.u[None, :])[0]
         run.violation = float(np.max(v / scales)) if v.size else 0.0
-        runs.append(run)
+        return run
+
+    discrete = discrete_columns(problem.space)
+    free = np.array([j for j in range(problem.dim) if j not in discrete], dtype=int)
+
+    def at_levels(u: np.ndarray) -> LocalRun:
+        """The continuous factors optimised from ``u``, the discrete ones held at its levels."""
+        if not len(free):  # nothing continuous: the point itself
+            return judged(LocalRun(np.array(u), float("nan"), float("nan"), True, 1, 0, 0, "every factor is discrete"))
+        sub = solver.run(fixed_levels(problem, u), u[free], f_scale)
+        full = np.array(u, dtype=float)
+        full[free] = sub.u
+        sub.u = full
+        return judged(sub)
+
+    runs: list[LocalRun] = []
+    for u0 in starts:
+        if discrete:
+            runs.append(level_search(u0, at_levels, problem.space, FEAS_TOL))
+        else:
+            runs.append(judged(solver.run(problem, u0, f_scale)))
     feasible = [r for r in runs if r.violation <= FEAS_TOL and math.isfinite(r.fun)]
     nfev = sum(r.nfev for r in runs)
     nit = sum(r.nit for r in runs)
@@ -240,7 +267,12 @@ def minimize(
         )
     g_best = problem.inequalities(best.u[None, :])[0]
     names = problem.inequality_names()
-    multipliers, active, residual = kkt(problem, best.u, f_scale)
+    if not discrete:
+        multipliers, active, residual = kkt(problem, best.u, f_scale)
+    elif len(free):  # stationarity along the continuous factors: the levels are held
+        multipliers, active, residual = kkt(fixed_levels(problem, best.u), best.u[free], f_scale)
+    else:
+        multipliers, active, residual = {}, (), float("nan")
     spread = _spread(runs, len(starts))
     return OptResult(
         x={k: float(v) for k, v in problem.space.to_natural(best.u[None, :]).iloc[0].items()},

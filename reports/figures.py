@@ -309,6 +309,7 @@ def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: 
     a, b = summary["objectives"]
     pred = np.array([[p["predicted"][a], p["predicted"][b]] for p in sweep])
     sim = np.array([[p["metrics"][a], p["metrics"][b]] for p in sweep if p.get("metrics")])
+    broken = np.array([[p["metrics"][a], p["metrics"][b]] for p in sweep if p.get("metrics") and p.get("feasible") is False])
     shown = [name for name, entry in designs.items()
              if a in (entry.get("metrics") or {}) and b in (entry.get("metrics") or {}) and not name.startswith("source-")]
     styles = design_styles(shown)
@@ -321,6 +322,9 @@ def pareto(sweep: list[Mapping[str, Any]], summary: Mapping[str, Any], designs: 
         ax.plot(pred[:, 0], pred[:, 1], "o--", color="#E69F00", ms=4, lw=0.8, label="alpha sweep (predicted)")
         if len(sim):
             ax.plot(sim[:, 0], sim[:, 1], "s-", color="#009E73", ms=4, lw=0.8, label="alpha sweep (simulated)")
+        if len(broken):
+            ax.plot(broken[:, 0], broken[:, 1], "x", color="#D55E00", ms=9, mew=1.6, ls="none",
+                    label="breaks a bound on the simulator")
         for name in shown:
             marker = next((m for prefix, m in markers.items() if name.startswith(prefix)), "D")
             ax.plot(*placed[name], marker, ms=9 if marker == "*" else 7, color=styles[name]["color"],

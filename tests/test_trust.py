@@ -413,10 +413,11 @@ BULGE_STUDY = BOWL_STUDY.replace('name = "bowl"\nseed = 2', 'name = "bulge"').re
     "[optimizer]\nn_starts = 4\n\n[optimizer.refine]\nmax_iter = 2\ntolerance = 0.001\n\n", "")
 
 
-@pytest.mark.parametrize("bulge", [0.0, 0.02])
+@pytest.mark.parametrize("bulge", [0.0, 0.012])
 def test_an_optimum_outside_a_bound_within_the_tolerance_says_by_how_much(workdir, capsys, bulge):
     # The quadratic of g is x^2 on the DOE, so the optimum is x = 0.5; there the simulator
-    # gives g = 0.25 + bulge * 0.1875, which the 1 % tolerance on g's range (1) accepts.
+    # gives g = 0.25 + bulge * 0.1875.  The bound's scale is g's span on its feasible side,
+    # 0.25 - min(g) = 0.25, so the 1 % tolerance accepts up to 0.0025 (a bulge of 0.012: 0.00225).
     assert main(["run", str(write_study(workdir, BULGE_STUDY.replace("BULGE", str(bulge))))]) == 0
     summary = capsys.readouterr().out
     results = json.loads((workdir / "doeflow-out" / "bulge" / "results.json").read_text())
@@ -425,14 +426,33 @@ def test_an_optimum_outside_a_bound_within_the_tolerance_says_by_how_much(workdi
     (check,) = optimum["optimizer"]["constraint_check"]
     excess = bulge * (0.25 - 0.0625)
     assert check["value"] == pytest.approx(0.25 + excess, abs=1e-6) and check["satisfied"]
+    assert check["scale"] == pytest.approx(0.25, rel=1e-9)
     assert check["outside"] is (bulge > 0)
     html = (workdir / "doeflow-out" / "bulge" / "report.html").read_text()
-    line = f"g <= 0.25 exceeded by {excess:.3g} ({100 * excess:.2g} % of its scale, within the 1 % tolerance)"
+    line = f"g <= 0.25 exceeded by {excess:.3g} ({100 * excess / 0.25:.2g} % of its scale, within the 1 % tolerance)"
     if bulge:
         assert line in summary and "within the 1 % tolerance</td>" in html
-        assert f"{excess:.3g} ({100 * excess:.2g} % of 1)" in html
+        assert f"{excess:.3g} ({100 * excess / 0.25:.2g} % of 0.25)" in html
     else:
         assert "exceeded by" not in summary and "within the 1 % tolerance" not in html
+
+
+def test_refinement_goes_on_while_the_simulated_optimum_is_past_a_bound(workdir):
+    # A bulge of 0.02 puts the first optimum (x = 0.5) 0.00375 past g <= 0.25: 1.5 % of the
+    # bound's scale (0.25), above the 1 % tolerance, though only 0.375 % of g's range (1),
+    # where the predictions agree.  Refinement must go on until the bound holds.
+    assert main(["run", str(write_study(workdir, BULGE_STUDY.replace("BULGE", "0.02"))), "--quiet", "--no-report"]) == 0
+    optimum = json.loads((workdir / "doeflow-out" / "bulge" / "results.json").read_text())["designs"]["optimal-f"]
+    refinement = optimum["optimizer"]["refinement"]
+    first = refinement["iterations"][0]
+    assert first["x"]["x"] == pytest.approx(0.5, abs=1e-6)
+    assert first["violation"] == pytest.approx(0.02 * 0.1875 / 0.25, rel=1e-6)
+    assert first["error"] < 0.01  # on the range the predictions were good enough
+    assert refinement["converged"] and refinement["points_added"] > 0
+    (check,) = optimum["optimizer"]["constraint_check"]
+    assert check["satisfied"] and check["relative"] <= 0.01
+    x = optimum["params"]["x"]
+    assert check["value"] == pytest.approx(x**2 + 0.02 * (x**2 - x**4), abs=1e-9) and x < 0.5
 
 
 @pytest.mark.parametrize("use", [None, "quadratic", "auto"])
@@ -563,3 +583,73 @@ def test_the_adaptive_loop_counts_only_simulations_that_meet_the_bounds_as_feasi
     best = results["designs"]["adaptive-mass"]["metrics"]
     assert best["deflection"] <= 5.0 + 1e-6 * scale["deflection"] and best["stress"] <= 150.0
     assert best["mass"] == pytest.approx(every.loc[meets, "mass"].min(), rel=1e-12)
+
+
+RING_STUDY = """
+[study]
+name = "ring"
+
+[simulator]
+model = "python:tests.toy_models:ring"
+params = { bulge = 0.2 }
+
+[factors]
+x = { low = -1, high = 1 }
+y = { low = -1, high = 1 }
+
+[doe]
+kind = "full-factorial"
+levels = 3
+
+[surrogates]
+responses = ["f1", "f2", "g"]
+kinds = ["quadratic"]
+
+[objectives.f1]
+constraints = [{ response = "g", lower = 0.25 }]
+
+[objectives.f2]
+constraints = [{ response = "g", lower = 0.25 }]
+
+[alpha_sweep]
+objectives = ["f1", "f2"]
+alphas = [0.0, 0.25, 0.75, 1.0]
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+def _hypervolume(points, reference):
+    """The area the points dominate below ``reference`` (minimisation), by slabs in f1."""
+    front = sorted(p for p in points if p[0] < reference[0] and p[1] < reference[1])
+    area, best = 0.0, reference[1]
+    for i, (f1, f2) in enumerate(front):
+        best = min(best, f2)
+        right = front[i + 1][0] if i + 1 < len(front) else reference[0]
+        area += (right - f1) * (reference[1] - best)
+    return area
+
+
+def test_a_sweep_point_the_simulator_puts_past_a_bound_is_flagged_and_left_out(workdir, capsys):
+    assert main(["run", str(write_study(workdir, RING_STUDY))]) == 0
+    summary = capsys.readouterr().out
+    results = json.loads((workdir / "doeflow-out" / "ring" / "results.json").read_text())
+    points = {p["alpha"]: p for p in results["alpha_sweep"]}
+    # g's scale for g >= 0.25: its span above the bound over the runs, 2 - 0.25.
+    for alpha, x in ((0.25, 0.5), (0.75, -0.5)):
+        point = points[alpha]
+        assert point["params"]["x"] == pytest.approx(x, abs=1e-6) and point["params"]["y"] == pytest.approx(0, abs=1e-6)
+        (check,) = point["constraint_check"]
+        assert check["value"] == pytest.approx(0.25 - 0.2 * 0.1875, abs=1e-6)
+        assert check["scale"] == pytest.approx(1.75) and not check["satisfied"] and point["feasible"] is False
+    for alpha in (0.0, 1.0):
+        assert points[alpha]["feasible"] is True
+    summary_block = results["alpha_sweep_summary"]
+    assert any("2 of 4 simulated sweep point(s) break a bound" in n for n in summary_block["notes"])
+    assert "2 of 4 simulated sweep point(s) break a bound" in summary
+    kept = [(p["metrics"]["f1"], p["metrics"]["f2"]) for p in points.values() if p["feasible"]]
+    assert summary_block["hypervolume_simulated"] == pytest.approx(
+        _hypervolume(kept, summary_block["reference_point"]), rel=1e-12)
+    html = (workdir / "doeflow-out" / "ring" / "report.html").read_text()
+    assert html.count('<span class="bad">breaks g &gt;= 0.25</span>') == 2

@@ -159,3 +159,21 @@ def cantilever(params):
 
 cantilever.PARAMETERS = {"width": 0.05, "height": 0.1}
 cantilever.METRICS = ("mass", "deflection", "stress")
+
+
+def ring(params):
+    """Two objectives ``(x - 1)^2 + y^2`` and ``(x + 1)^2 + y^2`` and a ring ``g``.
+
+    ``g = x^2 + y^2 - bulge (x^2 - x^4)``: the bulge vanishes on the levels -1, 0 and 1 of
+    x, so a quadratic fitted to g on a 3-level factorial is exactly ``x^2 + y^2``.  With
+    ``g >= 0.25`` the weighted sum ``(1 - a) f1 + a f2`` has its optimum on the fitted
+    circle at ``(0.5, 0)`` for a = 0.25 and ``(-0.5, 0)`` for a = 0.75, where the simulated
+    g is ``0.25 - bulge * 0.1875``: past the bound.  The anchors (x = 1, x = -1) are exact.
+    """
+    x, y = params["x"], params["y"]
+    return {"f1": (x - 1) ** 2 + y**2, "f2": (x + 1) ** 2 + y**2,
+            "g": x**2 + y**2 - params["bulge"] * (x**2 - x**4)}
+
+
+ring.PARAMETERS = {"x": 0.0, "y": 0.0, "bulge": 0.0}
+ring.METRICS = ("f1", "f2", "g")

@@ -38,9 +38,10 @@ def blas_threads_for(n_rows: int):
 class FitOutput:
     """Fitted surrogates ``models[response][kind]``, their diagnostics and the DOE ranges.
 
-    ``scales`` is each response's range over the DOE and hold-out runs: the scale every
-    confirmation error and constraint violation is measured on (never the value itself,
-    which may well be zero).
+    ``extents`` is each response's least and largest value over the DOE and hold-out runs,
+    and ``scales`` its range: the scale every confirmation error is measured on (never the
+    value itself, which may well be zero).  A constraint's violation is measured on the span
+    of the runs on its bound's feasible side (:func:`~doeflow.optimizers.refine.bound_scale`).
     """
 
     models: Mapping[str, Mapping[str, Any]]
@@ -49,6 +50,7 @@ class FitOutput:
     ranges: Mapping[str, tuple[float, float]]
     warnings: tuple[str, ...] = ()
     scales: Mapping[str, float] = field(default_factory=dict)
+    extents: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     #: Per response: the kind the optimisers use, how it was chosen and the scores compared.
     choice: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
@@ -291,8 +293,10 @@ class FitStage(Stage):
         choice = {r: choose_kind(study.surrogates.use, diagnostics[r]) for r in study.responses}
         ranges = {r: (float(Y[r].min()), float(Y[r].max())) for r in study.responses}
         every = Y if Yh is None else pd.concat([Y, Yh], ignore_index=True)
-        scales = {r: float(np.nanmax(every[r]) - np.nanmin(every[r])) for r in study.responses}
+        extents = {r: (float(np.nanmin(every[r])), float(np.nanmax(every[r]))) for r in study.responses}
+        scales = {r: high - low for r, (low, high) in extents.items()}
         hint = default_kind_hint(study.surrogates, diagnostics, scales)
         if hint:
             notes.append(hint)
-        return FitOutput(models, diagnostics, sparse, ranges, tuple(notes), scales=scales, choice=choice)
+        return FitOutput(models, diagnostics, sparse, ranges, tuple(notes), scales=scales, extents=extents,
+                         choice=choice)

@@ -10,7 +10,7 @@ import pandas as pd
 
 from doeflow.errors import SimulationError, StudyError
 from doeflow.optimizers import OptResult, certify, refine
-from doeflow.optimizers.refine import error_scale
+from doeflow.optimizers.refine import bound_scale
 from doeflow.optimizers.sqp import FEAS_TOL
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.pipelines.stages.fit import fit_surrogate
@@ -50,13 +50,15 @@ class OptimiseOutput:
 
 
 def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float], ranges,
-                     scales: Mapping[str, float], tolerance: float) -> list[dict[str, Any]]:
+                     extents: Mapping[str, tuple[float, float]], tolerance: float) -> list[dict[str, Any]]:
     """Each bound of ``objective``'s constraints against simulated ``metrics``.
 
-    A violation is measured on the larger of the response's range and the bound's size
-    (a bound of zero is normal); a bound is satisfied within ``tolerance`` of that scale.
-    ``outside`` marks a value beyond the bound by more than the optimisers' feasibility
-    tolerance (``FEAS_TOL`` of the scale: less is round-off), satisfied or not.
+    A violation is measured on the response's span over the runs on the bound's feasible
+    side (:func:`~doeflow.optimizers.refine.bound_scale`: a bound of zero is normal, and
+    extreme values past the bound do not make the tolerance lax); a bound is satisfied
+    within ``tolerance`` of that scale.  ``outside`` marks a value beyond the bound by more
+    than the optimisers' feasibility tolerance (``FEAS_TOL`` of the scale: less is
+    round-off), satisfied or not.
     """
     out = []
     for c in objective.constraints:
@@ -66,7 +68,7 @@ def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float],
             if bound is None:
                 continue
             excess = (bound - value) if side == "lower" else (value - bound)
-            scale = error_scale(max(scales.get(c.response, 0.0), abs(bound)), value)
+            scale = bound_scale(bound, side, extents.get(c.response), value)
             violation = max(excess, 0.0)
             out.append({
                 "constraint": f"{c.response} {'>=' if side == 'lower' else '<='} {bound:.6g}",
@@ -97,6 +99,8 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
             tolerance=opt.refine.tolerance, max_iter=opt.refine.max_iter if opt.refine.enabled else 0,
             n_local=opt.refine.n_local, radius=opt.refine.radius, seed=study.study.seed, optimize_options=options,
             scales=fit.scales,
+            violation_of=lambda m: max((v["relative"] for v in constraint_check(
+                ctx, objective, m, ranges, fit.extents, 0.0)), default=0.0),
             objective_of=(lambda m, r=objective.response, sign=(1.0 if objective.sense == "min" else -1.0):
                           sign * float(m[r])),
         )
@@ -124,7 +128,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
     simulated = dict(confirmation.simulated)
     # Feasibility on the simulator, within the confirmation tolerance of each constraint's scale.
     tolerance = opt.refine.tolerance if opt.refine.enabled else 1e-3
-    violations = constraint_check(ctx, objective, simulated, ranges, fit.scales, tolerance)
+    violations = constraint_check(ctx, objective, simulated, ranges, fit.extents, tolerance)
     success, message = result.success, result.message
     infeasible = [v for v in violations if not v["satisfied"]]
     if result.success and infeasible:
@@ -154,7 +158,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
             "iterations": [
                 {"iteration": s.iteration, "x": s.x, "predicted": s.predicted, "simulated": s.simulated,
                  "error": s.error, "n_points": s.n_points, "ratio": s.ratio, "radius": s.radius,
-                 "accepted": s.accepted} for s in refinement.steps
+                 "accepted": s.accepted, "violation": s.violation} for s in refinement.steps
             ],
         },
     }

@@ -5,6 +5,8 @@ The sweep runs on surrogates refitted on every simulated point the optima saw (t
 plus each optimum's refinement points), starting from the confirmed optima.  After
 simulation no sweep point may be dominated by a confirmed optimum beyond the confirmation
 tolerance: an endpoint that is gets the optimum itself, an interior point is flagged.
+Each simulated point's bounds are checked as an optimum's are; a point the simulator puts
+past a bound is flagged and left out of the simulated hypervolume.
 """
 
 from __future__ import annotations
@@ -81,7 +83,8 @@ class SweepStage(Stage):
         # The sweep's own predictions, before a confirmed optimum replaces an endpoint.
         off = _prediction_note(points, (a.response, b.response), fit.scales, tolerance)
         points, notes = _not_dominated_by_optima(ctx, points, (a, b), optima, fit.scales, tolerance)
-        notes += off
+        points, broken = _checked(ctx, merged, points, fit, tolerance)
+        notes += off + broken
         summary: dict[str, Any] = {
             "objectives": list(sweep.objectives), "method": study.alpha_sweep.method,
             "utopia": list(sweep.utopia), "nadir": list(sweep.nadir),
@@ -93,7 +96,7 @@ class SweepStage(Stage):
         }
         # Hypervolume of the simulated (confirmed) points against the same reference.
         names = [a.response, b.response]
-        simulated = np.array([[p.metrics[names[0]], p.metrics[names[1]]] for p in points if p.metrics])
+        simulated = np.array([[p.metrics[names[0]], p.metrics[names[1]]] for p in points if p.metrics and p.feasible])
         summary["hypervolume_simulated"] = hypervolume_2d(simulated, sweep.reference) if len(simulated) else None
         return SweepOutput(tuple(points), summary)
 
@@ -115,6 +118,34 @@ def _prediction_note(points: list[SweepPoint], responses, scales, tolerance: flo
         return []
     return [f"the surrogates' front is off its simulations by up to {100 * error:.2g} % of {response}'s range "
             f"(alpha {alpha:g}; tolerance {100 * tolerance:g} %): the simulated points are the trade-off"]
+
+
+def _checked(ctx: StageContext, objective, points: list[SweepPoint], fit, tolerance: float):
+    """Each simulated point's bounds, as an optimum's are checked, and a note naming the
+    points the simulator puts past a bound by more than ``tolerance`` of its scale."""
+    import dataclasses
+
+    from doeflow.pipelines.stages.optimise import constraint_check
+
+    out, broken = [], []
+    for point in points:
+        if not point.metrics:
+            out.append(point)
+            continue
+        checks = constraint_check(ctx, objective, point.metrics, fit.ranges, fit.extents, tolerance)
+        feasible = all(c["satisfied"] for c in checks)
+        out.append(dataclasses.replace(point, constraint_check=tuple(checks), feasible=feasible))
+        if not feasible:
+            worst = max(checks, key=lambda c: c["relative"])
+            broken.append((point.alpha, worst))
+    if not broken:
+        return out, []
+    alpha, worst = max(broken, key=lambda item: item[1]["relative"])
+    simulated = sum(1 for p in out if p.metrics)
+    return out, [f"{len(broken)} of {simulated} simulated sweep point(s) break a bound beyond the "
+                 f"{100 * tolerance:g} % tolerance (alpha {', '.join(f'{a:g}' for a, _ in broken)}; worst: "
+                 f"{worst['constraint']} at alpha {alpha:g}, simulated {worst['value']:.6g}, "
+                 f"{100 * worst['relative']:.2g} % of its scale): the simulated hypervolume leaves them out"]
 
 
 def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):
