@@ -152,10 +152,13 @@ def _capped(model: Any, X: pd.DataFrame, y: pd.Series, cap: float) -> Any | None
 
     params = model.get_params() if hasattr(model, "get_params") else {}
     fitted = getattr(model, "length_scales_", None)
-    if "length_scale_bounds" not in params or fitted is None or np.max(fitted) <= cap:
+    # The GP's own parameters, or a wrapper's (a transformed response's: ``estimator__...``).
+    key = next((k for k in ("length_scale_bounds", "estimator__length_scale_bounds") if k in params), None)
+    if key is None or fitted is None or np.max(fitted) <= cap:
         return None
-    low = min(params["length_scale_bounds"][0], 0.5 * cap)
-    changes = {"length_scale_bounds": (low, cap), **({"warm_start": False} if "warm_start" in params else {})}
+    prefix = key[: -len("length_scale_bounds")]
+    low = min(params[key][0], 0.5 * cap)
+    changes = {key: (low, cap), **({f"{prefix}warm_start": False} if f"{prefix}warm_start" in params else {})}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)  # a length scale at the cap is the point of the refit
         return clone(model).set_params(**changes).fit(X, y)

@@ -208,6 +208,10 @@ def _cross_check(study: Study, simulator) -> None:
                     f"surrogates.quadratic.interaction_features: {f!r} is not a factor; factors: {', '.join(study.space.names)}"
                 )
     modelled = set(study.responses)
+    for r in study.surrogates.transform:
+        if r not in modelled:
+            raise ConfigError(f"surrogates.transform.{r}: {r!r} is not a modelled response; "
+                              f"modelled: {', '.join(study.responses)}")
     for obj in study.objectives:
         path = f"objectives.{obj.name}"
         check_metric(obj.response, f"{path}.response")

@@ -171,6 +171,9 @@ class SurrogatesConfig:
                                         "where another predicts at least twice as well); \"auto\": per response the "
                                         "kind with the lower hold-out RMSE (else the higher Q^2)")
     sparse: bool = setting(False, doc="also fit lasso-selected sparse polynomials")
+    transform: dict[str, Literal["log"]] = setting(
+        default_factory=dict, doc='responses fitted on a transformed scale: { RESPONSE = "log" } (every surrogate '
+                                  "kind fits log(y) and predicts y; for responses that span orders of magnitude)")
     options_by_kind: Mapping[str, Any] = field(default_factory=dict, metadata={"internal": True})
     #: Whether the study file named ``use`` (False: it defaulted to the first of ``kinds``).
     use_given: bool = field(default=True, metadata={"internal": True})

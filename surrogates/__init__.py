@@ -8,6 +8,7 @@ from doeflow.surrogates.base import NoOptions, PolynomialForm, Surrogate
 from doeflow.surrogates.diagnostics import CoefficientRow, SurrogateDiagnostics, diagnose
 from doeflow.surrogates.gp import GaussianProcessSurrogate, GPOptions
 from doeflow.surrogates.quadratic import QuadraticOptions, QuadraticSurrogate, RankDeficientWarning
+from doeflow.surrogates.transform import TRANSFORMS, TransformedSurrogate
 
 #: Surrogate kinds by name: the plug-in point (see :class:`Surrogate`).
 SURROGATES = Registry("surrogate kind")
@@ -24,6 +25,8 @@ __all__ = [
     "QuadraticSurrogate",
     "GaussianProcessSurrogate",
     "RankDeficientWarning",
+    "TRANSFORMS",
+    "TransformedSurrogate",
     "SurrogateDiagnostics",
     "CoefficientRow",
     "diagnose",

@@ -220,6 +220,14 @@ def workdir(tmp_path, monkeypatch):
     return tmp_path
 
 
+def square_study(name: str, model: str, rest: str, simulator: str = "") -> str:
+    """A study of a ``tests/toy_models`` model over x, y in [-1, 1] on a 3-level factorial;
+    ``simulator`` adds lines to its ``[simulator]`` table, ``rest`` the tables after ``[doe]``."""
+    return (f'[study]\nname = "{name}"\n\n[simulator]\nmodel = "python:tests.toy_models:{model}"\n{simulator}\n'
+            "[factors]\nx = { low = -1, high = 1 }\ny = { low = -1, high = 1 }\n\n"
+            '[doe]\nkind = "full-factorial"\nlevels = 3\n\n' + rest)
+
+
 def write_study(folder: Path, text: str, name: str = "study.toml") -> Path:
     path = folder / name
     path.write_text(text)

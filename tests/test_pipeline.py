@@ -655,6 +655,10 @@ BAD_INPUTS = [
      "simulator.model: python:tests.toy_models:tracking_error has a metric named 'error', which is reserved"),
     (BRANIN_STUDY.replace("toy_models:branin", "toy_models:echoing_branin"),
      "factors.x1: python:tests.toy_models:echoing_branin also has a metric named 'x1'"),
+    (SMALL_STUDY.replace('use = "quadratic"', 'use = "quadratic"\ntransform = { rms_zs = "sqrt" }'),
+     "surrogates.transform.rms_zs: unknown value 'sqrt'; valid: log"),
+    (SMALL_STUDY.replace('use = "quadratic"', 'use = "quadratic"\ntransform = { rms_sprung_accel = "log" }'),
+     "surrogates.transform.rms_sprung_accel: 'rms_sprung_accel' is not a modelled response; modelled: rms_zs, "),
 ]
 
 

@@ -18,6 +18,7 @@ from doeflow.surrogates import (
     GaussianProcessSurrogate,
     QuadraticSurrogate,
     RankDeficientWarning,
+    TransformedSurrogate,
     diagnose,
 )
 
@@ -161,8 +162,9 @@ def test_gp_noise_term_smooths():
     "estimator",
     [QuadraticSurrogate(), QuadraticSurrogate(form="interaction"), GaussianProcessSurrogate(n_restarts_optimizer=0),
      GaussianProcessSurrogate(trend="auto", n_restarts_optimizer=0),
-     GaussianProcessSurrogate(n_restarts_optimizer=0, max_points=20, random_state=0)],
-    ids=["quadratic", "interaction", "gp", "gp-auto-trend", "gp-max-points"],
+     GaussianProcessSurrogate(n_restarts_optimizer=0, max_points=20, random_state=0),
+     TransformedSurrogate(QuadraticSurrogate()), TransformedSurrogate(GaussianProcessSurrogate(n_restarts_optimizer=0))],
+    ids=["quadratic", "interaction", "gp", "gp-auto-trend", "gp-max-points", "log-quadratic", "log-gp"],
 )
 def test_scikit_learn_estimator_contract(estimator):
     with warnings.catch_warnings():

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from doeflow.pipelines.cli import main
-from tests.conftest import write_study
+from tests.conftest import square_study, write_study
 
 BOWL_STUDY = """
 [study]
@@ -585,23 +585,7 @@ def test_the_adaptive_loop_counts_only_simulations_that_meet_the_bounds_as_feasi
     assert best["mass"] == pytest.approx(every.loc[meets, "mass"].min(), rel=1e-12)
 
 
-RING_STUDY = """
-[study]
-name = "ring"
-
-[simulator]
-model = "python:tests.toy_models:ring"
-params = { bulge = 0.2 }
-
-[factors]
-x = { low = -1, high = 1 }
-y = { low = -1, high = 1 }
-
-[doe]
-kind = "full-factorial"
-levels = 3
-
-[surrogates]
+RING_STUDY = square_study("ring", "ring", """[surrogates]
 responses = ["f1", "f2", "g"]
 kinds = ["quadratic"]
 
@@ -617,7 +601,7 @@ alphas = [0.0, 0.25, 0.75, 1.0]
 
 [optimizer.direct]
 enabled = false
-"""
+""", simulator="params = { bulge = 0.2 }\n")
 
 
 def _hypervolume(points, reference):

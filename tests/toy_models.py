@@ -177,3 +177,18 @@ def ring(params):
 
 ring.PARAMETERS = {"x": 0.0, "y": 0.0, "bulge": 0.0}
 ring.METRICS = ("f1", "f2", "g")
+
+
+def steep(params):
+    """``f = -x + 0.1 y^2`` and ``p = exp(3 x + y^2)``: ``log p`` is a quadratic, ``p`` is not.
+
+    Under ``p <= 5`` the optimum is ``x = ln(5) / 3``, ``y = 0``.  ``q = p - 2`` takes
+    values of both signs (no log).
+    """
+    x, y = params["x"], params["y"]
+    p = math.exp(3 * x + y**2)
+    return {"f": -x + 0.1 * y**2, "p": p, "q": p - 2.0}
+
+
+steep.PARAMETERS = {"x": 0.0, "y": 0.0}
+steep.METRICS = ("f", "p", "q")

@@ -16,6 +16,7 @@ from doeflow.errors import DesignError, StudyError
 from doeflow.optimizers import lasso_select
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.surrogates import SURROGATES
+from doeflow.surrogates.transform import OutsideDomainError, TransformedSurrogate
 
 __all__ = ["FitOutput", "FitStage", "default_kind_hint", "fit_surrogate", "merge_surrogate_warnings"]
 
@@ -142,11 +143,16 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
     the full design), should that happen.
     """
     cls = SURROGATES.lookup(kind, "surrogates.kinds")
-    if previous is not None and "warm_start" in previous.get_params():
-        model = previous.set_params(warm_start=True)
+    transform = ctx.study.surrogates.transform.get(str(y.name))
+    # A transformed response's model is the kind's, wrapped: its warm start is the inner one's.
+    warm = "estimator__warm_start" if transform else "warm_start"
+    if previous is not None and warm in previous.get_params():
+        model = previous.set_params(**{warm: True})
     else:
         model = cls.from_options(options or ctx.study.surrogates.options(kind), input_bounds=ctx.bounds(),
                                  random_state=ctx.study.study.seed)
+        if transform:
+            model = TransformedSurrogate(model, transform)
     kwargs = {"sample_weight": weights} if cls.supports_sample_weight else {}
     with warnings.catch_warnings(record=True) as caught, blas_threads_for(len(X)):
         warnings.simplefilter("always")
@@ -154,6 +160,9 @@ def fit_surrogate(ctx: StageContext, kind: str, X: pd.DataFrame, y: pd.Series, w
             model.fit(X, y, **kwargs)
         except DesignError as exc:
             raise StudyError(f"surrogate {kind} for {y.name}: {exc} ({skipped})") from None
+        except OutsideDomainError as exc:
+            raise StudyError(f"surrogate {kind} for {y.name}: {exc} ([surrogates] transform.{y.name} = "
+                             f"{transform!r})") from None
     if notes is not None:
         # Recorded, not silenced: one line per distinct warning (restarts repeat them).
         for message in dict.fromkeys(_plain(str(w.message), model) for w in caught):
