@@ -42,7 +42,7 @@ from __future__ import annotations
 import itertools
 import math
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -150,7 +150,14 @@ def certify(problem: Problem, local: OptResult | None = None, solver: str | None
         raw = _convex_certificate(problem, normalised, rows_n, upper_n, solver)
     else:
         raw = moment_relaxation(problem, normalised, rows_n, max(1, math.ceil(degree / 2)), upper_n, solver)
-    return _in_objective_units(raw, offset, scale, upper)
+    certificate = _in_objective_units(raw, offset, scale, upper)
+    discrete = [f.name for f in problem.space.factors if f.levels is not None]
+    if discrete and certificate.lower_bound is not None:
+        # The relaxation lets every factor vary continuously: its bound still holds for the
+        # levels, so a certificate stands, but a gap may be the levels' and not the optimiser's.
+        certificate = replace(certificate, message=certificate.message + (
+            f"; the bound is of the relaxation in which the discrete factors ({', '.join(discrete)}) vary between their levels"))
+    return certificate
 
 
 def _in_objective_units(raw: Certificate, offset: float, scale: float, upper: float | None) -> Certificate:

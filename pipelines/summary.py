@@ -75,7 +75,9 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
     for response, kinds in results.surrogates.items():
         parts = [f"{kind} {_f(d.get('r2'), '.4f')} / {_f(d.get('q2_loo'), '.4f')} / {_f(d.get('rmse_holdout'), '.3g')}"
                  + _undefined_q2(d) for kind, d in kinds.items()]
-        lines.append(f"  {response:<28} " + "   ".join(parts))
+        transform = next((d["transform"] for d in kinds.values() if d.get("transform")), None)
+        label = f"{response} ({transform})" if transform else response
+        lines.append(f"  {label:<28} " + "   ".join(parts))
         choice = (results.surrogate_choice or {}).get(response) or {}
         if choice.get("scores"):
             lines.append(f"  {'':<28} optimised on {choice['kind']} ({choice['by']})")

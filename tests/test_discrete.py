@@ -106,6 +106,22 @@ def test_a_polynomial_surrogate_is_evaluated_at_the_levels_it_reports():
     assert result.fun == pytest.approx((12 - 13.2) ** 2 / 10, abs=1e-9)
 
 
+def test_a_certificate_bounds_the_relaxation_and_says_so():
+    from doeflow.optimizers import certify
+
+    space = _space(FINS)
+    X = make_design(space, "full-factorial", levels=[7, 5]).points
+    surrogate = QuadraticSurrogate().fit(X, pd.Series(_f(X.to_numpy())))
+    problem = Problem(space, SurrogateResponse("f", surrogate, space))
+    result = minimize(problem, n_starts=4, seed=1)
+    certificate = certify(problem, result)
+    # Between the levels the minimum is 0 (n0 = 13.2); at them 0.144 (n0 = 12): a true gap
+    # that is the levels', which the certificate bounds and names, and never certifies away.
+    assert certificate.lower_bound == pytest.approx(0.0, abs=1e-5)
+    assert certificate.lower_bound <= result.fun and certificate.verdict == "gap"
+    assert "relaxation in which the discrete factors (n0) vary between their levels" in certificate.message
+
+
 def test_every_factor_discrete_is_an_enumeration():
     levels = (0.0, 0.25, 0.5, 0.75, 1.0)
     space = DesignSpace((Factor("a", 0, 1, levels=levels), Factor("b", 0, 1, levels=levels)))

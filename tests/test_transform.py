@@ -135,12 +135,15 @@ enabled = false
 
 
 @pytest.mark.parametrize("transformed", [True, False])
-def test_a_log_transformed_constraint_gives_the_exact_optimum(workdir, transformed):
+def test_a_log_transformed_constraint_gives_the_exact_optimum(workdir, capsys, transformed):
     text = STEEP_STUDY.replace("TRANSFORM", 'transform = { p = "log" }' if transformed else "")
-    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 0
+    assert main(["run", str(write_study(workdir, text))]) == 0
+    summary = capsys.readouterr().out
     results = json.loads((workdir / "doeflow-out" / "steep" / "results.json").read_text())
     optimum = results["designs"]["optimal-f"]
     x = optimum["params"]["x"]
+    html = (workdir / "doeflow-out" / "steep" / "report.html").read_text()
+    assert ("  p (log) " in summary) is transformed and ("quadratic (quadratic), fitted to log(y)" in html) is transformed
     if transformed:
         # log p = 3x + y^2 is the quadratic fitted exactly on the 3-level factorial.
         assert x == pytest.approx(math.log(5) / 3, abs=1e-6) and optimum["params"]["y"] == pytest.approx(0, abs=1e-6)
