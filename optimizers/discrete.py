@@ -12,7 +12,9 @@ factor one level up and one level down, the continuous factors optimised again f
 where they were, and moves to the best of those neighbours when it is better (feasible
 before infeasible, then the lower objective, or the smaller violation while infeasible).
 It stops where no neighbour is better.  The starts spread over the levels, so the search
-is a multi-start local search over the lattice of levels.
+is a multi-start local search over the lattice of levels.  A combination of levels that
+one start has solved is not solved again when another start's search reaches it as a
+neighbour: its best run so far stands for it.
 """
 
 from __future__ import annotations
@@ -117,26 +119,43 @@ def _rank(run: LocalRun, feasible_tol: float) -> tuple[int, float]:
 
 
 def level_search(u0: np.ndarray, solve: Callable[[np.ndarray], LocalRun], space: DesignSpace,
-                 feasible_tol: float) -> LocalRun:
+                 feasible_tol: float, solved: dict[tuple, LocalRun] | None = None) -> LocalRun:
     """The local search over levels from ``u0`` (see the module's description).
 
     ``solve(u)`` optimises the continuous factors from ``u`` (its discrete factors at
-    levels) and returns the run with ``fun`` and ``violation`` filled in.  The run returned
-    counts the evaluations and iterations of every solve the search made.
+    levels) and returns the run with ``fun`` and ``violation`` filled in.  ``solved``, shared
+    by the starts of one minimisation, keeps the best run found at each combination of
+    levels: a neighbour another start has solved is taken from it, not solved again (each
+    start still solves its own first combination from its own continuous point, which is
+    where the starts' diversity lies).  The run returned counts the evaluations and
+    iterations of the solves this search made.
     """
-    current = solve(snap_levels(space, u0))
+    solved = {} if solved is None else solved
     columns = discrete_columns(space)
-    seen = {tuple(np.round(current.u[columns], 12))}
+
+    def key(u: np.ndarray) -> tuple:
+        return tuple(np.round(u[columns], 12))
+
+    def keep(run: LocalRun) -> None:
+        known = solved.get(key(run.u))
+        if known is None or _rank(run, feasible_tol) < _rank(known, feasible_tol):
+            solved[key(run.u)] = run
+
+    current = solve(snap_levels(space, u0))
+    keep(current)
+    seen = {key(current.u)}
     nfev, nit = current.nfev, current.nit
     while True:
         candidates = []
         for v in level_neighbours(space, current.u):
-            key = tuple(np.round(v[columns], 12))
-            if key in seen:
+            if key(v) in seen:
                 continue
-            seen.add(key)
-            run = solve(v)
-            nfev, nit = nfev + run.nfev, nit + run.nit
+            seen.add(key(v))
+            run = solved.get(key(v))
+            if run is None:
+                run = solve(v)
+                nfev, nit = nfev + run.nfev, nit + run.nit
+                keep(run)
             candidates.append(run)
         if not candidates:
             break
@@ -144,5 +163,4 @@ def level_search(u0: np.ndarray, solve: Callable[[np.ndarray], LocalRun], space:
         if _rank(best, feasible_tol) >= _rank(current, feasible_tol):
             break
         current = best
-    current.nfev, current.nit = nfev, nit
-    return current
+    return replace(current, nfev=nfev, nit=nit)

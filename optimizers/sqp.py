@@ -233,9 +233,10 @@ def minimize(
         return judged(sub)
 
     runs: list[LocalRun] = []
+    solved: dict = {}  # the best run at each combination of levels, shared by the starts
     for u0 in starts:
         if discrete:
-            runs.append(level_search(u0, at_levels, problem.space, FEAS_TOL))
+            runs.append(level_search(u0, at_levels, problem.space, FEAS_TOL, solved))
         else:
             runs.append(judged(solver.run(problem, u0, f_scale)))
     feasible = [r for r in runs if r.violation <= FEAS_TOL and math.isfinite(r.fun)]
