@@ -637,3 +637,42 @@ def test_a_sweep_point_the_simulator_puts_past_a_bound_is_flagged_and_left_out(w
         _hypervolume(kept, summary_block["reference_point"]), rel=1e-12)
     html = (workdir / "doeflow-out" / "ring" / "report.html").read_text()
     assert html.count('<span class="bad">breaks g &gt;= 0.25</span>') == 2
+
+
+# min f under g <= 0.25 and min g: the bulge model's front, x from 0.5 to 0, refinement off.
+BULGE_SWEEP_STUDY = square_study("bulge_sweep", "bulge", """[surrogates]
+responses = ["f", "g"]
+kinds = ["quadratic"]
+
+[objectives.f]
+constraints = [{ response = "g", upper = 0.25 }]
+
+[objectives.g]
+
+[alpha_sweep]
+objectives = ["f", "g"]
+alphas = 3
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+""", simulator="params = { bulge = 0.02 }\n")
+
+
+def test_an_optimum_past_a_bound_on_the_simulator_still_anchors_a_checked_front(workdir, capsys):
+    # optimal-f is x = 0.5 on the surrogates, where the simulator puts g at 0.25375: past the
+    # bound by 1.5 % of its scale (0.25), beyond the 0.1 % of a study without refinement.
+    assert main(["run", str(write_study(workdir, BULGE_SWEEP_STUDY)), "--no-report"]) == 0
+    summary = capsys.readouterr().out
+    results = json.loads((workdir / "doeflow-out" / "bulge_sweep" / "results.json").read_text())
+    assert results["infeasible"] == ["optimal-f"]
+    assert not results["alpha_sweep_summary"].get("skipped")
+    points = {p["alpha"]: p for p in results["alpha_sweep"]}
+    assert sorted(points) == [0.0, 0.5, 1.0]
+    end = points[0.0]
+    assert end["params"]["x"] == pytest.approx(0.5, abs=1e-6) and end["feasible"] is False
+    assert end["constraint_check"][0]["value"] == pytest.approx(0.25 + 0.02 * 0.1875, abs=1e-6)
+    assert points[1.0]["feasible"] is True and points[1.0]["metrics"]["g"] == pytest.approx(0.0, abs=1e-9)
+    assert "optimal-f is past a bound on the simulator: the front's end at alpha 0" in summary

@@ -46,11 +46,14 @@ class SweepStage(Stage):
         use = fit.use(study.surrogates.use)
         a, b = (study.objective(n) for n in study.alpha_sweep.objectives)
         optima = inputs["optimise"].optima
-        infeasible = [o.name for o in (a, b) if optima[o.name].infeasible]
+        # A front between designs that do not exist, even on the surrogates, would be a fiction.
+        # An optimum only the simulator puts past a bound still anchors the surrogates' front,
+        # whose simulated points are each checked against the bounds below.
+        infeasible = [o.name for o in (a, b)
+                      if optima[o.name].result is not None and optima[o.name].result.status == 2]
         if infeasible:
-            # A front between designs that do not exist would be a fiction.
-            reason = (f"skipped: no feasible design for {', '.join(f'optimal-{n}' for n in infeasible)}, "
-                      "so there is no front between the objectives")
+            reason = (f"skipped: no feasible design for {', '.join(f'optimal-{n}' for n in infeasible)} on the "
+                      "surrogates, so there is no front between the objectives")
             return SweepOutput((), {"objectives": [a.response, b.response], "skipped": reason}, (f"alpha sweep {reason}",))
         constraints, seen = [], set()
         for obj in (a, b):
@@ -85,6 +88,10 @@ class SweepStage(Stage):
         points, notes = _not_dominated_by_optima(ctx, points, (a, b), optima, fit.scales, tolerance)
         points, broken = _checked(ctx, merged, points, fit, tolerance)
         notes += off + broken
+        for alpha, o in ((0.0, a), (1.0, b)):
+            if optima[o.name].infeasible and optima[o.name].confirmed:
+                notes.append(f"optimal-{o.name} is past a bound on the simulator: the front's end at alpha {alpha:g} "
+                             "is the surrogates' optimum, not a design that meets the bounds")
         summary: dict[str, Any] = {
             "objectives": list(sweep.objectives), "method": study.alpha_sweep.method,
             "utopia": list(sweep.utopia), "nadir": list(sweep.nadir),
@@ -177,7 +184,9 @@ def _not_dominated_by_optima(ctx: StageContext, points: list[SweepPoint], object
 
     margin = np.array([tolerance * max(scales.get(o.response, 0.0), 1e-300) for o in objectives])
     notes, out = [], list(points)
-    confirmed = [(f"optimal-{o.name}", optima[o.name]) for o in objectives if optima[o.name].confirmed]
+    # Only an optimum that meets its bounds on the simulator may replace or dominate a point.
+    confirmed = [(f"optimal-{o.name}", optima[o.name]) for o in objectives
+                 if optima[o.name].confirmed and not optima[o.name].infeasible]
     for i, point in enumerate(out):
         mine = value(point.metrics)
         if mine is None:
