@@ -16,7 +16,9 @@ stand on a base of ``width`` x ``length``; air enters the channels between them 
   factor of parallel plates ``f = 96 / Re`` and 1.5 for the entrance and exit losses [Pa];
 * mass of the aluminium [g], and the fan power ``dp V W H`` [W].
 
-Laminar flow is assumed throughout (Re of a few hundred to about two thousand here).  Fins
+Laminar flow is assumed throughout.  Over the study's box Re runs from about 230 to 5200:
+the widest gaps at the highest speeds are past the transition (about 2300 in a duct), where
+the model underestimates both the heat transfer and the pressure drop.  Fins
 that do not fit on the base (``n t >= W``) are a failed point: the study's ``on_error =
 "skip"`` records it and goes on.  The pressure drop grows a hundredfold as the gap closes,
 which is why ``studies/heat_sink.toml`` fits it on its logarithm.
