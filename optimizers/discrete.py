@@ -28,12 +28,17 @@ from doeflow.doe.space import DesignSpace
 from doeflow.optimizers.method import LocalRun
 from doeflow.optimizers.problem import Problem, Response
 
-__all__ = ["discrete_columns", "snap_levels", "fixed_levels", "level_neighbours", "level_search", "FixedLevels"]
+__all__ = ["discrete_columns", "continuous_columns", "snap_levels", "fixed_levels", "level_neighbours", "level_search", "FixedLevels"]
 
 
 def discrete_columns(space: DesignSpace) -> list[int]:
     """Indices of the factors with discrete levels."""
     return [j for j, f in enumerate(space.factors) if f.levels is not None]
+
+
+def continuous_columns(space: DesignSpace) -> np.ndarray:
+    """Indices of the factors without levels (the ones SQP moves)."""
+    return np.array([j for j, f in enumerate(space.factors) if f.levels is None], dtype=int)
 
 
 def _coded_levels(space: DesignSpace, j: int) -> np.ndarray:
@@ -98,7 +103,7 @@ def fixed_levels(problem: Problem, u: np.ndarray) -> Problem:
     The constraint scales are the full problem's (the same rows, judged alike).
     """
     space = problem.space
-    free = np.array([j for j in range(space.dim) if space.factors[j].levels is None], dtype=int)
+    free = continuous_columns(space)
     if not len(free):
         raise ValueError("every factor is discrete: there is no continuous problem")
     sub_space = DesignSpace(tuple(space.factors[j] for j in free))

@@ -16,7 +16,7 @@ from scipy import optimize
 
 from doeflow.doe.design import make_design
 from doeflow.registry import Registry
-from doeflow.optimizers.discrete import discrete_columns, fixed_levels, level_search
+from doeflow.optimizers.discrete import continuous_columns, discrete_columns, fixed_levels, level_search
 from doeflow.optimizers.method import LocalRun, Method
 from doeflow.optimizers.problem import Problem
 from doeflow.optimizers.result import STATUS, OptResult, StartSpread
@@ -220,7 +220,7 @@ def minimize(
         return run
 
     discrete = discrete_columns(problem.space)
-    free = np.array([j for j in range(problem.dim) if j not in discrete], dtype=int)
+    free = continuous_columns(problem.space)
 
     def at_levels(u: np.ndarray) -> LocalRun:
         """The continuous factors optimised from ``u``, the discrete ones held at its levels."""

@@ -77,18 +77,19 @@ class TransformedSurrogate(Surrogate, RegressorMixin, BaseEstimator):
                              f"valid: {', '.join(TRANSFORMS)}")
         if self.estimator is None:
             raise ValueError("estimator: give the surrogate of the transformed response")
-        names = list(X.columns) if hasattr(X, "columns") else None
         _, y_checked = validate_data(self, X, y, y_numeric=True)
         bad = np.flatnonzero(~(y_checked > 0))
         if len(bad):
-            raise OutsideDomainError(f"the log transform needs positive values; run {bad[0] + 1} has {y_checked[bad[0]]:g}"
-                             + (f" ({len(bad)} runs in all)" if len(bad) > 1 else ""))
+            raise OutsideDomainError(
+                f"the log transform needs positive values; run {bad[0] + 1} has {y_checked[bad[0]]:g}"
+                + (f" ({len(bad)} runs in all)" if len(bad) > 1 else ""))
         target = np.log(y_checked)
         reuse = getattr(self.estimator, "warm_start", False) and hasattr(self, "estimator_")
         self.estimator_ = self.estimator_ if reuse else clone(self.estimator)
         if reuse:  # the settings now asked for (warm_start, bounds) with the fitted state kept
             self.estimator_.set_params(**self.estimator.get_params(deep=False))
-        frame = X if names is not None else np.asarray(X, dtype=float)
+        # A frame keeps its column names for the inner model; anything else goes as an array.
+        frame = X if hasattr(X, "columns") else np.asarray(X, dtype=float)
         self.estimator_.fit(frame, target, **fit_params)
         return self
 

@@ -39,6 +39,11 @@ class Optimum:
         return bool((self.design.optimizer or {}).get("infeasible"))
 
     @property
+    def infeasible_on_surrogates(self) -> bool:
+        """No start reached a feasible point of the surrogates' problem."""
+        return self.result is not None and self.result.status == 2
+
+    @property
     def confirmed(self) -> bool:
         return self.result is not None and bool(self.design.metrics)
 

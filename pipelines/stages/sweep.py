@@ -49,8 +49,7 @@ class SweepStage(Stage):
         # A front between designs that do not exist, even on the surrogates, would be a fiction.
         # An optimum only the simulator puts past a bound still anchors the surrogates' front,
         # whose simulated points are each checked against the bounds below.
-        infeasible = [o.name for o in (a, b)
-                      if optima[o.name].result is not None and optima[o.name].result.status == 2]
+        infeasible = [o.name for o in (a, b) if optima[o.name].infeasible_on_surrogates]
         if infeasible:
             reason = (f"skipped: no feasible design for {', '.join(f'optimal-{n}' for n in infeasible)} on the "
                       "surrogates, so there is no front between the objectives")
