@@ -316,7 +316,7 @@ def adaptive_infill(
                 length, failures = length / 2, 0
         rounds.append({"points": len(points), "acquisition": best_scores[0] if best_scores else None,
                        "exploit": bool(exploiting), "local": bool(local and i_best is not None),
-                       "best": f_new, "capped": capped_chose, "fallback": fallback,
+                       "best": None if f_new is None else sign * f_new, "capped": capped_chose, "fallback": fallback,
                        "trust_length": length if boxed else None})
         if boxed and length < 2.0 / 32:
             if acquisition == "trust-region":

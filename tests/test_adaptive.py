@@ -122,6 +122,26 @@ def test_the_infill_does_not_depend_on_the_objectives_units(start, acquisition):
     assert runs[0].n_infill == runs[1].n_infill == 6
 
 
+def test_a_maximised_objective_is_the_minimised_one_in_its_own_units(start):
+    # max -branin is min branin: the same points, and every value the loop reports (its
+    # result, its history, each round's best) is -branin's.
+    X0, Y0 = start
+
+    def simulate_negated(points):
+        return simulate(points).assign(branin=lambda frame: -frame["branin"])
+
+    low = adaptive_infill(SPACE, X0, Y0, "branin", [], fit, simulate, budget=5, scales={"branin": BRANIN_RANGE})
+    high = adaptive_infill(SPACE, X0, Y0.assign(branin=-Y0["branin"]), "branin", [], fit, simulate_negated,
+                           sense="max", budget=5, scales={"branin": BRANIN_RANGE})
+    np.testing.assert_allclose(SPACE.to_coded(high.X), SPACE.to_coded(low.X), rtol=0, atol=1e-6)
+    assert high.value == pytest.approx(-low.value, rel=1e-12) and high.initial_best == pytest.approx(-low.initial_best)
+    assert high.history == pytest.approx([-h for h in low.history], rel=1e-12)
+    assert high.value == pytest.approx(float(np.max(-simulate(high.X)["branin"])), rel=1e-12)
+    # A round's best is the best feasible value after it, as the history is.
+    ends = np.cumsum([r["points"] for r in high.rounds]) - 1
+    assert [r["best"] for r in high.rounds] == pytest.approx([high.history[i] for i in ends], rel=1e-12)
+
+
 # A bowl whose x3 effect is small next to x1's and x2's: maximum likelihood gives x3 a long
 # length scale, and the expected improvement collapses before the minimum (0 at (0.8, 0, 0.4)).
 WEAK_SPACE = DesignSpace.from_bounds({"x1": (0, 1), "x2": (0, 1), "x3": (0, 1)})

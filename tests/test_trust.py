@@ -639,6 +639,60 @@ def test_a_sweep_point_the_simulator_puts_past_a_bound_is_flagged_and_left_out(w
     assert html.count('<span class="bad">breaks g &gt;= 0.25</span>') == 2
 
 
+def _two_objective_ring(name: str, second: str, sense: str, method: str) -> str:
+    """The ring model's f1 against ``second`` (f2, or closeness = -f2 maximised), unconstrained."""
+    return square_study(name, "ring", f"""[surrogates]
+responses = ["f1", "{second}"]
+kinds = ["quadratic"]
+
+[objectives.f1]
+
+[objectives.{second}]
+sense = "{sense}"
+
+[alpha_sweep]
+objectives = ["f1", "{second}"]
+alphas = 5
+method = "{method}"
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+""")
+
+
+@pytest.mark.parametrize("method", ["weighted", "epsilon"])
+def test_a_maximised_objective_gets_the_same_front_and_hypervolume_in_its_own_units(workdir, method):
+    # min f1 = (x-1)^2 + y^2 against f2 = (x+1)^2 + y^2, minimised or maximised as
+    # closeness = -f2: the same trade-off.  The payoff table in each objective's units:
+    # f1 from 0 to 4, f2 from 4 to 0 (closeness from -4 to 0); the reference point is the
+    # nadir plus 10 % of each range.
+    runs = {}
+    for second, sense in (("f2", "min"), ("closeness", "max")):
+        name = f"ring_{sense}"
+        assert main(["run", str(write_study(workdir, _two_objective_ring(name, second, sense, method), f"{name}.toml")),
+                     "--no-report", "--quiet"]) == 0
+        runs[sense] = json.loads((workdir / "doeflow-out" / name / "results.json").read_text())
+    low, high = runs["min"]["alpha_sweep_summary"], runs["max"]["alpha_sweep_summary"]
+    assert low["utopia"] == pytest.approx([0.0, 0.0], abs=1e-9) and low["nadir"] == pytest.approx([4.0, 4.0])
+    assert high["utopia"] == pytest.approx([0.0, 0.0], abs=1e-9) and high["nadir"] == pytest.approx([4.0, -4.0])
+    assert low["reference_point"] == pytest.approx([4.4, 4.4]) and high["reference_point"] == pytest.approx([4.4, -4.4])
+    assert high["senses"] == ["min", "max"]
+    for sense, second in (("min", "f2"), ("max", "closeness")):
+        points = runs[sense]["alpha_sweep"]
+        sign = 1.0 if sense == "min" else -1.0
+        front = [(p["metrics"]["f1"], sign * p["metrics"][second]) for p in points]
+        for p in points:  # on the line y = 0 between the two optima
+            assert p["params"]["y"] == pytest.approx(0.0, abs=1e-6) and -1 - 1e-6 <= p["params"]["x"] <= 1 + 1e-6
+        summary = runs[sense]["alpha_sweep_summary"]
+        expected = _hypervolume(front, (4.4, 4.4))
+        assert summary["hypervolume_simulated"] == pytest.approx(expected, rel=1e-9)
+        assert summary["hypervolume"] == pytest.approx(expected, rel=1e-6)  # the quadratics are exact
+    assert high["hypervolume_simulated"] == pytest.approx(low["hypervolume_simulated"], rel=1e-9)
+
+
 # min f under g <= 0.25 and min g: the bulge model's front, x from 0.5 to 0, refinement off.
 BULGE_SWEEP_STUDY = square_study("bulge_sweep", "bulge", """[surrogates]
 responses = ["f", "g"]

@@ -169,14 +169,16 @@ def ring(params):
     ``g >= 0.25`` the weighted sum ``(1 - a) f1 + a f2`` has its optimum on the fitted
     circle at ``(0.5, 0)`` for a = 0.25 and ``(-0.5, 0)`` for a = 0.75, where the simulated
     g is ``0.25 - bulge * 0.1875``: past the bound.  The anchors (x = 1, x = -1) are exact.
+    ``closeness = -f2`` is ``f2`` as an objective to maximise.
     """
     x, y = params["x"], params["y"]
-    return {"f1": (x - 1) ** 2 + y**2, "f2": (x + 1) ** 2 + y**2,
+    f2 = (x + 1) ** 2 + y**2
+    return {"f1": (x - 1) ** 2 + y**2, "f2": f2, "closeness": -f2,
             "g": x**2 + y**2 - params["bulge"] * (x**2 - x**4)}
 
 
 ring.PARAMETERS = {"x": 0.0, "y": 0.0, "bulge": 0.0}
-ring.METRICS = ("f1", "f2", "g")
+ring.METRICS = ("f1", "f2", "closeness", "g")
 
 
 def steep(params):

@@ -91,18 +91,24 @@ class SweepStage(Stage):
             if optima[o.name].infeasible and optima[o.name].confirmed:
                 notes.append(f"optimal-{o.name} is past a bound on the simulator: the front's end at alpha {alpha:g} "
                              "is the surrogates' optimum, not a design that meets the bounds")
+        # The sweep minimises a maximised objective's negative; users read each objective in
+        # its own units, and the hypervolume (an area) is the same in either.
+        sign = np.array([1.0 if o.sense == "min" else -1.0 for o in (a, b)])
         summary: dict[str, Any] = {
             "objectives": list(sweep.objectives), "method": study.alpha_sweep.method,
-            "utopia": list(sweep.utopia), "nadir": list(sweep.nadir),
-            "reference_point": list(sweep.reference), "hypervolume": sweep.hypervolume,
+            "senses": [a.sense, b.sense],
+            "utopia": [float(v) for v in sign * sweep.utopia], "nadir": [float(v) for v in sign * sweep.nadir],
+            "reference_point": [float(v) for v in sign * sweep.reference], "hypervolume": sweep.hypervolume,
             "gaps": [list(g) for g in sweep.gaps], "notes": list(sweep.notes) + notes,
             "nonconvex_evidence": [list(g) for g in sweep.nonconvex],
             "surrogates": "refitted on the DOE and every refinement point" if refitted else "the DOE fit",
             "normalisation": "fi~ = (fi - fi(utopia)) / (fi(nadir) - fi(utopia)) from the two single-objective optima",
         }
-        # Hypervolume of the simulated (confirmed) points against the same reference.
+        # Hypervolume of the simulated (confirmed) points against the same reference, in the
+        # sweep's minimisation form.
         names = [a.response, b.response]
-        simulated = np.array([[p.metrics[names[0]], p.metrics[names[1]]] for p in points if p.metrics and p.feasible])
+        simulated = np.array([sign * [p.metrics[names[0]], p.metrics[names[1]]] for p in points
+                              if p.metrics and p.feasible])
         summary["hypervolume_simulated"] = hypervolume_2d(simulated, sweep.reference) if len(simulated) else None
         return SweepOutput(tuple(points), summary)
 
