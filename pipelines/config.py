@@ -179,6 +179,9 @@ def parse_study(text: str, path: str | None = None) -> Study:
             raise ConfigError(f"factors.{name}: also fixed in simulator.params; a design variable cannot be both")
     space = DesignSpace(tuple(file.factors.values()))
     simulator.validate_params(dict(file.simulator.params), "simulator.params")
+    if specs and file.factors:  # the box's corner of every factor at its low (a vehicle's least stiff strut)
+        lows = {name: factor.low for name, factor in file.factors.items()}
+        simulator.validate_params({**file.simulator.params, **lows}, "factors (each at its low)")
     result = Study(
         file.study, file.simulator, space, file.doe, file.holdout, file.surrogates,
         tuple(file.objectives.values()), file.optimizer, file.alpha_sweep, tuple(file.designs.values()),

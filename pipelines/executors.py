@@ -151,7 +151,7 @@ def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
                     "its points were simulated one at a time to find the failing ones (much slower)")
         else:
             names = tuple(str(c) for c in result.columns)
-            values = result.to_numpy(dtype=float)
+            values = result.to_numpy(dtype=float, copy=True)  # written below; pandas 3 views are read-only
             finite = np.isfinite(values).all(axis=1)
             errors: list[str | None] = [None] * n
             for i in np.flatnonzero(~finite).tolist():

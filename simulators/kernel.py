@@ -25,6 +25,7 @@ Random roads that move over the whole window fall back to the plain vectorised r
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -396,7 +397,9 @@ def _lyapunov(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """
     n = A.shape[-1]
     if n > KRONECKER_MAX_STATES:
-        P = linalg.solve_continuous_lyapunov(A, -Q)
+        with warnings.catch_warnings():  # a singular equation is perturbed and warned of: the caller checks P
+            warnings.filterwarnings("ignore", message=".*eigenvalue pair whose sum is very close", category=RuntimeWarning)
+            P = linalg.solve_continuous_lyapunov(A, -Q)
         return 0.5 * (P + np.swapaxes(P, -1, -2))
     N = A.shape[0]
     eye = np.eye(n)
@@ -404,6 +407,25 @@ def _lyapunov(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
     L += np.einsum("ij,nkl->nikjl", eye, A).reshape(N, n * n, n * n)
     P = np.linalg.solve(L, -Q.reshape(N, n * n, 1)).reshape(N, n, n)
     return 0.5 * (P + np.swapaxes(P, 1, 2))
+
+
+def _lyapunov_norms(A: np.ndarray, Bw: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``sqrt(c P c')`` per output, with ``A P + P A' + Bw Bw' = 0``, and per design whether
+    ``P`` solves it (to 1e-8 of its terms) and is a covariance (no variance below zero beyond
+    rounding).  Near a singular equation SciPy's solver perturbs it instead of failing, and
+    a Kronecker solve may not notice; either may return a huge ``P`` of no meaning."""
+    Q = Bw @ np.swapaxes(Bw, 1, 2)
+    P = _lyapunov(A, Q)
+    AP = A @ P
+    residual = np.abs(AP + np.swapaxes(AP, 1, 2) + Q).max(axis=(1, 2))
+    scale = 2 * np.abs(AP).max(axis=(1, 2)) + np.abs(Q).max(axis=(1, 2))
+    squared = np.einsum("npi,nij,npj->np", C, P, C)
+    size = np.einsum("npi,nij,npj->np", np.abs(C), np.abs(P), np.abs(C))
+    diagonal = np.diagonal(P, axis1=1, axis2=2)
+    with np.errstate(invalid="ignore"):
+        solved = (np.isfinite(residual) & (residual <= 1e-8 * scale) & np.all(squared >= -1e-9 * size, axis=1)
+                  & np.all(diagonal >= -1e-9 * np.abs(P).max(axis=(1, 2))[:, None], axis=1))
+    return np.sqrt(np.maximum(squared, 0.0)), solved
 
 
 def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.ndarray:
@@ -421,9 +443,22 @@ def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.n
     """
     Bw = np.linalg.solve(A, B)
     static_gain = D - C @ Bw
-    P = _lyapunov(A, Bw @ np.swapaxes(Bw, 1, 2))
-    squared = np.einsum("npi,nij,npj->np", C, P, C)
-    norms = np.sqrt(np.maximum(squared, 0.0))
+    try:
+        norms, solved = _lyapunov_norms(A, Bw, C)
+    except np.linalg.LinAlgError:
+        norms, solved = np.full(static_gain.shape[:2], np.nan), np.zeros(len(A), dtype=bool)
+    if not solved.all():
+        # A mode on the imaginary axis (an undamped strut, c = 0) never decays: its variance
+        # under white noise, and so every norm, is unbounded, and the Lyapunov equation is
+        # singular.  Only then are the poles looked at; any other failure is NaN.
+        unsolved = np.flatnonzero(~solved)
+        rates = np.linalg.eigvals(A[unsolved]).real.max(axis=1)
+        undamped = rates >= -1e-9 * np.maximum(np.abs(A[unsolved]).reshape(len(unsolved), -1).max(axis=1), 1e-300)
+        norms[unsolved[undamped]] = np.inf
+        retry = unsolved[~undamped]
+        if retry.size:
+            again, ok = _lyapunov_norms(A[retry], Bw[retry], C[retry])
+            norms[retry] = np.where(ok[:, None], again, np.nan)
     # Compare G(0) with the size of the terms it sums, so cancellation reads as zero.
     scale = np.abs(D).max(axis=2) + (np.abs(C) @ np.abs(Bw)).max(axis=2)
     follows_road = np.abs(static_gain).max(axis=2) > 1e-9 * np.maximum(scale, 1e-300)

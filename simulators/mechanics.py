@@ -19,7 +19,7 @@ without inertance (a series inerter makes a node inertial) and elements set to z
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -124,6 +124,16 @@ class MechanicalModel:
     @property
     def output_names(self) -> tuple[str, ...]:
         return tuple(o.name for o in self.outputs)
+
+    def parameter_names(self) -> set[str]:
+        """Every parameter the model reads: masses, element values, tyres, point and output scales."""
+        values: list[Any] = [mass for _, mass in self.masses]
+        values += [e.value for e in self.elements] + [t.stiffness for t in self.tyres]
+        values += [t.param for e in self.elements for t in e.top + e.bottom]
+        for output in self.outputs:
+            values += [term.param for term in output.terms]
+            values += [t.param for term in output.terms for t in term.point]
+        return {v for v in values if isinstance(v, str)}
 
     def point_parameters(self) -> set[str]:
         """Parameters that scale point coefficients (e.g. the half track ``a``)."""
@@ -347,9 +357,41 @@ def reduce_to_state_space(
             ok = split_holds(split, M[pending], C[pending], K[pending])
             idx = pending[ok]
             ss = _reduce_group(model, M[idx], C[idx], K[idx], F[idx], Lx[idx], Lv[idx], La[idx], Lu[idx], split)
-            groups.append((idx, ss))
+            groups.append((idx, _without_drift(ss)))
             pending = pending[~ok]
     return groups
+
+
+def _without_drift(ss: StateSpaceBatch, rtol: float = 1e-10) -> StateSpaceBatch:
+    """``ss`` without the states nothing restores and nothing observes (``A z = 0``, ``C z = 0``).
+
+    A strut node joined only through dampers and inerters (``series(damper(c), inerter(b))``)
+    has no position at rest: it may sit anywhere, its position changes no force and no output,
+    and it gives ``A`` a zero eigenvalue, so the static equilibrium and the H2 indices would
+    be singular.  Those directions are removed by an orthogonal change of state basis, which
+    leaves every output exactly as it was.  The null space is structural (it comes from which
+    elements a node has), found on the first design and checked on every design of the batch.
+    """
+    A, C = ss.A, ss.C
+    ns = A.shape[1]
+    if ns == 0:
+        return ss
+
+    def normalised(X):
+        return X / np.maximum(np.abs(X).reshape(len(X), -1).max(axis=1), 1e-300)[:, None, None]
+
+    _, singular, Vt = np.linalg.svd(np.concatenate([normalised(A[:1])[0], normalised(C[:1])[0]], axis=0))
+    rank = int(np.sum(singular > rtol * max(float(singular[0]), 1e-300)))
+    if rank == ns:
+        return ss
+    keep, drift = Vt[:rank].T, Vt[rank:].T
+    An, Cn = normalised(A), normalised(C)
+    residual = np.maximum(np.abs(An @ drift).reshape(len(A), -1).max(axis=1),
+                          np.abs(Cn @ drift).reshape(len(A), -1).max(axis=1))
+    if not np.all(residual <= 1e2 * rtol):  # not the same structure on every design: leave it
+        return ss
+    return StateSpaceBatch(keep.T @ A @ keep, keep.T @ ss.B, C @ keep, ss.D, ss.output_names,
+                           tuple(f"z{i}" for i in range(rank)))
 
 
 def coordinate_split(M: np.ndarray, C: np.ndarray, K: np.ndarray):

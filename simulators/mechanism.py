@@ -190,6 +190,8 @@ class QuarterCarMechanism:
         full = validate_parameter_table(params, self._parameters, path)
         if np.any(full["efficiency"] > 1.0):
             raise ConfigError(f"{path}.efficiency: must lie in (0, 1], got {float(np.max(full['efficiency'])):g}")
+        # The spring beside the mechanism holds the body up, as in the linear car.
+        self.linear.validate_params({n: full[n] for n in self.linear.used_parameters if n in full}, path)
         return full
 
     # ------------------------------------------------------------------ the model

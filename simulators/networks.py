@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import ClassVar, Iterator, Mapping
+from typing import Any, ClassVar, Iterator, Mapping
+
+import numpy as np
 
 from doeflow.errors import ConfigError
 from doeflow.registry import unknown_choice
@@ -65,6 +67,15 @@ class Network:
         """
         raise NotImplementedError
 
+    def static_stiffness(self, values: Mapping[str, Any]) -> np.ndarray:
+        """The steady force per unit deflection, ``lim s -> 0 of s Q(s)``, per design.
+
+        Only springs carry a steady load (a damper's and an inerter's force vanish at rest):
+        parallel members add, and a series chain is as stiff as ``(sum 1/k_i)^-1``, zero if
+        any member is.  ``values`` maps parameter names to numbers or arrays of designs.
+        """
+        raise NotImplementedError
+
     def is_positive_real(self, values: Mapping[str, float]) -> bool:
         """Whether ``Q(s)`` is positive-real for these values (passivity)."""
         return self.admittance(values, cancel=False).is_positive_real()
@@ -106,6 +117,11 @@ class Element(Network):
 
     def realise(self, builder, top, bottom, prefix="node"):
         return (builder.add_element(self.kind, self.value, top, bottom),)
+
+    def static_stiffness(self, values):
+        if self.kind != "spring":
+            return np.zeros(())
+        return np.asarray(values[self.value] if isinstance(self.value, str) else self.value, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -161,6 +177,12 @@ class Series(_Composite):
             result = result.series(child.admittance(values, cancel), cancel)
         return result
 
+    def static_stiffness(self, values):
+        parts = np.broadcast_arrays(*(child.static_stiffness(values) for child in self.children))
+        held = np.all([part > 0 for part in parts], axis=0)
+        compliance = sum(1.0 / np.where(held, part, 1.0) for part in parts)
+        return np.where(held, 1.0 / compliance, 0.0)
+
     def realise(self, builder, top, bottom, prefix="node"):
         nodes = [top] + [builder.internal_point(prefix) for _ in self.children[:-1]] + [bottom]
         forces = [c.realise(builder, nodes[i], nodes[i + 1], prefix) for i, c in enumerate(self.children)]
@@ -180,11 +202,40 @@ class Parallel(_Composite):
             result = result.add(child.admittance(values, cancel), cancel)
         return result
 
+    def static_stiffness(self, values):
+        return sum(np.asarray(child.static_stiffness(values), dtype=float) for child in self.children)
+
     def realise(self, builder, top, bottom, prefix="node"):
         forces: tuple[int, ...] = ()
         for child in self.children:
             forces += child.realise(builder, top, bottom, prefix)
         return forces
+
+
+def require_static_path(network: Network, field: str) -> None:
+    """Refuse a strut with no spring on some path: it carries no steady load whatever its values.
+
+    The body on such a strut has no equilibrium to start from, and its deflection under a
+    random road is unbounded.
+    """
+    if not network.static_stiffness({n: 1.0 for n in network.parameters()}) > 0:
+        raise ConfigError(
+            f"{field}: the strut {network.expression()} carries no steady load (a damper's and an inerter's force "
+            "vanish at rest, so every path through the strut needs a spring); the body would have no equilibrium. "
+            "Put a spring in parallel, e.g. parallel(spring(k), ...)")
+
+
+def require_static_stiffness(network: Network, values: Mapping[str, np.ndarray], path: str) -> None:
+    """Refuse designs (arrays of one length) whose springs leave the strut no static stiffness."""
+    stiffness = np.broadcast_to(network.static_stiffness(values), next(iter(values.values())).shape)
+    if (stiffness > 0).all():
+        return
+    i = int(np.argmin(stiffness > 0))
+    springs = dict.fromkeys(leaf.value for leaf in network.leaves() if leaf.kind == "spring" and isinstance(leaf.value, str))
+    zero = ", ".join(f"{n} = 0" for n in springs if values[n][i] == 0)
+    where = "" if stiffness.size == 1 else f" (row {i})"
+    raise ConfigError(f"{path}: with {zero} the strut {network.expression()} carries no steady load, so the body "
+                      f"has no equilibrium{where}; every path through the strut needs a spring of non-zero stiffness")
 
 
 _LEAVES = {"spring": Spring, "damper": Damper, "inerter": Inerter}

@@ -24,7 +24,8 @@ from doeflow.validation import as_choice, as_float, join_path
 from doeflow.simulators.base import ParameterSpec, Pole, SimResult, pole_notes, validate_parameter_table
 from doeflow.simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
 from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
-from doeflow.simulators.networks import Network, layout_name, resolve_layout
+from doeflow.simulators.networks import (Network, layout_name, require_static_path, require_static_stiffness,
+                                         resolve_layout)
 from doeflow.simulators.roads import HalfSine, Iso8608, Road, Step, make_road, refuse_level
 
 __all__ = ["LinearVehicle", "QuarterCar", "HalfCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
@@ -129,6 +130,7 @@ class LinearVehicle:
         self.h2_kappa = None if h2_kappa is None else as_float(h2_kappa, name["h2_kappa"], exclusive_minimum=0.0)
         self.h2_speed = None if h2_speed is None else as_float(h2_speed, name["h2_speed"], exclusive_minimum=0.0)
         self._parameters = self._parameter_specs()
+        require_static_path(self.network, name["layout"])
         self.mechanical_model = self._build(self.network)
 
     # ------------------------------------------------------------------ description
@@ -143,6 +145,11 @@ class LinearVehicle:
 
     def defaults(self) -> dict[str, float]:
         return {n: s.default for n, s in self._parameters.items() if s.default is not None}
+
+    @property
+    def used_parameters(self) -> tuple[str, ...]:
+        """The parameters the layout's model reads (the others are ignored: ``base`` has no ``b``)."""
+        return tuple(n for n in self._parameters if n in self.mechanical_model.parameter_names())
 
     @property
     def metric_names(self) -> tuple[str, ...]:
@@ -216,11 +223,10 @@ class LinearVehicle:
         return {name: plus[:, j] for j, name in enumerate(self.mechanical_model.inputs)}
 
     def validate_params(self, params: Mapping[str, Any], path: str = "params") -> dict[str, np.ndarray]:
-        return validate_parameter_table(params, self._parameters, path)
-
-    def _time_channels(self) -> list[str]:
-        names = list(dict.fromkeys(list(self.rms_metrics.values()) + list(self.peak_metrics.values())))
-        return names
+        """Every parameter completed and checked; a strut that carries no steady load is refused."""
+        full = validate_parameter_table(params, self._parameters, path)
+        require_static_stiffness(self.network, full, path)
+        return full
 
     def _metrics_for_group(self, ss, return_series=False, wanted=None) -> tuple[dict[str, np.ndarray], Any]:
         wanted = set(self.metric_names if wanted is None else wanted)

@@ -71,9 +71,9 @@ USER_NETWORKS = {
     # Spring in parallel with a damper and a tuned inerter-spring branch.
     "parallel(spring(k), damper(c), series(inerter(b), spring(k2)))":
         lambda v, s: v["k"] / s + v["c"] + 1.0 / (1.0 / (v["b"] * s) + s / v["k2"]),
-    # Two inerters and a chain of two internal nodes.
-    "series(parallel(inerter(b), damper(c)), parallel(inerter(b2), spring(k1)), spring(k2))":
-        lambda v, s: 1.0 / (1.0 / (v["b"] * s + v["c"]) + 1.0 / (v["b2"] * s + v["k1"] / s) + s / v["k2"]),
+    # Two inerters and a chain of two internal nodes, beside the spring that holds the body up.
+    "parallel(spring(k), series(parallel(inerter(b), damper(c)), parallel(inerter(b2), spring(k1)), spring(k2)))":
+        lambda v, s: v["k"] / s + 1.0 / (1.0 / (v["b"] * s + v["c"]) + 1.0 / (v["b2"] * s + v["k1"] / s) + s / v["k2"]),
     # Spring in parallel with a damper-inerter series pair (a massless internal node).
     "parallel(spring(k), series(damper(c), inerter(b)))":
         lambda v, s: v["k"] / s + 1.0 / (1.0 / v["c"] + 1.0 / (v["b"] * s)),
@@ -98,7 +98,7 @@ def test_user_network_admittance_and_state_space_response(expression):
 
 
 def test_two_inerter_chain_has_internal_states():
-    expression = "series(parallel(inerter(b), damper(c)), parallel(inerter(b2), spring(k1)), spring(k2))"
+    expression = "parallel(spring(k), series(parallel(inerter(b), damper(c)), parallel(inerter(b2), spring(k1)), spring(k2)))"
     car = QuarterCar(layout=expression)
     A, *_ = car.state_space({n: VALUES[n] for n in parse_network(expression).parameters()})
     # zs, zu and two internal nodes; the node between inerters is inertial (2 states), the
@@ -198,3 +198,63 @@ def test_the_coordinate_split_is_checked_on_every_design_of_a_group():
     np.testing.assert_array_equal(split_holds(split, M, C, K), [True, False])
     own = coordinate_split(M[1], C[1], K[1])
     assert [t.shape[1] for t in own] == [2, 0, 0, 0] and split_holds(own, M[1:], C[1:], K[1:]).all()
+
+
+@pytest.mark.parametrize("model, layout", [
+    ("quarter-car", "base"), ("quarter-car", "parallel"), ("quarter-car", "series"),
+    ("quarter-car", "parallel(spring(k), series(damper(c), inerter(b)))"),
+    ("half-car", "base"), ("half-car", "parallel"),
+])
+def test_a_layout_reads_exactly_its_used_parameters(model, layout):
+    # The oracle is the simulation itself: a parameter changes some metric if and only if
+    # the layout's model reads it.
+    from doeflow.simulators import HalfCar
+
+    car = (QuarterCar if model == "quarter-car" else HalfCar)(layout=layout, t_end=2.0, dt=0.002)
+    defaults = car.defaults()
+    before = car.simulate(defaults).metrics
+    changes = set()
+    for name, value in defaults.items():
+        after = car.simulate({**defaults, name: 1.3 * value}).metrics
+        if any(abs(after[m] - before[m]) > 1e-9 * max(abs(before[m]), 1e-300) for m in before):
+            changes.add(name)
+    assert set(car.used_parameters) == changes
+    assert list(car.used_parameters) == [n for n in car.parameters if n in changes]  # in parameters order
+
+
+LAYOUT_ADMITTANCES = {
+    "base": lambda v, s: v["k"] / s + v["c"],
+    "parallel": lambda v, s: v["k"] / s + v["c"] + v["b"] * s,
+    "series": lambda v, s: 1.0 / (1.0 / (v["c"] + v["k1"] / s) + 1.0 / (v["b"] * s + v["k2"] / s)),
+}
+
+
+@pytest.mark.parametrize("expression", list(USER_NETWORKS) + list(LAYOUT_ADMITTANCES))
+def test_static_stiffness_is_the_admittance_limit(expression):
+    # The oracle: s Q(s) as s -> 0, from the hand-derived admittances above.
+    network = resolve_layout(expression, "layout")
+    formula = {**USER_NETWORKS, **LAYOUT_ADMITTANCES}[expression]
+    s = 1e-7
+    assert network.static_stiffness(VALUES) == pytest.approx((s * formula(VALUES, s)).real, rel=1e-5)
+    # One value per design; a zero spring on every path leaves none.
+    springs = [leaf.value for leaf in network.leaves() if leaf.kind == "spring"]
+    columns = {n: np.array([v, v, 2 * v]) for n, v in VALUES.items()}
+    columns[springs[0]] = np.array([1.0, 0.0, 2.0]) * VALUES[springs[0]]
+    stiffness = network.static_stiffness(columns)
+    doubled = {n: 2 * v for n, v in VALUES.items()}
+    assert stiffness[0] == pytest.approx(network.static_stiffness(VALUES), rel=1e-12)
+    assert stiffness[2] == pytest.approx(network.static_stiffness(doubled), rel=1e-12)
+    assert stiffness[1] == pytest.approx(network.static_stiffness({**VALUES, springs[0]: 0.0}), rel=1e-12)
+
+
+@pytest.mark.parametrize("layout, given, fragment", [
+    ("series(parallel(damper(c), spring(k1)), inerter(b))", {}, "layout: the strut series("),
+    ("parallel(damper(c), inerter(b))", {}, "carries no steady load"),
+    ("parallel", {"k": 0.0}, "params: with k = 0 the strut parallel(spring(k), damper(c), inerter(b))"),
+    ("series", {"k2": 0.0}, "params: with k2 = 0 the strut series("),
+])
+def test_a_strut_that_holds_no_steady_load_is_refused(layout, given, fragment):
+    with pytest.raises(ConfigError) as info:
+        QuarterCar(layout=layout).simulate(given)
+    assert fragment in str(info.value)
+

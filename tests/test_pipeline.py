@@ -540,6 +540,25 @@ def test_a_failed_batch_says_once_why_it_falls_back_to_single_points():
     assert "one at a time" in out.note and "solver diverged" in out.note
 
 
+def test_a_batch_with_a_non_finite_metric_fails_only_that_point():
+    # An undamped base strut (c = 0): its H2 indices are infinite (the variance of an
+    # undamped mode under white noise), its time-domain metrics finite.  The batch comes
+    # back whole; the point is recorded as failed, naming the metric, and the others keep
+    # the values a single simulation gives.
+    from doeflow.pipelines.executors import simulate_chunk, simulator_spec
+    from doeflow.simulators import QuarterCar
+
+    spec = simulator_spec("quarter-car", {"layout": "base"})
+    rows = [{"k": 24000.0, "c": 1200.0}, {"k": 24000.0, "c": 0.0}, {"k": 20000.0, "c": 900.0}]
+    out = simulate_chunk(spec, rows)
+    assert out.note is None  # no fall-back to single points
+    assert out.errors[1] is not None and "non-finite metric h2_" in out.errors[1] and out.metrics(1) is None
+    car = QuarterCar(layout="base")
+    for i in (0, 2):
+        assert out.errors[i] is None
+        assert out.metrics(i) == pytest.approx(car.simulate(rows[i]).metrics, rel=1e-9)
+
+
 def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):
     study = write_study(workdir, BRANIN_STUDY)
     assert main(["run", str(study), "--quiet", "--no-report"]) == 0
@@ -657,6 +676,13 @@ BAD_INPUTS = [
      "factors.x1: python:tests.toy_models:echoing_branin also has a metric named 'x1'"),
     (SMALL_STUDY.replace('use = "quadratic"', 'use = "quadratic"\ntransform = { rms_zs = "sqrt" }'),
      "surrogates.transform.rms_zs: unknown value 'sqrt'; valid: log"),
+    # A strut without a spring holds no steady load: at k = 0 the body has no equilibrium.
+    (SMALL_STUDY.replace("k = { low = 18000", "k = { low = 0"),
+     "factors (each at its low): with k = 0 the strut parallel(spring(k), damper(c), inerter(b)) carries no steady load"),
+    (SMALL_STUDY.replace('layout = "parallel"', 'layout = "series(parallel(spring(k), damper(c)), inerter(b))"'),
+     "simulator.layout: the strut series(parallel(spring(k), damper(c)), inerter(b)) carries no steady load"),
+    (SMALL_STUDY.replace("params = { b = 0 }", "params = { b = 0, k = 0 }"),
+     "designs.base.params: with k = 0 the strut parallel(spring(k), damper(c)) carries no steady load"),
     (SMALL_STUDY.replace('use = "quadratic"', 'use = "quadratic"\ntransform = { rms_sprung_accel = "log" }'),
      "surrogates.transform.rms_sprung_accel: 'rms_sprung_accel' is not a modelled response; modelled: rms_zs, "),
 ]

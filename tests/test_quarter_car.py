@@ -166,13 +166,14 @@ def test_steady_state_sine_amplitude_equals_transfer_function(frequency):
     assert math.hypot(*coef) == pytest.approx(amplitude * abs(T) * hold, rel=1e-7)
 
 
-def _h2_by_quadrature(p, output):
-    """(2 pi sqrt(kappa V)) ||T_w||_2 from Eq. 3-9/3-15 by numerical integration."""
+def _h2_by_quadrature(p, output, admittance=None):
+    """(2 pi sqrt(kappa V)) ||T_w||_2 from Eq. 3-9/3-15 by numerical integration; the strut's
+    ``admittance(p, s)`` defaults to the parallel layout's."""
     ms, mu, k, c, b, kt = (p[n] for n in ("ms", "mu", "k", "c", "b", "kt"))
 
     def T(w):
         s = 1j * w
-        Q = k / s + c + b * s
+        Q = k / s + c + b * s if admittance is None else admittance(p, s)
         den = ms * s * (mu * s**2 + kt) + ((mu + ms) * s**2 + kt) * Q
         zs = kt * Q / den
         if output == "zs_acc":
@@ -197,6 +198,49 @@ def test_h2_indices_match_frequency_domain_integration():
         for metric, output in (("h2_zs_acc", "zs_acc"), ("h2_tire_load", "tire_load"),
                                ("h2_suspension_deflection", "suspension_deflection")):
             assert ours.loc[i, metric] == pytest.approx(_h2_by_quadrature(row, output), rel=1e-6), metric
+
+
+def test_a_node_with_no_position_at_rest_is_simulated_exactly():
+    # A damper in series with an inerter beside the spring: the node between them has no
+    # spring, so nothing fixes its position at rest, and A had a zero eigenvalue (b = 26
+    # made it exactly singular).  The oracles: python-control on the strut's admittance,
+    # and the H2 indices by quadrature.
+    layout = "parallel(spring(k), series(damper(c), inerter(b)))"
+    car = QuarterCar(layout=layout)
+    designs = pd.concat([random_designs(3), pd.DataFrame([{**DEFAULTS, "b": 26.0}])], ignore_index=True)
+    ours = car.simulate_many(designs)
+    t, road = car.grid.times, car.road_profile()["road"]
+    s = control.tf("s")
+    for i, row in designs.iterrows():
+        ms, mu, k, c, b, kt = (row[n] for n in ("ms", "mu", "k", "c", "b", "kt"))
+        Q = control.minreal(k / s + 1 / (1 / c + 1 / (b * s)), verbose=False)
+        den = ms * s * (mu * s**2 + kt) + ((mu + ms) * s**2 + kt) * Q
+        zs = control.minreal(kt * Q / den, verbose=False)
+        for name, tf in (("zs", zs), ("suspension_deflection", control.minreal(-zs * ms * s / Q, verbose=False))):
+            y = control.forced_response(tf, T=t, U=road).outputs
+            assert ours.loc[i, f"rms_{name}"] == pytest.approx(math.sqrt(np.mean(y**2)), rel=1e-8)
+            assert ours.loc[i, f"peak_{name}"] == pytest.approx(np.max(np.abs(y)), rel=1e-8)
+        for metric, output in (("h2_zs_acc", "zs_acc"), ("h2_tire_load", "tire_load")):
+            expected = _h2_by_quadrature(row, output, lambda p, s: p["k"] / s + 1 / (1 / p["c"] + 1 / (p["b"] * s)))
+            assert ours.loc[i, metric] == pytest.approx(expected, rel=1e-6), metric
+
+
+@pytest.mark.parametrize("layout", ["base", "parallel", "series"])
+def test_an_undamped_strut_has_unbounded_h2_indices_and_exact_time_metrics(layout):
+    # c = 0: the modes on the imaginary axis never decay, so under white-noise road velocity
+    # every output's variance grows without bound (the Lyapunov equation is singular; SciPy
+    # would perturb it and return a meaningless P).  The time window stays exact (lsim).
+    car = QuarterCar(layout=layout)
+    ours = car.simulate_many(pd.DataFrame([{"c": 0.0}, {"c": 1200.0}]))
+    assert np.isinf(ours.loc[0, list(car.h2_metrics)].to_numpy(dtype=float)).all()
+    assert np.isfinite(ours.loc[1, list(car.h2_metrics)].to_numpy(dtype=float)).all()
+    A, B, C, D, names = car.state_space({"c": 0.0})
+    assert np.max(np.linalg.eigvals(A).real) > -1e-9 * np.abs(A).max()  # undamped indeed
+    _, y, _ = signal.lsim((A, B, C, D), car.road_profile()["road"], car.grid.times)
+    for metric, channel in {**car.rms_metrics, **car.peak_metrics}.items():
+        trace = y[:, names.index(channel)]
+        value = np.max(np.abs(trace)) if metric.startswith("peak") else math.sqrt(np.mean(trace**2))
+        assert ours.loc[0, metric] == pytest.approx(value, rel=1e-9, abs=1e-12), metric
 
 
 def test_h2_body_acceleration_of_the_default_parallel_car():
