@@ -23,7 +23,7 @@ __all__ = ["DesignResult", "SweepPoint", "ReferenceRow", "StudyResults", "OPTION
            "initial_runs"]
 
 #: Keys of a design entry that ``results.json`` leaves out when they do not apply.
-OPTIONAL_DESIGN_KEYS = ("predicted", "optimizer", "improvement_vs_base", "error")
+OPTIONAL_DESIGN_KEYS = ("predicted", "optimizer", "improvement_vs_base", "error", "unused")
 
 
 def initial_runs(results: "StudyResults | Mapping[str, Any]") -> int:
@@ -73,6 +73,9 @@ class DesignResult:
         ``100 (base - value) / |base|`` per metric, when a ``base`` design exists.
     error : str or None
         Why the simulation failed.
+    unused : sequence of str or None
+        The names in ``params`` its model does not read (a ``base`` strut's inertance), when
+        the simulator says which it reads and there are any.
     """
 
     layout: str | None
@@ -82,6 +85,7 @@ class DesignResult:
     optimizer: Mapping[str, Any] | None = None
     improvement_vs_base: Mapping[str, float | None] | None = None
     error: str | None = None
+    unused: tuple[str, ...] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         out = {"layout": self.layout, "params": self.params, "metrics": self.metrics}

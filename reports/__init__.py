@@ -21,7 +21,7 @@ from doeflow.reports.parallel import TABLE_NAMES, build_figures
 from doeflow.reports.workers import FigureWorkers
 from doeflow.results import StudyResults
 
-__all__ = ["write_report", "render_report"]
+__all__ = ["write_report", "render_report", "design_columns"]
 
 _TEMPLATES = Path(__file__).parent / "templates"
 
@@ -112,6 +112,32 @@ FIGURE_INPUTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 
+def design_columns(results: Mapping[str, Any]) -> dict[str, Any]:
+    """The compared-designs table's parameters: ``columns``, each design's ``cells``, whether
+    to show a ``layout`` column (the designs differ in layout) and whether a shown cell is
+    a parameter its design's model does not read (``unused_shown``).
+
+    The columns are the factors, then every other parameter whose cell is not the same in
+    every design (the ``k`` of a ``base`` strut in a study of ``series`` struts).  A cell is
+    None for a parameter its design's model does not read, or a design without parameters.
+    """
+    designs = results.get("designs") or {}
+    factors = list(results.get("factors") or {})
+
+    def cell(d, name):
+        return None if name in (d.get("unused") or ()) else (d.get("params") or {}).get(name)
+
+    others = dict.fromkeys(n for d in designs.values() for n in (d.get("params") or {}) if n not in factors)
+    simulated = [d for d in designs.values() if d.get("params")]
+    columns = factors + [n for n in others if len({repr(cell(d, n)) for d in simulated}) > 1]
+    return {
+        "columns": columns,
+        "cells": {name: [cell(d, c) for c in columns] for name, d in designs.items()},
+        "layout": len({d.get("layout") for d in designs.values()}) > 1,
+        "unused_shown": any(c in (d.get("unused") or ()) for d in designs.values() for c in columns),
+    }
+
+
 def _window(results: Mapping[str, Any]) -> tuple[float, float] | None:
     start = float((results.get("simulator", {}).get("road") or {}).get("start", 0.0) or 0.0)
     return (max(0.0, start - 0.2), start + 2.0) if start else None
@@ -152,6 +178,7 @@ def render_report(record: StudyResults | Mapping[str, Any], folder: Path,
             r=results,
             figures={f.name: f for f in figs},
             factor_names=factor_names,
+            design_table=design_columns(results),
             responses=responses,
             doe_rows=[] if doe_table is None else doe_table.to_dict("records"),
             doe_columns=[] if doe_table is None else list(doe_table.columns),

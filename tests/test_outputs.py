@@ -153,6 +153,53 @@ def test_auto_surrogate_choice_and_the_named_baseline(small_run):
     assert "<th>vs parallel</th>" in html and "<th>vs base</th>" not in html
 
 
+def test_the_design_table_shows_each_layout_and_what_it_does_not_have(small_run):
+    # The base design's strut is spring and damper: it has no inertance, and no design has
+    # the series layout's k1, k2.  Which parameters a layout reads comes from its model.
+    _, out, results = small_run
+    designs = results["designs"]
+    reads = {layout: set(QuarterCar(layout=layout).used_parameters) for layout in ("base", "parallel")}
+    for name, d in designs.items():
+        assert set(d.get("unused") or ()) == set(d["params"]) - reads[d["layout"]], name
+    assert set(designs["base"]["unused"]) == {"b", "k1", "k2"}
+    import re
+
+    html = (out / "report.html").read_text()
+    table = re.search(r'<table id="design-table">(.*?)</table>', html, re.S).group(1)
+    header = re.findall(r"<th>([^<]*)</th>", table.split("</thead>")[0])
+    assert header[:5] == ["design", "layout", "k [N/m]", "c [N s/m]", "b [kg]"]
+    rows = {re.search(r"<td>([^<]*)</td>", row).group(1): re.findall(r"<td[^>]*>([^<]*)</td>", row)
+            for row in table.split("<tbody>")[1].split("</tr>") if "<td>" in row}
+    assert rows["base"][1:5] == ["base", "24000", "1200", "–"]  # b: the base strut has none
+    assert rows["parallel"][1:5] == ["parallel", "24000", "1200", "20"]
+    assert "A parameter its design's layout does not have is shown as –." in html
+
+
+def test_the_design_table_adds_the_parameters_only_some_layouts_have():
+    # A study of series struts (k1, k2) beside a base design (k): k gets a column of its own.
+    from doeflow.reports import design_columns
+
+    common = {"ms": 63.0, "mu": 12.0, "c": 1200.0, "b": 20.0, "kt": 70000.0}
+    results = {
+        "factors": {"k1": {}, "k2": {}, "c": {}},
+        "designs": {
+            "base": {"layout": "base", "params": {**common, "k": 24000.0, "k1": 48000.0, "k2": 48000.0},
+                     "unused": ["b", "k1", "k2"]},
+            "optimal-f": {"layout": "series", "params": {**common, "k": 24000.0, "k1": 30000.0, "k2": 60000.0},
+                          "unused": ["k"]},
+            "failed-f": {"layout": "series", "params": None},
+        },
+    }
+    table = design_columns(results)
+    assert table["columns"] == ["k1", "k2", "c", "b", "k"]  # ms, mu and kt are the same in every design
+    assert table["cells"]["base"] == [None, None, 1200.0, None, 24000.0]
+    assert table["cells"]["optimal-f"] == [30000.0, 60000.0, 1200.0, 20.0, None]
+    assert table["cells"]["failed-f"] == [None] * 5
+    assert table["layout"] is True and table["unused_shown"] is True
+    same = {"factors": {"k": {}}, "designs": {"a": {"layout": "parallel", "params": {"k": 1.0, "ms": 63.0}}}}
+    assert design_columns(same) == {"columns": ["k"], "cells": {"a": [1.0]}, "layout": False, "unused_shown": False}
+
+
 def test_an_epsilon_sweep_bounds_the_second_objective(small_run):
     _, _, results = small_run
     summary = results["alpha_sweep_summary"]

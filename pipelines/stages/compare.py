@@ -39,7 +39,15 @@ def _compare(ctx: StageContext, compared, models: Mapping[str, Any]) -> DesignRe
     if same_model and ctx.space.contains(point).all():
         predicted = {r: float(models[r].predict(point)[0]) for r in ctx.study.responses}
     return DesignResult(getattr(simulator, "layout", None), params, record.metrics if record.ok else None,
-                        predicted, error=record.error or None)
+                        predicted, error=record.error or None, unused=_unused(simulator, params))
+
+
+def _unused(simulator, params: Mapping[str, float] | None) -> tuple[str, ...] | None:
+    """The names in ``params`` the simulator's model does not read (None: it does not say, or none)."""
+    used = getattr(simulator, "used_parameters", None)
+    if used is None or not params:
+        return None
+    return tuple(n for n in params if n not in used) or None
 
 
 def _trace_outputs(ctx: StageContext, simulator) -> list[str]:
@@ -126,11 +134,13 @@ class CompareStage(Stage):
         baseline = ctx.study.baseline
         compared = sorted(ctx.study.designs, key=lambda d: d.name != baseline)
         designs: dict[str, DesignResult] = {d.name: _compare(ctx, d, models) for d in compared}
-        designs.update({f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()})
+        found = {f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()}
         if inputs.get("adaptive") is not None:
-            designs.update(inputs["adaptive"].designs)
+            found.update(inputs["adaptive"].designs)
         if inputs.get("direct") is not None:
-            designs.update(inputs["direct"].designs)
+            found.update(inputs["direct"].designs)
+        # The optimisers' designs are of the study's own model.
+        designs.update({name: dataclasses.replace(d, unused=_unused(ctx.simulator, d.params)) for name, d in found.items()})
         traces = _traces(ctx, designs)
         base = designs.get(baseline) if baseline else None
         if base is not None:
