@@ -188,6 +188,9 @@ class StudyResults:
     #: ``[optimizer.adaptive]``: ``history`` (per objective, the best feasible value after
     #: each infill simulation) and ``objectives`` (per objective, how the loop ran).
     adaptive: Mapping[str, Any] = field(default_factory=dict)
+    #: Per objective: its ``response``, ``sense`` and ``constraints`` (each ``response``,
+    #: ``lower``, ``upper``, with ``"doe-range"`` replaced by the numbers it stood for).
+    objectives: Mapping[str, Any] = field(default_factory=dict)
 
     # -- results.json
 
@@ -221,7 +224,8 @@ class StudyResults:
         kwargs["timings"] = dict(data.get("timings") or {})
         kwargs["sparse"] = data.get("sparse") or {}
         kwargs["infeasible"] = tuple(data.get("infeasible") or ())
-        for name in ("surrogate_choice", "poles", "contours", "verification", "verification_summary", "adaptive"):
+        for name in ("surrogate_choice", "poles", "contours", "verification", "verification_summary", "adaptive",
+                     "objectives"):
             kwargs[name] = dict(data.get(name) or {})
         return cls(**kwargs)
 

@@ -82,7 +82,10 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
         if choice.get("scores"):
             lines.append(f"  {'':<28} optimised on {choice['kind']} ({choice['by']})")
     baseline = results.baseline
-    lines.append(f"designs (simulated; % improvement vs {baseline}):" if baseline else "designs (simulated):")
+    maximised = sorted({o["response"] for o in (results.objectives or {}).values() if o["sense"] == "max"}
+                       - {o["response"] for o in (results.objectives or {}).values() if o["sense"] == "min"})
+    sign = f"; better is negative for the maximised {', '.join(maximised)}" if maximised else ""
+    lines.append(f"designs (simulated; % improvement vs {baseline}{sign}):" if baseline else "designs (simulated):")
     for name, entry in results.designs.items():
         metrics = entry.metrics or {}
         imp = entry.improvement_vs_base or {}

@@ -114,8 +114,9 @@ FIGURE_INPUTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 
 def design_columns(results: Mapping[str, Any]) -> dict[str, Any]:
     """The compared-designs table's parameters: ``columns``, each design's ``cells``, whether
-    to show a ``layout`` column (the designs differ in layout) and whether a shown cell is
-    a parameter its design's model does not read (``unused_shown``).
+    to show a ``layout`` column (the designs differ in layout), whether a shown cell is a
+    parameter its design's model does not read (``unused_shown``) and the responses only
+    maximised (``maximised``).
 
     The columns are the factors, then every other parameter whose cell is not the same in
     every design (the ``k`` of a ``base`` strut in a study of ``series`` struts).  A cell is
@@ -130,7 +131,12 @@ def design_columns(results: Mapping[str, Any]) -> dict[str, Any]:
     others = dict.fromkeys(n for d in designs.values() for n in (d.get("params") or {}) if n not in factors)
     simulated = [d for d in designs.values() if d.get("params")]
     columns = factors + [n for n in others if len({repr(cell(d, n)) for d in simulated}) > 1]
+    senses: dict[str, set[str]] = {}
+    for objective in (results.get("objectives") or {}).values():
+        senses.setdefault(objective["response"], set()).add(objective["sense"])
     return {
+        # A response only maximised: its improvement over the baseline is negative when better.
+        "maximised": sorted(r for r, s in senses.items() if s == {"max"}),
         "columns": columns,
         "cells": {name: [cell(d, c) for c in columns] for name, d in designs.items()},
         "layout": len({d.get("layout") for d in designs.values()}) > 1,

@@ -197,7 +197,48 @@ def test_the_design_table_adds_the_parameters_only_some_layouts_have():
     assert table["cells"]["failed-f"] == [None] * 5
     assert table["layout"] is True and table["unused_shown"] is True
     same = {"factors": {"k": {}}, "designs": {"a": {"layout": "parallel", "params": {"k": 1.0, "ms": 63.0}}}}
-    assert design_columns(same) == {"columns": ["k"], "cells": {"a": [1.0]}, "layout": False, "unused_shown": False}
+    assert design_columns(same) == {"maximised": [], "columns": ["k"], "cells": {"a": [1.0]}, "layout": False,
+                                    "unused_shown": False}
+
+
+def test_a_maximised_response_that_improves_is_green_though_its_change_is_negative(workdir, capsys):
+    # max closeness = -((x+1)^2 + y^2): the base design at x = 1 has -4, the optimum at
+    # x = -1 has 0: 100 (base - value) / |base| = -100 %, a gain.  min f2 = -closeness goes
+    # from 4 to 0 there: +100 %, the same gain, and both cells are green.
+    from tests.conftest import square_study
+
+    text = square_study("ring_max", "ring", """[surrogates]
+responses = ["closeness", "f2"]
+kinds = ["quadratic"]
+
+[objectives.closeness]
+sense = "max"
+
+[objectives.f2]
+
+[optimizer.direct]
+enabled = false
+
+[designs.base]
+params = { x = 1.0, y = 0.0 }
+""")
+    assert main(["run", str(write_study(workdir, text))]) == 0
+    assert "% improvement vs base; better is negative for the maximised closeness):" in capsys.readouterr().out
+    out = workdir / "doeflow-out" / "ring_max"
+    results = json.loads((out / "results.json").read_text())
+    assert results["objectives"] == {"closeness": {"response": "closeness", "sense": "max", "constraints": []},
+                                     "f2": {"response": "f2", "sense": "min", "constraints": []}}
+    optimum = results["designs"]["optimal-closeness"]
+    assert optimum["metrics"]["closeness"] == pytest.approx(0.0, abs=1e-9)
+    assert optimum["improvement_vs_base"]["closeness"] == pytest.approx(-100.0, abs=1e-6)
+    assert optimum["improvement_vs_base"]["f2"] == pytest.approx(100.0, abs=1e-6)  # f2 = -closeness
+    import re
+
+    html = (out / "report.html").read_text()
+    row = re.search(r"<tr><td>optimal-closeness</td>(.*?)</tr>", html, re.S).group(1)
+    cells = re.findall(r'<td class="([a-z]*)">([^<]*)</td>', row)
+    assert cells == [("good", "-100.00 %"), ("good", "+100.00 %")]
+    assert "negative for the maximised closeness; green is better either way" in html
 
 
 def test_an_epsilon_sweep_bounds_the_second_objective(small_run):

@@ -103,6 +103,9 @@ class ResultsStage(Stage):
             verification=dict(verification.designs) if verification is not None else {},
             adaptive=dict(inputs["adaptive"].record) if inputs.get("adaptive") is not None else {},
             verification_summary=dict(verification.summary) if verification is not None else {},
+            objectives={o.name: {"response": o.response, "sense": o.sense, "constraints": [
+                dict(zip(("response", "lower", "upper"), (c.response, *ctx.bounds_of(c, fit.ranges))))
+                for c in o.constraints]} for o in study.objectives},
         )
         # Plain data from here on: a round trip makes the record equal to what is on disk.
         results = StudyResults.from_dict(results.to_dict())
