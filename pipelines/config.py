@@ -167,9 +167,13 @@ def parse_study(text: str, path: str | None = None) -> Study:
         if name in RESERVED_NAMES:
             raise ConfigError(f"simulator.model: {file.simulator.model} has a metric named {name!r}, which is reserved "
                               f"{reserved_reason()}; rename it")
+    used = getattr(simulator, "used_parameters", None)
     for name, factor in file.factors.items():
         if specs and name not in specs:
             raise ConfigError(f"factors.{name}: not a parameter of {file.simulator.model}; valid: {', '.join(specs)}")
+        if used is not None and name not in used:  # every run would spend a dimension on nothing
+            raise ConfigError(f"factors.{name}: the layout {simulator.layout} does not read {name}; "
+                              f"it reads {', '.join(used)}")
         if specs:
             for side in ("low", "high"):
                 problem = specs[name].problem(getattr(factor, side))

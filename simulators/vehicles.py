@@ -412,6 +412,8 @@ class HalfCar(LinearVehicle):
         _element("c", 1200.0, "N s/m", "suspension damping"),
         _element("b", 20.0, "kg", "inertance"),
         ParameterSpec("kt", 70000.0, "N/m", "tyre stiffness", exclusive_minimum=0.0),
+        _element("k1", 48000.0, "N/m", "series-layout stiffness beside the damper"),
+        _element("k2", 48000.0, "N/m", "series-layout stiffness beside the inerter"),
     )
     rms_metrics = {
         "rms_roll": "roll",

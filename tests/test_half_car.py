@@ -89,6 +89,19 @@ def test_symmetric_input_gives_no_roll():
     )
 
 
+@pytest.mark.parametrize("layout", ["parallel", "series"])
+def test_a_symmetric_road_heaves_the_body_as_two_quarter_cars(layout):
+    # The same road under both wheels: no roll, and each half of the body (M / 2) rides on
+    # its own strut and wheel as a quarter car does, with the layout's default values.
+    from doeflow.simulators import QuarterCar
+
+    road = {"kind": "half-sine", "height": 0.05, "side": "both"}
+    half = HalfCar(layout=layout, road=road).simulate({})
+    quarter = QuarterCar(layout=layout, road={"kind": "half-sine", "height": 0.05}).simulate({"ms": 63.0})
+    np.testing.assert_allclose(half.outputs["z2"], quarter.outputs["zs"], rtol=1e-9, atol=1e-12)
+    assert np.max(np.abs(half.outputs["roll"])) < 1e-12
+
+
 def test_left_and_right_roads_mirror_the_roll():
     right = HalfCar(road_right={"kind": "cosine", "height": 0.04}).simulate({})
     left = HalfCar(road_left={"kind": "cosine", "height": 0.04}).simulate({})

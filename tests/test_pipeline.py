@@ -676,6 +676,9 @@ BAD_INPUTS = [
      "factors.x1: python:tests.toy_models:echoing_branin also has a metric named 'x1'"),
     (SMALL_STUDY.replace('use = "quadratic"', 'use = "quadratic"\ntransform = { rms_zs = "sqrt" }'),
      "surrogates.transform.rms_zs: unknown value 'sqrt'; valid: log"),
+    # A factor the layout does not read would spend a dimension of every run on nothing.
+    (SMALL_STUDY.replace('layout = "parallel"', 'layout = "base"', 1),
+     "factors.b: the layout base does not read b; it reads ms, mu, k, c, kt"),
     # A strut without a spring holds no steady load: at k = 0 the body has no equilibrium.
     (SMALL_STUDY.replace("k = { low = 18000", "k = { low = 0"),
      "factors (each at its low): with k = 0 the strut parallel(spring(k), damper(c), inerter(b)) carries no steady load"),
