@@ -398,7 +398,8 @@ def _lyapunov(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
     n = A.shape[-1]
     if n > KRONECKER_MAX_STATES:
         with warnings.catch_warnings():  # a singular equation is perturbed and warned of: the caller checks P
-            warnings.filterwarnings("ignore", message=".*eigenvalue pair whose sum is very close", category=RuntimeWarning)
+            warnings.filterwarnings("ignore", message=".*eigenvalue pair whose sum is very close",
+                                    category=RuntimeWarning)
             P = linalg.solve_continuous_lyapunov(A, -Q)
         return 0.5 * (P + np.swapaxes(P, -1, -2))
     N = A.shape[0]

@@ -72,7 +72,8 @@ class Network:
 
         Only springs carry a steady load (a damper's and an inerter's force vanish at rest):
         parallel members add, and a series chain is as stiff as ``(sum 1/k_i)^-1``, zero if
-        any member is.  ``values`` maps parameter names to numbers or arrays of designs.
+        any member is; so it is zero unless some path from end to end is springs alone.
+        ``values`` maps parameter names to numbers or arrays of designs.
         """
         raise NotImplementedError
 
@@ -213,7 +214,7 @@ class Parallel(_Composite):
 
 
 def require_static_path(network: Network, field: str) -> None:
-    """Refuse a strut with no spring on some path: it carries no steady load whatever its values.
+    """Refuse a strut with no path of springs alone: it carries no steady load whatever its values.
 
     The body on such a strut has no equilibrium to start from, and its deflection under a
     random road is unbounded.
@@ -221,8 +222,8 @@ def require_static_path(network: Network, field: str) -> None:
     if not network.static_stiffness({n: 1.0 for n in network.parameters()}) > 0:
         raise ConfigError(
             f"{field}: the strut {network.expression()} carries no steady load (a damper's and an inerter's force "
-            "vanish at rest, so every path through the strut needs a spring); the body would have no equilibrium. "
-            "Put a spring in parallel, e.g. parallel(spring(k), ...)")
+            "vanish at rest, so the load needs a path of springs alone from body to wheel); the body would have no "
+            "equilibrium. Put a spring in parallel, e.g. parallel(spring(k), ...)")
 
 
 def require_static_stiffness(network: Network, values: Mapping[str, np.ndarray], path: str) -> None:
@@ -231,11 +232,12 @@ def require_static_stiffness(network: Network, values: Mapping[str, np.ndarray],
     if (stiffness > 0).all():
         return
     i = int(np.argmin(stiffness > 0))
-    springs = dict.fromkeys(leaf.value for leaf in network.leaves() if leaf.kind == "spring" and isinstance(leaf.value, str))
-    zero = ", ".join(f"{n} = 0" for n in springs if values[n][i] == 0)
+    springs = dict.fromkeys(leaf.value for leaf in network.leaves() if leaf.kind == "spring")
+    zero = ", ".join(f"{n} = 0" for n in springs if isinstance(n, str) and values[n][i] == 0)
     where = "" if stiffness.size == 1 else f" (row {i})"
     raise ConfigError(f"{path}: with {zero} the strut {network.expression()} carries no steady load, so the body "
-                      f"has no equilibrium{where}; every path through the strut needs a spring of non-zero stiffness")
+                      f"has no equilibrium{where}; the load needs a path of springs of non-zero stiffness from body "
+                      "to wheel")
 
 
 _LEAVES = {"spring": Spring, "damper": Damper, "inerter": Inerter}

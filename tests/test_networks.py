@@ -236,7 +236,7 @@ def test_static_stiffness_is_the_admittance_limit(expression):
     formula = {**USER_NETWORKS, **LAYOUT_ADMITTANCES}[expression]
     s = 1e-7
     assert network.static_stiffness(VALUES) == pytest.approx((s * formula(VALUES, s)).real, rel=1e-5)
-    # One value per design; a zero spring on every path leaves none.
+    # One value per design; a spring at zero may leave no path of springs alone.
     springs = [leaf.value for leaf in network.leaves() if leaf.kind == "spring"]
     columns = {n: np.array([v, v, 2 * v]) for n, v in VALUES.items()}
     columns[springs[0]] = np.array([1.0, 0.0, 2.0]) * VALUES[springs[0]]

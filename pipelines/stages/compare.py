@@ -140,7 +140,8 @@ class CompareStage(Stage):
         if inputs.get("direct") is not None:
             found.update(inputs["direct"].designs)
         # The optimisers' designs are of the study's own model.
-        designs.update({name: dataclasses.replace(d, unused=_unused(ctx.simulator, d.params)) for name, d in found.items()})
+        designs.update({name: dataclasses.replace(d, unused=_unused(ctx.simulator, d.params))
+                        for name, d in found.items()})
         traces = _traces(ctx, designs)
         base = designs.get(baseline) if baseline else None
         if base is not None:
