@@ -20,10 +20,19 @@ from typing import Any, Mapping
 from doeflow.serialization import to_jsonable
 
 __all__ = ["DesignResult", "SweepPoint", "ReferenceRow", "StudyResults", "OPTIONAL_DESIGN_KEYS", "adaptive_steps",
-           "initial_runs"]
+           "initial_runs", "maximised_responses"]
 
 #: Keys of a design entry that ``results.json`` leaves out when they do not apply.
 OPTIONAL_DESIGN_KEYS = ("predicted", "optimizer", "improvement_vs_base", "error", "unused")
+
+
+def maximised_responses(objectives: Mapping[str, Any] | None) -> list[str]:
+    """The responses only maximised by ``objectives`` (``results.json`` ``objectives``): their
+    ``improvement_vs_base`` is negative where they are better."""
+    senses: dict[str, set[str]] = {}
+    for objective in (objectives or {}).values():
+        senses.setdefault(objective["response"], set()).add(objective["sense"])
+    return sorted(r for r, found in senses.items() if found == {"max"})
 
 
 def initial_runs(results: "StudyResults | Mapping[str, Any]") -> int:

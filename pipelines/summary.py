@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Mapping
 
-from doeflow.results import StudyResults
+from doeflow.results import StudyResults, maximised_responses
 
 __all__ = ["summarize"]
 
@@ -82,8 +82,7 @@ def summarize(results: StudyResults, experiment: str, out_dir: Path, report_path
         if choice.get("scores"):
             lines.append(f"  {'':<28} optimised on {choice['kind']} ({choice['by']})")
     baseline = results.baseline
-    maximised = sorted({o["response"] for o in (results.objectives or {}).values() if o["sense"] == "max"}
-                       - {o["response"] for o in (results.objectives or {}).values() if o["sense"] == "min"})
+    maximised = maximised_responses(results.objectives)
     sign = f"; better is negative for the maximised {', '.join(maximised)}" if maximised else ""
     lines.append(f"designs (simulated; % improvement vs {baseline}{sign}):" if baseline else "designs (simulated):")
     for name, entry in results.designs.items():

@@ -19,7 +19,7 @@ from doeflow.reports import analytics as _analytics
 from doeflow.reports import figures as _figures
 from doeflow.reports.parallel import TABLE_NAMES, build_figures
 from doeflow.reports.workers import FigureWorkers
-from doeflow.results import StudyResults
+from doeflow.results import StudyResults, maximised_responses
 
 __all__ = ["write_report", "render_report", "design_columns"]
 
@@ -131,12 +131,8 @@ def design_columns(results: Mapping[str, Any]) -> dict[str, Any]:
     others = dict.fromkeys(n for d in designs.values() for n in (d.get("params") or {}) if n not in factors)
     simulated = [d for d in designs.values() if d.get("params")]
     columns = factors + [n for n in others if len({repr(cell(d, n)) for d in simulated}) > 1]
-    senses: dict[str, set[str]] = {}
-    for objective in (results.get("objectives") or {}).values():
-        senses.setdefault(objective["response"], set()).add(objective["sense"])
     return {
-        # A response only maximised: its improvement over the baseline is negative when better.
-        "maximised": sorted(r for r, s in senses.items() if s == {"max"}),
+        "maximised": maximised_responses(results.get("objectives")),
         "columns": columns,
         "cells": {name: [cell(d, c) for c in columns] for name, d in designs.items()},
         "layout": len({d.get("layout") for d in designs.values()}) > 1,

@@ -149,7 +149,7 @@ class LinearVehicle:
     @property
     def used_parameters(self) -> tuple[str, ...]:
         """The parameters the layout's model reads (the others are ignored: ``base`` has no ``b``)."""
-        return tuple(n for n in self._parameters if n in self.mechanical_model.parameter_names())
+        return tuple(filter(self.mechanical_model.parameter_names().__contains__, self._parameters))  # read once
 
     @property
     def metric_names(self) -> tuple[str, ...]:

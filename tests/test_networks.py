@@ -34,16 +34,18 @@ def eq_3_9(Q, ms=63.0, mu=12.0, kt=70000.0, s=S):
     return kt * Q / (ms * s * (mu * s**2 + kt) + ((mu + ms) * s**2 + kt) * Q)
 
 
+#: The named layouts' admittances, written by hand: ``(values, s) -> Q(s)``.
+LAYOUT_ADMITTANCES = {
+    "base": lambda v, s: v["k"] / s + v["c"],
+    "parallel": lambda v, s: v["k"] / s + v["c"] + v["b"] * s,
+    "series": lambda v, s: 1.0 / (1.0 / (v["c"] + v["k1"] / s) + 1.0 / (v["b"] * s + v["k2"] / s)),
+}
+
+
 def test_named_layouts_match_reference_admittances():
-    k, c, b, k1, k2 = (VALUES[n] for n in ("k", "c", "b", "k1", "k2"))
-    expected = {
-        "base": k / S + c,
-        "parallel": k / S + c + b * S,
-        "series": 1.0 / (1.0 / (c + k1 / S) + 1.0 / (b * S + k2 / S)),
-    }
-    for name, Q in expected.items():
+    for name, formula in LAYOUT_ADMITTANCES.items():
         got = LAYOUTS[name].admittance(VALUES)(S)
-        np.testing.assert_allclose(got, Q, rtol=1e-10)
+        np.testing.assert_allclose(got, formula(VALUES, S), rtol=1e-10)
 
 
 def test_series_and_parallel_algebra():
@@ -220,13 +222,6 @@ def test_a_layout_reads_exactly_its_used_parameters(model, layout):
             changes.add(name)
     assert set(car.used_parameters) == changes
     assert list(car.used_parameters) == [n for n in car.parameters if n in changes]  # in parameters order
-
-
-LAYOUT_ADMITTANCES = {
-    "base": lambda v, s: v["k"] / s + v["c"],
-    "parallel": lambda v, s: v["k"] / s + v["c"] + v["b"] * s,
-    "series": lambda v, s: 1.0 / (1.0 / (v["c"] + v["k1"] / s) + 1.0 / (v["b"] * s + v["k2"] / s)),
-}
 
 
 @pytest.mark.parametrize("expression", list(USER_NETWORKS) + list(LAYOUT_ADMITTANCES))

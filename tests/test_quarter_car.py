@@ -206,14 +206,18 @@ def test_a_node_with_no_position_at_rest_is_simulated_exactly():
     # made it exactly singular).  The oracles: python-control on the strut's admittance,
     # and the H2 indices by quadrature.
     layout = "parallel(spring(k), series(damper(c), inerter(b)))"
+
+    def admittance(p, s):  # for python-control's s and for a complex number alike
+        return p["k"] / s + 1 / (1 / p["c"] + 1 / (p["b"] * s))
+
     car = QuarterCar(layout=layout)
     designs = pd.concat([random_designs(3), pd.DataFrame([{**DEFAULTS, "b": 26.0}])], ignore_index=True)
     ours = car.simulate_many(designs)
     t, road = car.grid.times, car.road_profile()["road"]
     s = control.tf("s")
     for i, row in designs.iterrows():
-        ms, mu, k, c, b, kt = (row[n] for n in ("ms", "mu", "k", "c", "b", "kt"))
-        Q = control.minreal(k / s + 1 / (1 / c + 1 / (b * s)), verbose=False)
+        ms, mu, kt = (row[n] for n in ("ms", "mu", "kt"))
+        Q = control.minreal(admittance(row, s), verbose=False)
         den = ms * s * (mu * s**2 + kt) + ((mu + ms) * s**2 + kt) * Q
         zs = control.minreal(kt * Q / den, verbose=False)
         for name, tf in (("zs", zs), ("suspension_deflection", control.minreal(-zs * ms * s / Q, verbose=False))):
@@ -221,7 +225,7 @@ def test_a_node_with_no_position_at_rest_is_simulated_exactly():
             assert ours.loc[i, f"rms_{name}"] == pytest.approx(math.sqrt(np.mean(y**2)), rel=1e-8)
             assert ours.loc[i, f"peak_{name}"] == pytest.approx(np.max(np.abs(y)), rel=1e-8)
         for metric, output in (("h2_zs_acc", "zs_acc"), ("h2_tire_load", "tire_load")):
-            expected = _h2_by_quadrature(row, output, lambda p, s: p["k"] / s + 1 / (1 / p["c"] + 1 / (p["b"] * s)))
+            expected = _h2_by_quadrature(row, output, admittance)
             assert ours.loc[i, metric] == pytest.approx(expected, rel=1e-6), metric
 
 
