@@ -90,6 +90,15 @@ def _git_commit(path: Path) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
+#: The settings that identify a model's code (they are in every point's key), and how a
+#: resume that finds one changed names it.
+_MODEL_IDENTITY = {
+    "source_sha256": "the source of {model} changed since the run started ({old} -> {new})",
+    "fmu_sha256": "the FMU file of {model} changed since the run started ({old} -> {new})",
+    "doeflow": "doeflow changed since the run started ({old} -> {new}), and {model} is doeflow's code",
+}
+
+
 def _versions() -> dict[str, str]:
     from importlib import metadata
 
@@ -207,15 +216,20 @@ class StudyRunner:
                 notes.append(f"MLflow run {state.run_id} was left RUNNING (killed); closed as FAILED, resuming")
             if status is not None:
                 resume_id = state.run_id
-        source = simulator.settings().get("source_sha256")
-        if self.options.resume and state.model_source and source and source != state.model_source:
+        settings = simulator.settings()
+        identity = {k: str(settings[k]) for k in _MODEL_IDENTITY if k in settings}
+        earlier = state.model_identity or ({"source_sha256": state.model_source} if state.model_source else {})
+        changed = [k for k in identity if k in earlier and earlier[k] != identity[k]]
+        if self.options.resume and changed:
             store = PointStore(self.state_dir / "points.jsonl")
-            message = (f"the source of {self.study.simulator.model} changed since the run started "
-                       f"({state.model_source} -> {source}): its {len(store)} stored point(s) are not reused; "
+            what = "; ".join(_MODEL_IDENTITY[k].format(model=self.study.simulator.model, old=earlier[k], new=identity[k])
+                             for k in changed)
+            message = (f"{what}: its {len(store)} stored point(s) are not reused; "
                        "every point is simulated again with the new model")
             notes.append(message)
             print(f"doeflow: {message}", file=sys.stderr)
-        state.model_source = source
+        state.model_source = identity.get("source_sha256")
+        state.model_identity = identity
         # A readable name that differs between runs of the same study: name and start time.
         run_name = f"{self.study.name} {time.strftime('%Y-%m-%d %H:%M:%S')}"
         pending = start_study_run(self.tracker, self.study.experiment, run_name, tags, resume_id,

@@ -370,6 +370,9 @@ class RunState:
     run_id: str | None = None
     attempts: list[dict[str, Any]] = field(default_factory=list)
     model_source: str | None = None  # the model's source hash (python: backends), to detect edits
+    #: What identifies the model's code in its settings (source or FMU hash, doeflow's version
+    #: for built-in models): a resume after a change of any of them reuses no stored point.
+    model_identity: dict[str, str] | None = None
 
     @classmethod
     def load(cls, path: Path) -> RunState | None:

@@ -13,11 +13,19 @@ from doeflow.errors import ConfigError
 from doeflow.validation import join_path
 
 __all__ = ["ParameterSpec", "Pole", "SimResult", "Simulator", "validate_parameter_table", "pole_notes", "RESERVED_NAMES",
-           "reserved_reason"]
+           "reserved_reason", "doeflow_version"]
 
 #: Names no parameter or metric may have: a study's point tables (``design.csv``,
 #: ``holdout.csv``) keep their own ``run`` number and ``error`` message beside them.
 RESERVED_NAMES = frozenset({"run", "error"})
+
+
+def doeflow_version() -> str:
+    """doeflow's version, for the settings (and so the point keys) of the models whose results
+    are doeflow's code: a resume after an upgrade simulates their points again."""
+    import doeflow
+
+    return str(doeflow.__version__)
 
 
 def reserved_reason() -> str:

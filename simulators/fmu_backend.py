@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError, SimulationError
-from doeflow.simulators.base import ParameterSpec, SimResult, validate_parameter_table
+from doeflow.simulators.base import ParameterSpec, SimResult, doeflow_version, validate_parameter_table
 
 __all__ = ["FmuSimulator", "metric_base"]
 
@@ -174,9 +174,10 @@ class FmuSimulator:
         return {n: s.default for n, s in self._parameters.items()}
 
     def settings(self) -> dict[str, Any]:
-        # The FMU's hash is in every point's key: a re-exported model is simulated again.
-        return {"model": self.model, "fmu_sha256": self.sha256, "fmi_type": self.fmi_type,
-                "start_time": self.start_time, "t_end": self.t_end, "dt": self.dt,
+        # The FMU's hash is in every point's key: a re-exported model is simulated again; so is
+        # doeflow's version, whose code turns the FMU's outputs into metrics.
+        return {"model": self.model, "doeflow": doeflow_version(), "fmu_sha256": self.sha256,
+                "fmi_type": self.fmi_type, "start_time": self.start_time, "t_end": self.t_end, "dt": self.dt,
                 "fmu": {"parameters": dict(self.mapping), "outputs": list(self.outputs)}}
 
     def validate_params(self, params: Mapping[str, Any], path: str = "params") -> dict[str, np.ndarray]:

@@ -182,7 +182,7 @@ class QuarterCarMechanism:
 
     def settings(self) -> dict[str, Any]:
         linear = self.linear.settings()
-        return {"model": self.model, "layout": "parallel", "road": linear["road"], "t_end": linear["t_end"],
+        return {"model": self.model, "layout": "parallel", "doeflow": linear["doeflow"], "road": linear["road"], "t_end": linear["t_end"],
                 "dt": linear["dt"], "rtol": self.rtol, "solver": "Radau",
                 "h2_kappa": linear["h2_kappa"], "h2_speed": linear["h2_speed"]}
 

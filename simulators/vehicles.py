@@ -21,7 +21,7 @@ import pandas as pd
 
 from doeflow.errors import ConfigError
 from doeflow.validation import as_choice, as_float, join_path
-from doeflow.simulators.base import ParameterSpec, Pole, SimResult, pole_notes, validate_parameter_table
+from doeflow.simulators.base import ParameterSpec, Pole, SimResult, doeflow_version, pole_notes, validate_parameter_table
 from doeflow.simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
 from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
 from doeflow.simulators.networks import (Network, layout_name, require_static_path, require_static_stiffness,
@@ -175,7 +175,7 @@ class LinearVehicle:
         return specs
 
     def settings(self) -> dict[str, Any]:
-        data: dict[str, Any] = {"model": self.model, "layout": self.layout}
+        data: dict[str, Any] = {"model": self.model, "layout": self.layout, "doeflow": doeflow_version()}
         data.update(self._road_settings())
         data.update(t_end=self.t_end, dt=self.dt, h2_kappa=self.kappa, h2_speed=self.speed)
         return data

@@ -127,7 +127,7 @@ enabled = false
 """
 
 
-def test_a_study_through_an_fmu(fmu_file, workdir):
+def test_a_study_through_an_fmu(fmu_file, workdir, capsys):
     (workdir / "QuarterCarFmu.fmu").write_bytes(fmu_file.read_bytes())
     study = write_study(workdir, FMU_STUDY)
     assert main(["run", str(study), "--quiet", "--no-report", "--executor", "process", "--workers", "2"]) == 0
@@ -142,3 +142,14 @@ def test_a_study_through_an_fmu(fmu_file, workdir):
     assert results["simulator"]["fmu_sha256"]
     # The FMU is found beside the study file, and workers get its absolute path.
     assert results["simulator"]["model"] == f"fmu:{workdir / 'QuarterCarFmu.fmu'}"
+    # A re-exported FMU (here: the same model with a file more in its archive) is another
+    # model: a resume simulates every point again and says why.
+    with zipfile.ZipFile(workdir / "QuarterCarFmu.fmu", "a") as archive:
+        archive.writestr("documentation/notes.txt", "re-exported")
+    assert main(["run", str(study), "--quiet", "--no-report", "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "the FMU file of fmu:" in err and "stored point(s) are not reused" in err
+    resumed = json.loads((folder / "results.json").read_text())
+    assert resumed["simulations"]["cached"] == 0 and resumed["simulations"]["simulated"] >= 9
+    assert resumed["simulator"]["fmu_sha256"] != results["simulator"]["fmu_sha256"]
+    np.testing.assert_allclose(pd.read_csv(folder / "design.csv")["rms_body_zs"], design["rms_body_zs"], rtol=1e-12)

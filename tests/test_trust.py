@@ -206,6 +206,64 @@ def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir, ed
     assert any("changed since the run started" in w for w in results["warnings"])
 
 
+VEHICLE_STUDY = """
+[study]
+name = "upgraded"
+
+[simulator]
+model = "quarter-car"
+t_end = 1.5
+
+[factors]
+k = { low = 18000, high = 30000 }
+c = { low = 600, high = 1800 }
+
+[doe]
+kind = "full-factorial"
+levels = 3
+
+[surrogates]
+responses = ["rms_zs"]
+kinds = ["quadratic"]
+
+[objectives.rms_zs]
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+@pytest.mark.parametrize("model", ["built-in", "python"])
+def test_resume_after_a_doeflow_upgrade_simulates_a_built_in_model_again(workdir, monkeypatch, capsys, model):
+    import doeflow
+    import doeflow.pipelines.runner as runner
+
+    # A built-in model is doeflow's code, so a new version may compute it differently; a
+    # python: model is the user's, whose own source hash says whether it changed.
+    (workdir / "edited_model.py").write_text(MODEL_V1)
+    study = write_study(workdir, VEHICLE_STUDY if model == "built-in" else EDITED_STUDY)
+    monkeypatch.syspath_prepend(str(workdir))
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    out = workdir / "doeflow-out" / ("upgraded" if model == "built-in" else "edited")
+    first = json.loads((out / "results.json").read_text())["simulations"]
+    capsys.readouterr()
+    upgraded = f"{doeflow.__version__}.post1"
+    monkeypatch.setattr(doeflow, "__version__", upgraded, raising=False)
+    monkeypatch.setattr(runner, "__version__", upgraded)
+    assert main(["run", str(study), "--quiet", "--no-report", "--resume"]) == 0
+    err = capsys.readouterr().err
+    second = json.loads((out / "results.json").read_text())["simulations"]
+    if model == "built-in":
+        assert f"-> {upgraded}), and quarter-car is doeflow's code" in err and "are not reused" in err
+        assert second["cached"] == 0 and second["simulated"] == first["simulated"] >= 9
+    else:
+        assert "not reused" not in err
+        assert second["simulated"] == 0 and second["cached"] >= 9
+
+
 @pytest.mark.slow
 def test_a_resumed_run_logs_each_child_run_once(workdir):
     from mlflow.entities import ViewType

@@ -24,6 +24,11 @@ class TrackOutput:
     n_children: int
 
 
+#: The simulator settings that are run tags rather than parameters, and their tag names.
+MODEL_TAGS = {"source_sha256": "doeflow.model_source_sha256", "fmu_sha256": "doeflow.model_fmu_sha256",
+              "doeflow": "doeflow.model_version"}
+
+
 def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
     """The parent run's parameters."""
     study = ctx.study
@@ -36,10 +41,10 @@ def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
     for key in ("columns", "array", "criterion", "seed", "levels", "variant"):
         if key in doe:
             params[f"doe.{key}"] = doe[key]
-    # The model's source hash is a tag (it changes when a resumed run's model was edited;
-    # MLflow parameters cannot).
+    # What identifies the model's code (source or FMU hash, doeflow's version) goes in tags: it
+    # changes when a resumed run's model was edited or doeflow upgraded; MLflow parameters cannot.
     params.update({f"simulator.{k}": v for k, v in flatten(
-        {k: v for k, v in results.simulator.items() if k not in ("parameters", "source_sha256")}).items()})
+        {k: v for k, v in results.simulator.items() if k not in ("parameters", *MODEL_TAGS)}).items()})
     params.update({
         "surrogates.kinds": ",".join(study.surrogates.kinds), "surrogates.use": study.surrogates.use,
         "surrogates.form": study.surrogates.quadratic.form,
@@ -107,8 +112,7 @@ class TrackStage(Stage):
         for objective, steps in adaptive_steps(results).items():
             t.log_metric_history(run, f"adaptive.{objective}.best_feasible", steps)
         t.set_tags(run, {"doeflow.infeasible": ",".join(results.infeasible) or "none"})
-        if results.simulator.get("source_sha256"):
-            t.set_tags(run, {"doeflow.model_source_sha256": results.simulator["source_sha256"]})
+        t.set_tags(run, {tag: str(results.simulator[k]) for k, tag in MODEL_TAGS.items() if results.simulator.get(k)})
         # Artifacts: the study file, tables and results (the report follows in ``publish``).
         out = ctx.out_dir
         t.log_artifact(run, ctx.state_dir / "study.toml")
