@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial.distance import pdist
 
 from doeflow.doe.models import PolynomialModel
-from doeflow.doe.polynomial import qr_fit
+from doeflow.doe.polynomial import qr_fit, replicate_groups
 
 __all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency"]
 
@@ -50,8 +50,9 @@ class DesignDiagnostics:
     n_terms: int | None = None
     rank: int | None = None
     d_efficiency: float | None = None
-    #: Runs (0-based) of leverage 1 for the model: its fit passes through them whatever
-    #: their values, and leave-one-out (PRESS, Q^2) is undefined.
+    #: Runs (0-based) of leverage 1 for the model, alone or with the replicates of their point
+    #: (left out together): its fit passes through them (their mean) whatever their values,
+    #: and leave-one-out (PRESS, Q^2) is undefined.
     leverage_one_runs: tuple[int, ...] | None = None
 
     @property
@@ -78,5 +79,6 @@ def diagnose_design(U: np.ndarray, model: PolynomialModel | None = None) -> Desi
         return DesignDiagnostics(n, d, max_corr, min_dist)
     X = model.matrix(U)
     rank, d_eff = rank_and_d_efficiency(X)
-    leverage_one = qr_fit(X).leverage_one_runs if n > rank else None  # saturated: every run
+    leverage_one = qr_fit(X).unleavable_runs(replicate_groups(X)) if n > rank else None  # saturated: every run
     return DesignDiagnostics(n, d, max_corr, min_dist, model.form, model.n_terms, int(rank), float(d_eff), leverage_one)
+

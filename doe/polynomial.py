@@ -21,6 +21,7 @@ import numpy as np
 
 __all__ = [
     "Polynomial",
+    "replicate_groups",
     "monomials",
     "monomial_gradient",
     "monomial_hessian",
@@ -154,6 +155,40 @@ class QRFit:
         """Rows (0-based) of leverage 1, to round-off: the fit passes through them whatever
         their values, and leaving one out loses a term (PRESS is undefined)."""
         return tuple(int(i) for i in np.flatnonzero(self.leverage >= 1 - 1e-10))
+
+    def unleavable_runs(self, groups: tuple[np.ndarray, ...] = ()) -> tuple[int, ...]:
+        """Rows (0-based) that cannot be left out without losing a term: a row of leverage 1,
+        or the rows of one of ``groups`` (the replicates of a point, left out together) whose
+        hat block ``H_GG`` has an eigenvalue 1 (together they fix a term alone)."""
+        bad = set(self.leverage_one_runs)
+        for group in groups:
+            block = self.basis[group]
+            if np.linalg.norm(block, 2) ** 2 >= 1 - 1e-10:
+                bad.update(int(i) for i in group)
+        return tuple(sorted(bad))
+
+    def loo_residuals(self, residuals: np.ndarray, groups: tuple[np.ndarray, ...] = ()) -> np.ndarray:
+        """Exact leave-one-point-out residuals from the fit's ``residuals`` ``e``: ``e_i / (1 - h_ii)``
+        for a lone run, and ``(I - H_GG)^-1 e_G`` for the runs ``G`` of one of ``groups``, left
+        out together (a replicate left in would predict its twin).  Call it only when
+        :meth:`unleavable_runs` is empty."""
+        residuals = np.asarray(residuals, dtype=float)
+        out = residuals / (1 - self.leverage)
+        for group in groups:
+            block = self.basis[group]
+            out[group] = np.linalg.solve(np.eye(len(group)) - block @ block.T, residuals[group])
+        return out
+
+
+def replicate_groups(X: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The rows (0-based) of each point that appears more than once in ``X`` (identical rows),
+    ordered by their first row: the runs leave-one-out must leave out together."""
+    X = np.asarray(X, dtype=float)
+    if len(X) < 2:
+        return ()
+    _, first, inverse, counts = np.unique(X, axis=0, return_index=True, return_inverse=True, return_counts=True)
+    inverse = np.asarray(inverse).ravel()
+    return tuple(np.flatnonzero(inverse == g) for g in sorted(np.flatnonzero(counts > 1), key=lambda g: first[g]))
 
 
 def qr_fit(X: np.ndarray) -> QRFit:

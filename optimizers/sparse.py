@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from doeflow.doe.polynomial import qr_fit
+from doeflow.doe.polynomial import qr_fit, replicate_groups
 from doeflow.surrogates.quadratic import QuadraticSurrogate, RankDeficientWarning
 
 __all__ = ["SparseFit", "lasso_select"]
@@ -51,17 +51,18 @@ class SparseFit:
         }
 
 
-def _loo_residuals(A: np.ndarray, y: np.ndarray) -> np.ndarray | None:
-    """Exact leave-one-out residuals ``e_i / (1 - h_ii)``, or None when undefined."""
+def _loo_residuals(A: np.ndarray, y: np.ndarray, groups: tuple[np.ndarray, ...] | None = None) -> np.ndarray | None:
+    """Exact leave-one-out residuals ``e_i / (1 - h_ii)``, or None when undefined; the runs of
+    each of ``groups`` (a point's replicates; default: ``A``'s identical rows) are left out together."""
     if A.shape[1] >= A.shape[0]:
         return None
     fit = qr_fit(A)
     if fit.rank < A.shape[1]:
         return None
-    hat = fit.leverage
-    if np.any(hat >= 1 - 1e-10):
+    groups = replicate_groups(A) if groups is None else groups
+    if fit.unleavable_runs(groups):
         return None
-    return fit.residuals(y) / (1 - hat)
+    return fit.loo_residuals(fit.residuals(y), groups)
 
 
 def _press(A: np.ndarray, y: np.ndarray) -> float:
@@ -127,6 +128,7 @@ def lasso_select(
     else:
         coefs = np.zeros((Zs.shape[1], len(grid)))
     usable_index = [others[k] for k in np.flatnonzero(usable)]
+    replicates = replicate_groups(A)  # of the full model's rows: the design's replicated points
     seen: dict[frozenset, tuple[float, float]] = {}  # support -> (PRESS, its standard error)
     path = []
     candidates: dict[frozenset, float] = {}  # support -> first lambda reaching it
@@ -138,7 +140,7 @@ def lasso_select(
             support = _closure(support, full.powers_)
         key = frozenset(support)
         if key not in seen:
-            loo = _loo_residuals(A[:, sorted(support)], y)
+            loo = _loo_residuals(A[:, sorted(support)], y, replicates)
             if loo is None:
                 seen[key] = (float("inf"), float("inf"))
             else:

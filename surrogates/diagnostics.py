@@ -3,7 +3,8 @@
 * R^2 on the training data, adjusted R^2 for the polynomial;
 * PRESS and Q^2 from leave-one-out residuals: exact hat-matrix form ``e_i / (1 - h_ii)``
   for the polynomial, the closed form of Rasmussen & Williams (Eq. 5.12) for the GP at its
-  fitted hyperparameters;
+  fitted hyperparameters; the replicates of a point are left out together (a replicate left
+  in would predict its twin, exactly so for a deterministic simulator);
 * RMSE and maximum absolute error on an independent hold-out set;
 * for the polynomial, a coefficient table (estimate, standard error, t, p) when residual
   degrees of freedom exist, and a plain statement when the model is saturated.
@@ -16,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import stats
 
-from doeflow.doe.polynomial import qr_fit
+from doeflow.doe.polynomial import qr_fit, replicate_groups
 from doeflow.surrogates.anova import ANOVA_TYPE, anova_table
 
 __all__ = ["CoefficientRow", "SurrogateDiagnostics", "diagnose", "fit_statistics", "polynomial_diagnostics"]
@@ -56,7 +57,7 @@ class SurrogateDiagnostics:
     notes: tuple[str, ...] = field(default_factory=tuple)
     anova: tuple[dict, ...] | None = None  # polynomial surrogates (see doeflow.surrogates.anova)
     anova_type: str | None = None
-    #: Leave-one-out residuals ``y_i - prediction without run i`` in training order (what
+    #: Leave-one-out residuals ``y_i - prediction without run i`` (and its replicates) in training order (what
     #: PRESS sums the squares of); empty where leave-one-out is undefined. Not in
     #: :meth:`to_dict`: the pipeline records them as predictions beside the fitted ones.
     loo_residuals: tuple[float, ...] = ()
@@ -72,6 +73,13 @@ class SurrogateDiagnostics:
         else:
             data["anova"] = [dict(row) for row in self.anova]
         return data
+
+
+def replicates_note(groups: tuple[np.ndarray, ...]) -> str:
+    """Says that leave-one-out left each replicated point's runs out together."""
+    runs = sum(len(g) for g in groups)
+    return (f"leave-one-out leaves each point's replicates out together ({runs} runs at {len(groups)} "
+            "replicated point(s)): a replicate left in would predict its twin")
 
 
 def _r2(y, fitted) -> float:
@@ -119,7 +127,6 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
     dof = n - est.rank_
     residuals = y - fitted
     qr = qr_fit(design)
-    hat = qr.leverage
     notes = []
     saturated = dof <= 0
     leverage_one_runs: tuple[int, ...] = ()
@@ -132,15 +139,18 @@ def _diagnose_polynomial(est, X, y, fitted, r2, total, rmse, max_err, n_hold) ->
         )
         rows: tuple[CoefficientRow, ...] = ()
     else:
-        leverage_one_runs = qr.leverage_one_runs
+        groups = replicate_groups(design)
+        leverage_one_runs = qr.unleavable_runs(groups)
+        if groups:
+            notes.append(replicates_note(groups))
         if leverage_one_runs:
             press, q2 = float("inf"), float("-inf")
             runs = ", ".join(str(i + 1) for i in leverage_one_runs)
             notes.append(f"run(s) {runs} have leverage 1 (the fit passes through them whatever their values, as "
-                         "through a lone centre run of a Box-Behnken design): leaving one out loses a term, so "
-                         "PRESS and Q^2 are undefined")
+                         "through a lone centre run of a Box-Behnken design, or a centre run and its replicates): "
+                         "leaving them out loses a term, so PRESS and Q^2 are undefined")
         else:
-            loo = residuals / (1 - hat)
+            loo = qr.loo_residuals(residuals, groups)
             press = float(np.sum(loo**2))
             q2 = 1.0 - press / total if total > 0 else float("nan")
         adj = 1.0 - (1.0 - r2) * (n - 1) / dof if np.isfinite(r2) and n > 1 else None

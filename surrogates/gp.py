@@ -18,6 +18,7 @@ from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Ex
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from doeflow.doe.polynomial import replicate_groups
 from doeflow.surrogates.base import Surrogate
 from doeflow.surrogates.diagnostics import SurrogateDiagnostics, fit_statistics
 from doeflow.validation import FieldError, as_choice, setting
@@ -446,13 +447,18 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
     def loo_residuals(self) -> np.ndarray:
         """Exact leave-one-out residuals ``y_i - mu_-i(x_i)`` at fixed hyperparameters.
 
-        Rasmussen & Williams (2006), Eq. 5.12: ``r_i = alpha_i / [K^-1]_ii``.
+        Rasmussen & Williams (2006), Eq. 5.12: ``r_i = alpha_i / [K^-1]_ii``; the replicates
+        ``G`` of one point are left out together, ``r_G = ([K^-1]_GG)^-1 alpha_G`` (a replicate
+        left in would predict its twin).
         """
         check_is_fitted(self)
         L = self.gpr_.L_
         K_inv = cho_solve((L, True), np.eye(L.shape[0]))
         alpha = np.asarray(self.gpr_.alpha_).ravel()
-        return self.y_scale_ * alpha / np.diag(K_inv)
+        out = alpha / np.diag(K_inv)
+        for group in replicate_groups(self.gpr_.X_train_):
+            out[group] = np.linalg.lstsq(K_inv[np.ix_(group, group)], alpha[group], rcond=None)[0]
+        return self.y_scale_ * out
 
     # ------------------------------------------------------------------ plug-in protocol
 

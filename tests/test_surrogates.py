@@ -484,9 +484,10 @@ def test_gp_warm_start_begins_at_the_previous_optimum(kernel):
 
 @pytest.mark.parametrize("center", [1, 2])
 def test_runs_of_leverage_one_are_named_and_leave_q2_undefined(center):
-    # A Box-Behnken design's lone centre run is the only one that fixes the intercept apart
-    # from the squares: the full quadratic passes through it (leverage 1). A second centre run
-    # shares that. The hat matrix comes from NumPy's least squares, not the surrogate.
+    # A Box-Behnken design's centre is the only point that fixes the intercept apart from the
+    # squares: the full quadratic passes through its lone run (leverage 1), or through the
+    # mean of its replicated runs, which leave-one-out leaves out together. The oracle is
+    # NumPy's rank of the model matrix without the run and its replicates, not the surrogate.
     space = DesignSpace.from_bounds({"a": (0, 1), "b": (-2, 2), "c": (10, 20)})
     design = make_design(space, "box-behnken", center=center)
     X = design.points
@@ -495,12 +496,47 @@ def test_runs_of_leverage_one_are_named_and_leave_q2_undefined(center):
     columns = [np.ones(len(U))] + [U[:, i] for i in range(3)] + [U[:, i] ** 2 for i in range(3)] + [
         U[:, i] * U[:, j] for i in range(3) for j in range(i + 1, 3)]
     M = np.column_stack(columns)
-    hat = np.diag(M @ np.linalg.pinv(M))
-    expected = tuple(int(i) for i in np.flatnonzero(hat > 1 - 1e-9))
+    rank = np.linalg.matrix_rank(M)
+    expected = tuple(i for i in range(len(U))
+                     if np.linalg.matrix_rank(M[~np.all(U == U[i], axis=1)]) < rank)
+    assert expected == tuple(range(12, 12 + center))  # the centre's runs, however many
     diagnostics = QuadraticSurrogate().fit(X, y).diagnose(X, y)
-    assert diagnostics.leverage_one_runs == expected
-    if center == 1:
-        assert expected == (len(X) - 1,) and not np.isfinite(diagnostics.q2_loo)
-        assert f"run(s) {len(X)} have leverage 1" in " ".join(diagnostics.notes)
-    else:
-        assert expected == () and np.isfinite(diagnostics.q2_loo)
+    assert diagnostics.leverage_one_runs == expected and not np.isfinite(diagnostics.q2_loo)
+    assert f"run(s) {', '.join(str(i + 1) for i in expected)} have leverage 1" in " ".join(diagnostics.notes)
+    assert ("replicates out together" in " ".join(diagnostics.notes)) is (center == 2)
+
+
+@pytest.mark.parametrize("replicates", [2, 3])
+def test_leave_one_out_leaves_a_points_replicates_out_together(replicates):
+    # The oracle is brute force: each point refitted without all of its runs (NumPy's least
+    # squares for the quadratic; scikit-learn's GP at the fitted kernel for the GP).
+    from sklearn.gaussian_process import GaussianProcessRegressor
+
+    space = DesignSpace.from_bounds({"a": (0, 1), "b": (-2, 2)})
+    single = make_design(space, "ccd", variant="face")
+    X = pd.concat([single.points] * replicates, ignore_index=True)
+    f = lambda X: np.exp(X["a"]) + X["b"] ** 3 + np.sin(3 * X["a"] * X["b"])  # noqa: E731
+    y = f(X).to_numpy()
+    U = space.to_coded(X)
+    M = np.column_stack([np.ones(len(U)), U, U**2, U[:, :1] * U[:, 1:]])
+    brute = np.empty(len(U))
+    for i in range(len(U)):
+        others = ~np.all(U == U[i], axis=1)
+        coef = np.linalg.lstsq(M[others], y[others], rcond=None)[0]
+        brute[i] = y[i] - M[i] @ coef
+    quadratic = QuadraticSurrogate().fit(X, y).diagnose(X, y)
+    np.testing.assert_allclose(quadratic.loo_residuals, brute, rtol=1e-9, atol=1e-12 * np.ptp(y))
+    # Replicating every point leaves the quadratic's Q^2 as it was on the single design.
+    alone = QuadraticSurrogate().fit(single.points, f(single.points)).diagnose(single.points, f(single.points))
+    assert quadratic.q2_loo == pytest.approx(alone.q2_loo, rel=1e-9) and quadratic.q2_loo < 0.999
+
+    gp = GaussianProcessSurrogate(kernel="matern", random_state=0).fit(X, y)
+    S, target = gp.gpr_.X_train_, gp.gpr_.y_train_
+    expected = np.empty(len(S))
+    for i in range(len(S)):
+        others = ~np.all(S == S[i], axis=1)
+        refit = GaussianProcessRegressor(kernel=gp.gpr_.kernel_, alpha=gp.gpr_.alpha, optimizer=None)
+        expected[i] = target[i] - refit.fit(S[others], target[others]).predict(S[i:i + 1])[0]
+    residuals = np.asarray(gp.diagnose(X, y).loo_residuals)
+    np.testing.assert_allclose(residuals, gp.y_scale_ * expected, atol=1e-6 * np.ptp(y))
+    assert np.sqrt(np.mean(residuals**2)) > 1e-4 * np.ptp(y)  # not a replicate predicting its twin

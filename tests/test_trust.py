@@ -552,7 +552,8 @@ def test_the_default_kind_is_questioned_where_another_predicts_clearly_better(wo
 @pytest.mark.parametrize("center", [1, 3])
 def test_the_summary_says_why_a_quadratic_has_no_q2(workdir, capsys, center):
     # Box-Behnken in three factors: 12 edge runs and the centre runs; a lone centre run
-    # (the 13th) has leverage 1 for the quadratic, so leave-one-out is undefined.
+    # (the 13th) has leverage 1 for the quadratic, so leave-one-out is undefined; so have
+    # three centre runs together, which leave-one-out leaves out together (replicates).
     text = BULGE_STUDY.replace("[simulator.params]\nbulge = BULGE\n", "").replace(
         "y = { low = -1, high = 1 }", "y = { low = -1, high = 1 }\nbulge = { low = 0, high = 0.02 }").replace(
         'kind = "full-factorial"\nlevels = 3', f'kind = "box-behnken"\ncenter = {center}')
@@ -561,12 +562,12 @@ def test_the_summary_says_why_a_quadratic_has_no_q2(workdir, capsys, center):
     assert len(lines) == 2
     results = json.loads((workdir / "doeflow-out" / "bulge" / "results.json").read_text())
     html = (workdir / "doeflow-out" / "bulge" / "report.html").read_text()
-    assert results["doe"]["diagnostics"]["leverage_one_runs"] == ([12] if center == 1 else [])
-    assert ("Run(s) 13 have leverage 1 for that model" in html) is (center == 1)
-    if center == 1:
-        assert all(line.endswith(" / n/a / n/a (no Q^2: run 13 of leverage 1)") for line in lines), lines
-    else:  # f and g are quadratics in x and y: Q^2 is 1
-        assert all(line.endswith("quadratic 1.0000 / 1.0000 / n/a") for line in lines), lines
+    runs = list(range(12, 12 + center))
+    assert results["doe"]["diagnostics"]["leverage_one_runs"] == runs
+    named = ", ".join(str(i + 1) for i in runs)
+    assert f"Run(s) {named} have leverage 1 for that model" in html
+    of = "run 13" if center == 1 else "runs 13, 14, 15"
+    assert all(line.endswith(f" / n/a / n/a (no Q^2: {of} of leverage 1)") for line in lines), lines
 
 
 @pytest.mark.parametrize("model", ["bowl", "branin"])
