@@ -126,10 +126,15 @@ def _validate_parser(sub) -> None:
 @command("validate")
 def cmd_validate(args: argparse.Namespace) -> int:
     from doeflow.pipelines.config import load_study
+    from doeflow.pipelines.stages.design import check_beyond_bounds
     from doeflow.pipelines.study import plan_designs
 
     study = load_study(args.study)
     design, holdout = plan_designs(study)
+    simulator = study.simulator.build()  # what the design stage checks, before anything runs
+    check_beyond_bounds(simulator, design, "doe")
+    if holdout is not None:
+        check_beyond_bounds(simulator, holdout, "holdout")
     cols = f" (columns {', '.join(map(str, design.columns))})" if design.columns else ""
     print(f"{args.study}: valid; {design.n_runs} {study.doe.kind} runs{cols}"
           + (f" + {holdout.n_runs} hold-out" if holdout is not None else "")

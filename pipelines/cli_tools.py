@@ -130,19 +130,21 @@ def _format_simulation(payload: dict[str, Any]) -> str:
             for side, settings in road.items():
                 lines.append(f"road    {side}: " + _format_settings(settings))
     lines.append("")
+    # One name column for every table, as wide as the longest name (the half-car's are long).
+    width = max([28, *(len(name) for name in (*payload["params"], *payload["metrics"]))])
     lines.append("parameters")
     for name, value in payload["params"].items():
-        lines.append(f"  {name:<28} {value:>14.6g}")
+        lines.append(f"  {name:<{width}} {value:>14.6g}")
     lines.append("")
     lines.append("metrics")
     for name, value in payload["metrics"].items():
-        lines.append(f"  {name:<28} {value:>14.6g}")
+        lines.append(f"  {name:<{width}} {value:>14.6g}")
     if payload["poles"]:
         lines.append("")
-        lines.append(f"  {'pole':<28} {'f [Hz]':>9} {'zeta':>8}")
+        lines.append(f"  {'pole':<{width}} {'f [Hz]':>9} {'zeta':>8}")
         for p in payload["poles"]:
             text = f"{p['real']:.4g} {'+' if p['imag'] >= 0 else '-'} {abs(p['imag']):.4g}j"
-            lines.append(f"  {text:<28} {p['frequency_hz']:>9.3f} {p['damping_ratio']:>8.3f}")
+            lines.append(f"  {text:<{width}} {p['frequency_hz']:>9.3f} {p['damping_ratio']:>8.3f}")
         lines.append(f"  stable: {'yes' if payload['stable'] else 'no'}")
     for note in payload.get("notes", []):
         lines.append(f"  note: {note}")

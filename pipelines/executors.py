@@ -91,11 +91,11 @@ def _run_with_timeout(fn: Callable[[], Any], timeout: float | None):
     return value
 
 
-def _finite_metrics(row: pd.Series) -> dict[str, float]:
+def _defined_metrics(row: pd.Series) -> dict[str, float]:
     metrics = {str(k): float(v) for k, v in row.items()}
-    bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+    bad = [k for k, v in metrics.items() if math.isnan(v)]
     if bad:
-        raise ValueError(f"non-finite metric {bad[0]} = {metrics[bad[0]]}")
+        raise ValueError(f"non-finite metric {bad[0]} = nan")
     return metrics
 
 
@@ -105,8 +105,9 @@ class ChunkResult:
     and to store), not one dict per point.
 
     ``values[i]`` holds point ``i``'s metrics ``names`` (NaN where the point failed, or
-    where its model did not report that metric); ``errors[i]`` is None or why it failed;
-    ``seconds[i]`` its share of the wall time; ``note`` is said once by the driver.
+    where its model did not report that metric; infinite where the model says so);
+    ``errors[i]`` is None or why it failed; ``seconds[i]`` its share of the wall time;
+    ``note`` is said once by the driver.
     """
 
     names: tuple[str, ...]
@@ -117,6 +118,22 @@ class ChunkResult:
 
     def __len__(self) -> int:
         return len(self.errors)
+
+    def refusing_infinite(self, names: tuple[str, ...] | None) -> ChunkResult:
+        """This result with the points failed where one of ``names`` (None: every metric) is
+        infinite: the metrics a study models must be numbers."""
+        if not self.names:
+            return self
+        columns = [j for j, name in enumerate(self.names) if names is None or name in names]
+        bad = np.isinf(self.values[:, columns]).any(axis=1) if columns else np.zeros(len(self), dtype=bool)
+        if not bad.any():
+            return self
+        values, errors = self.values.copy(), list(self.errors)
+        for i in np.flatnonzero(bad).tolist():
+            j = next(j for j in columns if np.isinf(values[i, j]))
+            errors[i] = f"non-finite metric {self.names[j]} = {values[i, j]}"
+            values[i] = np.nan
+        return ChunkResult(self.names, values, tuple(errors), self.seconds, self.note)
 
     def metrics(self, i: int) -> dict[str, float] | None:
         """Point ``i``'s metrics as a dict (None if it failed)."""
@@ -152,11 +169,12 @@ def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
         else:
             names = tuple(str(c) for c in result.columns)
             values = result.to_numpy(dtype=float, copy=True)  # written below; pandas 3 views are read-only
-            finite = np.isfinite(values).all(axis=1)
+            # NaN is a failed computation; an infinite value (an undamped mode's H2 index) is
+            # the model's answer, which the driver refuses only for the metrics a study uses.
+            defined = ~np.isnan(values).any(axis=1)
             errors: list[str | None] = [None] * n
-            for i in np.flatnonzero(~finite).tolist():
-                bad = int(np.flatnonzero(~np.isfinite(values[i]))[0])
-                errors[i] = f"non-finite metric {names[bad]} = {values[i, bad]}"
+            for i in np.flatnonzero(~defined).tolist():
+                errors[i] = f"non-finite metric {names[int(np.flatnonzero(np.isnan(values[i]))[0])]} = nan"
                 values[i] = np.nan
             return ChunkResult(names, values, tuple(errors), np.full(n, (time.perf_counter() - start) / n))
     points: list[dict[str, float] | None] = []
@@ -165,7 +183,7 @@ def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
         t0 = time.perf_counter()
         try:
             result = _run_with_timeout(lambda: simulator.simulate_many(pd.DataFrame([row])), timeout)
-            points.append(_finite_metrics(result.iloc[0]))
+            points.append(_defined_metrics(result.iloc[0]))
             errors.append(None)
         except Exception as exc:  # noqa: BLE001 - the user's simulator: record, do not crash
             points.append(None)

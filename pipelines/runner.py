@@ -256,7 +256,8 @@ class StudyRunner:
         simulator = self.study.simulator.build()
         return StageContext(
             study=self.study, out_dir=self.out_dir, state_dir=self.state_dir, simulator=simulator,
-            fixed=dict(self.study.simulator.params), variant=variant_of(simulator, self.study.simulator.kwargs()),
+            fixed=dict(self.study.simulator.params),
+            variant=variant_of(simulator, self.study.simulator.kwargs(), self.study.responses),
             options=self.options, tracker=self.tracker, **extra,
         )
 

@@ -337,6 +337,9 @@ class SweepConfig:
                 raise FieldError("alphas", "give at least two values")
             if any(not 0.0 <= a <= 1.0 for a in values):
                 raise FieldError("alphas", "weights must lie in [0, 1]")
+            twice = sorted({a for a in values if values.count(a) > 1})
+            if twice:  # the same weight gives the same point of the front twice
+                raise FieldError("alphas", f"{', '.join(f'{a:g}' for a in twice)} given twice; give each weight once")
         object.__setattr__(self, "alphas", values)
 
 

@@ -38,6 +38,9 @@ class SimulatorVariant:
     batch_size: int
     metric_names: tuple[str, ...]
     cache_settings: dict[str, Any]
+    #: The metrics a point must have finite to count as finished (None: every metric); an
+    #: infinite other one (an undamped mode's H2 index) is kept as the model's answer.
+    finite: tuple[str, ...] | None = None
 
     @property
     def spec(self) -> str:
@@ -170,6 +173,7 @@ class SimulationService:
             bar = tqdm(total=len(keys), desc=f"simulate {stage}", unit="pt", file=sys.stderr, leave=False)
         try:
             for index, result in self.executor.map(simulate_chunk, tasks):
+                result = result.refusing_infinite(variant.finite)
                 chunk = chunks[index]
                 if result.note:
                     self._note(f"{stage}: {result.note}")

@@ -51,6 +51,14 @@ def test_readable_output_lists_metrics_and_poles(capsys):
     assert "lightly damped" in out and "stable: yes" in out
 
 
+def test_the_half_cars_long_metric_names_keep_one_value_column(capsys):
+    assert main(["simulate", "half-car"]) == 0
+    lines = capsys.readouterr().out.split("metrics\n")[1].split("\n\n")[0].splitlines()
+    assert len(lines) == 14 and any(line.split()[0] == "rms_suspension_deflection_right" for line in lines)
+    assert len({len(line) for line in lines}) == 1  # the values, right-aligned, end in one column
+    assert all(len(line.split()) == 2 for line in lines)
+
+
 def test_user_network_on_the_command_line(capsys):
     expression = "parallel(spring(k), damper(c2), inerter(b))"
     assert main(["simulate", "quarter-car", "--layout", expression, "--set", "c2=1200", "--json"]) == 0

@@ -101,13 +101,21 @@ def test_circumscribed_ccd_is_rotatable(n_factors):
         assert np.ptp(variance) <= 1e-9 * variance.max()
 
 
-def test_circumscribed_axial_points_the_model_refuses_exit_2(workdir, capsys):
-    text = SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', 'kind = "ccd"\nvariant = "circumscribed"')
+@pytest.mark.parametrize("table", ["doe", "holdout"])
+@pytest.mark.parametrize("command", ["run", "validate"])
+def test_circumscribed_axial_points_the_model_refuses_exit_2(workdir, capsys, table, command):
+    ccd = 'kind = "ccd"\nvariant = "circumscribed"'
+    if table == "doe":
+        text = SMALL_STUDY.replace('kind = "full-factorial"\nlevels = 3', ccd)
+    else:
+        text = SMALL_STUDY.replace('[holdout]\nkind = "lhs"\nn = 8', f"[holdout]\n{ccd}")
+        assert ccd in text
     text = text.replace("c = { low = 600, high = 1800 }", "c = { low = 100, high = 1800 }")
-    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 2
+    assert main([command, str(write_study(workdir, text))] + (["--quiet"] if command == "run" else [])) == 2
     err = capsys.readouterr().err
-    assert "doe:" in err and "beyond its bounds" in err and "c at" in err
-    assert not (workdir / "doeflow-out" / "small" / "results.json").exists()
+    assert f"{table}: the ccd design puts c at " in err and "beyond its bounds" in err
+    assert f'{table}.variant = "inscribed"' in err
+    assert not (workdir / "doeflow-out" / "small").exists()
 
 
 def test_poles_match_the_characteristic_polynomial():

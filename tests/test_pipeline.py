@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import signal
 import subprocess
@@ -540,23 +541,88 @@ def test_a_failed_batch_says_once_why_it_falls_back_to_single_points():
     assert "one at a time" in out.note and "solver diverged" in out.note
 
 
-def test_a_batch_with_a_non_finite_metric_fails_only_that_point():
+@pytest.mark.parametrize("finite", [None, ("rms_zs", "h2_tire_load"), ("rms_zs",)])
+def test_a_batch_with_an_infinite_metric_fails_only_that_point_where_it_counts(finite):
     # An undamped base strut (c = 0): its H2 indices are infinite (the variance of an
     # undamped mode under white noise), its time-domain metrics finite.  The batch comes
-    # back whole; the point is recorded as failed, naming the metric, and the others keep
-    # the values a single simulation gives.
+    # back whole, the point's H2 indices infinite; it fails, naming the metric, only where
+    # one of the metrics that must be finite is infinite (None: every metric). The others
+    # keep the values a single simulation gives.
     from doeflow.pipelines.executors import simulate_chunk, simulator_spec
     from doeflow.simulators import QuarterCar
 
     spec = simulator_spec("quarter-car", {"layout": "base"})
     rows = [{"k": 24000.0, "c": 1200.0}, {"k": 24000.0, "c": 0.0}, {"k": 20000.0, "c": 900.0}]
-    out = simulate_chunk(spec, rows)
-    assert out.note is None  # no fall-back to single points
-    assert out.errors[1] is not None and "non-finite metric h2_" in out.errors[1] and out.metrics(1) is None
+    raw = simulate_chunk(spec, rows)
+    assert raw.note is None and raw.errors == (None, None, None)  # no fall-back to single points
+    assert raw.metrics(1)["h2_tire_load"] == math.inf and math.isfinite(raw.metrics(1)["rms_zs"])
+    out = raw.refusing_infinite(finite)
+    if finite == ("rms_zs",):
+        assert out.errors[1] is None and out.metrics(1) == raw.metrics(1)
+    else:
+        assert out.errors[1].startswith("non-finite metric h2_") and out.errors[1].endswith(" = inf")
+        assert out.metrics(1) is None
     car = QuarterCar(layout="base")
     for i in (0, 2):
         assert out.errors[i] is None
         assert out.metrics(i) == pytest.approx(car.simulate(rows[i]).metrics, rel=1e-9)
+
+
+UNDAMPED_STUDY = """
+[study]
+name = "undamped"
+on_error = "skip"
+
+[simulator]
+model = "quarter-car"
+t_end = 1.5
+
+[factors]
+k = { low = 18000, high = 30000 }
+c = { low = 0, high = 1800 }
+
+[doe]
+kind = "full-factorial"
+levels = 4
+
+[surrogates]
+responses = ["RESPONSE"]
+kinds = ["quadratic"]
+
+[objectives.RESPONSE]
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+@pytest.mark.parametrize("response", ["rms_zs", "h2_tire_load"])
+def test_a_damper_range_down_to_zero_keeps_its_points_unless_the_study_models_an_h2_index(workdir, response):
+    import pandas as pd
+
+    from doeflow.simulators import QuarterCar
+
+    study = write_study(workdir, UNDAMPED_STUDY.replace("RESPONSE", response))
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "undamped"
+    design = pd.read_csv(folder / "design.csv")
+    undamped = design["c"] == 0
+    assert undamped.sum() == 4
+    results = read_results(folder)
+    if response == "rms_zs":  # the time-domain metrics are exact; the H2 indices are infinite
+        assert results["simulations"]["failed"] == 0 and design["error"].isna().all()
+        assert np.isinf(design.loc[undamped, "h2_tire_load"]).all()
+        assert np.isfinite(design.loc[~undamped, "h2_tire_load"]).all()
+        expected = QuarterCar(t_end=1.5).simulate_many(design.loc[undamped, ["k", "c"]].reset_index(drop=True))
+        np.testing.assert_allclose(design.loc[undamped, "rms_zs"], expected["rms_zs"], rtol=1e-12)
+    else:  # the study models an H2 index: those points fail, naming it, and the rest go on
+        assert results["simulations"]["failed"] == 4
+        assert design.loc[undamped, "error"].eq("non-finite metric h2_tire_load = inf").all()
+        assert design.loc[~undamped, "error"].isna().all() and np.isfinite(design.loc[~undamped, response]).all()
+    assert results["designs"][f"optimal-{response}"]["params"]["c"] > 0
 
 
 def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):
@@ -647,6 +713,7 @@ BAD_INPUTS = [
                          'constraints = [{ response = "rms_suspension_deflection", upper = "doe-max" }]'), "unknown value 'doe-max'"),
     (SMALL_STUDY.replace('objectives = ["rms_zs", "rms_tire_deflection"]', 'objectives = ["rms_zs", "comfort"]'), "alpha_sweep.objectives[1]: unknown objective 'comfort'"),
     (SMALL_STUDY.replace("alphas = 5", "alphas = 1"), "alpha_sweep.alphas: must be >= 2"),
+    (SMALL_STUDY.replace("alphas = 5", "alphas = [0, 0.5, 0.5, 1]"), "alpha_sweep.alphas: 0.5 given twice"),
     (SMALL_STUDY.replace("params = { b = 0 }", "params = { bee = 0 }"), "designs.base.params.bee: unknown parameter"),
     (SMALL_STUDY.replace('layout = "base"', 'layout = "triangle"'), "designs.base.layout"),
     (SMALL_STUDY.replace("n_starts = 3\n", 'n_starts = 3\nmethod = "bfgs"\n', 1), "optimizer.method: unknown value 'bfgs'"),

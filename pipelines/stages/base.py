@@ -26,15 +26,17 @@ from doeflow.pipelines.tracking import RunInfo
 __all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target"]
 
 
-def variant_of(simulator: Any, settings: Mapping[str, Any]) -> SimulatorVariant:
-    """How workers rebuild ``simulator`` (LTI vehicle models batch 2048 designs per task, the kernel's own batch)."""
+def variant_of(simulator: Any, settings: Mapping[str, Any], finite: tuple[str, ...] | None = None) -> SimulatorVariant:
+    """How workers rebuild ``simulator`` (LTI vehicle models batch 2048 designs per task, the kernel's own batch);
+    ``finite``: the metrics a point needs finite (the study's responses; None: every metric)."""
     batch = 2048 if hasattr(simulator, "mechanical_model") else 1
-    return SimulatorVariant(simulator.model, dict(settings), batch, tuple(simulator.metric_names), simulator.settings())
+    return SimulatorVariant(simulator.model, dict(settings), batch, tuple(simulator.metric_names), simulator.settings(),
+                            finite)
 
 
 def improvement(base: float | None, value: float | None) -> float | None:
     """``100 (base - value) / |base|``, or None where it is undefined."""
-    if base is None or value is None or not np.isfinite(base) or base == 0:
+    if base is None or value is None or not np.isfinite(base) or not np.isfinite(value) or base == 0:
         return None
     return 100.0 * (base - value) / abs(base)
 

@@ -30,7 +30,7 @@ class CompareOutput:
 def _compare(ctx: StageContext, compared, models: Mapping[str, Any]) -> DesignResult:
     override = {"layout": compared.layout} if compared.layout else {}
     simulator = ctx.study.simulator.build(**override)
-    variant = variant_of(simulator, ctx.study.simulator.kwargs(**override))
+    variant = variant_of(simulator, ctx.study.simulator.kwargs(**override), ctx.study.responses)
     params = ctx.full_params(compared.params, simulator)
     record = ctx.service.run(variant, [params], f"design {compared.name}")[0]
     predicted = None

@@ -14,7 +14,7 @@ from doeflow.errors import ConfigError, DesignError
 from doeflow.pipelines.config import Study
 from doeflow.pipelines.stages.base import Stage, StageContext
 
-__all__ = ["DesignOutput", "DesignStage", "plan_designs"]
+__all__ = ["DesignOutput", "DesignStage", "plan_designs", "check_beyond_bounds"]
 
 
 @dataclass(frozen=True)
@@ -80,15 +80,17 @@ class DesignStage(Stage):
 
     def run(self, ctx: StageContext, inputs: Mapping[str, Any]) -> DesignOutput:
         design, holdout = plan_designs(ctx.study)
-        _check_beyond_bounds(ctx, design, "doe")
+        check_beyond_bounds(ctx.simulator, design, "doe")
+        if holdout is not None:
+            check_beyond_bounds(ctx.simulator, holdout, "holdout")
         return DesignOutput(design, holdout)
 
 
-def _check_beyond_bounds(ctx: StageContext, design: Design, field: str) -> None:
+def check_beyond_bounds(simulator: Any, design: Design, field: str) -> None:
     """Points beyond the factors' bounds (circumscribed CCD) must be values the model takes."""
-    specs = getattr(ctx.simulator, "parameters", {}) or {}
+    specs = getattr(simulator, "parameters", {}) or {}
     points = design.points
-    for factor in ctx.space.factors:
+    for factor in design.space.factors:
         spec = specs.get(factor.name)
         if spec is None:
             continue
