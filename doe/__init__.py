@@ -7,7 +7,7 @@ natural units.  Registry: :data:`GENERATORS`.
 from doeflow.doe.arrays import OrthogonalArray, array_label, orthogonal_arrays, refused_arrays, strength2_violations
 from doeflow.doe.assign import ColumnAssignment, assign_columns
 from doeflow.doe.design import Design, make_design
-from doeflow.doe.diagnostics import DesignDiagnostics, d_efficiency, diagnose_design
+from doeflow.doe.diagnostics import DesignDiagnostics, d_efficiency, diagnose_design, prediction_leverage
 from doeflow.doe.generators import GENERATORS, LHS_CRITERIA, Generator
 from doeflow.doe.models import FORMS, PolynomialModel
 from doeflow.doe.space import DesignSpace, Factor
@@ -22,6 +22,7 @@ __all__ = [
     "Design",
     "make_design",
     "PolynomialModel",
+    "prediction_leverage",
     "OrthogonalArray",
     "orthogonal_arrays",
     "refused_arrays",

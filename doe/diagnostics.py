@@ -10,7 +10,7 @@ from scipy.spatial.distance import pdist
 from doeflow.doe.models import PolynomialModel
 from doeflow.doe.polynomial import qr_fit, replicate_groups
 
-__all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency"]
+__all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency", "prediction_leverage"]
 
 
 def rank_and_d_efficiency(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,3 +82,19 @@ def diagnose_design(U: np.ndarray, model: PolynomialModel | None = None) -> Desi
     leverage_one = qr_fit(X).unleavable_runs(replicate_groups(X)) if n > rank else None  # saturated: every run
     return DesignDiagnostics(n, d, max_corr, min_dist, model.form, model.n_terms, int(rank), float(d_eff), leverage_one)
 
+
+def prediction_leverage(U_design: np.ndarray, U_points: np.ndarray, model: PolynomialModel) -> tuple[np.ndarray, float]:
+    """The leverage ``h_00 = x_0' (X'X)^+ x_0`` of each of ``U_points`` for ``model`` fitted on
+    ``U_design`` (coded), and the largest leverage of a design run, ``h_max``.
+
+    ``h_00`` is the prediction variance at ``x_0`` in units of the error variance; a point
+    with ``h_00 > h_max`` lies outside the region the design covers for the model (hidden
+    extrapolation: Montgomery, Peck & Vining, *Introduction to Linear Regression
+    Analysis*, 5th ed., Section 3.8), even inside the factors' bounds, as the corners of a
+    Box-Behnken design are.
+    """
+    X = model.matrix(np.asarray(U_design, dtype=float))
+    points = model.matrix(np.atleast_2d(np.asarray(U_points, dtype=float)))
+    inverse = np.linalg.pinv(X)  # (X'X)^+ = X^+ X^+', so h_00 = |x_0' X^+|^2 (and h_ii for the runs)
+    leverage = np.sum((points @ inverse) ** 2, axis=1)
+    return leverage, float(np.max(np.sum((X @ inverse) ** 2, axis=1))) if len(X) else 0.0

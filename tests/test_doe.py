@@ -16,6 +16,7 @@ from doeflow.doe import (
     Factor,
     PolynomialModel,
     assign_columns,
+    prediction_leverage,
     diagnose_design,
     make_design,
     orthogonal_arrays,
@@ -192,6 +193,28 @@ def test_composite_designs():
     bb = make_design(SPACE, "box-behnken")
     assert bb.n_runs == 25 and not np.any(np.all(np.abs(bb.coded) == 1, axis=1))
     assert make_design(SPACE, "full-factorial", levels=[2, 3, 2, 2]).n_runs == 24
+
+
+@pytest.mark.parametrize("center", [1, 3])
+def test_prediction_leverage_is_the_prediction_variance_and_flags_the_box_behnken_corners(center):
+    # The oracle: NumPy's inverse of X'X for the full quadratic written out by hand.
+    space = DesignSpace.from_bounds({"a": (0, 1), "b": (-2, 2), "c": (10, 20)})
+    U = make_design(space, "box-behnken", center=center).coded
+
+    def matrix(P):
+        return np.column_stack([np.ones(len(P))] + [P[:, i] for i in range(3)] + [P[:, i] ** 2 for i in range(3)]
+                               + [P[:, i] * P[:, j] for i in range(3) for j in range(i + 1, 3)])
+
+    inverse = np.linalg.inv(matrix(U).T @ matrix(U))
+    corners = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
+    points = np.vstack([corners, U])
+    expected = np.einsum("ij,jk,ik->i", matrix(points), inverse, matrix(points))
+    leverage, largest = prediction_leverage(U, points, PolynomialModel("quadratic", 3))
+    np.testing.assert_allclose(leverage, expected, rtol=1e-9)
+    assert largest == pytest.approx(expected[8:].max(), rel=1e-9)
+    # The design has no run at a corner: every corner lies outside the region it covers
+    # (hidden extrapolation), though inside the factors' bounds.
+    assert np.all(leverage[:8] > 1.3 * largest)
 
 
 def test_d_efficiency_of_a_two_level_factorial_is_one():

@@ -264,6 +264,60 @@ def test_resume_after_a_doeflow_upgrade_simulates_a_built_in_model_again(workdir
         assert second["simulated"] == 0 and second["cached"] >= 9
 
 
+TILTED_STUDY = """
+[study]
+name = "tilted"
+
+[simulator]
+model = "python:tests.toy_models:tilted"
+
+[factors]
+x = { low = -1, high = 1 }
+y = { low = -1, high = 1 }
+z = { low = -1, high = 1 }
+
+[doe]
+DOE
+
+[surrogates]
+kinds = ["quadratic"]
+
+[objectives.f]
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+@pytest.mark.parametrize("doe", ['kind = "box-behnken"\ncenter = 3', 'kind = "full-factorial"\nlevels = 3'])
+def test_an_optimum_where_the_design_has_no_run_is_named_hidden_extrapolation(workdir, capsys, doe):
+    from doeflow.doe import DesignSpace, PolynomialModel, make_design
+
+    # min x + y + z: the corner (-1, -1, -1), which a 3-level factorial has as a run and a
+    # Box-Behnken design has not. The leverage's oracle: NumPy's (X'X)^-1 of the quadratic.
+    assert main(["run", str(write_study(workdir, TILTED_STUDY.replace("DOE", doe))), "--no-report"]) == 0
+    out = capsys.readouterr().out
+    results = json.loads((workdir / "doeflow-out" / "tilted" / "results.json").read_text())
+    optimum = results["designs"]["optimal-f"]
+    assert [optimum["params"][n] for n in "xyz"] == pytest.approx([-1, -1, -1], abs=1e-6)
+    space = DesignSpace.from_bounds({n: (-1, 1) for n in "xyz"})
+    kind, _, option = doe.partition("\n")
+    U = make_design(space, kind.split('"')[1], **{option.split(" = ")[0]: int(option.split(" = ")[1])}).coded
+    M = PolynomialModel("quadratic", 3).matrix(U)
+    corner = PolynomialModel("quadratic", 3).matrix(-np.ones((1, 3)))[0]
+    inverse = np.linalg.inv(M.T @ M)
+    runs = np.einsum("ij,jk,ik->i", M, inverse, M)
+    extrapolation = optimum["optimizer"]["extrapolation"]
+    assert extrapolation["leverage"] == pytest.approx(corner @ inverse @ corner, rel=1e-6)
+    assert extrapolation["max_design_leverage"] == pytest.approx(runs.max(), rel=1e-9)
+    named = any("optimal-f: hidden extrapolation" in w for w in results["warnings"])
+    outside = "box-behnken" in doe
+    assert extrapolation["outside"] is outside and named is outside and ("hidden extrapolation" in out) is outside
+
+
 @pytest.mark.slow
 def test_a_resumed_run_logs_each_child_run_once(workdir):
     from mlflow.entities import ViewType

@@ -194,3 +194,13 @@ def steep(params):
 
 steep.PARAMETERS = {"x": 0.0, "y": 0.0}
 steep.METRICS = ("f", "p", "q")
+
+
+def tilted(params):
+    """``f = x + y + z``: its minimum over a box is the corner (-1, -1, -1), where a
+    Box-Behnken design has no run."""
+    return {"f": params["x"] + params["y"] + params["z"]}
+
+
+tilted.PARAMETERS = {"x": 0.0, "y": 0.0, "z": 0.0}
+tilted.METRICS = ("f",)

@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import pandas as pd
 
+from doeflow.doe import prediction_leverage
 from doeflow.errors import SimulationError, StudyError
 from doeflow.optimizers import OptResult, certify, refine
 from doeflow.optimizers.refine import bound_scale
@@ -15,6 +16,7 @@ from doeflow.optimizers.sqp import FEAS_TOL
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.pipelines.stages.fit import fit_surrogate
 from doeflow.results import DesignResult
+from doeflow.surrogates import SURROGATES
 
 __all__ = ["Optimum", "OptimiseOutput", "OptimiseStage", "constraint_check"]
 
@@ -84,6 +86,18 @@ def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float],
     return out
 
 
+def _extrapolation(ctx: StageContext, X: pd.DataFrame, point: pd.DataFrame, kinds) -> dict[str, Any] | None:
+    """The optimum's leverage against the largest of the runs its polynomial surrogates were
+    fitted on (:func:`~doeflow.doe.prediction_leverage`); None where no surrogate it used is a polynomial."""
+    if not any(SURROGATES.lookup(kind).polynomial for kind in kinds):
+        return None
+    model = ctx.study.surrogate_model()
+    names = list(ctx.space.names)
+    leverage, largest = prediction_leverage(ctx.space.to_coded(X[names]), ctx.space.to_coded(point[names]), model)
+    return {"leverage": float(leverage[0]), "max_design_leverage": largest,
+            "outside": bool(leverage[0] > largest * (1 + 1e-6)), "model": model.description(ctx.space.names)}
+
+
 def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optimum:
     study = ctx.study
     kind = fit.kind_of(objective.response)
@@ -148,11 +162,23 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
     if not refinement.converged and opt.refine.enabled:
         notes.append(f"optimal-{objective.name}: {refinement.message}")
     point = pd.DataFrame([result.x])
+    # The runs the kept models were fitted on: the first n_points of X (a later, rejected step added more).
+    kept = next((step for step in reversed(refinement.steps) if step.x == result.x), None)
+    seen = refinement.X.iloc[:kept.n_points] if kept is not None else refinement.X
+    extrapolation = _extrapolation(ctx, seen, point, [fit.kind_of(r) for r in check])
+    if extrapolation is not None and extrapolation["outside"]:
+        notes.append(
+            f"optimal-{objective.name}: hidden extrapolation: the optimum is outside the region its surrogates' "
+            f"{len(seen)} runs cover for the {extrapolation['model']} (leverage "
+            f"{extrapolation['leverage']:.3g} > their largest, {extrapolation['max_design_leverage']:.3g}, as at a "
+            "Box-Behnken design's corners): the prediction there rests on the model's form, which the "
+            "confirmation run checks")
     predicted = {r: float(final_models[r].predict(point)[0]) for r in study.responses}
     optimizer = {
         **result.to_dict(), "success": success, "message": message, "surrogate": kind,
         "infeasible": result.status == 2 or (result.success and bool(infeasible)),
         "certificate": certificate,
+        "extrapolation": extrapolation,
         "confirmation_error": confirmation.relative_error,
         "confirmation_absolute_error": confirmation.absolute_error,
         "confirmation_scale": confirmation.scale,
