@@ -300,6 +300,10 @@ def _check_verification(study: Study) -> None:
 def load_study(path: str | Path) -> Study:
     """Read and validate a study file."""
     file = Path(path)
+    if file.is_dir():
+        studies = sorted(p.name for p in file.glob("*.toml"))[:5]
+        raise ConfigError(f"{path}: is a folder, not a study file"
+                          + (f"; it holds {', '.join(studies)}" if studies else ""))
     if not file.is_file():
         raise ConfigError(f"{path}: no such study file")
     try:

@@ -859,10 +859,16 @@ def test_bad_flags_exit_2(workdir, capsys, args, fragment):
     assert not (workdir / "mlflow.db").exists()
 
 
-def test_missing_study_file_and_subprocess_exit_code(workdir):
+def test_missing_study_file_and_subprocess_exit_code(workdir, capsys):
     result = run_doeflow("run", "no-such.toml", cwd=workdir)
     assert result.returncode == 2 and "no-such.toml: no such study file" in result.stderr
     assert "Traceback" not in result.stderr
+    (workdir / "studies").mkdir()
+    write_study(workdir / "studies", SMALL_STUDY, "small.toml")
+    assert main(["run", str(workdir / "studies")]) == 2  # a folder: say so, and what it holds
+    assert main(["validate", str(workdir / "studies")]) == 2
+    assert capsys.readouterr().err.count("studies: is a folder, not a study file; it holds small.toml") == 2
+    assert not (workdir / "doeflow-out").exists()
 
 
 def test_unreachable_tracking_server_fails_before_any_simulation(workdir):
