@@ -121,7 +121,9 @@ def effects_pareto(surrogates: Mapping[str, Mapping[str, Any]]) -> Figure | None
     panels = []
     for response, kinds in surrogates.items():
         entry = kinds.get("quadratic") or {}
-        rows = [r for r in entry.get("coefficients") or [] if r["term"] != "1" and np.isfinite(r["t_value"])]
+        # A term of a response that is constant over the runs has no t (0 / 0: null in the results).
+        rows = [r for r in entry.get("coefficients") or []
+                if r["term"] != "1" and r["t_value"] is not None and np.isfinite(r["t_value"])]
         dof = entry.get("residual_dof") or 0
         if rows and dof > 0:
             panels.append((response, sorted(rows, key=lambda r: abs(r["t_value"]), reverse=True), dof))

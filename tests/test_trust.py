@@ -121,6 +121,52 @@ def test_an_unexpected_error_is_one_line_exit_1_and_a_failed_run_with_its_reason
     assert run.data.tags["doeflow.error"].startswith("RuntimeError: the lasso path")
 
 
+CONSTANT_STUDY = """
+[study]
+name = "constant"
+
+[simulator]
+model = "quarter-car"
+layout = "base"
+t_end = 1.5
+
+[factors]
+k = { low = 18000, high = 30000 }
+c = { low = 600, high = 1800 }
+
+[doe]
+kind = "ccd"
+
+[surrogates]
+responses = ["rms_zs", "rms_inerter_force"]
+
+[objectives.rms_zs]
+constraints = [{ response = "rms_inerter_force", upper = 10 }]
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+def test_a_response_constant_over_the_runs_draws_every_figure(workdir):
+    # A base strut has no inerter: its force is 0 at every run, so every coefficient of its
+    # polynomial is 0 with a standard error of 0, and no t exists (null in the results).
+    assert main(["run", str(write_study(workdir, CONSTANT_STUDY)), "--quiet"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "constant" / "results.json").read_text())
+    rows = results["surrogates"]["rms_inerter_force"]["quadratic"]["coefficients"]
+    assert rows and all(r["estimate"] == 0 and r["t_value"] is None for r in rows)
+    assert not [w for w in results["warnings"] if "left out" in w], results["warnings"]
+    # Said once, instead of the GP's hyperparameters at their bounds, which follow from it.
+    assert "rms_inerter_force is constant over the runs (0): every surrogate of it is that constant" in results["warnings"]
+    assert not [w for w in results["warnings"] if "for rms_inerter_force" in w or "rms_inerter_force:" in w]
+    assert results["surrogates"]["rms_inerter_force"]["gp"]["fitted"]["predicted"] == pytest.approx([0.0] * 9, abs=1e-9)
+    html = (workdir / "doeflow-out" / "constant" / "report.html").read_text()
+    assert 'alt="effects_pareto"' in html and "left out" not in html
+
+
 MODEL_V1 = '''
 PARAMETERS = {"x": 0.0, "y": 0.0}
 

@@ -265,8 +265,13 @@ class FitStage(Stage):
         for response in study.responses:
             models[response], diagnostics[response] = {}, {}
             yh = None if Yh is None else Yh[response]
+            values = Y[response].to_numpy(dtype=float)
+            constant = len(values) > 0 and bool(np.all(values == values[0]))
+            if constant:  # say so once: a GP's hyperparameters at their bounds follow from it
+                notes.append(f"{response} is constant over the runs ({values[0]:g}): every surrogate of it is "
+                             "that constant")
             for kind in study.surrogates.kinds:
-                model = fit_surrogate(ctx, kind, X, Y[response], notes=notes, skipped=skipped)
+                model = fit_surrogate(ctx, kind, X, Y[response], notes=None if constant else notes, skipped=skipped)
                 models[response][kind] = model
                 keep = _training_subset(model, len(X))
                 if keep is None:
