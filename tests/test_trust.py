@@ -364,6 +364,26 @@ def test_an_optimum_where_the_design_has_no_run_is_named_hidden_extrapolation(wo
     assert extrapolation["outside"] is outside and named is outside and ("hidden extrapolation" in out) is outside
 
 
+def test_front_points_where_the_design_has_no_run_are_named_hidden_extrapolation(workdir):
+    from doeflow.doe import DesignSpace, PolynomialModel, make_design
+
+    text = TILTED_STUDY.replace("DOE", 'kind = "box-behnken"\ncenter = 3').replace(
+        "[objectives.f]", '[objectives.f]\n\n[objectives.far]\n\n[alpha_sweep]\nobjectives = ["f", "far"]\nalphas = 5')
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "tilted" / "results.json").read_text())
+    space = DesignSpace.from_bounds({n: (-1, 1) for n in "xyz"})
+    model = PolynomialModel("quadratic", 3)
+    M = model.matrix(make_design(space, "box-behnken", center=3).coded)
+    inverse = np.linalg.inv(M.T @ M)
+    largest = np.einsum("ij,jk,ik->i", M, inverse, M).max()
+    front = [p for p in results["alpha_sweep"] if p["success"] and not p["dominated"] and p["duplicate_of"] is None]
+    rows = model.matrix(np.array([[p["params"][n] for n in "xyz"] for p in front]))
+    outside = [p["alpha"] for p, h in zip(front, np.einsum("ij,jk,ik->i", rows, inverse, rows)) if h > largest]
+    assert 0.0 in outside and 1.0 in outside  # the two corners
+    (note,) = [n for n in results["alpha_sweep_summary"]["notes"] if n.startswith("hidden extrapolation")]
+    assert f"alpha {', '.join(f'{v:g}' for v in outside)} lie outside" in note
+
+
 @pytest.mark.slow
 def test_a_resumed_run_logs_each_child_run_once(workdir):
     from mlflow.entities import ViewType

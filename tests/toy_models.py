@@ -198,9 +198,11 @@ steep.METRICS = ("f", "p", "q")
 
 def tilted(params):
     """``f = x + y + z``: its minimum over a box is the corner (-1, -1, -1), where a
-    Box-Behnken design has no run."""
-    return {"f": params["x"] + params["y"] + params["z"]}
+    Box-Behnken design has no run; ``far``, the squared distance from (1, 1, 1), is least at
+    the opposite corner, and the front between the two runs along the diagonal."""
+    x, y, z = params["x"], params["y"], params["z"]
+    return {"f": x + y + z, "far": (x - 1) ** 2 + (y - 1) ** 2 + (z - 1) ** 2}
 
 
 tilted.PARAMETERS = {"x": 0.0, "y": 0.0, "z": 0.0}
-tilted.METRICS = ("f",)
+tilted.METRICS = ("f", "far")

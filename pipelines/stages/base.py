@@ -16,14 +16,14 @@ from typing import Any, ClassVar, Mapping
 import numpy as np
 import pandas as pd
 
-from doeflow.doe import DesignSpace
+from doeflow.doe import DesignSpace, prediction_leverage
 from doeflow.errors import SimulationError
 from doeflow.optimizers import Constraint, Problem, SurrogateResponse, WeightedResponse
 from doeflow.pipelines.config import DOE_RANGE, Study
 from doeflow.pipelines.simulation import SimulationService, SimulatorVariant
 from doeflow.pipelines.tracking import RunInfo
 
-__all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target"]
+__all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target", "hidden_extrapolation"]
 
 
 def variant_of(simulator: Any, settings: Mapping[str, Any], finite: tuple[str, ...] | None = None) -> SimulatorVariant:
@@ -39,6 +39,21 @@ def improvement(base: float | None, value: float | None) -> float | None:
     if base is None or value is None or not np.isfinite(base) or not np.isfinite(value) or base == 0:
         return None
     return 100.0 * (base - value) / abs(base)
+
+
+def hidden_extrapolation(ctx: "StageContext", X: pd.DataFrame, points: pd.DataFrame, kinds) -> list[dict[str, Any]]:
+    """Each of ``points``' leverage for the study's polynomial form against the largest of the
+    runs ``X`` a surrogate was fitted on (:func:`~doeflow.doe.prediction_leverage`): ``outside``
+    where it exceeds it (hidden extrapolation).  Empty where no surrogate of ``kinds`` is a polynomial."""
+    from doeflow.surrogates import SURROGATES
+
+    if not len(points) or not any(SURROGATES.lookup(kind).polynomial for kind in kinds):
+        return []
+    model = ctx.study.surrogate_model()
+    names = list(ctx.space.names)
+    leverage, largest = prediction_leverage(ctx.space.to_coded(X[names]), ctx.space.to_coded(points[names]), model)
+    return [{"leverage": float(h), "max_design_leverage": largest, "outside": bool(h > largest * (1 + 1e-6)),
+             "model": model.description(ctx.space.names)} for h in leverage]
 
 
 def as_target(response, sense: str):

@@ -8,15 +8,13 @@ from typing import Any, Mapping
 
 import pandas as pd
 
-from doeflow.doe import prediction_leverage
 from doeflow.errors import SimulationError, StudyError
 from doeflow.optimizers import OptResult, certify, refine
 from doeflow.optimizers.refine import bound_scale
 from doeflow.optimizers.sqp import FEAS_TOL
-from doeflow.pipelines.stages.base import Stage, StageContext
+from doeflow.pipelines.stages.base import Stage, StageContext, hidden_extrapolation
 from doeflow.pipelines.stages.fit import fit_surrogate
 from doeflow.results import DesignResult
-from doeflow.surrogates import SURROGATES
 
 __all__ = ["Optimum", "OptimiseOutput", "OptimiseStage", "constraint_check"]
 
@@ -86,18 +84,6 @@ def constraint_check(ctx: StageContext, objective, metrics: Mapping[str, float],
     return out
 
 
-def _extrapolation(ctx: StageContext, X: pd.DataFrame, point: pd.DataFrame, kinds) -> dict[str, Any] | None:
-    """The optimum's leverage against the largest of the runs its polynomial surrogates were
-    fitted on (:func:`~doeflow.doe.prediction_leverage`); None where no surrogate it used is a polynomial."""
-    if not any(SURROGATES.lookup(kind).polynomial for kind in kinds):
-        return None
-    model = ctx.study.surrogate_model()
-    names = list(ctx.space.names)
-    leverage, largest = prediction_leverage(ctx.space.to_coded(X[names]), ctx.space.to_coded(point[names]), model)
-    return {"leverage": float(leverage[0]), "max_design_leverage": largest,
-            "outside": bool(leverage[0] > largest * (1 + 1e-6)), "model": model.description(ctx.space.names)}
-
-
 def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optimum:
     study = ctx.study
     kind = fit.kind_of(objective.response)
@@ -165,7 +151,7 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
     # The runs the kept models were fitted on: the first n_points of X (a later, rejected step added more).
     kept = next((step for step in reversed(refinement.steps) if step.x == result.x), None)
     seen = refinement.X.iloc[:kept.n_points] if kept is not None else refinement.X
-    extrapolation = _extrapolation(ctx, seen, point, [fit.kind_of(r) for r in check])
+    extrapolation = next(iter(hidden_extrapolation(ctx, seen, point, [fit.kind_of(r) for r in check])), None)
     if extrapolation is not None and extrapolation["outside"]:
         notes.append(
             f"optimal-{objective.name}: hidden extrapolation: the optimum is outside the region its surrogates' "

@@ -19,7 +19,7 @@ import pandas as pd
 
 from doeflow.optimizers import SurrogateResponse, alpha_sweep, hypervolume_2d
 from doeflow.optimizers.refine import error_scale
-from doeflow.pipelines.stages.base import Stage, StageContext, as_target
+from doeflow.pipelines.stages.base import Stage, StageContext, as_target, hidden_extrapolation
 from doeflow.results import SweepPoint
 
 __all__ = ["SweepOutput", "SweepStage"]
@@ -62,7 +62,7 @@ class SweepStage(Stage):
                     seen.add(key)
                     constraints.append(c)
         merged = type(a)(a.name, a.response, a.sense, tuple(constraints))
-        use, refitted = _sweep_models(ctx, inputs, optima[a.name], optima[b.name], use)
+        use, refitted, seen = _sweep_models(ctx, inputs, optima[a.name], optima[b.name], use)
         problem = ctx.problem(merged, use, fit.ranges)
         f2 = as_target(SurrogateResponse(b.response, use[b.response], ctx.space), b.sense)
         ends = (optima[a.name].result, optima[b.name].result)
@@ -87,6 +87,16 @@ class SweepStage(Stage):
         points, notes = _not_dominated_by_optima(ctx, points, (a, b), optima, fit.scales, tolerance)
         points, broken = _checked(ctx, merged, points, fit, tolerance)
         notes += off + broken
+        front = [p for p in sweep.points if p.success and not p.dominated and p.duplicate_of is None]
+        kinds = [fit.kind_of(r) for r in dict.fromkeys([a.response, b.response] + [c.response for c in constraints])]
+        checked = hidden_extrapolation(ctx, seen, pd.DataFrame([p.x for p in front]), kinds) if front else []
+        outside = [p.alpha for p, e in zip(front, checked) if e["outside"]]
+        if outside:
+            notes.append(f"hidden extrapolation: the front's point(s) at alpha {', '.join(f'{v:g}' for v in outside)} lie "
+                         f"outside the region the {len(seen)} runs its surrogates saw cover for the {checked[0]['model']} "
+                         f"(leverage up to {max(e['leverage'] for e in checked):.3g} > their largest, "
+                         f"{checked[0]['max_design_leverage']:.3g}): their predictions rest on the model's form, "
+                         "which their simulations check")
         for alpha, o in ((0.0, a), (1.0, b)):
             if optima[o.name].infeasible and optima[o.name].confirmed:
                 notes.append(f"optimal-{o.name} is past a bound on the simulator: the front's end at alpha {alpha:g} "
@@ -161,20 +171,21 @@ def _checked(ctx: StageContext, objective, points: list[SweepPoint], fit, tolera
 
 
 def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):
-    """The sweep's surrogates: refitted on every point the optima saw, when refinement added any."""
+    """The sweep's surrogates: refitted on every point the optima saw, when refinement added any;
+    ``(models, refitted, the points they were fitted on)``."""
     from doeflow.pipelines.stages.fit import fit_surrogate
 
     frames = [o.points for o in (opt_a, opt_b) if o.points is not None]
     doe = inputs["simulate"].doe
     if not frames or all(len(X) == len(doe.X) for X, _ in frames):
-        return use, False
+        return use, False, doe.X
     names = list(ctx.space.names)
     X = pd.concat([doe.X] + [f[0] for f in frames], ignore_index=True)
     Y = pd.concat([doe.Y] + [f[1][doe.Y.columns] for f in frames], ignore_index=True)
     keep = ~X[names].round(12).duplicated().to_numpy()
     X, Y = X[keep].reset_index(drop=True), Y[keep].reset_index(drop=True)
     fit = inputs["fit"]
-    return {r: fit_surrogate(ctx, fit.kind_of(r), X, Y[r]) for r in ctx.study.responses}, True
+    return {r: fit_surrogate(ctx, fit.kind_of(r), X, Y[r]) for r in ctx.study.responses}, True, X
 
 
 def _not_dominated_by_optima(ctx: StageContext, points: list[SweepPoint], objectives, optima, scales, tolerance):
