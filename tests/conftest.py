@@ -220,6 +220,19 @@ def workdir(tmp_path, monkeypatch):
     return tmp_path
 
 
+def quarter_car_study(name: str, objective: str = "rms_zs", *, study: str = "", simulator: str = "",
+                      c_low: float = 600, doe: str = 'kind = "full-factorial"\nlevels = 3',
+                      surrogates: str = 'kinds = ["quadratic"]', constraints: str = "") -> str:
+    """A small, quick quarter-car study over k and c (1.5 s simulated; no refinement, no direct
+    optimum): ``study``/``simulator`` add lines to those tables, ``constraints`` is the
+    objective's constraint list (TOML)."""
+    return (f'[study]\nname = "{name}"\n{study}\n[simulator]\nmodel = "quarter-car"\nt_end = 1.5\n{simulator}\n'
+            f"[factors]\nk = {{ low = 18000, high = 30000 }}\nc = {{ low = {c_low:g}, high = 1800 }}\n\n"
+            f"[doe]\n{doe}\n\n[surrogates]\n{surrogates}\n\n[objectives.{objective}]\n"
+            + (f"constraints = {constraints}\n" if constraints else "")
+            + "\n[optimizer.refine]\nenabled = false\n\n[optimizer.direct]\nenabled = false\n")
+
+
 def square_study(name: str, model: str, rest: str, simulator: str = "") -> str:
     """A study of a ``tests/toy_models`` model over x, y in [-1, 1] on a 3-level factorial;
     ``simulator`` adds lines to its ``[simulator]`` table, ``rest`` the tables after ``[doe]``."""

@@ -18,7 +18,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from doeflow.pipelines.cli import main
-from tests.conftest import BRANIN_STUDY, ROOT, SMALL_STUDY, free_port, run_doeflow, write_study
+from tests.conftest import BRANIN_STUDY, ROOT, SMALL_STUDY, free_port, quarter_car_study, run_doeflow, write_study
 
 FLAGSHIP = ROOT / "studies" / "quarter_car_inerter.toml"
 PINNED_RESULTS = {"study", "mlflow", "simulator", "factors", "doe", "surrogates", "designs", "alpha_sweep"}
@@ -568,44 +568,14 @@ def test_a_batch_with_an_infinite_metric_fails_only_that_point_where_it_counts(f
         assert out.metrics(i) == pytest.approx(car.simulate(rows[i]).metrics, rel=1e-9)
 
 
-UNDAMPED_STUDY = """
-[study]
-name = "undamped"
-on_error = "skip"
-
-[simulator]
-model = "quarter-car"
-t_end = 1.5
-
-[factors]
-k = { low = 18000, high = 30000 }
-c = { low = 0, high = 1800 }
-
-[doe]
-kind = "full-factorial"
-levels = 4
-
-[surrogates]
-responses = ["RESPONSE"]
-kinds = ["quadratic"]
-
-[objectives.RESPONSE]
-
-[optimizer.refine]
-enabled = false
-
-[optimizer.direct]
-enabled = false
-"""
-
-
 @pytest.mark.parametrize("response", ["rms_zs", "h2_tire_load"])
 def test_a_damper_range_down_to_zero_keeps_its_points_unless_the_study_models_an_h2_index(workdir, response):
     import pandas as pd
 
     from doeflow.simulators import QuarterCar
 
-    study = write_study(workdir, UNDAMPED_STUDY.replace("RESPONSE", response))
+    study = write_study(workdir, quarter_car_study("undamped", response, study='on_error = "skip"', c_low=0,
+                                                   doe='kind = "full-factorial"\nlevels = 4'))
     assert main(["run", str(study), "--quiet", "--no-report"]) == 0
     folder = workdir / "doeflow-out" / "undamped"
     design = pd.read_csv(folder / "design.csv")

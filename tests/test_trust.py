@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from doeflow.pipelines.cli import main
-from tests.conftest import square_study, write_study
+from tests.conftest import quarter_car_study, square_study, write_study
 
 BOWL_STUDY = """
 [study]
@@ -121,40 +121,12 @@ def test_an_unexpected_error_is_one_line_exit_1_and_a_failed_run_with_its_reason
     assert run.data.tags["doeflow.error"].startswith("RuntimeError: the lasso path")
 
 
-CONSTANT_STUDY = """
-[study]
-name = "constant"
-
-[simulator]
-model = "quarter-car"
-layout = "base"
-t_end = 1.5
-
-[factors]
-k = { low = 18000, high = 30000 }
-c = { low = 600, high = 1800 }
-
-[doe]
-kind = "ccd"
-
-[surrogates]
-responses = ["rms_zs", "rms_inerter_force"]
-
-[objectives.rms_zs]
-constraints = [{ response = "rms_inerter_force", upper = 10 }]
-
-[optimizer.refine]
-enabled = false
-
-[optimizer.direct]
-enabled = false
-"""
-
-
 def test_a_response_constant_over_the_runs_draws_every_figure(workdir):
     # A base strut has no inerter: its force is 0 at every run, so every coefficient of its
     # polynomial is 0 with a standard error of 0, and no t exists (null in the results).
-    assert main(["run", str(write_study(workdir, CONSTANT_STUDY)), "--quiet"]) == 0
+    text = quarter_car_study("constant", simulator='layout = "base"', doe='kind = "ccd"', surrogates="",
+                             constraints='[{ response = "rms_inerter_force", upper = 10 }]')
+    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 0
     results = json.loads((workdir / "doeflow-out" / "constant" / "results.json").read_text())
     rows = results["surrogates"]["rms_inerter_force"]["quadratic"]["coefficients"]
     assert rows and all(r["estimate"] == 0 and r["t_value"] is None for r in rows)
@@ -252,36 +224,6 @@ def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir, ed
     assert any("changed since the run started" in w for w in results["warnings"])
 
 
-VEHICLE_STUDY = """
-[study]
-name = "upgraded"
-
-[simulator]
-model = "quarter-car"
-t_end = 1.5
-
-[factors]
-k = { low = 18000, high = 30000 }
-c = { low = 600, high = 1800 }
-
-[doe]
-kind = "full-factorial"
-levels = 3
-
-[surrogates]
-responses = ["rms_zs"]
-kinds = ["quadratic"]
-
-[objectives.rms_zs]
-
-[optimizer.refine]
-enabled = false
-
-[optimizer.direct]
-enabled = false
-"""
-
-
 @pytest.mark.parametrize("model", ["built-in", "python"])
 def test_resume_after_a_doeflow_upgrade_simulates_a_built_in_model_again(workdir, monkeypatch, capsys, model):
     import doeflow
@@ -290,7 +232,7 @@ def test_resume_after_a_doeflow_upgrade_simulates_a_built_in_model_again(workdir
     # A built-in model is doeflow's code, so a new version may compute it differently; a
     # python: model is the user's, whose own source hash says whether it changed.
     (workdir / "edited_model.py").write_text(MODEL_V1)
-    study = write_study(workdir, VEHICLE_STUDY if model == "built-in" else EDITED_STUDY)
+    study = write_study(workdir, quarter_car_study("upgraded") if model == "built-in" else EDITED_STUDY)
     monkeypatch.syspath_prepend(str(workdir))
     assert main(["run", str(study), "--quiet", "--no-report"]) == 0
     out = workdir / "doeflow-out" / ("upgraded" if model == "built-in" else "edited")
