@@ -204,8 +204,8 @@ class PythonSimulator:
                 number = float(value)
             except (TypeError, ValueError):
                 raise SimulationError(f"{self.model}: metric {key!r} is not a number ({value!r})") from None
-            if not math.isfinite(number):
-                raise SimulationError(f"{self.model}: metric {key!r} is {number} at {params}")
+            if math.isnan(number):  # an infinite value is an answer, which a study refuses where it models it
+                raise SimulationError(f"{self.model}: metric {key!r} is nan at {params}")
             metrics[str(key)] = number
         return metrics
 

@@ -595,6 +595,30 @@ def test_a_damper_range_down_to_zero_keeps_its_points_unless_the_study_models_an
     assert results["designs"][f"optimal-{response}"]["params"]["c"] > 0
 
 
+@pytest.mark.parametrize("constrained", [False, True])
+def test_a_python_models_infinite_metric_counts_only_where_the_study_models_it(workdir, constrained):
+    from tests.conftest import square_study
+
+    rest = ('[surrogates]\nkinds = ["quadratic"]\n\n[objectives.f]\n'
+            + ('constraints = [{ response = "gain", upper = 0.25 }]\n' if constrained else "")
+            + '\n[optimizer.refine]\nenabled = false\n\n[optimizer.direct]\nenabled = false\n')
+    text = square_study("unbounded", "unbounded_beyond", rest).replace(
+        'name = "unbounded"', 'name = "unbounded"\non_error = "skip"').replace("levels = 3", "levels = 4")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "unbounded"
+    design = pd.read_csv(folder / "design.csv")
+    beyond = design["x"] > 0.5
+    assert beyond.sum() == 4
+    results = read_results(folder)
+    if constrained:  # a constraint on gain needs it finite: those runs fail, naming it
+        assert results["simulations"]["failed"] == 4
+        assert design.loc[beyond, "error"].eq("non-finite metric gain = inf").all()
+    else:  # gain is not modelled: the runs count, with gain recorded as infinite
+        assert results["simulations"]["failed"] == 0 and design["error"].isna().all()
+        assert np.isinf(design.loc[beyond, "gain"]).all() and (design.loc[~beyond, "gain"] == design.loc[~beyond, "x"]).all()
+    assert results["designs"]["optimal-f"]["params"]["x"] == pytest.approx(0.0, abs=1e-6)
+
+
 def test_running_into_a_folder_with_a_run_needs_resume(workdir, capsys):
     study = write_study(workdir, BRANIN_STUDY)
     assert main(["run", str(study), "--quiet", "--no-report"]) == 0

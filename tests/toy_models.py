@@ -206,3 +206,14 @@ def tilted(params):
 
 tilted.PARAMETERS = {"x": 0.0, "y": 0.0, "z": 0.0}
 tilted.METRICS = ("f", "far")
+
+
+def unbounded_beyond(params):
+    """``f = x^2 + y^2``; ``gain`` is infinite for x > 0.5 (a quantity without bound there,
+    as an undamped mode's variance), ``x`` otherwise."""
+    x, y = params["x"], params["y"]
+    return {"f": x**2 + y**2, "gain": math.inf if x > 0.5 else x}
+
+
+unbounded_beyond.PARAMETERS = {"x": 0.0, "y": 0.0}
+unbounded_beyond.METRICS = ("f", "gain")
