@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from doeflow.optimizers.discrete import discrete_columns
 from doeflow.optimizers.polynomial import Polynomial
 from doeflow.optimizers.problem import Problem
 from doeflow.optimizers.result import OptResult
@@ -151,7 +152,7 @@ def certify(problem: Problem, local: OptResult | None = None, solver: str | None
     else:
         raw = moment_relaxation(problem, normalised, rows_n, max(1, math.ceil(degree / 2)), upper_n, solver)
     certificate = _in_objective_units(raw, offset, scale, upper)
-    discrete = [f.name for f in problem.space.factors if f.levels is not None]
+    discrete = [problem.space.factors[j].name for j in discrete_columns(problem.space)]
     if discrete and certificate.lower_bound is not None:
         # The relaxation lets every factor vary continuously: its bound still holds for the
         # levels, so a certificate stands, but a gap may be the levels' and not the optimiser's.
