@@ -8,11 +8,18 @@ Only assignments that differ for the model are enumerated: factors with the same
 the model (all of them for the linear and quadratic forms; the interacting and the
 non-interacting ones for the interaction form) are interchangeable, so within a role the
 columns are taken in ascending order.  For 4 factors on L27 that is 715 x 4 candidates.
+
+Beyond :data:`EXHAUSTIVE_LIMIT` assignments (4 factors on L81 are 91 390, 6 are 3.8 million), a
+deterministic column-exchange search takes over: from a few spread-out starts, each step
+scores every assignment one column change (or one swap between roles) away, in one batch,
+and moves to the best while it improves.  It reaches a good assignment, not a proven best
+one; ``ColumnAssignment.search`` says which search chose the columns.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,7 +41,12 @@ class ColumnAssignment:
     rank: int
     n_terms: int
     d_efficiency: float
-    candidates: int
+    candidates: int  # assignments scored
+    search: str = "exhaustive"  # "exchange" (beyond EXHAUSTIVE_LIMIT assignments) or "given" (doe.columns)
+
+
+#: The most model-distinct assignments scored one by one; beyond, a column-exchange search.
+EXHAUSTIVE_LIMIT = 20_000
 
 
 def score_columns(oa: OrthogonalArray, columns: tuple[int, ...], model: PolynomialModel) -> tuple[int, float]:
@@ -50,6 +62,62 @@ def _role_groups(model: PolynomialModel) -> list[list[int]]:
         outside = [i for i in range(d) if i not in inside]
         return [g for g in (inside, outside) if g]
     return [list(range(d))]
+
+
+def _count_assignments(n_columns: int, groups: list[list[int]], d: int) -> int:
+    """How many assignments :func:`_assignments` yields: column sets times their splits over the roles."""
+    total, rest = math.comb(n_columns, d), d
+    for group in groups:
+        total *= math.comb(rest, len(group))
+        rest -= len(group)
+    return total
+
+
+def _canonical(columns: list[int], groups: list[list[int]]) -> tuple[int, ...]:
+    """Columns in factor order, ascending within each role (the form :func:`_assignments` yields)."""
+    out = list(columns)
+    for group in groups:
+        for factor, col in zip(group, sorted(columns[f] for f in group)):
+            out[factor] = col
+    return tuple(out)
+
+
+def _exchange(oa: OrthogonalArray, model: PolynomialModel, groups: list[list[int]], d: int):
+    """A column-exchange search: ``(candidates scored, their ranks, D-efficiencies)``."""
+    n = oa.n_columns
+    starts = {_canonical(list(range(1, d + 1)), groups), _canonical(list(range(n - d + 1, n + 1)), groups),
+              _canonical(sorted({int(round(v)) for v in np.linspace(1, n, d)}) if d > 1 else [1], groups)}
+    starts = sorted(start for start in starts if len(set(start)) == d)
+    seen: dict[tuple[int, ...], tuple[int, float]] = {}
+
+    def score(candidates):
+        new = [c for c in dict.fromkeys(candidates) if c not in seen]
+        for lo in range(0, len(new), 4096):
+            ranks, values = _score_many(oa, new[lo:lo + 4096], model)
+            seen.update(zip(new[lo:lo + 4096], zip(ranks.tolist(), values.tolist())))
+
+    def key(columns):  # more rank, then more D-efficiency, then the smaller tuple
+        rank, value = seen[columns]
+        return (rank, value, tuple(-c for c in columns))
+
+    role = {factor: g for g, group in enumerate(groups) for factor in group}
+    for current in starts:
+        score([current])
+        while True:
+            unused = [c for c in range(1, n + 1) if c not in current]
+            moves = [list(current[:f]) + [c] + list(current[f + 1:]) for f in range(d) for c in unused]
+            moves += [[current[j] if k == i else current[i] if k == j else current[k] for k in range(d)]
+                      for i in range(d) for j in range(i + 1, d) if role[i] != role[j]]
+            neighbours = [_canonical(m, groups) for m in moves]
+            score(neighbours)
+            best = max(neighbours, key=key, default=current)
+            if key(best) <= key(current):
+                break
+            current = best
+    candidates = list(seen)
+    ranks = np.array([seen[c][0] for c in candidates], dtype=int)
+    values = np.array([seen[c][1] for c in candidates])
+    return candidates, ranks, values
 
 
 def _assignments(n_columns: int, groups: list[list[int]], d: int):
@@ -99,11 +167,16 @@ def assign_columns(oa: OrthogonalArray, model: PolynomialModel) -> ColumnAssignm
             f"{oa.label} cannot estimate the {model.form} model: {model.n_terms} terms but only {oa.n_runs} runs "
             f"(rank at most {oa.n_runs} < {model.n_terms} terms)"
         )
-    candidates = list(_assignments(oa.n_columns, _role_groups(model), d))
-    ranks = np.zeros(len(candidates), dtype=int)
-    d_eff = np.zeros(len(candidates))
-    for lo in range(0, len(candidates), 4096):  # bounded memory for wide arrays
-        ranks[lo:lo + 4096], d_eff[lo:lo + 4096] = _score_many(oa, candidates[lo:lo + 4096], model)
+    groups = _role_groups(model)
+    search = "exhaustive" if _count_assignments(oa.n_columns, groups, d) <= EXHAUSTIVE_LIMIT else "exchange"
+    if search == "exchange":
+        candidates, ranks, d_eff = _exchange(oa, model, groups, d)
+    else:
+        candidates = list(_assignments(oa.n_columns, groups, d))
+        ranks = np.zeros(len(candidates), dtype=int)
+        d_eff = np.zeros(len(candidates))
+        for lo in range(0, len(candidates), 4096):  # bounded memory for wide arrays
+            ranks[lo:lo + 4096], d_eff[lo:lo + 4096] = _score_many(oa, candidates[lo:lo + 4096], model)
     full = np.flatnonzero(ranks >= model.n_terms)
     if full.size == 0:
         raise DesignError(
@@ -115,4 +188,4 @@ def assign_columns(oa: OrthogonalArray, model: PolynomialModel) -> ColumnAssignm
     tied = [candidates[i] for i in full if d_eff[i] >= best_value * (1 - 1e-9)]
     columns = min(tied)
     i = candidates.index(columns)
-    return ColumnAssignment(columns, int(ranks[i]), model.n_terms, float(d_eff[i]), len(candidates))
+    return ColumnAssignment(columns, int(ranks[i]), model.n_terms, float(d_eff[i]), len(candidates), search)

@@ -184,7 +184,7 @@ class OrthogonalArrayGenerator(Generator):
                     f"{oa.label} columns {list(columns)} cannot estimate the {model.form} model: "
                     f"rank {rank} < {model.n_terms} terms"
                 )
-            self.assignment_ = ColumnAssignment(columns, rank, model.n_terms, d_eff, 1)
+            self.assignment_ = ColumnAssignment(columns, rank, model.n_terms, d_eff, 1, search="given")
         else:
             self.assignment_ = assign_columns(oa, model)
         self.columns_ = self.assignment_.columns

@@ -86,6 +86,36 @@ def test_l27_columns_1_2_5_9_estimate_both_forms(model):
     assert diagnose_design(design.coded, model).rank == model.n_terms
 
 
+@pytest.mark.parametrize("label, model", [
+    ("L27(3^13)", PolynomialModel("quadratic", 4)), ("L27(3^13)", PolynomialModel("interaction", 4, (0, 1, 2))),
+    ("L81(3^40)", PolynomialModel("quadratic", 3)), ("L64(4^21)", PolynomialModel("quadratic", 4)),
+    ("L36(2^11 3^12)", PolynomialModel("linear", 4)), ("L18(3^6 6^1)", PolynomialModel("quadratic", 4)),
+])
+def test_the_column_exchange_search_reaches_the_exhaustive_best(monkeypatch, label, model):
+    import doeflow.doe.assign as assign
+
+    oa = orthogonal_arrays()[label]
+    exhaustive = assign_columns(oa, model)
+    assert exhaustive.search == "exhaustive"
+    monkeypatch.setattr(assign, "EXHAUSTIVE_LIMIT", 0)
+    exchange = assign_columns(oa, model)
+    assert exchange.search == "exchange" and exchange.candidates < exhaustive.candidates
+    # The D-efficiency of the columns it chose, from NumPy's determinant, not the search's score.
+    X = model.matrix(oa.coded(exchange.columns))
+    d_eff = np.linalg.det(X.T @ X / len(X)) ** (1 / X.shape[1])
+    assert exchange.rank == model.n_terms and d_eff == pytest.approx(exhaustive.d_efficiency, rel=1e-9)
+
+
+def test_many_factors_on_a_wide_array_get_full_rank_columns_without_enumerating_millions():
+    # 6 factors on L81(3^40): 3.8 million assignments for the quadratic, too many to score.
+    oa = orthogonal_arrays()["L81(3^40)"]
+    model = PolynomialModel("quadratic", 6)
+    assignment = assign_columns(oa, model)
+    assert assignment.search == "exchange" and assignment.candidates < 20_000
+    X = model.matrix(oa.coded(assignment.columns))
+    assert np.linalg.matrix_rank(X) == model.n_terms == assignment.rank and len(set(assignment.columns)) == 6
+
+
 def test_columns_1_to_4_give_rank_9():
     with pytest.raises(DesignError) as info:
         make_design(SPACE, "L27", model=QUADRATIC, columns=(1, 2, 3, 4))
