@@ -169,6 +169,9 @@ class Refinement:
     Y: pd.DataFrame
     message: str
     confirmation: Confirmation = field(repr=False, default=None)  # type: ignore[assignment]
+    #: The step whose optimum is ``result`` (a rejected last step leaves an earlier one);
+    #: its models were fitted on the first ``kept.n_points`` rows of ``X``.
+    kept: RefinementStep | None = None
 
     @property
     def n_added(self) -> int:
@@ -303,7 +306,7 @@ def refine(
                    f"above {100 * tolerance:g} %, after {len(steps) - 1} iteration(s)")
     if final is not steps[-1]:
         message += f"; the last step was rejected, so the optimum is that of iteration {final.iteration}"
-    return Refinement(tuple(steps), converged, result, models, X, Y, message, confirmation)
+    return Refinement(tuple(steps), converged, result, models, X, Y, message, confirmation, final)
 
 
 def direct_optimize(

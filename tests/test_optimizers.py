@@ -553,3 +553,5 @@ def test_a_rejected_last_step_is_not_reported_as_the_optimum():
     assert out.result.x["x"] == pytest.approx(0.5, abs=1e-3)
     assert out.confirmation.simulated["f"] == pytest.approx(1.0, abs=1e-6)
     assert "rejected" in out.message
+    # The kept step is the first: its models saw only the initial points, not the ones added after.
+    assert out.kept is out.steps[0] and out.kept.x == out.result.x and out.kept.n_points < len(out.X)

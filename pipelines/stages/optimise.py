@@ -148,9 +148,8 @@ def _optimise(ctx: StageContext, objective, sim, fit, notes: list[str]) -> Optim
     if not refinement.converged and opt.refine.enabled:
         notes.append(f"optimal-{objective.name}: {refinement.message}")
     point = pd.DataFrame([result.x])
-    # The runs the kept models were fitted on: the first n_points of X (a later, rejected step added more).
-    kept = next((step for step in reversed(refinement.steps) if step.x == result.x), None)
-    seen = refinement.X.iloc[:kept.n_points] if kept is not None else refinement.X
+    # The runs the kept models were fitted on (a later, rejected step added more to X).
+    seen = refinement.X.iloc[:refinement.kept.n_points] if refinement.kept is not None else refinement.X
     extrapolation = next(iter(hidden_extrapolation(ctx, seen, point, [fit.kind_of(r) for r in check])), None)
     if extrapolation is not None and extrapolation["outside"]:
         notes.append(
