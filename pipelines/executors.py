@@ -25,7 +25,7 @@ import pandas as pd
 from doeflow.errors import ConfigError, DoeflowError, StudyError
 from doeflow.registry import Registry
 
-__all__ = ["EXECUTORS", "ChunkResult", "simulator_spec", "simulate_chunk", "make_executor"]
+__all__ = ["EXECUTORS", "ChunkResult", "simulator_spec", "simulate_chunk", "make_executor", "run_with_timeout"]
 
 EXECUTORS = Registry("executor")
 
@@ -58,7 +58,7 @@ def _timed_child(fn: Callable[[], Any], connection) -> None:
         connection.close()
 
 
-def _run_with_timeout(fn: Callable[[], Any], timeout: float | None):
+def run_with_timeout(fn: Callable[[], Any], timeout: float | None):
     """Run ``fn`` with a wall-clock limit in a child process that is killed at the deadline.
 
     The child is forked (it shares the loaded simulator, nothing is pickled on the way in),
@@ -182,7 +182,7 @@ def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
     for row in frame.to_dict("records"):
         t0 = time.perf_counter()
         try:
-            result = _run_with_timeout(lambda: simulator.simulate_many(pd.DataFrame([row])), timeout)
+            result = run_with_timeout(lambda: simulator.simulate_many(pd.DataFrame([row])), timeout)
             points.append(_defined_metrics(result.iloc[0]))
             errors.append(None)
         except Exception as exc:  # noqa: BLE001 - the user's simulator: record, do not crash

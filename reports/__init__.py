@@ -71,7 +71,7 @@ def _read(folder: Path, name: str) -> pd.DataFrame | None:
 #: The report's figures: name -> builder of ``(results, tables) -> Figure | None``.
 FIGURES: dict[str, Callable[[Mapping[str, Any], Mapping[str, pd.DataFrame | None]], Any]] = {
     "time_histories": lambda r, t: None if t["timeseries"] is None else _figures.time_histories(
-        t["timeseries"], _window(r), list(r.get("designs", {}))),
+        t["timeseries"], _window(r), list(r.get("designs", {})), _units(r)),
     "frequency_responses": lambda r, t: None if t["frequency"] is None else _figures.frequency_responses(
         t["frequency"], list(r.get("designs", {})), _units(r)),
     "frequency_family": lambda r, t: _figures.frequency_family(t["frequency_family"], _units(r)),

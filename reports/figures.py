@@ -126,8 +126,14 @@ def _ordered(table: pd.DataFrame, order) -> list[str]:
     return [n for n in order if n in present] + [n for n in present if n not in order]
 
 
-def time_histories(table: pd.DataFrame, window: tuple[float, float] | None = None, order=()) -> Figure:
+def time_histories(table: pd.DataFrame, window: tuple[float, float] | None = None, order=(),
+                   units: Mapping[str, str] | None = None) -> Figure:
+    """Each traced output against time, one panel per output; ``units`` by metric name
+    label an output without a built-in label by its RMS metric's unit (an FMU's ``body.zs``)."""
+    from doeflow.simulators.fmu_backend import metric_base
+
     plt = _pyplot()
+    units = units or {}
     outputs = [c for c in table.columns if c not in ("design", "time")]
     fig, axes = plt.subplots(len(outputs), 1, figsize=(8, 2.3 * len(outputs)), sharex=True, squeeze=False)
     names = _ordered(table, order)
@@ -138,7 +144,8 @@ def time_histories(table: pd.DataFrame, window: tuple[float, float] | None = Non
             if window:
                 part = part[(part["time"] >= window[0]) & (part["time"] <= window[1])]
             ax.plot(part["time"], part[out], label=design, **styles[design])
-        ax.set_ylabel(_LABELS.get(out, out))
+        unit = units.get(f"rms_{metric_base(out)}")
+        ax.set_ylabel(_LABELS.get(out) or (f"{out} [{unit}]" if unit else out))
     axes[-1, 0].set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=7, ncol=3, loc="upper right")
     return _render(fig, "time_histories", "Time histories of the compared designs")

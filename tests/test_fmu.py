@@ -153,3 +153,21 @@ def test_a_study_through_an_fmu(fmu_file, workdir, capsys):
     assert resumed["simulations"]["cached"] == 0 and resumed["simulations"]["simulated"] >= 9
     assert resumed["simulator"]["fmu_sha256"] != results["simulator"]["fmu_sha256"]
     np.testing.assert_allclose(pd.read_csv(folder / "design.csv")["rms_body_zs"], design["rms_body_zs"], rtol=1e-12)
+
+
+def test_an_fmu_studys_report_plots_the_designs_time_histories(fmu_file, workdir):
+    (workdir / "QuarterCarFmu.fmu").write_bytes(fmu_file.read_bytes())
+    study = write_study(workdir, FMU_STUDY + "\n[designs.soft]\nparams = { k = 18000, c = 700 }\n")
+    assert main(["run", str(study), "--quiet"]) == 0
+    folder = workdir / "doeflow-out" / "fmu_car"
+    traces = pd.read_csv(folder / "timeseries.csv")
+    assert set(traces["design"]) == {"soft", "optimal-rms_body_zs"}
+    # The traced output is the FMU's own variable behind the response, against the built-in model.
+    soft = traces[traces["design"] == "soft"]
+    expected = builtin().simulate({"k": 18000.0, "c": 700.0})
+    np.testing.assert_allclose(soft["body.zs"], np.interp(soft["time"], expected.time, expected.outputs["zs"]),
+                               atol=ACCURACY * 0.05)
+    # An FMU has no frequency response: the time histories are drawn, the gains are not.
+    assert not (folder / "frequency.csv").exists()
+    figures = {path.stem for path in (folder / "figures").glob("*.png")}
+    assert "time_histories" in figures and "frequency_responses" not in figures

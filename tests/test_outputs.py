@@ -16,7 +16,8 @@ from doeflow.doe.space import Factor
 from doeflow.pipelines.cli import main
 from doeflow.pipelines.stages.analysis import pole_summary
 from doeflow.simulators import QuarterCar
-from tests.conftest import SMALL_STUDY, report_page, run_study_in, write_study
+from doeflow.errors import SimulationError
+from tests.conftest import SMALL_STUDY, quarter_car_study, report_page, run_study_in, write_study
 
 NOISY_STUDY = """
 [study]
@@ -450,3 +451,25 @@ def test_browser_counts_the_figures_and_reads_units_in_the_headers(small_run):
         # Wide tables scroll inside their box; the page itself does not widen.
         assert page.evaluate("document.documentElement.scrollWidth") <= 900
     assert not errors, errors
+
+
+def test_a_design_whose_trace_fails_is_left_out_of_the_time_histories_not_the_study(workdir, monkeypatch):
+    designs = "\n[designs.stiff]\nparams = { k = 30000, c = 1800 }\n\n[designs.soft]\nparams = { k = 18000, c = 600 }\n"
+    study = write_study(workdir, quarter_car_study("traces") + designs)
+    original = QuarterCar.simulate
+
+    def simulate(self, params=None, path="params"):  # the traces' call only: points go through simulate_many
+        if params and params.get("k") == 30000.0:
+            raise SimulationError("the solver gave up")
+        return original(self, params, path)
+
+    monkeypatch.setattr(QuarterCar, "simulate", simulate)
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "traces"
+    results = json.loads((folder / "results.json").read_text())
+    assert results["designs"]["stiff"]["metrics"]["rms_zs"] > 0  # confirmed, kept in the study
+    traces = pd.read_csv(folder / "timeseries.csv")
+    assert set(traces["design"]) == {"soft", "optimal-rms_zs"}
+    assert set(pd.read_csv(folder / "frequency.csv")["design"]) == {"soft", "optimal-rms_zs"}
+    assert any(w.startswith("time histories: design stiff could not be simulated again for its traces "
+                            "(SimulationError: the solver gave up)") for w in results["warnings"])

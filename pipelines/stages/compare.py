@@ -11,8 +11,10 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
+from doeflow.pipelines.executors import run_with_timeout
 from doeflow.pipelines.stages.base import Stage, StageContext, improvement, variant_of
 from doeflow.results import DesignResult, ReferenceRow
+from doeflow.simulators.fmu_backend import metric_base
 
 __all__ = ["CompareOutput", "CompareStage"]
 
@@ -51,27 +53,34 @@ def _unused(simulator, params: Mapping[str, float] | None) -> tuple[str, ...] | 
 
 
 def _trace_outputs(ctx: StageContext, simulator) -> list[str]:
-    """Time outputs behind the modelled responses (rms_zs -> zs), for the report."""
-    outputs = list(getattr(simulator, "output_names", ()))
+    """Time outputs behind the modelled responses (rms_zs -> zs; an FMU's rms_body_zs ->
+    body.zs), for the report."""
+    by_stem = {metric_base(name): name for name in getattr(simulator, "output_names", ())}
     wanted = []
     for response in ctx.study.responses:
-        base = response.split("_", 1)[1] if response.startswith(("rms_", "peak_")) else response
-        if base in outputs and base not in wanted:
-            wanted.append(base)
+        stem = response.split("_", 1)[1] if response.startswith(("rms_", "peak_", "final_")) else response
+        output = by_stem.get(stem)
+        if output is not None and output not in wanted:
+            wanted.append(output)
     return wanted
 
 
-def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> dict[str, pd.DataFrame] | None:
-    """Time histories and frequency responses of every design with parameters (LTI models).
+def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple[dict[str, pd.DataFrame] | None, list[str]]:
+    """Time histories of every simulated design (any model that gives time series: the
+    built-in ones, an FMU) and their frequency responses (LTI models), with the notes on
+    designs left out.
 
-    Simulated here, in the pipeline, so the report only reads them.
+    Simulated here, in the pipeline, so the report only reads them; a design whose
+    simulation fails here is left out of the figures, never the study (``[study] timeout``
+    holds as for any point).
     """
-    if not hasattr(ctx.simulator, "frequency_response"):
-        return None
-    time_frames, freq_frames = [], []
+    if not getattr(ctx.simulator, "output_names", ()):
+        return None, []
+    time_frames, freq_frames, notes = [], [], []
     freqs = np.linspace(0.1, 30.0, 300)
+    timeout = ctx.service.timeout if ctx.service is not None else None
     for name, entry in designs.items():
-        if not entry.params:
+        if not entry.params or not entry.metrics:  # a design whose confirmation failed has no trace
             continue
         layout = entry.layout
         simulator = ctx.study.simulator.build(**({"layout": layout} if layout and layout != ctx.layout else {}))
@@ -79,12 +88,21 @@ def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> dict[str,
         if not outputs:
             continue
         params = {k: v for k, v in entry.params.items() if k in simulator.parameters}
-        result = simulator.simulate(params)
+        try:
+            result = run_with_timeout(lambda: simulator.simulate(params), timeout)  # noqa: B023 - called at once
+        except Exception as exc:  # noqa: BLE001 - a figure's input, never the study's
+            notes.append(f"time histories: design {name} could not be simulated again for its traces "
+                         f"({type(exc).__name__}: {exc}); the figures leave it out")
+            continue
+        if result.time is None or not all(out in result.outputs for out in outputs):
+            continue
         step = max(1, len(result.time) // 2000)
         frame = pd.DataFrame({"design": name, "time": result.time[::step]})
         for out in outputs:
             frame[out] = result.outputs[out][::step]
         time_frames.append(frame)
+        if not hasattr(simulator, "frequency_response"):
+            continue
         roads = [i for i, r in enumerate(simulator.roads) if r is not None]
         response = simulator.frequency_response(params, freqs, outputs)
         column = roads[0] if roads else 0
@@ -94,9 +112,11 @@ def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> dict[str,
             f[f"{out}_phase_deg"] = np.degrees(np.unwrap(np.angle(response[out][:, column])))
         freq_frames.append(f)
     if not time_frames:
-        return None
-    return {"timeseries": pd.concat(time_frames, ignore_index=True),
-            "frequency": pd.concat(freq_frames, ignore_index=True)}
+        return None, notes
+    tables = {"timeseries": pd.concat(time_frames, ignore_index=True)}
+    if freq_frames:
+        tables["frequency"] = pd.concat(freq_frames, ignore_index=True)
+    return tables, notes
 
 
 def _references(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple[ReferenceRow, ...]:
@@ -142,7 +162,7 @@ class CompareStage(Stage):
         # The optimisers' designs are of the study's own model.
         designs.update({name: dataclasses.replace(d, unused=_unused(ctx.simulator, d.params))
                         for name, d in found.items()})
-        traces = _traces(ctx, designs)
+        traces, notes = _traces(ctx, designs)
         base = designs.get(baseline) if baseline else None
         if base is not None:
             for name, entry in designs.items():
@@ -150,4 +170,4 @@ class CompareStage(Stage):
                     change = {m: improvement(base.metrics.get(m) if base.metrics else None, v)
                               for m, v in entry.metrics.items()}
                     designs[name] = dataclasses.replace(entry, improvement_vs_base=change)
-        return CompareOutput(designs, _references(ctx, designs), traces)
+        return CompareOutput(designs, _references(ctx, designs), traces, tuple(notes))
