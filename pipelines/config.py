@@ -125,6 +125,27 @@ class Study:
         raise KeyError(name)
 
 
+def _files_beside(file: StudyFile, folder: Path) -> StudyFile:
+    """``file`` with the files it names (an FMU, a measured road profile) found beside the
+    study file when they are there: a relative path is the study's, not the current
+    folder's (workers get the absolute path)."""
+    import dataclasses
+
+    def beside(name: str) -> str | None:
+        candidate = folder / name
+        return str(candidate) if not Path(name).is_absolute() and candidate.is_file() else None
+
+    simulator = file.simulator
+    if simulator.model.startswith("fmu:") and beside(simulator.model[4:]):
+        simulator = dataclasses.replace(simulator, model=f"fmu:{beside(simulator.model[4:])}")
+    for key in ("road", "road_left", "road_right"):
+        road = getattr(simulator, key)
+        if isinstance(road, dict) and road.get("kind") == "csv" and isinstance(road.get("path"), str) \
+                and beside(road["path"]):
+            simulator = dataclasses.replace(simulator, **{key: {**road, "path": beside(road["path"])}})
+    return dataclasses.replace(file, simulator=simulator) if simulator is not file.simulator else file
+
+
 def parse_study(text: str, path: str | None = None) -> Study:
     """Validate the text of a study file.
 
@@ -145,14 +166,8 @@ def parse_study(text: str, path: str | None = None) -> Study:
         if folder not in sys.path:
             sys.path.append(folder)
     file = from_mapping(StudyFile, data, "")
-    if path is not None and file.simulator.model.startswith("fmu:"):
-        # An FMU path is relative to the study file (workers get the absolute path).
-        fmu = Path(file.simulator.model[4:])
-        beside = Path(path).resolve().parent / fmu
-        if not fmu.is_absolute() and beside.is_file():
-            import dataclasses
-
-            file = dataclasses.replace(file, simulator=dataclasses.replace(file.simulator, model=f"fmu:{beside}"))
+    if path is not None:
+        file = _files_beside(file, Path(path).resolve().parent)
     from doeflow.simulators import RESERVED_NAMES, reserved_reason
 
     simulator = file.simulator.build()

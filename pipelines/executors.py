@@ -22,10 +22,10 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from doeflow.errors import ConfigError, DoeflowError, StudyError
+from doeflow.errors import ConfigError, DoeflowError, SimulationError, StudyError
 from doeflow.registry import Registry
 
-__all__ = ["EXECUTORS", "ChunkResult", "simulator_spec", "simulate_chunk", "make_executor", "run_with_timeout"]
+__all__ = ["EXECUTORS", "FILE_DIGESTS", "ChunkResult", "simulator_spec", "simulate_chunk", "make_executor", "run_with_timeout"]
 
 EXECUTORS = Registry("executor")
 
@@ -33,9 +33,21 @@ EXECUTORS = Registry("executor")
 # ---------------------------------------------------------------------------- the task
 
 
-def simulator_spec(model: str, settings: dict[str, Any]) -> str:
-    """A picklable, hashable description: JSON of model + settings."""
-    return json.dumps({"model": model, "settings": settings}, sort_keys=True, default=str)
+#: The settings that identify the files a model reads: a python: model's source, an FMU, a
+#: road profile.
+FILE_DIGESTS = ("source_sha256", "fmu_sha256", "road_sha256")
+
+
+def simulator_spec(model: str, settings: dict[str, Any], identity: dict[str, Any] | None = None) -> str:
+    """A picklable, hashable description: JSON of model + settings, and the digests of the
+    files the driver's model read (from its ``settings()``, ``identity``).
+
+    With them in the spec, a worker that outlives a study (an external Dask cluster's, or
+    this process's for the next study) builds the model again after a file changed instead
+    of simulating the old one, and refuses to simulate one whose files changed under it.
+    """
+    files = {key: str(identity[key]) for key in FILE_DIGESTS if identity and identity.get(key)}
+    return json.dumps({"model": model, "settings": settings, "files": files}, sort_keys=True, default=str)
 
 
 @lru_cache(maxsize=16)
@@ -43,7 +55,14 @@ def _simulator(spec: str):
     from doeflow.simulators import make_simulator
 
     data = json.loads(spec)
-    return make_simulator(data["model"], **data["settings"])
+    simulator = make_simulator(data["model"], **data["settings"])
+    built = simulator.settings()
+    for key, digest in data.get("files", {}).items():
+        if str(built.get(key)) != digest:
+            raise SimulationError(f"{data['model']}: a file it reads changed while the study ran ({key} {digest} "
+                                  f"-> {built.get(key)}); its points would mix two models: run the study again "
+                                  "with --resume")
+    return simulator
 
 
 def _timed_child(fn: Callable[[], Any], connection) -> None:

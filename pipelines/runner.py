@@ -96,6 +96,7 @@ _MODEL_IDENTITY = {
     "source_sha256": "the source of {model} changed since the run started ({old} -> {new})",
     "fmu_sha256": "the FMU file of {model} changed since the run started ({old} -> {new})",
     "doeflow": "doeflow changed since the run started ({old} -> {new}), and {model} is doeflow's code",
+    "road_sha256": "the road profile file of {model} changed since the run started ({old} -> {new})",
 }
 
 

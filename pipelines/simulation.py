@@ -44,7 +44,7 @@ class SimulatorVariant:
 
     @property
     def spec(self) -> str:
-        return simulator_spec(self.model, self.settings)
+        return simulator_spec(self.model, self.settings, self.cache_settings)
 
 
 @dataclass

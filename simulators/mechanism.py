@@ -184,7 +184,8 @@ class QuarterCarMechanism:
         linear = self.linear.settings()
         return {"model": self.model, "layout": "parallel", "doeflow": linear["doeflow"], "road": linear["road"], "t_end": linear["t_end"],
                 "dt": linear["dt"], "rtol": self.rtol, "solver": "Radau",
-                "h2_kappa": linear["h2_kappa"], "h2_speed": linear["h2_speed"]}
+                "h2_kappa": linear["h2_kappa"], "h2_speed": linear["h2_speed"],
+                **{k: linear[k] for k in ("road_sha256",) if k in linear}}
 
     def validate_params(self, params: Mapping[str, Any], path: str = "params") -> dict[str, np.ndarray]:
         full = validate_parameter_table(params, self._parameters, path)

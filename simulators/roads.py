@@ -12,6 +12,8 @@ Kinds (registry :data:`ROADS`): ``half-sine``, ``cosine``, ``step``, ``sine-swee
 from __future__ import annotations
 
 import csv as _csv
+import hashlib
+import io
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -91,6 +93,15 @@ class Road:
     def settings(self) -> dict[str, Any]:
         """The road as a plain dict (``kind`` first), for JSON and tracking."""
         return {"kind": self.kind, **asdict(self)}
+
+    @property
+    def file_sha256(self) -> str | None:
+        """The SHA-256 of the file the profile is read from (None: the road has no file).
+
+        A model's settings carry it, so it is in every point's key: after the file is
+        edited, ``--resume`` simulates again instead of reusing the old profile's points.
+        """
+        return None
 
 
 @ROADS.register("flat")
@@ -282,20 +293,27 @@ class CsvRoad(Road):
     def __post_init__(self) -> None:
         if not self.path:
             raise FieldError("path", "a CSV file with columns time, height is required")
-        self._table()  # read once on construction, so a bad file is an input error
-
-    def _table(self) -> tuple[np.ndarray, np.ndarray]:
+        # Read once, on construction: a bad file is an input error, and the profile
+        # simulated is the one whose digest the points' keys hold.
         file = Path(self.path)
         if not file.is_file():
             raise FieldError("path", f"no such file: {self.path}")
-        with file.open(newline="") as fh:
-            reader = _csv.DictReader(fh)
-            if reader.fieldnames is None or not {"time", "height"} <= set(reader.fieldnames):
-                raise FieldError("path", f"{self.path} needs the columns time, height")
-            try:
-                rows = [(float(r["time"]), float(r["height"])) for r in reader]
-            except (TypeError, ValueError) as exc:
-                raise FieldError("path", f"{self.path}: non-numeric value ({exc})") from None
+        content = file.read_bytes()
+        object.__setattr__(self, "_profile", self._parse(content.decode("utf-8-sig", errors="replace")))
+        object.__setattr__(self, "_sha256", hashlib.sha256(content).hexdigest())
+
+    @property
+    def file_sha256(self) -> str:
+        return self._sha256
+
+    def _parse(self, text: str) -> tuple[np.ndarray, np.ndarray]:
+        reader = _csv.DictReader(io.StringIO(text, newline=""))
+        if reader.fieldnames is None or not {"time", "height"} <= set(reader.fieldnames):
+            raise FieldError("path", f"{self.path} needs the columns time, height")
+        try:
+            rows = [(float(r["time"]), float(r["height"])) for r in reader]
+        except (TypeError, ValueError) as exc:
+            raise FieldError("path", f"{self.path}: non-numeric value ({exc})") from None
         if len(rows) < 2:
             raise FieldError("path", f"{self.path} needs at least two rows")
         data = np.asarray(rows)
@@ -306,7 +324,7 @@ class CsvRoad(Road):
         return data[:, 0], data[:, 1]
 
     def height_at(self, t):
-        time, height = self._table()
+        time, height = self._profile
         return np.interp(np.asarray(t, dtype=float), time, height)
 
 

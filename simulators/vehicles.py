@@ -178,7 +178,8 @@ class LinearVehicle:
         data: dict[str, Any] = {"model": self.model, "layout": self.layout, "doeflow": doeflow_version()}
         data.update(self._road_settings())
         data.update(t_end=self.t_end, dt=self.dt, h2_kappa=self.kappa, h2_speed=self.speed)
-        return data
+        files = [road.file_sha256 for road in self.roads if road is not None and road.file_sha256]
+        return {**data, "road_sha256": ",".join(files)} if files else data
 
     @property
     def kappa(self) -> float:
@@ -492,9 +493,5 @@ class HalfCar(LinearVehicle):
         return (road if side in ("left", "both") else None, road if side in ("right", "both") else None)
 
     def _road_settings(self):
-        flat = {"kind": "flat"}
-        left, right = self.roads
-        return {
-            "road_left": left.settings() if left is not None else flat,
-            "road_right": right.settings() if right is not None else flat,
-        }
+        left, right = (road.settings() if road is not None else {"kind": "flat"} for road in self.roads)
+        return {"road_left": left, "road_right": right}

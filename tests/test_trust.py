@@ -252,6 +252,78 @@ def test_resume_after_a_doeflow_upgrade_simulates_a_built_in_model_again(workdir
         assert second["simulated"] == 0 and second["cached"] >= 9
 
 
+def _write_bump(path, height: float, bom: bool = False) -> None:
+    time = np.arange(0.0, 2.0, 0.01)
+    profile = np.where((time > 0.5) & (time < 0.6), height * np.sin(np.pi * (time - 0.5) / 0.1), 0.0)
+    text = "time,height\n" + "".join(f"{t:.2f},{h:.9f}\n" for t, h in zip(time, profile))
+    path.write_text(("\ufeff" if bom else "") + text, encoding="utf-8")
+
+
+def test_resume_after_the_road_file_changed_simulates_again(workdir, capsys):
+    # A measured profile is part of the model: its file's digest is in every point's key.
+    _write_bump(workdir / "road.csv", 0.04)
+    study = write_study(workdir, quarter_car_study("measured", simulator='[simulator.road]\nkind = "csv"\n'
+                                                   'path = "road.csv"'))
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    out = workdir / "doeflow-out" / "measured"
+    first = pd.read_csv(out / "design.csv")
+    capsys.readouterr()
+    _write_bump(workdir / "road.csv", 0.08, bom=True)  # twice as high, saved with a byte-order mark
+    assert main(["run", str(study), "--quiet", "--no-report", "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "the road profile file of quarter-car changed since the run started" in err and "not reused" in err
+    results = json.loads((out / "results.json").read_text())
+    assert results["simulations"]["cached"] == 0 and results["simulations"]["simulated"] >= 9
+    # A linear model from rest: twice the road, twice every RMS value (the file's heights
+    # are rounded to 1e-9 m).
+    second = pd.read_csv(out / "design.csv")
+    for metric in ("rms_zs", "rms_tire_deflection", "rms_suspension_deflection"):
+        np.testing.assert_allclose(second[metric], 2 * first[metric], rtol=1e-6)
+
+
+def test_a_measured_road_is_found_beside_its_study_file(workdir, capsys):
+    from doeflow.simulators import QuarterCar
+
+    folder = workdir / "project"  # the study is run from another folder
+    folder.mkdir()
+    _write_bump(folder / "road.csv", 0.04)
+    road = '[simulator.road]\nkind = "csv"\npath = "{}"'
+    study = write_study(folder, quarter_car_study("beside", simulator=road.format("road.csv")))
+    assert main(["run", str(study), "--quiet", "--no-report"]) == 0
+    design = pd.read_csv(workdir / "doeflow-out" / "beside" / "design.csv")
+    car = QuarterCar(road={"kind": "csv", "path": str(folder / "road.csv")}, t_end=1.5)
+    np.testing.assert_allclose(design["rms_zs"], car.simulate_many(design[["k", "c"]])["rms_zs"], rtol=1e-12)
+    capsys.readouterr()
+    missing = write_study(folder, quarter_car_study("missing", simulator=road.format("nowhere.csv")), "missing.toml")
+    assert main(["validate", str(missing)]) == 2
+    assert "simulator.road.path: no such file: nowhere.csv" in capsys.readouterr().err
+
+
+def test_a_worker_refuses_a_road_file_that_changed_under_the_study(workdir):
+    from doeflow.errors import SimulationError
+    from doeflow.pipelines import executors
+    from doeflow.simulators import make_simulator
+
+    _write_bump(workdir / "road.csv", 0.04)
+    settings = {"road": {"kind": "csv", "path": str(workdir / "road.csv")}, "t_end": 1.5}
+    spec = executors.simulator_spec("quarter-car", settings, make_simulator("quarter-car", **settings).settings())
+    rows = [{"k": 24000.0, "c": 1200.0}]
+    before = executors.simulate_chunk(spec, rows)
+    assert before.errors == (None,)
+    _write_bump(workdir / "road.csv", 0.05)  # edited while the study runs
+    # A worker's model holds the profile it read, the one the points' keys name ...
+    np.testing.assert_array_equal(executors.simulate_chunk(spec, rows).values, before.values)
+    # ... and a worker started now would read another: it refuses.
+    executors._simulator.cache_clear()  # noqa: SLF001 - a fresh worker process
+    with pytest.raises(SimulationError, match="a file it reads changed while the study ran"):
+        executors.simulate_chunk(spec, rows)
+    # The next study reads the new file: a new spec, a new model in a long-lived worker.
+    spec = executors.simulator_spec("quarter-car", settings, make_simulator("quarter-car", **settings).settings())
+    after = executors.simulate_chunk(spec, rows)
+    timed = [i for i, name in enumerate(before.names) if name.startswith(("rms_", "peak_"))]  # h2_*: not the profile's
+    np.testing.assert_allclose(after.values[:, timed], before.values[:, timed] * 1.25, rtol=1e-6)
+
+
 TILTED_STUDY = """
 [study]
 name = "tilted"

@@ -26,7 +26,7 @@ class TrackOutput:
 
 #: The simulator settings that are run tags rather than parameters, and their tag names.
 MODEL_TAGS = {"source_sha256": "doeflow.model_source_sha256", "fmu_sha256": "doeflow.model_fmu_sha256",
-              "doeflow": "doeflow.model_version"}
+              "doeflow": "doeflow.model_version", "road_sha256": "doeflow.model_road_sha256"}
 
 
 def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
