@@ -138,19 +138,29 @@ class ChunkResult:
     def __len__(self) -> int:
         return len(self.errors)
 
-    def refusing_infinite(self, names: tuple[str, ...] | None) -> ChunkResult:
-        """This result with the points failed where one of ``names`` (None: every metric) is
-        infinite: the metrics a study models must be numbers."""
+    def refusing_undefined(self, names: tuple[str, ...] | None) -> ChunkResult:
+        """This result with the points failed where one of ``names`` (None: every metric of
+        the chunk) is infinite or missing (a model that returned it for other points, or
+        never): the metrics a study models must be numbers at every point."""
         if not self.names:
             return self
-        columns = [j for j, name in enumerate(self.names) if names is None or name in names]
-        bad = np.isinf(self.values[:, columns]).any(axis=1) if columns else np.zeros(len(self), dtype=bool)
+        wanted = self.names if names is None else tuple(names)
+        columns = [self.names.index(name) if name in self.names else None for name in wanted]
+        present = [j for j in columns if j is not None]
+        never = [name for name, j in zip(wanted, columns) if j is None]
+        ok = np.array([error is None for error in self.errors], dtype=bool)
+        undefined = ~np.isfinite(self.values[:, present]).all(axis=1) if present else np.zeros(len(self), dtype=bool)
+        bad = ok & (undefined | bool(never))
         if not bad.any():
             return self
         values, errors = self.values.copy(), list(self.errors)
         for i in np.flatnonzero(bad).tolist():
-            j = next(j for j in columns if np.isinf(values[i, j]))
-            errors[i] = f"non-finite metric {self.names[j]} = {values[i, j]}"
+            j = next((j for j in present if not np.isfinite(values[i, j])), None)
+            if j is not None and np.isinf(values[i, j]):
+                errors[i] = f"non-finite metric {self.names[j]} = {values[i, j]}"
+            else:
+                name = self.names[j] if j is not None else never[0]
+                errors[i] = f"no metric {name}: the model did not return it at this point"
             values[i] = np.nan
         return ChunkResult(self.names, values, tuple(errors), self.seconds, self.note)
 

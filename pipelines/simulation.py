@@ -173,7 +173,7 @@ class SimulationService:
             bar = tqdm(total=len(keys), desc=f"simulate {stage}", unit="pt", file=sys.stderr, leave=False)
         try:
             for index, result in self.executor.map(simulate_chunk, tasks):
-                result = result.refusing_infinite(variant.finite)
+                result = result.refusing_undefined(variant.finite)
                 chunk = chunks[index]
                 if result.note:
                     self._note(f"{stage}: {result.note}")

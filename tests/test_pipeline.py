@@ -556,7 +556,7 @@ def test_a_batch_with_an_infinite_metric_fails_only_that_point_where_it_counts(f
     raw = simulate_chunk(spec, rows)
     assert raw.note is None and raw.errors == (None, None, None)  # no fall-back to single points
     assert raw.metrics(1)["h2_tire_load"] == math.inf and math.isfinite(raw.metrics(1)["rms_zs"])
-    out = raw.refusing_infinite(finite)
+    out = raw.refusing_undefined(finite)
     if finite == ("rms_zs",):
         assert out.errors[1] is None and out.metrics(1) == raw.metrics(1)
     else:
@@ -596,13 +596,15 @@ def test_a_damper_range_down_to_zero_keeps_its_points_unless_the_study_models_an
 
 
 @pytest.mark.parametrize("constrained", [False, True])
-def test_a_python_models_infinite_metric_counts_only_where_the_study_models_it(workdir, constrained):
+@pytest.mark.parametrize("model", ["unbounded_beyond", "silent_beyond"])
+def test_a_python_models_infinite_or_missing_metric_counts_only_where_the_study_models_it(workdir, constrained,
+                                                                                        model):
     from tests.conftest import square_study
 
     rest = ('[surrogates]\nkinds = ["quadratic"]\n\n[objectives.f]\n'
             + ('constraints = [{ response = "gain", upper = 0.25 }]\n' if constrained else "")
             + '\n[optimizer.refine]\nenabled = false\n\n[optimizer.direct]\nenabled = false\n')
-    text = square_study("unbounded", "unbounded_beyond", rest).replace(
+    text = square_study("unbounded", model, rest).replace(
         'name = "unbounded"', 'name = "unbounded"\non_error = "skip"').replace("levels = 3", "levels = 4")
     assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
     folder = workdir / "doeflow-out" / "unbounded"
@@ -610,12 +612,15 @@ def test_a_python_models_infinite_metric_counts_only_where_the_study_models_it(w
     beyond = design["x"] > 0.5
     assert beyond.sum() == 4
     results = read_results(folder)
-    if constrained:  # a constraint on gain needs it finite: those runs fail, naming it
+    if constrained:  # a constraint on gain needs it, and finite: those runs fail, naming it
         assert results["simulations"]["failed"] == 4
-        assert design.loc[beyond, "error"].eq("non-finite metric gain = inf").all()
-    else:  # gain is not modelled: the runs count, with gain recorded as infinite
+        expected = ("non-finite metric gain = inf" if model == "unbounded_beyond"
+                    else "no metric gain: the model did not return it at this point")
+        assert design.loc[beyond, "error"].eq(expected).all()
+    else:  # gain is not modelled: the runs count, with gain recorded as infinite (or as missing)
         assert results["simulations"]["failed"] == 0 and design["error"].isna().all()
-        assert np.isinf(design.loc[beyond, "gain"]).all() and (design.loc[~beyond, "gain"] == design.loc[~beyond, "x"]).all()
+        recorded = np.isinf if model == "unbounded_beyond" else np.isnan
+        assert recorded(design.loc[beyond, "gain"]).all() and (design.loc[~beyond, "gain"] == design.loc[~beyond, "x"]).all()
     assert results["designs"]["optimal-f"]["params"]["x"] == pytest.approx(0.0, abs=1e-6)
 
 

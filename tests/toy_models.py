@@ -217,3 +217,13 @@ def unbounded_beyond(params):
 
 unbounded_beyond.PARAMETERS = {"x": 0.0, "y": 0.0}
 unbounded_beyond.METRICS = ("f", "gain")
+
+
+def silent_beyond(params):
+    """``f = x^2 + y^2``; ``gain = x`` where x <= 0.5, left out of the result beyond (a
+    model with nothing to say there)."""
+    x, y = params["x"], params["y"]
+    return {"f": x**2 + y**2, **({"gain": x} if x <= 0.5 else {})}
+
+
+silent_beyond.PARAMETERS = {"x": 0.0, "y": 0.0}
