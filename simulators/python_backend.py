@@ -201,6 +201,8 @@ class PythonSimulator:
             if key in RESERVED_NAMES:
                 raise SimulationError(f"{self.model}: a metric may not be named {key!r} {reserved_reason()}; rename it")
             try:
+                if isinstance(value, (str, bytes)):  # text that reads as a number hides a model's fault
+                    raise TypeError
                 number = float(value)
             except (TypeError, ValueError):
                 raise SimulationError(f"{self.model}: metric {key!r} is not a number ({value!r})") from None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -94,3 +96,15 @@ def test_python_backend_reports_failures_as_simulation_errors():
     with pytest.raises(SimulationError, match="nan"):
         sim.simulate({"x1": 1.0, "x2": 14.0})
     assert np.isfinite(sim.simulate({"x1": 1.0, "x2": 1.0}).metrics["branin"])
+
+
+@pytest.mark.parametrize("kind, fragment", [(1, "returned float, expected a dict of metrics"),
+                                            (2, "metric 'f' is not a number ('0.5')"),
+                                            (3, "metric 'f' is not a number ([0.5])")])
+def test_python_backend_refuses_what_is_not_a_dict_of_numbers(kind, fragment):
+    from doeflow.errors import SimulationError
+
+    sim = make_simulator("python:tests.toy_models:returns")
+    assert sim.simulate({"kind": 0.0, "x": 0.5}).metrics == {"f": 0.5}
+    with pytest.raises(SimulationError, match=re.escape(fragment)):
+        sim.simulate({"kind": float(kind), "x": 0.5})

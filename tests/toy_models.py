@@ -227,3 +227,13 @@ def silent_beyond(params):
 
 
 silent_beyond.PARAMETERS = {"x": 0.0, "y": 0.0}
+
+
+def returns(params):
+    """What a model returns, chosen by ``kind``: 0 a dict of numbers, 1 a bare number, 2 a
+    number as text, 3 a dict whose value is not a number."""
+    kind, x = int(params["kind"]), params["x"]
+    return [{"f": x}, x, {"f": str(x)}, {"f": [x]}][kind]
+
+
+returns.PARAMETERS = {"kind": 0.0, "x": 0.5}
