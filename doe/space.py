@@ -27,7 +27,7 @@ class Factor:
     name : str
         A parameter name of the simulator (an identifier).
     low, high : float
-        Bounds, ``low < high``.
+        Bounds, ``low < high``; with ``levels``, by default the lowest and highest level.
     unit : str, optional
     levels : tuple of float, optional
         Discrete settings (sorted, within the bounds): a factor with levels only takes
@@ -35,8 +35,8 @@ class Factor:
     """
 
     name: str
-    low: float = setting(doc="lower bound, natural units")
-    high: float = setting(doc="upper bound, natural units")
+    low: float = setting(None, doc="lower bound, natural units (required, or the lowest of levels)")
+    high: float = setting(None, doc="upper bound, natural units (required, or the highest of levels)")
     unit: str | None = setting(None, doc="unit, for tables and axes (e.g. N/m)")
     levels: tuple[float, ...] | None = setting(
         None, doc="discrete settings; the factor takes only these (in the DOE and every optimiser)")
@@ -47,8 +47,15 @@ class Factor:
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME.match(self.name):
             raise FieldError("name", f"a factor name must be an identifier, got {self.name!r}")
-        for field in ("low", "high"):
+        for field, pick in (("low", min), ("high", max)):
             value = getattr(self, field)
+            if value is None:
+                if not isinstance(self.levels, (list, tuple)) or not self.levels:
+                    raise FieldError(field, "required (or give levels: the bounds are then the lowest and highest)")
+                if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.levels):
+                    raise FieldError("levels", f"expected numbers, got {list(self.levels)!r}")
+                value = pick(self.levels)
+                object.__setattr__(self, field, value)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise FieldError(field, f"expected a number, got {value!r}")
             if not math.isfinite(value):

@@ -339,8 +339,13 @@ def test_factor_from_study_table_names_the_path():
         Factor.from_mapping("k", {"lo": 1, "high": 2}, "factors.k")
     with pytest.raises(ConfigError, match=r"factors\.k\.low: must be < high"):
         Factor.from_mapping("k", {"low": 3, "high": 2}, "factors.k")
-    with pytest.raises(ConfigError, match=r"factors\.k\.high: required"):
+    with pytest.raises(ConfigError, match=r"factors\.k\.high: required \(or give levels"):
         Factor.from_mapping("k", {"low": 3}, "factors.k")
+    # A discrete factor's bounds default to its lowest and highest level.
+    assert Factor.from_mapping("b", {"levels": [5, 12, 35]}, "factors.b") == Factor("b", 5.0, 35.0, levels=(5, 12, 35))
+    assert Factor.from_mapping("b", {"levels": [5, 12], "high": 40}, "factors.b").high == 40.0
+    with pytest.raises(ConfigError, match=r"factors\.b\.levels\[1\]: expected a number, got 'x'"):
+        Factor.from_mapping("b", {"levels": [5, "x"]}, "factors.b")
 
 
 def test_natural_points_are_a_dataframe_in_factor_order():
