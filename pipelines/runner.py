@@ -93,7 +93,7 @@ def _git_commit(path: Path) -> str | None:
 #: The settings that identify a model's code (they are in every point's key), and how a
 #: resume that finds one changed names it.
 _MODEL_IDENTITY = {
-    "source_sha256": "the source of {model} changed since the run started ({old} -> {new})",
+    "source_sha256": "the source (or a declared data file) of {model} changed since the run started ({old} -> {new})",
     "fmu_sha256": "the FMU file of {model} changed since the run started ({old} -> {new})",
     "doeflow": "doeflow changed since the run started ({old} -> {new}), and {model} is doeflow's code",
     "road_sha256": "the road profile file of {model} changed since the run started ({old} -> {new})",

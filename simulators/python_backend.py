@@ -97,11 +97,30 @@ def _local_modules(module) -> list[Path]:
     return sorted(seen)
 
 
-def _source_digest(module, function) -> str:
+def _data_files(module, function, field: str) -> list[tuple[str, bytes]]:
+    """The data files the model declares it reads (``DATA_FILES``, a list of paths relative
+    to its module's folder, on the function or the module), with their contents."""
+    declared = getattr(function, "DATA_FILES", None) or getattr(module, "DATA_FILES", None) or ()
+    if isinstance(declared, (str, os.PathLike)) or not all(isinstance(n, (str, os.PathLike)) for n in declared):
+        raise ConfigError(f"{field}: DATA_FILES must be a list of file paths, got {declared!r}")
+    path = getattr(module, "__file__", None)
+    folder = Path(path).resolve().parent if path else Path.cwd()
+    files = []
+    for name in declared:
+        try:
+            files.append((str(name), (folder / name).read_bytes()))
+        except OSError as exc:
+            raise ConfigError(f"{field}: the data file {name!r} the model declares (DATA_FILES) cannot be read "
+                              f"({folder / name}: {exc.strerror or exc})") from None
+    return files
+
+
+def _source_digest(module, function, field: str = "simulator.model") -> str:
     """SHA-256 of the model's module file (or, without a file, of the function's source),
-    and of every module it imports from its own folder (:func:`_local_modules`): a model
-    split over several files changes its points' keys when any of them is edited.  A model
-    of one file keeps the digest of that file alone."""
+    of every module it imports from its own folder (:func:`_local_modules`) and of the data
+    files it declares (:func:`_data_files`): a model split over several files changes its
+    points' keys when any of them is edited.  A model of one file keeps the digest of that
+    file alone."""
     import hashlib
     import inspect
 
@@ -120,6 +139,8 @@ def _source_digest(module, function) -> str:
                 continue
             name = os.path.relpath(helper, root)
             digest.update(b"\0" + name.encode() + b"\0" + content)
+    for name, content in _data_files(module, function, field):
+        digest.update(b"\0data\0" + name.encode() + b"\0" + content)
     return digest.hexdigest()[:16]
 
 
@@ -147,7 +168,7 @@ class PythonSimulator:
         self.model = f"python:{address}"
         self.function = load_function(address, field)
         module = importlib.import_module(address.partition(":")[0])
-        self.source_sha256 = _source_digest(module, self.function)
+        self.source_sha256 = _source_digest(module, self.function, field)
         declared = getattr(self.function, "PARAMETERS", None) or getattr(module, "PARAMETERS", None)
         self._parameters = (
             {name: ParameterSpec(name, float(default)) for name, default in dict(declared).items()}

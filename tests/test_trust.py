@@ -192,15 +192,17 @@ def _cli(workdir, *args):
                           capture_output=True, text=True, timeout=300)
 
 
-@pytest.mark.parametrize("edited", ["edited_model.py", "edited_helper.py"])
+@pytest.mark.parametrize("edited", ["edited_model.py", "edited_helper.py", "offset.txt"])
 def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir, edited):
     import pandas as pd
 
-    # The model imports a module of its own folder (inside the function, as some do): an edit
-    # of either file is an edit of the model.
+    # The model imports a module of its own folder (inside the function, as some do) and
+    # reads a data file it declares: an edit of any of them is an edit of the model.
     files = {"edited_model.py": MODEL_V1.replace('params["y"] ** 2,', 'params["y"] ** 2 + _offset(),') + (
-                 "\n\ndef _offset():\n    from edited_helper import OFFSET\n\n    return OFFSET\n"),
-             "edited_helper.py": "OFFSET = 0.0\n"}
+                 "\n\ndef _offset():\n    from pathlib import Path\n\n    from edited_helper import OFFSET\n\n"
+                 "    return OFFSET + float(Path(__file__).with_name('offset.txt').read_text())\n\n\n"
+                 "f.DATA_FILES = ['offset.txt']\n"),
+             "edited_helper.py": "OFFSET = 0.0\n", "offset.txt": "0.0\n"}
     for name, text in files.items():
         (workdir / name).write_text(text)
     study = write_study(workdir, EDITED_STUDY)
@@ -210,8 +212,10 @@ def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir, ed
     before = pd.read_csv(out / "design.csv")
     if edited == "edited_model.py":
         (workdir / edited).write_text(files[edited].replace("+ _offset(),", "+ _offset() + 1.0,"))
-    else:
+    elif edited == "edited_helper.py":
         (workdir / edited).write_text("OFFSET = 1.0\n")
+    else:
+        (workdir / edited).write_text("1.0\n")
     second = _cli(workdir, "run", str(study), "--quiet", "--no-report", "--resume")
     assert second.returncode == 0, second.stderr
     assert "changed since the run started" in second.stderr and "stored point(s) are not reused" in second.stderr
@@ -222,6 +226,17 @@ def test_resume_after_editing_a_python_model_never_mixes_its_results(workdir, ed
     results = json.loads((out / "results.json").read_text())
     assert results["simulations"]["cached"] == 0 and results["simulations"]["simulated"] >= 9
     assert any("changed since the run started" in w for w in results["warnings"])
+
+
+def test_a_declared_data_file_that_cannot_be_read_is_an_input_error(workdir):
+    # In a process of its own: a module imported here would stay imported for later tests.
+    (workdir / "mapped_model.py").write_text(MODEL_V1 + "\nf.DATA_FILES = ['tables/tyre_map.csv']\n")
+    study = write_study(workdir, EDITED_STUDY.replace("python:edited_model:f", "python:mapped_model:f"))
+    run = _cli(workdir, "run", str(study), "--quiet", "--no-report")
+    assert run.returncode == 2, run.stderr
+    assert ("simulator.model: the data file 'tables/tyre_map.csv' the model declares (DATA_FILES) cannot be read"
+            in run.stderr) and "Traceback" not in run.stderr
+    assert not (workdir / "doeflow-out" / "edited").exists()
 
 
 @pytest.mark.parametrize("model", ["built-in", "python"])
