@@ -17,7 +17,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -25,7 +25,7 @@ import pandas as pd
 from doeflow.errors import ConfigError, DoeflowError, SimulationError, StudyError
 from doeflow.registry import Registry
 
-__all__ = ["EXECUTORS", "FILE_DIGESTS", "ChunkResult", "simulator_spec", "simulate_chunk", "make_executor", "run_with_timeout"]
+__all__ = ["EXECUTORS", "FILE_DIGESTS", "ChunkResult", "file_digests", "simulator_spec", "simulate_chunk", "make_executor", "run_with_timeout"]
 
 EXECUTORS = Registry("executor")
 
@@ -38,6 +38,11 @@ EXECUTORS = Registry("executor")
 FILE_DIGESTS = ("source_sha256", "fmu_sha256", "road_sha256")
 
 
+def file_digests(settings: Mapping[str, Any] | None) -> dict[str, str]:
+    """The :data:`FILE_DIGESTS` a model's ``settings()`` hold, as text."""
+    return {key: str(settings[key]) for key in FILE_DIGESTS if settings and settings.get(key)}
+
+
 def simulator_spec(model: str, settings: dict[str, Any], identity: dict[str, Any] | None = None) -> str:
     """A picklable, hashable description: JSON of model + settings, and the digests of the
     files the driver's model read (from its ``settings()``, ``identity``).
@@ -46,8 +51,8 @@ def simulator_spec(model: str, settings: dict[str, Any], identity: dict[str, Any
     this process's for the next study) builds the model again after a file changed instead
     of simulating the old one, and refuses to simulate one whose files changed under it.
     """
-    files = {key: str(identity[key]) for key in FILE_DIGESTS if identity and identity.get(key)}
-    return json.dumps({"model": model, "settings": settings, "files": files}, sort_keys=True, default=str)
+    return json.dumps({"model": model, "settings": settings, "files": file_digests(identity)}, sort_keys=True,
+                      default=str)
 
 
 @lru_cache(maxsize=16)

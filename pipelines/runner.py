@@ -25,7 +25,7 @@ from typing import Any
 from doeflow import __version__
 from doeflow.errors import ConfigError, DoeflowError
 from doeflow.pipelines.config import Study
-from doeflow.pipelines.executors import make_executor
+from doeflow.pipelines.executors import file_digests, make_executor
 from doeflow.pipelines.simulation import SimulationService, empty_counts
 from doeflow.pipelines.stages import STAGES, Stage, StageContext
 from doeflow.pipelines.stages.base import variant_of
@@ -342,7 +342,7 @@ class StudyRunner:
         store = PointStore(self.state_dir / "points.jsonl")
         progress = not self.options.quiet and sys.stderr.isatty()
         service = SimulationService(store, executor, self.study.study.on_error, self.study.study.timeout, progress,
-                                    on_stored=lambda: run_info(wait=False))
+                                    on_stored=lambda: run_info(wait=False), files=file_digests(ctx.simulator.settings()))
         info = run_info(wait=False)
         ctx = dataclasses.replace(ctx, service=service, run=info, notes=tuple(notes))
         records: dict[str, _Persisted] = {design_stage.name: design}

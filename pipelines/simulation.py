@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from doeflow.errors import StudyError
-from doeflow.pipelines.executors import Executor, simulator_spec, simulate_chunk
+from doeflow.pipelines.executors import Executor, file_digests, simulator_spec, simulate_chunk
 from doeflow.pipelines.store import PointRecord, PointStore, matrix_keys, point_key, point_keys
 
 __all__ = ["SimulationService", "SimulatorVariant", "empty_counts"]
@@ -60,6 +60,10 @@ class SimulationService:
     notes: list[str] = field(default_factory=list)  # e.g. why a batch fell back to single points
     #: Called after each stored task (the runner notes an MLflow run opened meanwhile).
     on_stored: Callable[[], Any] | None = None
+    #: The digests of the files the study's model read as the study started
+    #: (:func:`file_digests`): a model built later from files changed since is refused, so
+    #: one run never mixes two models.
+    files: Mapping[str, str] = field(default_factory=dict)
 
     def run(self, variant: SimulatorVariant, rows: Sequence[Mapping[str, float]], stage: str,
             replicates: bool = False) -> list[PointRecord]:
@@ -129,6 +133,13 @@ class SimulationService:
         """Simulate the points ``keys`` the store does not hold; ``payload(indices)`` is a task's
         parameters, ``row_of(i)`` point ``i``'s; ``seen`` counts replicates (None: no replicates)."""
         start = time.perf_counter()
+        changed = [(key, now) for key, now in file_digests(variant.cache_settings).items()
+                   if key in self.files and now != self.files[key]]
+        if changed:
+            key, now = changed[0]
+            raise StudyError(f"{stage}: a file {variant.model} reads changed while the study ran ({key} "
+                             f"{self.files[key]} -> {now}); its points would mix two models: run the study again "
+                             "with --resume")
         if seen is not None:
             for i, key in enumerate(keys):
                 index = seen.get(key, 0)

@@ -339,6 +339,34 @@ def test_a_worker_refuses_a_road_file_that_changed_under_the_study(workdir):
     np.testing.assert_allclose(after.values[:, timed], before.values[:, timed] * 1.25, rtol=1e-6)
 
 
+def test_a_study_refuses_points_of_a_road_file_that_changed_while_it_ran(workdir):
+    from doeflow.errors import StudyError
+    from doeflow.pipelines.executors import file_digests, make_executor
+    from doeflow.pipelines.simulation import SimulationService
+    from doeflow.pipelines.stages.base import variant_of
+    from doeflow.pipelines.store import PointStore
+    from doeflow.simulators import make_simulator
+
+    _write_bump(workdir / "road.csv", 0.04)
+    settings = {"road": {"kind": "csv", "path": str(workdir / "road.csv")}, "t_end": 1.5}
+    started = make_simulator("quarter-car", **settings)  # the model as the study started
+    rows = [{"k": 24000.0, "c": 1200.0, "b": 20.0, "kt": 70000.0, "ms": 63.0, "mu": 12.0, "k1": 48000.0,
+             "k2": 48000.0}]
+    with make_executor("serial") as executor:
+        service = SimulationService(PointStore(workdir / "points.jsonl"), executor,
+                                    files=file_digests(started.settings()))
+        (first,) = service.run(variant_of(started, settings), rows, "doe")
+        assert first.ok
+        _write_bump(workdir / "road.csv", 0.05)
+        # A later stage builds the model again (another layout, the compared designs): from
+        # the edited file it is another model, refused before anything is simulated.
+        rebuilt = make_simulator("quarter-car", **settings)
+        with pytest.raises(StudyError, match=r"compare: a file quarter-car reads changed while the study ran "
+                                             r"\(road_sha256 "):
+            service.run(variant_of(rebuilt, settings), rows, "compare")
+        assert service.counts["simulated"] == 1
+
+
 TILTED_STUDY = """
 [study]
 name = "tilted"
