@@ -25,7 +25,8 @@ import pandas as pd
 from doeflow.errors import ConfigError, DoeflowError, SimulationError, StudyError
 from doeflow.registry import Registry
 
-__all__ = ["EXECUTORS", "FILE_DIGESTS", "ChunkResult", "file_digests", "simulator_spec", "simulate_chunk", "make_executor", "run_with_timeout"]
+__all__ = ["EXECUTORS", "FILE_DIGESTS", "ChunkResult", "file_digests", "simulator_spec", "simulate_chunk",
+           "make_executor", "run_with_timeout"]
 
 EXECUTORS = Registry("executor")
 
