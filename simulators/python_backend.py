@@ -101,7 +101,7 @@ def _data_files(module, function, field: str) -> list[tuple[str, bytes]]:
     """The data files the model declares it reads (``DATA_FILES``, a list of paths relative
     to its module's folder, on the function or the module), with their contents."""
     declared = getattr(function, "DATA_FILES", None) or getattr(module, "DATA_FILES", None) or ()
-    if isinstance(declared, (str, os.PathLike)) or not all(isinstance(n, (str, os.PathLike)) for n in declared):
+    if not isinstance(declared, (list, tuple)) or not all(isinstance(n, (str, os.PathLike)) for n in declared):
         raise ConfigError(f"{field}: DATA_FILES must be a list of file paths, got {declared!r}")
     path = getattr(module, "__file__", None)
     folder = Path(path).resolve().parent if path else Path.cwd()

@@ -239,6 +239,18 @@ def test_a_declared_data_file_that_cannot_be_read_is_an_input_error(workdir):
     assert not (workdir / "doeflow-out" / "edited").exists()
 
 
+@pytest.mark.parametrize("declared", ["'tyre_map.csv'", "3", "['tyre_map.csv', 7]"])
+def test_data_files_must_be_a_list_of_paths(workdir, monkeypatch, declared):
+    from doeflow.errors import ConfigError
+    from doeflow.simulators import make_simulator
+
+    name = f"declared_{abs(hash(declared))}_model"  # a module of its own per case
+    (workdir / f"{name}.py").write_text(MODEL_V1 + f"\nf.DATA_FILES = {declared}\n")
+    monkeypatch.syspath_prepend(str(workdir))
+    with pytest.raises(ConfigError, match=r"simulator\.model: DATA_FILES must be a list of file paths"):
+        make_simulator(f"python:{name}:f")
+
+
 @pytest.mark.parametrize("model", ["built-in", "python"])
 def test_resume_after_a_doeflow_upgrade_simulates_a_built_in_model_again(workdir, monkeypatch, capsys, model):
     import doeflow
