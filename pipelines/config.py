@@ -136,13 +136,13 @@ def _files_beside(file: StudyFile, folder: Path) -> StudyFile:
         return str(candidate) if not Path(name).is_absolute() and candidate.is_file() else None
 
     simulator = file.simulator
-    if simulator.model.startswith("fmu:") and beside(simulator.model[4:]):
-        simulator = dataclasses.replace(simulator, model=f"fmu:{beside(simulator.model[4:])}")
+    if simulator.model.startswith("fmu:") and (fmu := beside(simulator.model[4:])):
+        simulator = dataclasses.replace(simulator, model=f"fmu:{fmu}")
     for key in ("road", "road_left", "road_right"):
         road = getattr(simulator, key)
         if isinstance(road, dict) and road.get("kind") == "csv" and isinstance(road.get("path"), str) \
-                and beside(road["path"]):
-            simulator = dataclasses.replace(simulator, **{key: {**road, "path": beside(road["path"])}})
+                and (profile := beside(road["path"])):
+            simulator = dataclasses.replace(simulator, **{key: {**road, "path": profile}})
     return dataclasses.replace(file, simulator=simulator) if simulator is not file.simulator else file
 
 

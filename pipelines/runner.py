@@ -30,6 +30,7 @@ from doeflow.pipelines.simulation import SimulationService, empty_counts
 from doeflow.pipelines.stages import STAGES, Stage, StageContext
 from doeflow.pipelines.stages.base import variant_of
 from doeflow.pipelines.stages.results import write_results
+from doeflow.pipelines.stages.track import MODEL_IDENTITY
 from doeflow.pipelines.store import FolderLock, PointStore, RunState, atomic_write
 from doeflow.pipelines.summary import summarize
 from doeflow.runtime import raise_if_interrupted
@@ -88,16 +89,6 @@ def _git_commit(path: Path) -> str | None:
     except (OSError, subprocess.TimeoutExpired):
         return None
     return out.stdout.strip() if out.returncode == 0 else None
-
-
-#: The settings that identify a model's code (they are in every point's key), and how a
-#: resume that finds one changed names it.
-_MODEL_IDENTITY = {
-    "source_sha256": "the source (or a declared data file) of {model} changed since the run started ({old} -> {new})",
-    "fmu_sha256": "the FMU file of {model} changed since the run started ({old} -> {new})",
-    "doeflow": "doeflow changed since the run started ({old} -> {new}), and {model} is doeflow's code",
-    "road_sha256": "the road profile file of {model} changed since the run started ({old} -> {new})",
-}
 
 
 def _versions() -> dict[str, str]:
@@ -218,13 +209,13 @@ class StudyRunner:
             if status is not None:
                 resume_id = state.run_id
         settings = simulator.settings()
-        identity = {k: str(settings[k]) for k in _MODEL_IDENTITY if k in settings}
+        identity = {k: str(settings[k]) for k in MODEL_IDENTITY if k in settings}
         earlier = state.model_identity or ({"source_sha256": state.model_source} if state.model_source else {})
         changed = [k for k in identity if k in earlier and earlier[k] != identity[k]]
         if self.options.resume and changed:
             store = PointStore(self.state_dir / "points.jsonl")
-            what = "; ".join(_MODEL_IDENTITY[k].format(model=self.study.simulator.model, old=earlier[k], new=identity[k])
-                             for k in changed)
+            what = "; ".join(MODEL_IDENTITY[k][1].format(model=self.study.simulator.model, old=earlier[k],
+                                                         new=identity[k]) for k in changed)
             message = (f"{what}: its {len(store)} stored point(s) are not reused; "
                        "every point is simulated again with the new model")
             notes.append(message)

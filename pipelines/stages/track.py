@@ -24,9 +24,20 @@ class TrackOutput:
     n_children: int
 
 
+#: The simulator settings that identify a model's code (each is in every point's key): the
+#: run tag each is kept in (a resume may change a tag, never a parameter), and how a resume
+#: that finds one changed names it.
+MODEL_IDENTITY = {
+    "source_sha256": ("doeflow.model_source_sha256",
+                      "the source (or a declared data file) of {model} changed since the run started ({old} -> {new})"),
+    "fmu_sha256": ("doeflow.model_fmu_sha256", "the FMU file of {model} changed since the run started ({old} -> {new})"),
+    "doeflow": ("doeflow.model_version",
+                "doeflow changed since the run started ({old} -> {new}), and {model} is doeflow's code"),
+    "road_sha256": ("doeflow.model_road_sha256",
+                    "the road profile file of {model} changed since the run started ({old} -> {new})"),
+}
 #: The simulator settings that are run tags rather than parameters, and their tag names.
-MODEL_TAGS = {"source_sha256": "doeflow.model_source_sha256", "fmu_sha256": "doeflow.model_fmu_sha256",
-              "doeflow": "doeflow.model_version", "road_sha256": "doeflow.model_road_sha256"}
+MODEL_TAGS = {key: tag for key, (tag, _) in MODEL_IDENTITY.items()}
 
 
 def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
