@@ -32,7 +32,11 @@ __all__ = ["serve", "study_pages", "port_taken", "LOOPBACK", "LISTED_STUDIES"]
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
-def _stop_group(process: subprocess.Popen, grace: float = 10.0) -> None:
+#: Seconds the server has to stop after SIGTERM before its process group is killed.
+STOP_GRACE = 10.0
+
+
+def _stop_group(process: subprocess.Popen, grace: float = STOP_GRACE) -> None:
     """SIGTERM the server's process group, then SIGKILL whatever is left after ``grace`` s."""
     for sig in (signal.SIGTERM, signal.SIGKILL):
         try:
@@ -103,11 +107,17 @@ def serve(uri: str, host: str, port: int, startup_timeout: float = 120.0, worker
     env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true")
     env.setdefault("MLFLOW_SERVER_ENABLE_JOB_EXECUTION", "false")
     process = subprocess.Popen(command, start_new_session=True, env=env)
-    stopping = []
+    stopping: list[float] = []
 
     def stop(signum, frame):  # noqa: ARG001 - signal handler signature
-        stopping.append(signum)
-        _stop_group(process)
+        # Only signal here: the main thread may be inside process.wait(), holding the lock a
+        # wait in the handler would spin on until its timeout (20 s before doeflow ended).
+        if not stopping:
+            stopping.append(time.monotonic())
+        try:
+            os.killpg(process.pid, signal.SIGTERM)
+        except (ProcessLookupError, PermissionError):
+            pass
 
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
     url = f"http://{'[' + host + ']' if ':' in host else host}:{port}"
@@ -125,7 +135,16 @@ def serve(uri: str, host: str, port: int, startup_timeout: float = 120.0, worker
                 print("\n".join(lines), file=sys.stderr, flush=True)
                 break
             time.sleep(0.3)
-        code = process.wait()
+        while True:
+            try:
+                code = process.wait(timeout=0.25)
+                break
+            except subprocess.TimeoutExpired:
+                if stopping and time.monotonic() - stopping[0] > STOP_GRACE:
+                    try:
+                        os.killpg(process.pid, signal.SIGKILL)
+                    except (ProcessLookupError, PermissionError):
+                        pass
         return 0 if stopping else code
     finally:
         _stop_group(process)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import inspect
 import math
 import os
 from pathlib import Path
@@ -40,6 +41,17 @@ def load_function(address: str, field: str = "simulator.model") -> Callable[[dic
         target = getattr(target, part)
     if not callable(target):
         raise ConfigError(f"{field}: {address!r} is not callable")
+    try:
+        signature = inspect.signature(target)
+    except (TypeError, ValueError):  # some builtins have none: let the call decide
+        return target
+    try:
+        signature.bind({})
+    except TypeError:
+        # Caught here, a wrong signature is one input error; at run time it would fail every point.
+        raise ConfigError(f"{field}: {attribute}{signature} cannot be called with one dict of parameter "
+                          f"values, as a python: model is (def {attribute.rsplit('.', 1)[-1]}(params): "
+                          f"return {{'metric': ...}})") from None
     return target
 
 

@@ -754,6 +754,9 @@ BAD_INPUTS = [
      "designs.base.params: with k = 0 the strut parallel(spring(k), damper(c)) carries no steady load"),
     (SMALL_STUDY.replace('use = "quadratic"', 'use = "quadratic"\ntransform = { rms_sprung_accel = "log" }'),
      "surrogates.transform.rms_sprung_accel: 'rms_sprung_accel' is not a modelled response; modelled: rms_zs, "),
+    # A function of the factors themselves would fail every point at run time.
+    (BRANIN_STUDY.replace("toy_models:branin", "toy_models:spread_arguments"),
+     "simulator.model: spread_arguments(x1, x2) cannot be called with one dict of parameter values"),
 ]
 
 
@@ -1047,7 +1050,10 @@ def test_ui_serves_the_default_store_on_loopback_and_stops_on_sigterm(workdir):
         # sixteen processes (four workers, eight job consumers and their parents).
         assert len(server) <= 3, server
         process.send_signal(signal.SIGTERM)
+        signalled = time.monotonic()
         assert process.wait(timeout=30) == 0
+        # As soon as the server has shut down (about a second), not after the kill's grace.
+        assert time.monotonic() - signalled < 8, time.monotonic() - signalled
         # The server and its workers are gone, and the port is free again.
         deadline = time.time() + 15
         while time.time() < deadline and living(server):

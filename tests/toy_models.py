@@ -237,3 +237,8 @@ def returns(params):
 
 
 returns.PARAMETERS = {"kind": 0.0, "x": 0.5}
+
+
+def spread_arguments(x1, x2):
+    """A model written as f(x1, x2) instead of f(params): the study must refuse it up front."""
+    return {"branin": x1 + x2}
