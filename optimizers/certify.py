@@ -231,6 +231,10 @@ def _convex_certificate(problem, objective, rows, upper, solver) -> Certificate:
     constraints, parts = [], []
     for name, poly, equality in rows:
         c, g, H = poly.quadratic_parts()
+        if equality:
+            # _convex let it through as affine: its quadratic part is rounding (a fitted
+            # quadratic of a linear response), and cvxpy refuses any quad_form in an equality.
+            H = np.zeros_like(H)
         row = c + g @ u + (0.5 * cp.quad_form(u, cp.psd_wrap(_psd_part(H))) if np.any(H) else 0)
         constraints.append(row == 0 if equality else row <= 0)
         parts.append((c, g, H))

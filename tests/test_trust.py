@@ -978,3 +978,63 @@ def test_an_optimum_past_a_bound_on_the_simulator_still_anchors_a_checked_front(
     assert end["constraint_check"][0]["value"] == pytest.approx(0.25 + 0.02 * 0.1875, abs=1e-6)
     assert points[1.0]["feasible"] is True and points[1.0]["metrics"]["g"] == pytest.approx(0.0, abs=1e-9)
     assert "optimal-f is past a bound on the simulator: the front's end at alpha 0" in summary
+
+
+def _disc_trade_study(f_bounds: str) -> str:
+    """min f (with ``f_bounds`` on h) against max g with f <= 0.05: bounds the two objectives
+    do not share, which every point of the front between them must meet together."""
+    return square_study("disc_trade", "disc_trade", f"""[surrogates]
+responses = ["f", "g", "h"]
+kinds = ["quadratic"]
+
+[objectives.f]
+constraints = [{f_bounds}]
+
+[objectives.g]
+sense = "max"
+constraints = [{{ response = "f", upper = 0.05 }}]
+
+[alpha_sweep]
+objectives = ["f", "g"]
+alphas = 3
+method = "epsilon"
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+""")
+
+
+def test_the_fronts_ends_meet_the_bounds_of_both_objectives(workdir):
+    from scipy.optimize import minimize as scipy_minimize
+
+    study = _disc_trade_study('{ response = "h", lower = 0 }')
+    assert main(["run", str(write_study(workdir, study)), "--quiet", "--no-report"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "disc_trade" / "results.json").read_text())
+    # optimal-g meets its own bound only: it lies where x < y, past f's bound h >= 0.
+    assert results["designs"]["optimal-g"]["metrics"]["h"] < -0.2
+    # The oracle: max x y subject to both bounds, by SciPy on the functions themselves.
+    oracle = scipy_minimize(lambda v: -v[0] * v[1], [0.45, 0.45], method="SLSQP", bounds=[(-1, 1)] * 2,
+                            constraints=[{"type": "ineq", "fun": lambda v: 0.05 - (v[0] - 0.3) ** 2 - (v[1] - 0.6) ** 2},
+                                         {"type": "ineq", "fun": lambda v: v[0] - v[1]}], tol=1e-12)
+    end = {p["alpha"]: p for p in results["alpha_sweep"]}[1.0]
+    assert end["metrics"]["g"] == pytest.approx(-oracle.fun, abs=1e-5)
+    assert end["metrics"]["h"] >= -1e-6 and end["feasible"] is True
+    assert all(p["feasible"] for p in results["alpha_sweep"])
+
+
+def test_a_sweep_whose_objectives_bounds_exclude_each_other_is_skipped_naming_them(workdir, capsys):
+    # h = 0.1 puts f at 0.08 at least, past g's bound f <= 0.05: no design meets both.
+    study = _disc_trade_study('{ response = "h", lower = 0.1, upper = 0.1 }')
+    assert main(["run", str(write_study(workdir, study)), "--no-report"]) == 0
+    results = json.loads((workdir / "doeflow-out" / "disc_trade" / "results.json").read_text())
+    assert results["alpha_sweep"] == []
+    assert results["alpha_sweep_summary"]["skipped"] == (
+        "skipped: no design meets the bounds of f and g together on the surrogates (h = 0.1; f <= 0.05), "
+        "so there is no front between the objectives")
+    # Each objective on its own still has its optimum, with its equality bound met.
+    assert results["designs"]["optimal-f"]["metrics"]["f"] == pytest.approx(0.08, abs=1e-6)
+    assert results["designs"]["optimal-f"]["metrics"]["h"] == pytest.approx(0.1, abs=1e-6)
+    assert "alpha sweep skipped: no design meets the bounds of f and g" in capsys.readouterr().out

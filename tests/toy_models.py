@@ -242,3 +242,13 @@ returns.PARAMETERS = {"kind": 0.0, "x": 0.5}
 def spread_arguments(x1, x2):
     """A model written as f(x1, x2) instead of f(params): the study must refuse it up front."""
     return {"branin": x1 + x2}
+
+
+def disc_trade(params):
+    """Distance to (0.3, 0.6), the product x y and the difference x - y: quadratics, so the
+    quadratic surrogates are exact and every optimum is the function's own."""
+    x, y = params["x"], params["y"]
+    return {"f": (x - 0.3) ** 2 + (y - 0.6) ** 2, "g": x * y, "h": x - y}
+
+
+disc_trade.PARAMETERS = {"x": 0.0, "y": 0.0}

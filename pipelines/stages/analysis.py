@@ -45,7 +45,7 @@ def pole_summary(poles) -> dict[str, Any]:
     if not stable:
         verdict = "unstable"
     elif least < LIGHTLY_DAMPED:
-        verdict = f"stable, lightly damped (damping ratio {least:.3f} < {LIGHTLY_DAMPED:g})"
+        verdict = "stable, lightly damped"  # the ratio itself is least_damping_ratio, the next column
     else:
         verdict = "stable"
     return {"poles": rows, "stable": stable, "least_damping_ratio": least, "verdict": verdict}

@@ -17,7 +17,7 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-from doeflow.optimizers import SurrogateResponse, alpha_sweep, hypervolume_2d
+from doeflow.optimizers import SurrogateResponse, alpha_sweep, hypervolume_2d, minimize
 from doeflow.optimizers.refine import error_scale
 from doeflow.pipelines.stages.base import Stage, StageContext, as_target, hidden_extrapolation
 from doeflow.results import SweepPoint
@@ -57,7 +57,7 @@ class SweepStage(Stage):
         constraints, seen = [], set()
         for obj in (a, b):
             for c in obj.constraints:
-                key = (c.response, c.lower, c.upper)
+                key = _bound_key(c)
                 if key not in seen:
                     seen.add(key)
                     constraints.append(c)
@@ -65,8 +65,19 @@ class SweepStage(Stage):
         use, refitted, seen = _sweep_models(ctx, inputs, optima[a.name], optima[b.name], use)
         problem = ctx.problem(merged, use, fit.ranges)
         f2 = as_target(SurrogateResponse(b.response, use[b.response], ctx.space), b.sense)
-        ends = (optima[a.name].result, optima[b.name].result)
-        endpoints = ends if all(r is not None and r.success for r in ends) else None
+        ends = [optima[a.name].result, optima[b.name].result]
+        # Every point of the front meets both objectives' bounds; an optimum found under its own
+        # objective's bounds alone is no end of it: that end is solved again on the merged problem.
+        own = [{_bound_key(c) for c in o.constraints} == {_bound_key(c) for c in constraints} for o in (a, b)]
+        for i, target in enumerate((problem, problem.with_objective(f2, problem.name))):
+            if not own[i]:
+                ends[i] = minimize(target, study.optimizer.method, doe_points=inputs["simulate"].doe.X,
+                                   n_starts=study.alpha_sweep.n_starts, seed=study.study.seed)
+        if any(r is not None and r.status == 2 for r in ends):
+            reason = (f"skipped: no design meets the bounds of {a.name} and {b.name} together on the surrogates ("
+                      f"{'; '.join(_bound_text(c) for c in constraints)}), so there is no front between the objectives")
+            return SweepOutput((), {"objectives": [a.response, b.response], "skipped": reason}, (f"alpha sweep {reason}",))
+        endpoints = tuple(ends) if all(r is not None and r.success for r in ends) else None
         sweep = alpha_sweep(problem, f2, study.alpha_sweep.alphas, n_starts=study.alpha_sweep.n_starts,
                             seed=study.study.seed, doe_points=inputs["simulate"].doe.X, method=study.optimizer.method,
                             endpoints=endpoints, scalarisation=study.alpha_sweep.method)
@@ -84,7 +95,8 @@ class SweepStage(Stage):
         tolerance = study.optimizer.refine.tolerance if study.optimizer.refine.enabled else 1e-3
         # The sweep's own predictions, before a confirmed optimum replaces an endpoint.
         off = _prediction_note(points, (a.response, b.response), fit.scales, tolerance)
-        points, notes = _not_dominated_by_optima(ctx, points, (a, b), optima, fit.scales, tolerance)
+        points, notes = _not_dominated_by_optima(ctx, points, (a, b), {o.name: optima[o.name] for o, mine in zip((a, b), own)
+                                                                       if mine}, fit.scales, tolerance)
         points, broken = _checked(ctx, merged, points, fit, tolerance)
         notes += off + broken
         front = [p for p in sweep.points if p.success and not p.dominated and p.duplicate_of is None]
@@ -97,8 +109,8 @@ class SweepStage(Stage):
                          f"(leverage up to {max(e['leverage'] for e in checked):.3g} > their largest, "
                          f"{checked[0]['max_design_leverage']:.3g}): their predictions rest on the model's form, "
                          "which their simulations check")
-        for alpha, o in ((0.0, a), (1.0, b)):
-            if optima[o.name].infeasible and optima[o.name].confirmed:
+        for alpha, o, mine in ((0.0, a, own[0]), (1.0, b, own[1])):
+            if mine and optima[o.name].infeasible and optima[o.name].confirmed:
                 notes.append(f"optimal-{o.name} is past a bound on the simulator: the front's end at alpha {alpha:g} "
                              "is the surrogates' optimum, not a design that meets the bounds")
         # The sweep minimises a maximised objective's negative; users read each objective in
@@ -170,6 +182,22 @@ def _checked(ctx: StageContext, objective, points: list[SweepPoint], fit, tolera
                  f"{100 * worst['relative']:.2g} % of its scale): the simulated hypervolume leaves them out"]
 
 
+def _bound_key(constraint) -> tuple:
+    return (constraint.response, constraint.lower, constraint.upper)
+
+
+def _bound_text(constraint) -> str:
+    """``g <= 0.05``, ``h = 0.1``, ``0.02 <= s <= doe-range``: a bound as the study file gives it."""
+    def text(value):
+        return f"{value:g}" if isinstance(value, (int, float)) else str(value)
+
+    lower, upper = constraint.lower, constraint.upper
+    if lower is not None and lower == upper and not isinstance(lower, str):
+        return f"{constraint.response} = {text(lower)}"
+    return " ".join([f"{text(lower)} <=" if lower is not None else "", constraint.response,
+                     f"<= {text(upper)}" if upper is not None else ""]).strip()
+
+
 def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):
     """The sweep's surrogates: refitted on every point the optima saw, when refinement added any;
     ``(models, refitted, the points they were fitted on)``."""
@@ -202,7 +230,7 @@ def _not_dominated_by_optima(ctx: StageContext, points: list[SweepPoint], object
     notes, out = [], list(points)
     # Only an optimum that meets its bounds on the simulator may replace or dominate a point.
     confirmed = [(f"optimal-{o.name}", optima[o.name]) for o in objectives
-                 if optima[o.name].confirmed and not optima[o.name].infeasible]
+                 if o.name in optima and optima[o.name].confirmed and not optima[o.name].infeasible]
     for i, point in enumerate(out):
         mine = value(point.metrics)
         if mine is None:
