@@ -66,9 +66,11 @@ class SweepStage(Stage):
         problem = ctx.problem(merged, use, fit.ranges)
         f2 = as_target(SurrogateResponse(b.response, use[b.response], ctx.space), b.sense)
         ends = [optima[a.name].result, optima[b.name].result]
-        # Every point of the front meets both objectives' bounds; an optimum found under its own
-        # objective's bounds alone is no end of it: that end is solved again on the merged problem.
-        own = [{_bound_key(c) for c in o.constraints} == {_bound_key(c) for c in constraints} for o in (a, b)]
+        # Every point of the front meets both objectives' bounds.  An optimum found under its own
+        # objective's bounds alone stays an end where it meets the other's too (a subset of
+        # its feasible set that holds it has it as optimum); else that end is solved again.
+        own = [{_bound_key(c) for c in o.constraints} == {_bound_key(c) for c in constraints}
+               or _meets(problem, r) for o, r in zip((a, b), ends)]
         for i, target in enumerate((problem, problem.with_objective(f2, problem.name))):
             if not own[i]:
                 ends[i] = minimize(target, study.optimizer.method, doe_points=inputs["simulate"].doe.X,
@@ -180,6 +182,16 @@ def _checked(ctx: StageContext, objective, points: list[SweepPoint], fit, tolera
                  f"{100 * tolerance:g} % tolerance (alpha {', '.join(f'{a:g}' for a, _ in broken)}; worst: "
                  f"{worst['constraint']} at alpha {alpha:g}, simulated {worst['value']:.6g}, "
                  f"{100 * worst['relative']:.2g} % of its scale): the simulated hypervolume leaves them out"]
+
+
+def _meets(problem, result) -> bool:
+    """Whether an optimum meets every bound of ``problem`` on its surrogates, as SLSQP judges it."""
+    from doeflow.optimizers.sqp import FEAS_TOL
+
+    if result is None or not result.success:
+        return False
+    v = problem.violations(np.asarray(result.x_coded, dtype=float)[None, :])
+    return not v.size or bool(np.max(v / problem.constraint_scales()) <= FEAS_TOL)
 
 
 def _bound_key(constraint) -> tuple:
