@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Any
 
@@ -73,6 +74,10 @@ def _cli_simulator(args: argparse.Namespace):
                 raise ConfigError(f"{flag}: does not apply to a python: model")
         if road_sets:
             raise ConfigError("--road-set: does not apply to a python: model")
+        # As run finds a module beside its study file, simulate finds one in the current folder
+        # (appended: it never shadows an installed package).
+        if os.getcwd() not in sys.path:
+            sys.path.append(os.getcwd())
         return make_simulator(args.model, field="MODEL"), {}, []
     names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt"}
     return make_simulator(args.model, field="MODEL", names=names, **_flag_settings(args, road_sets)), {}, []
@@ -105,6 +110,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "model": simulator.model,
         "layout": getattr(simulator, "layout", None),
         "params": result.params,
+        # As a design's "unused" in results.json: values the layout's model does not read.
+        "unused": [n for n in result.params if n not in getattr(simulator, "used_parameters", result.params)],
         "road": road,
         "metrics": result.metrics,
         "poles": [p.to_dict() for p in result.poles] if result.poles is not None else [],
@@ -133,8 +140,10 @@ def _format_simulation(payload: dict[str, Any]) -> str:
     # One name column for every table, as wide as the longest name (the half-car's are long).
     width = max([28, *(len(name) for name in (*payload["params"], *payload["metrics"]))])
     lines.append("parameters")
+    unused = set(payload.get("unused", ()))
     for name, value in payload["params"].items():
-        lines.append(f"  {name:<{width}} {value:>14.6g}")
+        lines.append(f"  {name:<{width}} {value:>14.6g}" + (f"  (the {payload['layout']} layout does not read it)"
+                                                            if name in unused else ""))
     lines.append("")
     lines.append("metrics")
     for name, value in payload["metrics"].items():

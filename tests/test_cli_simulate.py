@@ -28,6 +28,8 @@ def test_json_contract(capsys):
     assert {"model", "layout", "params", "road", "metrics", "poles", "stable"} <= set(payload)
     assert payload["model"] == "quarter-car" and payload["layout"] == "series"
     assert payload["params"]["b"] == 15.0 and payload["params"]["k1"] == 48000.0
+    # series(parallel(damper(c), spring(k1)), parallel(inerter(b), spring(k2))) has no k.
+    assert payload["unused"] == ["k"]
     assert payload["road"] == {"kind": "half-sine", "height": 0.05, "duration": 0.09, "start": 1.0}
     assert len(payload["poles"]) == 6
     assert set(payload["poles"][0]) == {"real", "imag", "frequency_hz", "damping_ratio"}
@@ -49,6 +51,9 @@ def test_readable_output_lists_metrics_and_poles(capsys):
     out = capsys.readouterr().out
     assert "rms_zs" in out and "damping" not in out.split("pole")[0]
     assert "lightly damped" in out and "stable: yes" in out
+    lines = {line.split()[0]: line for line in out.split("metrics")[0].splitlines()[1:] if line.strip()}
+    assert lines["k"].endswith("(the series layout does not read it)")
+    assert not lines["k1"].endswith("does not read it)")
 
 
 def test_the_half_cars_long_metric_names_keep_one_value_column(capsys):
@@ -94,3 +99,15 @@ def test_input_errors_exit_2_with_one_line(args, fragment):
     assert "Traceback" not in result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and fragment in lines[0], result.stderr
+
+
+def test_a_python_model_in_the_current_folder_simulates_without_pythonpath(tmp_path):
+    # As run finds a module beside its study file; a new process, so nothing stays imported.
+    (tmp_path / "here_only_model.py").write_text(
+        "def square(params):\n    return {'f': params['x'] ** 2, 'g': params['x'] + 1.0}\n")
+    # -P: as the doeflow console script, python does not put the current folder on the path itself.
+    done = subprocess.run([sys.executable, "-P", "-m", "doeflow.pipelines.cli", "simulate", "python:here_only_model:square",
+                           "--set", "x=3", "--json"], capture_output=True, text=True, cwd=tmp_path,
+                          env=dict(os.environ, PYTHONPATH=os.environ.get("PYTHONPATH", "")))
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["metrics"] == {"f": 9.0, "g": 4.0}
