@@ -112,7 +112,8 @@ def fixed_levels(problem: Problem, u: np.ndarray) -> Problem:
         return FixedLevels(response.name, response, free, np.array(u, dtype=float))
 
     sub = Problem(sub_space, held(problem.objective),
-                  tuple(replace(c, response=held(c.response)) for c in problem.constraints), problem.name)
+                  tuple(replace(c, response=held(c.response)) for c in problem.constraints), problem.name,
+                  problem.objective_scale)
     sub._scales = problem.constraint_scales()
     return sub
 

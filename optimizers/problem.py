@@ -300,12 +300,19 @@ class Constraint:
 
 @dataclass
 class Problem:
-    """Minimise ``objective`` over ``space`` subject to ``constraints``."""
+    """Minimise ``objective`` over ``space`` subject to ``constraints``.
+
+    ``objective_scale`` is a size of the objective that cannot vanish (its range over the
+    runs): the floor of the optimisers' normalisation, which is otherwise the largest
+    ``|f|`` at the starts and vanishes where every start sits at a zero of ``f`` (an
+    optimum of value 0: SLSQP on ``f / 1e-31`` fails).
+    """
 
     space: DesignSpace
     objective: Response
     constraints: Sequence[Constraint] = field(default_factory=tuple)
     name: str = ""
+    objective_scale: float | None = None
     _scales: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -363,9 +370,10 @@ class Problem:
             self._scales = np.asarray(scales)
         return self._scales
 
-    def with_objective(self, objective: Response, name: str = "") -> Problem:
-        """The same space and constraints (and their scales) with another objective."""
-        problem = Problem(self.space, objective, tuple(self.constraints), name or self.name)
+    def with_objective(self, objective: Response, name: str = "", objective_scale: float | None = None) -> Problem:
+        """The same space and constraints (and their scales) with another objective (of size
+        ``objective_scale``)."""
+        problem = Problem(self.space, objective, tuple(self.constraints), name or self.name, objective_scale)
         problem._scales = self._scales
         return problem
 

@@ -210,7 +210,7 @@ def minimize(
     starts = _starts(problem, x0, doe_points, n_starts, seed, n_doe_starts)
     f_start = problem.objective.values(np.vstack(starts))
     f_scale = float(np.max(np.abs(f_start))) if np.all(np.isfinite(f_start)) else 1.0
-    f_scale = f_scale if f_scale > 0 else 1.0
+    f_scale = max(f_scale, problem.objective_scale or 0.0) or 1.0
     scales = problem.constraint_scales()
 
     def judged(run: LocalRun) -> LocalRun:

@@ -258,7 +258,7 @@ def _epsilon_point(problem, f2, alpha, opt1, opt2, f2_at_opt1, span2, method, pr
         return opt2
     bound = f2_at_opt1 - alpha * span2
     sub = Problem(problem.space, problem.objective, tuple(problem.constraints) + (Constraint(f2, upper=bound),),
-                  f"epsilon={alpha:.3g}")
+                  f"epsilon={alpha:.3g}", problem.objective_scale)
     # Warm start from the previous bound's design, and from the f2 optimum (always feasible).
     starts = previous_x if previous_x is not None else opt2.x
     result = minimize(sub, method, x0=starts, doe_points=doe_points, n_starts=n_starts, seed=seed)
@@ -279,7 +279,7 @@ def _epsilon_midpoint(problem, f1, f2, a, b, utopia, spans, method, seed) -> tup
 
     bound = 0.5 * (a.f2 + b.f2)
     sub = Problem(problem.space, f1, tuple(problem.constraints) + (Constraint(f2, upper=bound),),
-                  f"epsilon[{a.alpha:g},{b.alpha:g}]")
+                  f"epsilon[{a.alpha:g},{b.alpha:g}]", problem.objective_scale)
     start = a.x if a.f2 > b.f2 else b.x
     result = minimize(sub, method, x0=start, n_starts=3, seed=seed)
     if not result.success:

@@ -97,6 +97,21 @@ def test_hock_schittkowski(method, case):
                                      "kkt_residual", "spread"}
 
 
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_a_start_at_an_optimum_of_value_zero_on_a_bound_converges(method):
+    # min (x - 0.3)^2 + y^2 on [0, 1]^2, started at its optimum (0.3, 0): every value at the
+    # starts is ~1e-32, so only the objective's own size keeps its normalisation finite.
+    space = DesignSpace.from_bounds({"x": (0, 1), "y": (0, 1)})
+    X = natural(space)
+    f = FunctionResponse("f", lambda U: (lambda x: (x[:, 0] - 0.3) ** 2 + x[:, 1] ** 2)(X(U)))
+    problem = Problem(space, f, (), "zero", objective_scale=1.0)
+    result = minimize(problem, method, x0={"x": 0.3 + 1e-16, "y": 0.0}, n_starts=0)
+    assert result.success, result.message
+    # Within 1e-6 of the range 1 (an interior-point method stops just inside the bound y = 0).
+    assert result.x["x"] == pytest.approx(0.3, abs=1e-3) and 0.0 <= result.x["y"] <= 1e-3
+    assert result.fun <= 1e-6
+
+
 def test_hs071_multipliers():
     problem, *_ = hs071()
     result = minimize(problem, "slsqp", n_starts=4, seed=1)

@@ -9,6 +9,7 @@ keys of the stages it depends on) is unchanged.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Mapping
@@ -23,7 +24,7 @@ from doeflow.pipelines.config import DOE_RANGE, Study
 from doeflow.pipelines.simulation import SimulationService, SimulatorVariant
 from doeflow.pipelines.tracking import RunInfo
 
-__all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target", "hidden_extrapolation"]
+__all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target", "hidden_extrapolation", "objective_scale"]
 
 
 def variant_of(simulator: Any, settings: Mapping[str, Any], finite: tuple[str, ...] | None = None) -> SimulatorVariant:
@@ -54,6 +55,14 @@ def hidden_extrapolation(ctx: "StageContext", X: pd.DataFrame, points: pd.DataFr
     leverage, largest = prediction_leverage(ctx.space.to_coded(X[names]), ctx.space.to_coded(points[names]), model)
     return [{"leverage": float(h), "max_design_leverage": largest, "outside": bool(h > largest * (1 + 1e-6)),
              "model": model.description(ctx.space.names)} for h in leverage]
+
+
+def objective_scale(objective, ranges: Mapping[str, tuple[float, float]]) -> float | None:
+    """The objective's range over the runs: its size, where its values at the optimisers'
+    starts may all be zero (see :class:`~doeflow.optimizers.problem.Problem`)."""
+    low, high = ranges.get(objective.response, (math.nan, math.nan))
+    span = high - low
+    return float(span) if math.isfinite(span) and span > 0 else None
 
 
 def as_target(response, sense: str):
@@ -165,7 +174,7 @@ class StageContext:
             Constraint(SurrogateResponse(c.response, models[c.response], space), *self.bounds_of(c, ranges))
             for c in objective.constraints
         ]
-        return Problem(space, target, tuple(constraints), objective.name)
+        return Problem(space, target, tuple(constraints), objective.name, objective_scale(objective, ranges))
 
 
 class Stage:

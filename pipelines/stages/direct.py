@@ -10,7 +10,7 @@ import numpy as np
 
 from doeflow.errors import SimulationError, StudyError
 from doeflow.optimizers import BatchEvaluator, Constraint, Problem, direct_optimize
-from doeflow.pipelines.stages.base import Stage, StageContext, as_target, improvement
+from doeflow.pipelines.stages.base import Stage, StageContext, as_target, improvement, objective_scale
 from doeflow.results import DesignResult
 
 __all__ = ["DirectOutput", "DirectStage"]
@@ -29,7 +29,7 @@ def _direct(ctx: StageContext, objective, X, Y, ranges, optimum, notes: list[str
     constraints = tuple(
         Constraint(evaluator.response(c.response), *ctx.bounds_of(c, ranges)) for c in objective.constraints
     )
-    problem = Problem(ctx.space, target, constraints, f"direct-{objective.name}")
+    problem = Problem(ctx.space, target, constraints, f"direct-{objective.name}", objective_scale(objective, ranges))
     starts = [optimum.result.x] if optimum.result is not None else []
     # The best feasible DOE points as further starts.
     feasible = np.ones(len(X), dtype=bool)
