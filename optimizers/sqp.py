@@ -29,6 +29,9 @@ METHODS = Registry("optimizer method")
 #: A constraint counts as satisfied when ``g <= FEAS_TOL * scale``.
 FEAS_TOL = 1e-6
 ACTIVE_TOL = 1e-5
+#: A feasible point that ended a run at the iteration limit counts as converged when its
+#: relative KKT residual (:func:`kkt`) is at most this.
+KKT_TOL = 1e-6
 BOUND_TOL = 1e-7
 
 
@@ -274,6 +277,14 @@ def minimize(
         multipliers, active, residual = kkt(fixed_levels(problem, best.u), best.u[free], f_scale)
     else:
         multipliers, active, residual = {}, (), float("nan")
+    if feasible and status == 1 and residual <= KKT_TOL:
+        # SLSQP's own test also asks every equality (and active bound) to hold to its ftol,
+        # 1e-12, which a GP's rounding may never allow: every start then ends at the
+        # iteration limit on the same point.  A feasible point whose first-order conditions
+        # hold, checked here independently, is the optimum they converged to.
+        success, status = True, 0
+        message = (f"{STATUS[0]} (first-order conditions hold to {residual:.1e}; {method} itself stopped at its "
+                   "iteration limit)")
     spread = _spread(runs, len(starts))
     return OptResult(
         x={k: float(v) for k, v in problem.space.to_natural(best.u[None, :]).iloc[0].items()},

@@ -208,6 +208,7 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
     from matplotlib.ticker import MaxNLocator
 
     fig, axes = plt.subplots(1, len(grids), figsize=(5.0 * len(grids), 4.2), squeeze=False)
+    hatched = False  # the caption explains the hatching only where there is some
     for ax, (objective, g) in zip(axes[0], grids.items()):
         xs, ys, z = np.asarray(g["x_values"]), np.asarray(g["y_values"]), np.asarray(g["z"])
         filled = ax.contourf(xs, ys, z, levels=14, cmap="cividis")
@@ -220,6 +221,7 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
                 ax.contour(xs, ys, cz, levels=[bound], colors=[PALETTE[(2 + k) % len(PALETTE)]], linewidths=1.6)
                 bad = cz < bound if side == "lower" else cz > bound
                 ax.contourf(xs, ys, bad.astype(float), levels=[0.5, 1.5], colors="none", hatches=["///"])
+                hatched = True
                 ax.plot([], [], color=PALETTE[(2 + k) % len(PALETTE)],
                         label=f"{c['response']} {'>=' if side == 'lower' else '<='} {bound:.4g}")
         # Not clipped: DOE runs and optima often lie on the box's bounds, the plot's edges.
@@ -242,7 +244,8 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
         corner = ("lower " if across[1] > 0.5 else "upper ") + ("left" if across[0] > 0.5 else "right")
         ax.legend(fontsize=6, loc=corner, framealpha=0.85)
     return _render(fig, "contours", "Response surfaces of the objectives over their two most influential factors, "
-                   "other factors at the optimum (hatched: a constraint is violated on the surrogate)")
+                   "other factors at the optimum" + (" (hatched: a constraint is violated on the surrogate)"
+                                                     if hatched else ""))
 
 
 def parity(surrogates: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | None = None) -> Figure | None:

@@ -488,3 +488,41 @@ def test_each_route_is_charged_every_simulation_it_built_on():
     # Without a surrogate optimum the direct route starts from DOE points only.
     del results["designs"]["optimal-rms_zs"]
     assert route_costs(results)["rms_zs"]["direct"] == (27 + 20 + 189, 0.00479)
+
+
+def test_the_loop_meets_an_equality_bound_within_the_confirmation_tolerance(workdir):
+    from tests.conftest import square_study
+
+    # min (x - 0.3)^2 + (y - 0.6)^2 with x - y = 0.1: the optimum (0.5, 0.4), of value 0.08.
+    text = square_study("equality", "disc_trade", """[surrogates]
+responses = ["f", "h"]
+kinds = ["gp"]
+
+[objectives.f]
+constraints = [{ response = "h", lower = 0.1, upper = 0.1 }]
+
+[optimizer.adaptive]
+enabled = true
+budget = 12
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+""")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    folder = workdir / "doeflow-out" / "equality"
+    results = json.loads((folder / "results.json").read_text())
+    best = results["designs"]["adaptive-f"]
+    assert best["metrics"], best["optimizer"]["message"]
+    # h over the 3-level factorial spans [-2, 2]: 1 % of its span on each side of 0.1 (1.9
+    # above it for the lower side, 2.1 below it for the upper), as a confirmation judges it.
+    low, high = 0.1 - 0.019 - 1e-12, 0.1 + 0.021 + 1e-12
+    assert low <= best["metrics"]["h"] <= high
+    # No point of the band does better than its end nearest the unconstrained optimum.
+    assert best["metrics"]["f"] >= (0.4 - 0.019) ** 2 / 2 - 1e-12
+    assert best["metrics"]["f"] <= 0.08 + 0.01
+    table = pd.read_csv(folder / "adaptive.csv")
+    assert table["feasible"].to_numpy().sum() >= 1
+    assert (table["feasible"] == table["h"].between(low, high)).all()

@@ -112,6 +112,34 @@ def test_a_start_at_an_optimum_of_value_zero_on_a_bound_converges(method):
     assert result.fun <= 1e-6
 
 
+def test_an_equality_on_a_gp_that_slsqps_own_test_cannot_pass_is_judged_by_its_kkt_conditions():
+    # On this 8-run LHS, every SLSQP start ends at its iteration limit on one point: the GP's
+    # equality holds to ~1e-12 only, short of SLSQP's ftol.  The point is still the optimum.
+    from scipy.optimize import NonlinearConstraint
+    from scipy.optimize import minimize as scipy_minimize
+
+    from doeflow.surrogates import GaussianProcessSurrogate
+
+    space = DesignSpace.from_bounds({"x": (0, 1), "y": (0, 1)})
+    X = make_design(space, "lhs", n=8, seed=1).points
+    gp_f = GaussianProcessSurrogate(kernel="matern", random_state=1).fit(X, (X["x"] - 0.3) ** 2 + (X["y"] - 0.6) ** 2)
+    gp_h = GaussianProcessSurrogate(kernel="matern", random_state=1).fit(X, X["x"] - X["y"])
+    problem = Problem(space, SurrogateResponse("f", gp_f, space),
+                      (Constraint(SurrogateResponse("h", gp_h, space), 0.1, 0.1),), "equality")
+    result = minimize(problem, "slsqp", n_starts=3, seed=0, doe_points=X)
+    assert result.success and "iteration limit" in result.message, result.message
+    assert result.kkt_residual <= 1e-6
+
+    def on(gp, v):
+        return float(gp.predict(pd.DataFrame([v], columns=["x", "y"]))[0])
+
+    # The oracle: SciPy's interior-point method on the same two GPs, from the point found.
+    oracle = scipy_minimize(lambda v: on(gp_f, v), list(result.x.values()), method="trust-constr",
+                            bounds=[(0, 1), (0, 1)], constraints=[NonlinearConstraint(lambda v: on(gp_h, v), 0.1, 0.1)])
+    assert abs(oracle.constr_violation) < 1e-8
+    assert result.fun == pytest.approx(oracle.fun, abs=1e-7)
+
+
 def test_hs071_multipliers():
     problem, *_ = hs071()
     result = minimize(problem, "slsqp", n_starts=4, seed=1)

@@ -473,3 +473,17 @@ def test_a_design_whose_trace_fails_is_left_out_of_the_time_histories_not_the_st
     assert set(pd.read_csv(folder / "frequency.csv")["design"]) == {"soft", "optimal-rms_zs"}
     assert any(w.startswith("time histories: design stiff could not be simulated again for its traces "
                             "(SimulationError: the solver gave up)") for w in results["warnings"])
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_the_contour_caption_explains_hatching_only_where_a_constraint_is_drawn(bounded):
+    from doeflow.reports import figures
+
+    xs = ys = np.linspace(0.0, 1.0, 11)
+    z = np.add.outer(ys, xs)
+    bound = [{"response": "g", "z": z.tolist(), "lower": None, "upper": 1.0}] if bounded else []
+    grid = {"response": "f", "sense": "min", "surrogate": "quadratic", "x": "x", "y": "y", "x_values": xs.tolist(),
+            "y_values": ys.tolist(), "z": z.tolist(), "constraints": bound, "doe": {"x": [0.0, 1.0], "y": [0.0, 1.0]},
+            "holdout": None, "optimum": {"x": 0.0, "y": 0.0}}
+    figure = figures.contours({"f": grid})
+    assert ("hatched" in figure.title) is bounded

@@ -17,6 +17,7 @@ from typing import Any, Mapping
 import pandas as pd
 
 from doeflow.optimizers import adaptive_infill
+from doeflow.optimizers.refine import bound_scale
 from doeflow.optimizers.sqp import FEAS_TOL
 from doeflow.pipelines.stages.base import Stage, StageContext
 from doeflow.results import DesignResult
@@ -58,6 +59,20 @@ def infill_table(objective: str, result) -> pd.DataFrame:
     return table
 
 
+def _loop_bounds(response: str, lower: float | None, upper: float | None, extent, band: float):
+    """``(response, lower, upper)`` as the loop takes it: an equality bound (``lower ==
+    upper``) widened to ``band`` of its scale on each side.
+
+    No simulation meets an equality exactly, and a GP gives it no probability (the loop would
+    find no feasible point, and choose blind): within that band is how the study's optima
+    are judged on their confirmation (``constraint_check``, on the same scale).
+    """
+    if lower is None or lower != upper:
+        return response, lower, upper
+    return (response, lower - band * bound_scale(lower, "lower", extent),
+            upper + band * bound_scale(upper, "upper", extent))
+
+
 class AdaptiveStage(Stage):
     name = "adaptive"
     timer = "optimise"
@@ -80,6 +95,7 @@ class AdaptiveStage(Stage):
         # feasible when it meets every bound to the optimisers' round-off (FEAS_TOL of the
         # constraint's scale), not within the confirmation tolerance of the surrogate optima.
         tolerance = FEAS_TOL
+        band = ctx.study.optimizer.refine.tolerance
         study_gp = ctx.study.surrogates.options("gp")
         # The study's nu is set only for its own Matern kernel; it carries over to the loop's.
         gp_options = replace(study_gp, kernel=options.kernel, nu=study_gp.nu if options.kernel == "matern" else None)
@@ -90,7 +106,8 @@ class AdaptiveStage(Stage):
         tables: list[pd.DataFrame] = []
         for objective in ctx.study.objectives:
             needed = [objective.response] + [c.response for c in objective.constraints]
-            constraints = [(c.response, *ctx.bounds_of(c, fit.ranges)) for c in objective.constraints]
+            constraints = [_loop_bounds(c.response, *ctx.bounds_of(c, fit.ranges), fit.extents.get(c.response),
+                                        band) for c in objective.constraints]
 
             fitted: dict[str, Any] = {}
 
