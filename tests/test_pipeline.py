@@ -154,6 +154,16 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
     assert params["factor.k.low"] == "18000.0" and params["factor.kt.high"] == "90000.0"
     assert params["doe.kind"] == "L27" and params["doe.columns"] == "[1, 2, 5, 9]"
     assert params["study.seed"] == "1" and params["simulator.road.kind"] == "half-sine"
+    # What the study chose, to compare runs by: senses, bounds as numbers, the routes' settings.
+    (stroke,) = results["objectives"]["rms_zs"]["constraints"]
+    assert params["objective.rms_zs.sense"] == "min"
+    assert params["objective.rms_zs.constraint.0"] == (
+        f"{stroke['lower']:.10g} <= rms_suspension_deflection <= {stroke['upper']:.10g}")
+    assert float(params["objective.rms_zs.constraint.0"].split()[0]) == pytest.approx(
+        design["rms_suspension_deflection"].min(), rel=1e-9)  # "doe-range": the L27 runs' least value
+    assert params["alpha_sweep.method"] == "weighted" and params["alpha_sweep.alphas"].count(",") == 10
+    assert params["optimizer.direct.enabled"] == "True" and params["optimizer.adaptive.enabled"] == "False"
+    assert params["surrogates.gp.kernel"] == "matern"
     assert "doeflow.version" in run.data.tags and "version.mlflow" in run.data.tags
     metrics = run.data.metrics
     assert metrics["surrogate.rms_zs.quadratic.r2"] == pytest.approx(results["surrogates"]["rms_zs"]["quadratic"]["r2"])

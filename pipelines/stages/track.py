@@ -6,13 +6,14 @@ and the files written beside it.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 import pandas as pd
 
 from doeflow.pipelines.stages.base import Stage, StageContext, improvement
-from doeflow.pipelines.tracking import flatten, sync_children
+from doeflow.pipelines.tracking import flatten, metric_key, sync_children
 from doeflow.results import StudyResults, adaptive_steps
 
 __all__ = ["TrackOutput", "TrackStage", "PublishOutput", "PublishStage", "run_params", "run_metrics"]
@@ -63,6 +64,45 @@ def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
         "optimizer.method": study.optimizer.method, "optimizer.n_starts": study.optimizer.n_starts,
         "optimizer.refine.tolerance": study.optimizer.refine.tolerance,
     })
+    params.update(_choices(study, results))
+    return {metric_key(k): v for k, v in params.items()}
+
+
+def _bound_text(constraint: Mapping[str, Any]) -> str:
+    """``h = 0.1``, ``p <= 40``, ``0.0037 <= s <= 0.007``: a constraint with its bounds as numbers."""
+    response, lower, upper = constraint["response"], constraint.get("lower"), constraint.get("upper")
+    if lower is not None and lower == upper:
+        return f"{response} = {lower:.10g}"
+    return " ".join(part for part in (f"{lower:.10g} <=" if lower is not None else "", response,
+                                      f"<= {upper:.10g}" if upper is not None else "") if part)
+
+
+def _choices(study, results: StudyResults) -> dict[str, Any]:
+    """What a study chose beyond its design and model, to compare runs by in MLflow: each
+    objective's sense and bounds (as numbers), and the settings of the routes it ran."""
+    params: dict[str, Any] = {}
+    for name, objective in results.objectives.items():
+        params[f"objective.{name}.sense"] = objective["sense"]
+        if objective["response"] != name:
+            params[f"objective.{name}.response"] = objective["response"]
+        for i, constraint in enumerate(objective["constraints"]):
+            params[f"objective.{name}.constraint.{i}"] = _bound_text(constraint)
+    if "gp" in study.surrogates.kinds:
+        gp = study.surrogates.options("gp")
+        params.update({"surrogates.gp.kernel": gp.kernel, "surrogates.gp.trend": gp.trend, "surrogates.gp.noise": gp.noise})
+        if gp.nu is not None:
+            params["surrogates.gp.nu"] = gp.nu
+    optimizer = study.optimizer
+    params.update({"optimizer.certify": optimizer.certify, "optimizer.refine.enabled": optimizer.refine.enabled,
+                   "optimizer.direct.enabled": optimizer.direct.enabled,
+                   "optimizer.adaptive.enabled": optimizer.adaptive.enabled})
+    if optimizer.adaptive.enabled:
+        params.update({f"optimizer.adaptive.{k}": v for k, v in dataclasses.asdict(optimizer.adaptive).items()
+                       if k != "enabled"})
+    if study.alpha_sweep is not None:
+        sweep = study.alpha_sweep
+        params.update({"alpha_sweep.objectives": ",".join(sweep.objectives), "alpha_sweep.method": sweep.method,
+                       "alpha_sweep.alphas": ",".join(f"{a:g}" for a in sweep.alphas)})
     return params
 
 
