@@ -13,7 +13,7 @@ from doeflow.doe.generators import GENERATORS
 from doeflow.doe.models import PolynomialModel
 from doeflow.doe.space import DesignSpace
 
-__all__ = ["Design", "make_design"]
+__all__ = ["Design", "make_design", "on_levels"]
 
 
 @dataclass(frozen=True)
@@ -74,8 +74,24 @@ def make_design(
         Prefix for error messages (``doe``, ``holdout``, ``--``).
     """
     cls = GENERATORS.lookup(kind, f"{field}.kind" if field != "--" else "KIND")
-    generator = cls(space.dim, n=n, seed=seed, field=field, **options)
-    coded = generator.points()
-    # Factors with discrete levels take those values: snap, then recode.
-    coded = space.to_coded(space.to_natural(coded))
+    generator = cls(space.dim, n=n, seed=seed, field=field, **{**cls.space_defaults(space), **options})
+    coded = on_levels(space, generator.points())
     return Design(space, coded, kind, generator.describe())
+
+
+def on_levels(space: DesignSpace, coded: np.ndarray) -> np.ndarray:
+    """A generator's coded points with each discrete factor on its levels.
+
+    A factor of ``m`` levels takes level ``i`` on the ``i``-th of ``m`` equal shares of the
+    coded range, as an ``m``-level grid is laid out: an LHS then gives every level its
+    share of the runs, and a full factorial every level, however unevenly the levels are
+    spaced.  (Snapping to the nearest natural value gave the end levels of evenly spaced
+    levels half a share, and skipped levels between close ones.)
+    """
+    coded = np.array(coded, dtype=float)
+    for j, factor in enumerate(space.factors):
+        if factor.levels:
+            m = len(factor.levels)
+            index = np.clip(np.floor((coded[:, j] + 1.0) / 2.0 * m + 1e-9), 0, m - 1).astype(int)
+            coded[:, j] = factor.to_coded(np.asarray(factor.levels)[index])
+    return coded

@@ -98,6 +98,11 @@ class Generator:
         self.seed = seed
         self.settings = dict(options)
 
+    @classmethod
+    def space_defaults(cls, space) -> dict[str, Any]:
+        """Option defaults that depend on the factors (a full factorial's level counts)."""
+        return {}
+
     def path(self, key: str) -> str:
         """How to name an option in messages: ``doe.criterion`` in a study, ``--criterion`` on the CLI."""
         if self.field == "--":
@@ -274,6 +279,12 @@ class FullFactorial(Generator):
     """
 
     options = ("levels",)
+
+    @classmethod
+    def space_defaults(cls, space) -> dict[str, Any]:
+        if not any(f.levels for f in space.factors):
+            return {}
+        return {"levels": [len(f.levels) if f.levels else 3 for f in space.factors]}
 
     def _levels(self) -> list[int]:
         levels = self.settings.get("levels", 3)

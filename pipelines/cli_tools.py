@@ -180,7 +180,7 @@ def doe_parser(sub) -> None:
     p.add_argument("--study", metavar="STUDY.toml", help="the design a study file runs: its [doe] (the factors, "
                    "kind and options come from the file)")
     p.add_argument("--holdout", action="store_true", help="with --study: its [holdout] design instead")
-    p.add_argument("--factor", action="append", default=[], metavar="NAME=LOW:HIGH", help="a design variable (repeat)")
+    p.add_argument("--factor", action="append", default=[], metavar="NAME=LOW:HIGH", help="a design variable (repeat); NAME=LEVEL,LEVEL,... for a discrete one")
     p.add_argument("--n", type=int, help="number of points (sampling kinds: lhs)")
     p.add_argument("--seed", type=int, help="random seed (lhs)")
     p.add_argument("--criterion", help="lhs criterion: maximin, centermaximin, correlation, lhsmu, center, random")
@@ -203,8 +203,19 @@ def _parse_factor(text: str):
 
     name, sep, bounds = text.partition("=")
     low, sep2, high = bounds.partition(":")
+    if sep and name.strip() and not sep2 and "," in bounds:
+        # A discrete factor, as levels = [...] in a study file: it takes only these values.
+        name = name.strip()
+        try:
+            levels = tuple(float(v) for v in bounds.split(","))
+        except ValueError:
+            raise ConfigError(f"--factor {name}: LEVEL,LEVEL,... must be numbers, got {bounds!r}") from None
+        try:
+            return Factor(name, levels=levels)
+        except FieldError as exc:
+            raise ConfigError(f"--factor {name}: {exc.detail}") from None
     if not sep or not sep2 or not name.strip():
-        raise ConfigError(f"--factor: expected NAME=LOW:HIGH, got {text!r}")
+        raise ConfigError(f"--factor: expected NAME=LOW:HIGH (or NAME=LEVEL,LEVEL,... for a discrete factor), got {text!r}")
     name = name.strip()
     try:
         lo, hi = float(low), float(high)

@@ -135,7 +135,8 @@ class GeneratorConfig:
     criterion: str | None = setting(None, choices=LHS_CRITERIA, check=False, doc="LHS criterion")
     iterations: int | None = setting(None, minimum=1, check=False, doc="LHS optimisation iterations")
     levels: int | tuple[int, ...] | None = setting(None, minimum=2, check=False,
-                                                   doc="full-factorial levels: one count, or one per factor")
+                                                   doc="full-factorial levels: one count, or one per factor "
+                                                       "(default 3, a discrete factor its number of levels)")
     variant: str | None = setting(None, choices=CCD_VARIANTS, check=False, doc="CCD variant")
     center: int | None = setting(None, minimum=0, check=False,
                                  doc="centre runs (CCD, Box-Behnken: default 1; other kinds: added, default 0)")

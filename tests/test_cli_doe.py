@@ -44,6 +44,14 @@ def test_lhs_coded_on_stdout(capsys):
     pd.testing.assert_frame_equal(table, again)
 
 
+def test_a_discrete_factor_on_the_command_line_takes_only_its_levels(capsys):
+    # As levels = [2, 4, 8] in a study file: an LHS of 9 runs puts three on each level.
+    assert main(["doe", "lhs", "--factor", "n=2,4,8", "--factor", "w=0:1", "--n", "9", "--seed", "2"]) == 0
+    table = pd.read_csv(io.StringIO(capsys.readouterr().out.split("#", 1)[0]))
+    assert table["n"].value_counts().to_dict() == {2.0: 3, 4.0: 3, 8.0: 3}
+    assert table["w"].between(0, 1).all() and table["w"].nunique() == 9
+
+
 def test_a_study_files_design_is_the_one_its_run_uses(capsys):
     # The flagship's DOE: L27 columns 1, 2, 5, 9 at the three levels of Table 6-1.
     assert main(["doe", "--study", FLAGSHIP]) == 0
@@ -89,6 +97,8 @@ def test_full_factorial_and_ccd(capsys):
         (["doe", "lhs", "--factor", "k=5:1", "--n", "4"], "--factor k: must be < high"),
         (["doe", "lhs", "--factor", "k=a:b", "--n", "4"], "--factor k: LOW and HIGH must be numbers"),
         (["doe", "lhs", "--factor", "k", "--n", "4"], "--factor: expected NAME=LOW:HIGH"),
+        (["doe", "lhs", "--factor", "n=2,x,8", "--n", "4"], "--factor n: LEVEL,LEVEL,... must be numbers"),
+        (["doe", "lhs", "--factor", "n=2,2", "--n", "4"], "--factor n: "),
         (["doe", "lhs", "--factor", "k=0:1", "--factor", "k=0:2", "--n", "4"], "duplicate factor name 'k'"),
         (["doe", "lhs", "--factor", "k=0:1", "--n", "4", "--criterion", "best"], "--criterion: unknown value 'best'"),
         (["doe", "latin", "--factor", "k=0:1"], "KIND: unknown value 'latin'"),

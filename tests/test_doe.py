@@ -309,6 +309,26 @@ def test_coded_natural_round_trip(lows, widths, u):
     np.testing.assert_allclose(space.to_natural(space.to_coded(X)).to_numpy(), X.to_numpy(), rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.parametrize("levels", [(2, 4, 6, 8, 10, 12), (1, 2, 3, 10)], ids=["even", "uneven"])
+def test_an_lhs_gives_every_level_of_a_discrete_factor_its_share_of_the_runs(levels):
+    # Snapping to the nearest value gave the end levels of even ones half a share (6 of 60).
+    space = DesignSpace((Factor("n", levels=levels), Factor("x", 0, 1)))
+    design = make_design(space, "lhs", n=12 * len(levels), seed=4)
+    counts = design.points["n"].value_counts()
+    assert sorted(counts.index) == list(map(float, levels)) and set(counts) == {12}
+    assert design.points["x"].nunique() == design.n_runs  # the continuous factor keeps its strata
+
+
+def test_a_full_factorial_runs_every_level_of_a_discrete_factor():
+    # 1, 2, 3, 10: the equally spaced 3-level grid snapped to 1, 3 and 10 and never ran 2.
+    space = DesignSpace((Factor("n", levels=(1, 2, 3, 10)), Factor("x", 0, 1)))
+    design = make_design(space, "full-factorial")
+    assert design.n_runs == 4 * 3 and design.settings["levels"] == [4, 3]
+    assert design.points["n"].value_counts().to_dict() == {1.0: 3, 2.0: 3, 3.0: 3, 10.0: 3}
+    # Three levels of it where asked: the lowest, a middle one and the highest.
+    assert sorted(make_design(space, "full-factorial", levels=3).points["n"].unique()) == [1.0, 3.0, 10.0]
+
+
 def test_discrete_levels_snap():
     space = DesignSpace((Factor("n", 1, 5, levels=(1, 2, 3, 5)), Factor("x", 0, 1)))
     X = space.to_natural(np.array([[0.3, 0.0], [-0.95, 1.0]]))

@@ -1023,6 +1023,8 @@ def test_the_fronts_ends_meet_the_bounds_of_both_objectives(workdir):
     assert end["metrics"]["g"] == pytest.approx(-oracle.fun, abs=1e-5)
     assert end["metrics"]["h"] >= -1e-6 and end["feasible"] is True
     assert all(p["feasible"] for p in results["alpha_sweep"])
+    assert ("alpha 1: optimal-g is past f's bounds (h >= 0) on the surrogates, so the front ends at g's optimum "
+            "under both objectives' bounds") in results["alpha_sweep_summary"]["notes"]
 
 
 def test_a_sweep_whose_objectives_bounds_exclude_each_other_is_skipped_naming_them(workdir, capsys):

@@ -19,6 +19,7 @@ import pandas as pd
 
 from doeflow.optimizers import SurrogateResponse, alpha_sweep, hypervolume_2d, minimize
 from doeflow.optimizers.refine import error_scale
+from doeflow.pipelines.config import DOE_RANGE
 from doeflow.pipelines.stages.base import Stage, StageContext, as_target, hidden_extrapolation
 from doeflow.results import SweepPoint
 
@@ -71,10 +72,16 @@ class SweepStage(Stage):
         # its feasible set that holds it has it as optimum); else that end is solved again.
         own = [{_bound_key(c) for c in o.constraints} == {_bound_key(c) for c in constraints}
                or _meets(problem, r) for o, r in zip((a, b), ends)]
+        resolved = []
         for i, target in enumerate((problem, problem.with_objective(f2, problem.name))):
             if not own[i]:
                 ends[i] = minimize(target, study.optimizer.method, doe_points=inputs["simulate"].doe.X,
                                    n_starts=study.alpha_sweep.n_starts, seed=study.study.seed)
+                mine, other = (a, b) if i == 0 else (b, a)
+                extra = [c for c in other.constraints if _bound_key(c) not in {_bound_key(k) for k in mine.constraints}]
+                resolved.append(f"alpha {i:g}: optimal-{mine.name} is past {other.name}'s bounds "
+                                f"({'; '.join(_bound_text(c) for c in extra)}) on the surrogates, so the front ends at "
+                                f"{mine.name}'s optimum under both objectives' bounds")
         if any(r is not None and r.status == 2 for r in ends):
             reason = (f"skipped: no design meets the bounds of {a.name} and {b.name} together on the surrogates ("
                       f"{'; '.join(_bound_text(c) for c in constraints)}), so there is no front between the objectives")
@@ -100,7 +107,7 @@ class SweepStage(Stage):
         points, notes = _not_dominated_by_optima(ctx, points, (a, b), {o.name: optima[o.name] for o, mine in zip((a, b), own)
                                                                        if mine}, fit.scales, tolerance)
         points, broken = _checked(ctx, merged, points, fit, tolerance)
-        notes += off + broken
+        notes = resolved + notes + off + broken
         front = [p for p in sweep.points if p.success and not p.dominated and p.duplicate_of is None]
         kinds = [fit.kind_of(r) for r in dict.fromkeys([a.response, b.response] + [c.response for c in constraints])]
         checked = hidden_extrapolation(ctx, seen, pd.DataFrame([p.x for p in front]), kinds) if front else []
@@ -199,15 +206,19 @@ def _bound_key(constraint) -> tuple:
 
 
 def _bound_text(constraint) -> str:
-    """``g <= 0.05``, ``h = 0.1``, ``0.02 <= s <= doe-range``: a bound as the study file gives it."""
+    """``h = 0.1``, ``p <= 40``, ``h >= 0``, ``0.02 <= s <= 0.05``, ``s within its DOE range``:
+    a bound as the study file gives it."""
     def text(value):
         return f"{value:g}" if isinstance(value, (int, float)) else str(value)
 
-    lower, upper = constraint.lower, constraint.upper
-    if lower is not None and lower == upper and not isinstance(lower, str):
-        return f"{constraint.response} = {text(lower)}"
-    return " ".join([f"{text(lower)} <=" if lower is not None else "", constraint.response,
-                     f"<= {text(upper)}" if upper is not None else ""]).strip()
+    response, lower, upper = constraint.response, constraint.lower, constraint.upper
+    if lower == DOE_RANGE and upper == DOE_RANGE:
+        return f"{response} within its DOE range"
+    if lower is not None and lower == upper:
+        return f"{response} = {text(lower)}"
+    if lower is not None and upper is not None:
+        return f"{text(lower)} <= {response} <= {text(upper)}"
+    return f"{response} >= {text(lower)}" if lower is not None else f"{response} <= {text(upper)}"
 
 
 def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):
