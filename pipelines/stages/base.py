@@ -24,7 +24,8 @@ from doeflow.pipelines.config import DOE_RANGE, Study
 from doeflow.pipelines.simulation import SimulationService, SimulatorVariant
 from doeflow.pipelines.tracking import RunInfo
 
-__all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target", "hidden_extrapolation", "objective_scale"]
+__all__ = ["Stage", "StageContext", "variant_of", "improvement", "as_target", "hidden_extrapolation", "objective_scale",
+           "bound_text"]
 
 
 def variant_of(simulator: Any, settings: Mapping[str, Any], finite: tuple[str, ...] | None = None) -> SimulatorVariant:
@@ -63,6 +64,15 @@ def objective_scale(objective, ranges: Mapping[str, tuple[float, float]]) -> flo
     low, high = ranges.get(objective.response, (math.nan, math.nan))
     span = high - low
     return float(span) if math.isfinite(span) and span > 0 else None
+
+
+def bound_text(response: str, lower: float | None, upper: float | None) -> str:
+    """``h = 0.1``, ``p <= 40``, ``h >= 0``, ``0.0037 <= s <= 0.007``: a bound in numbers."""
+    if lower is not None and lower == upper:
+        return f"{response} = {lower:.10g}"
+    if lower is not None and upper is not None:
+        return f"{lower:.10g} <= {response} <= {upper:.10g}"
+    return f"{response} >= {lower:.10g}" if lower is not None else f"{response} <= {upper:.10g}"
 
 
 def as_target(response, sense: str):

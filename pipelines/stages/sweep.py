@@ -19,8 +19,7 @@ import pandas as pd
 
 from doeflow.optimizers import SurrogateResponse, alpha_sweep, hypervolume_2d, minimize
 from doeflow.optimizers.refine import error_scale
-from doeflow.pipelines.config import DOE_RANGE
-from doeflow.pipelines.stages.base import Stage, StageContext, as_target, hidden_extrapolation
+from doeflow.pipelines.stages.base import Stage, StageContext, as_target, bound_text, hidden_extrapolation
 from doeflow.results import SweepPoint
 
 __all__ = ["SweepOutput", "SweepStage"]
@@ -72,6 +71,9 @@ class SweepStage(Stage):
         # its feasible set that holds it has it as optimum); else that end is solved again.
         own = [{_bound_key(c) for c in o.constraints} == {_bound_key(c) for c in constraints}
                or _meets(problem, r) for o, r in zip((a, b), ends)]
+        def text(c):
+            return bound_text(c.response, *ctx.bounds_of(c, fit.ranges))
+
         resolved = []
         for i, target in enumerate((problem, problem.with_objective(f2, problem.name))):
             if not own[i]:
@@ -80,11 +82,11 @@ class SweepStage(Stage):
                 mine, other = (a, b) if i == 0 else (b, a)
                 extra = [c for c in other.constraints if _bound_key(c) not in {_bound_key(k) for k in mine.constraints}]
                 resolved.append(f"alpha {i:g}: optimal-{mine.name} is past {other.name}'s bounds "
-                                f"({'; '.join(_bound_text(c) for c in extra)}) on the surrogates, so the front ends at "
+                                f"({'; '.join(text(c) for c in extra)}) on the surrogates, so the front ends at "
                                 f"{mine.name}'s optimum under both objectives' bounds")
         if any(r is not None and r.status == 2 for r in ends):
             reason = (f"skipped: no design meets the bounds of {a.name} and {b.name} together on the surrogates ("
-                      f"{'; '.join(_bound_text(c) for c in constraints)}), so there is no front between the objectives")
+                      f"{'; '.join(text(c) for c in constraints)}), so there is no front between the objectives")
             return SweepOutput((), {"objectives": [a.response, b.response], "skipped": reason}, (f"alpha sweep {reason}",))
         endpoints = tuple(ends) if all(r is not None and r.success for r in ends) else None
         sweep = alpha_sweep(problem, f2, study.alpha_sweep.alphas, n_starts=study.alpha_sweep.n_starts,
@@ -203,22 +205,6 @@ def _meets(problem, result) -> bool:
 
 def _bound_key(constraint) -> tuple:
     return (constraint.response, constraint.lower, constraint.upper)
-
-
-def _bound_text(constraint) -> str:
-    """``h = 0.1``, ``p <= 40``, ``h >= 0``, ``0.02 <= s <= 0.05``, ``s within its DOE range``:
-    a bound as the study file gives it."""
-    def text(value):
-        return f"{value:g}" if isinstance(value, (int, float)) else str(value)
-
-    response, lower, upper = constraint.response, constraint.lower, constraint.upper
-    if lower == DOE_RANGE and upper == DOE_RANGE:
-        return f"{response} within its DOE range"
-    if lower is not None and lower == upper:
-        return f"{response} = {text(lower)}"
-    if lower is not None and upper is not None:
-        return f"{text(lower)} <= {response} <= {text(upper)}"
-    return f"{response} >= {text(lower)}" if lower is not None else f"{response} <= {text(upper)}"
 
 
 def _sweep_models(ctx: StageContext, inputs, opt_a, opt_b, use):

@@ -12,7 +12,7 @@ from typing import Any, Mapping
 
 import pandas as pd
 
-from doeflow.pipelines.stages.base import Stage, StageContext, improvement
+from doeflow.pipelines.stages.base import Stage, StageContext, bound_text, improvement
 from doeflow.pipelines.tracking import flatten, metric_key, sync_children
 from doeflow.results import StudyResults, adaptive_steps
 
@@ -68,15 +68,6 @@ def run_params(ctx: StageContext, results: StudyResults) -> dict[str, Any]:
     return {metric_key(k): v for k, v in params.items()}
 
 
-def _bound_text(constraint: Mapping[str, Any]) -> str:
-    """``h = 0.1``, ``p <= 40``, ``0.0037 <= s <= 0.007``: a constraint with its bounds as numbers."""
-    response, lower, upper = constraint["response"], constraint.get("lower"), constraint.get("upper")
-    if lower is not None and lower == upper:
-        return f"{response} = {lower:.10g}"
-    return " ".join(part for part in (f"{lower:.10g} <=" if lower is not None else "", response,
-                                      f"<= {upper:.10g}" if upper is not None else "") if part)
-
-
 def _choices(study, results: StudyResults) -> dict[str, Any]:
     """What a study chose beyond its design and model, to compare runs by in MLflow: each
     objective's sense and bounds (as numbers), and the settings of the routes it ran."""
@@ -86,7 +77,8 @@ def _choices(study, results: StudyResults) -> dict[str, Any]:
         if objective["response"] != name:
             params[f"objective.{name}.response"] = objective["response"]
         for i, constraint in enumerate(objective["constraints"]):
-            params[f"objective.{name}.constraint.{i}"] = _bound_text(constraint)
+            params[f"objective.{name}.constraint.{i}"] = bound_text(constraint["response"], constraint.get("lower"),
+                                                                    constraint.get("upper"))
     if "gp" in study.surrogates.kinds:
         gp = study.surrogates.options("gp")
         params.update({"surrogates.gp.kernel": gp.kernel, "surrogates.gp.trend": gp.trend, "surrogates.gp.noise": gp.noise})
