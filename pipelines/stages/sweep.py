@@ -19,7 +19,8 @@ import pandas as pd
 
 from doeflow.optimizers import SurrogateResponse, alpha_sweep, hypervolume_2d, minimize
 from doeflow.optimizers.refine import error_scale
-from doeflow.pipelines.stages.base import Stage, StageContext, as_target, bound_text, hidden_extrapolation
+from doeflow.pipelines.stages.base import (Stage, StageContext, as_target, bound_text, hidden_extrapolation,
+                                           objective_scale)
 from doeflow.results import SweepPoint
 
 __all__ = ["SweepOutput", "SweepStage"]
@@ -75,7 +76,7 @@ class SweepStage(Stage):
             return bound_text(c.response, *ctx.bounds_of(c, fit.ranges))
 
         resolved = []
-        for i, target in enumerate((problem, problem.with_objective(f2, problem.name))):
+        for i, target in enumerate((problem, problem.with_objective(f2, problem.name, objective_scale(b, fit.ranges)))):
             if not own[i]:
                 ends[i] = minimize(target, study.optimizer.method, doe_points=inputs["simulate"].doe.X,
                                    n_starts=study.alpha_sweep.n_starts, seed=study.study.seed)
