@@ -40,7 +40,7 @@ import pandas as pd
 
 from doeflow.errors import ConfigError, SimulationError
 from doeflow.simulators.base import ParameterSpec, SimResult, validate_parameter_table
-from doeflow.validation import as_float
+from doeflow.validation import as_float, join_path
 
 __all__ = ["QuarterCarMechanism", "train_inertance", "MECHANISM_DEFAULTS"]
 
@@ -190,7 +190,7 @@ class QuarterCarMechanism:
     def validate_params(self, params: Mapping[str, Any], path: str = "params") -> dict[str, np.ndarray]:
         full = validate_parameter_table(params, self._parameters, path)
         if np.any(full["efficiency"] > 1.0):
-            raise ConfigError(f"{path}.efficiency: must lie in (0, 1], got {float(np.max(full['efficiency'])):g}")
+            raise ConfigError(f"{join_path(path, 'efficiency')}: must lie in (0, 1], got {float(np.max(full['efficiency'])):g}")
         # The spring beside the mechanism holds the body up, as in the linear car.
         self.linear.validate_params({n: full[n] for n in self.linear.used_parameters if n in full}, path)
         return full

@@ -21,6 +21,7 @@ import pandas as pd
 from doeflow.errors import ConfigError, SimulationError
 from doeflow.simulators.base import (RESERVED_NAMES, ParameterSpec, SimResult, reserved_reason,
                                     validate_parameter_table)
+from doeflow.validation import join_path
 
 __all__ = ["PythonSimulator", "load_function"]
 
@@ -216,9 +217,9 @@ class PythonSimulator:
             try:
                 arr = np.atleast_1d(np.asarray(value, dtype=float))
             except (TypeError, ValueError):
-                raise ConfigError(f"{path}.{name}: expected a number, got {value!r}") from None
+                raise ConfigError(f"{join_path(path, name)}: expected a number, got {value!r}") from None
             if not np.all(np.isfinite(arr)):
-                raise ConfigError(f"{path}.{name}: must be finite")
+                raise ConfigError(f"{join_path(path, name)}: must be finite")
             out[name] = arr
         return out
 

@@ -83,6 +83,7 @@ def test_user_network_on_the_command_line(capsys):
         (["simulate", "quarter-car", "--set", "k=-1"], "--set k: must be >= 0"),
         (["simulate", "quarter-car", "--set", "k"], "--set: expected NAME=VALUE"),
         (["simulate", "quarter-car", "--set", "zeta=1"], "--set zeta: unknown parameter"),
+        (["simulate", "quarter-car-mechanism", "--set", "efficiency=1.5"], "--set efficiency: must lie in (0, 1]"),
         (["simulate", "quarter-car", "--layout", "paralel"], "--layout: unknown value 'paralel'"),
         (["simulate", "quarter-car", "--road", "pothole"], "--road: unknown value 'pothole'"),
         (["simulate", "quarter-car", "--road-set", "height=inf"], "--road-set height: must be finite"),
