@@ -458,4 +458,8 @@ def make_executor(name: str, workers: int | None = None, address: str | None = N
         raise ConfigError("--dask-address: applies only with --executor dask")
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {workers}")
+    if workers is not None and name == "serial":
+        # Silently serial, a study asked for N workers would run N times slower than asked.
+        raise ConfigError("--workers: applies only with --executor process or dask (serial, the default, "
+                          "simulates one point at a time)")
     return cls(workers, address)

@@ -212,7 +212,8 @@ def test_executors_give_identical_results(workdir):
     outcomes = {}
     for executor in ("serial", "process", "dask"):
         out = workdir / executor
-        assert main(["run", str(study), "--out", str(out), "--executor", executor, "--workers", "2",
+        workers = [] if executor == "serial" else ["--workers", "2"]
+        assert main(["run", str(study), "--out", str(out), "--executor", executor, *workers,
                      "--quiet", "--no-report"]) == 0
         outcomes[executor] = (read_results(out), pd.read_csv(out / "design.csv"))
     reference, ref_design = outcomes["serial"]
@@ -862,6 +863,7 @@ def test_a_metric_named_like_a_table_column_fails_the_study_saying_so(workdir, c
         (["--executor", "spark"], "--executor: unknown value 'spark'"),
         (["--workers", "0"], "--workers: must be >= 1"),
         (["--dask-address", "tcp://127.0.0.1:8786"], "--dask-address: applies only with --executor dask"),
+        (["--workers", "2"], "--workers: applies only with --executor process or dask"),
     ],
 )
 def test_bad_flags_exit_2(workdir, capsys, args, fragment):
