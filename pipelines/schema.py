@@ -373,7 +373,8 @@ class ReportConfig:
     family: str | None = setting(
         None, doc='a factor whose range the frequency-response family spans (default: "b" when it is a factor)')
     family_levels: int = setting(5, minimum=2, maximum=12, doc="curves in the frequency-response family")
-    contours: bool = setting(True, doc="response-surface contours of each objective's surrogate")
+    contours: bool = setting(True, doc="response-surface contours of each objective's surrogate (a curve along "
+                                       "the factor in a one-factor study)")
 
 
 @dataclass(frozen=True)

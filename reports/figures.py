@@ -210,6 +210,9 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
     fig, axes = plt.subplots(1, len(grids), figsize=(5.0 * len(grids), 4.2), squeeze=False)
     hatched = False  # the caption explains the hatching only where there is some
     for ax, (objective, g) in zip(axes[0], grids.items()):
+        if g.get("y") is None:  # one factor: a curve
+            hatched |= _curve(ax, objective, g, units)
+            continue
         xs, ys, z = np.asarray(g["x_values"]), np.asarray(g["y_values"]), np.asarray(g["z"])
         filled = ax.contourf(xs, ys, z, levels=14, cmap="cividis")
         fig.colorbar(filled, ax=ax, label=with_unit(g["response"], units) + " (surrogate)")
@@ -243,9 +246,34 @@ def contours(grids: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | 
                   for value, values in ((g["optimum"]["x"], xs), (g["optimum"]["y"], ys))]
         corner = ("lower " if across[1] > 0.5 else "upper ") + ("left" if across[0] > 0.5 else "right")
         ax.legend(fontsize=6, loc=corner, framealpha=0.85)
-    return _render(fig, "contours", "Response surfaces of the objectives over their two most influential factors, "
-                   "other factors at the optimum" + (" (hatched: a constraint is violated on the surrogate)"
-                                                     if hatched else ""))
+    what = ("Surrogates of the objectives along the factor, beside the runs' simulated values"
+            if all(g.get("y") is None for g in grids.values()) else
+            "Response surfaces of the objectives over their two most influential factors, other factors at the optimum")
+    return _render(fig, "contours", what + (" (hatched: a constraint is violated on the surrogate)" if hatched else ""))
+
+
+def _curve(ax, objective: str, g: Mapping[str, Any], units) -> bool:
+    """One objective's surrogate along a study's only factor; whether a constraint was hatched."""
+    xs, z = np.asarray(g["x_values"]), np.asarray(g["z"])
+    ax.plot(xs, z, color=PALETTE[1], lw=1.6, label=f"{g['surrogate']} surrogate")
+    ax.scatter(g["doe"]["x"], g["doe"]["y"], s=16, c="white", edgecolors="black", lw=0.7, label="DOE runs", zorder=3)
+    if g.get("holdout"):
+        ax.scatter(g["holdout"]["x"], g["holdout"]["y"], s=16, marker="^", c="#56B4E9", edgecolors="black", lw=0.5,
+                   label="hold-out runs", zorder=3)
+    bad = np.zeros(len(xs), dtype=bool)
+    for c in g.get("constraints") or []:
+        cz = np.asarray(c["z"])
+        bad |= (cz < c["lower"]) if c.get("lower") is not None else False
+        bad |= (cz > c["upper"]) if c.get("upper") is not None else False
+    if bad.any():
+        ax.fill_between(xs, 0, 1, where=bad, transform=ax.get_xaxis_transform(), facecolor="none", hatch="///",
+                        edgecolor="0.55", linewidth=0.0, label="a constraint violated")
+    ax.plot(g["optimum"]["x"], g["optimum"]["y"], "*", ms=15, color="#D55E00", mec="black", label="optimum", zorder=4)
+    ax.set_xlabel(with_unit(g["x"], units))
+    ax.set_ylabel(with_unit(g["response"], units))
+    ax.set_title(f"{objective} ({g['sense']}, {g['surrogate']})", fontsize=9)
+    ax.legend(fontsize=6, framealpha=0.85)
+    return bool(bad.any())
 
 
 def parity(surrogates: Mapping[str, Mapping[str, Any]], units: Mapping[str, str] | None = None) -> Figure | None:

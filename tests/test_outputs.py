@@ -487,3 +487,51 @@ def test_the_contour_caption_explains_hatching_only_where_a_constraint_is_drawn(
             "holdout": None, "optimum": {"x": 0.0, "y": 0.0}}
     figure = figures.contours({"f": grid})
     assert ("hatched" in figure.title) is bounded
+
+
+def test_a_one_factor_study_draws_each_objectives_surrogate_along_its_factor(workdir):
+    from tests.conftest import write_study
+    from doeflow.pipelines.cli import main
+
+    text = """[study]
+name = "parabola"
+
+[simulator]
+model = "python:tests.toy_models:parabola"
+
+[factors]
+x = { low = 0, high = 1 }
+
+[doe]
+kind = "lhs"
+n = 6
+
+[surrogates]
+kinds = ["quadratic"]
+
+[objectives.f]
+constraints = [{ response = "g", lower = 0.4 }]
+
+[optimizer.direct]
+enabled = false
+"""
+    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 0
+    folder = workdir / "doeflow-out" / "parabola"
+    results = json.loads((folder / "results.json").read_text())
+    curve = results["contours"]["f"]
+    assert curve["y"] is None and curve["x"] == "x"
+    xs = np.asarray(curve["x_values"])
+    # The quadratic is exact: the curve is the function itself, and g's the identity.
+    np.testing.assert_allclose(curve["z"], (xs - 0.3) ** 2, atol=1e-9)
+    (bound,) = curve["constraints"]
+    np.testing.assert_allclose(bound["z"], xs, atol=1e-9)
+    assert bound["lower"] == 0.4 and bound["upper"] is None
+    design = pd.read_csv(folder / "design.csv")
+    assert sorted(curve["doe"]["x"]) == sorted(design["x"]) and sorted(curve["doe"]["y"]) == sorted(design["f"])
+    # The optimum on the bound g >= 0.4, where the surrogate gives (0.4 - 0.3)^2.
+    assert curve["optimum"]["x"] == pytest.approx(0.4, abs=1e-6)
+    assert curve["optimum"]["y"] == pytest.approx(0.01, abs=1e-6)
+    html = (folder / "report.html").read_text()
+    assert 'alt="contours"' in html
+    caption = html.split('alt="contours"', 1)[1].split("</figcaption>", 1)[0]
+    assert "Surrogates of the objectives along the factor" in caption and "(hatched: a constraint" in caption

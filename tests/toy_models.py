@@ -252,3 +252,12 @@ def disc_trade(params):
 
 
 disc_trade.PARAMETERS = {"x": 0.0, "y": 0.0}
+
+
+def parabola(params):
+    """(x - 0.3)^2 and x itself, over one factor: the quadratic surrogate is exact."""
+    x = params["x"]
+    return {"f": (x - 0.3) ** 2, "g": x}
+
+
+parabola.PARAMETERS = {"x": 0.0}

@@ -101,15 +101,37 @@ def _family(ctx: StageContext, designs) -> pd.DataFrame | None:
     return pd.concat(frames, ignore_index=True)
 
 
-def _contour(ctx: StageContext, objective, optimum, fit, doe_X: pd.DataFrame, holdout_X) -> dict[str, Any] | None:
-    if optimum.result is None or ctx.space.dim < 2:
+def _finite_pairs(x: pd.Series, y: pd.Series) -> dict[str, list[float]]:
+    """The runs with a simulated value (a failed run has none), as ``{"x": [...], "y": [...]}``."""
+    keep = np.isfinite(y.to_numpy(dtype=float))
+    return {"x": x[keep].astype(float).tolist(), "y": y[keep].astype(float).tolist()}
+
+
+def _contour(ctx: StageContext, objective, optimum, fit, doe, holdout) -> dict[str, Any] | None:
+    if optimum.result is None:
         return None
     models = optimum.models or fit.use(ctx.study.surrogates.use)
     names = list(ctx.space.names)
     x_opt = {n: float(optimum.result.x[n]) for n in names}
+    doe_X, holdout_X = doe.X, (holdout.X if holdout is not None else None)
 
     def predict(response: str, frame: pd.DataFrame) -> np.ndarray:
         return np.asarray(models[response].predict(frame[names]), dtype=float)
+
+    if ctx.space.dim == 1:
+        # One factor: the surrogate's curve beside the runs' simulated values ("y": None).
+        (name,) = names
+        factor = ctx.space.factors[0]
+        line = pd.DataFrame({name: np.linspace(factor.low, factor.high, 4 * GRID)})
+        return {
+            "response": objective.response, "sense": objective.sense, "surrogate": fit.kind_of(objective.response),
+            "x": name, "y": None, "x_values": line[name].tolist(), "z": predict(objective.response, line).tolist(),
+            "constraints": [{"response": c.response, **dict(zip(("lower", "upper"), ctx.bounds_of(c, fit.ranges))),
+                             "z": predict(c.response, line).tolist()} for c in objective.constraints],
+            "doe": _finite_pairs(doe_X[name], doe.Y[objective.response]),
+            "holdout": None if holdout is None else _finite_pairs(holdout_X[name], holdout.Y[objective.response]),
+            "optimum": {"x": x_opt[name], "y": float(predict(objective.response, pd.DataFrame([x_opt]))[0])},
+        }
 
     # The two factors the objective changes most along, through the optimum.
     spans = {}
@@ -157,12 +179,10 @@ class AnalysisStage(Stage):
             "frequency-response family": lambda: _family(ctx, designs),
         }
         if ctx.study.report.contours:
-            holdout_X = sim.holdout.X if sim.holdout is not None else None
-
             def all_contours():
                 for objective in ctx.study.objectives:
                     entry = _contour(ctx, objective, inputs["optimise"].optima[objective.name], inputs["fit"],
-                                     sim.doe.X, holdout_X)
+                                     sim.doe, sim.holdout)
                     if entry is not None:
                         contours[objective.name] = entry
                 return contours
