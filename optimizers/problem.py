@@ -331,6 +331,12 @@ class Problem:
         g = self.inequalities(U)
         return np.where(self.equality_mask()[None, :], np.abs(g), np.maximum(g, 0.0))
 
+    def relative_violation(self, U: np.ndarray) -> np.ndarray:
+        """Each point's largest violation relative to its row's scale (:meth:`constraint_scales`),
+        shape ``(n,)``; 0 without constraints.  A point is feasible where it is ``<= FEAS_TOL``."""
+        v = self.violations(U)
+        return np.max(v / self.constraint_scales(), axis=1) if v.shape[1] else np.zeros(len(v))
+
     def inequalities(self, U: np.ndarray) -> np.ndarray:
         """All constraint rows ``g(u)`` (``<= 0``, or ``== 0`` for equalities), shape ``(n, rows)``."""
         U = np.atleast_2d(U)

@@ -159,9 +159,7 @@ def _starts(problem: Problem, x0, doe_points, n_starts: int, seed: int | None, n
     if doe_points is not None and len(doe_points):
         U = np.clip(problem.space.to_coded(doe_points), -1, 1)
         f = problem.objective.values(U)
-        v = problem.violations(U)
-        violation = np.max(v / problem.constraint_scales(), axis=1) if v.shape[1] else np.zeros(len(U))
-        order = np.lexsort((f, violation > FEAS_TOL))  # feasible first, then by objective
+        order = np.lexsort((f, problem.relative_violation(U) > FEAS_TOL))  # feasible first, then by objective
         starts += [U[i] for i in order[:n_doe]]
     if n_starts > 0:
         lhs = make_design(problem.space, "lhs", n=max(n_starts, 2), seed=seed, criterion="maximin").coded
@@ -218,8 +216,7 @@ def minimize(
 
     def judged(run: LocalRun) -> LocalRun:
         run.fun = float(problem.objective.values(run.u[None, :])[0])
-        v = problem.violations(run.u[None, :])[0]
-        run.violation = float(np.max(v / scales)) if v.size else 0.0
+        run.violation = float(problem.relative_violation(run.u[None, :])[0])
         return run
 
     discrete = discrete_columns(problem.space)

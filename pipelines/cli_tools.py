@@ -180,7 +180,8 @@ def doe_parser(sub) -> None:
     p.add_argument("--study", metavar="STUDY.toml", help="the design a study file runs: its [doe] (the factors, "
                    "kind and options come from the file)")
     p.add_argument("--holdout", action="store_true", help="with --study: its [holdout] design instead")
-    p.add_argument("--factor", action="append", default=[], metavar="NAME=LOW:HIGH", help="a design variable (repeat); NAME=LEVEL,LEVEL,... for a discrete one")
+    p.add_argument("--factor", action="append", default=[], metavar="NAME=LOW:HIGH",
+                   help="a design variable (repeat); NAME=LEVEL,LEVEL,... for a discrete one")
     p.add_argument("--n", type=int, help="number of points (sampling kinds: lhs)")
     p.add_argument("--seed", type=int, help="random seed (lhs)")
     p.add_argument("--criterion", help="lhs criterion: maximin, centermaximin, correlation, lhsmu, center, random")
@@ -202,27 +203,23 @@ def _parse_factor(text: str):
     from doeflow.validation import FieldError
 
     name, sep, bounds = text.partition("=")
+    name = name.strip()
     low, sep2, high = bounds.partition(":")
-    if sep and name.strip() and not sep2 and "," in bounds:
+    if sep and name and not sep2 and "," in bounds:
         # A discrete factor, as levels = [...] in a study file: it takes only these values.
-        name = name.strip()
         try:
-            levels = tuple(float(v) for v in bounds.split(","))
+            settings = {"levels": tuple(float(v) for v in bounds.split(","))}
         except ValueError:
             raise ConfigError(f"--factor {name}: LEVEL,LEVEL,... must be numbers, got {bounds!r}") from None
-        try:
-            return Factor(name, levels=levels)
-        except FieldError as exc:
-            raise ConfigError(f"--factor {name}: {exc.detail}") from None
-    if not sep or not sep2 or not name.strip():
+    elif not sep or not sep2 or not name:
         raise ConfigError(f"--factor: expected NAME=LOW:HIGH (or NAME=LEVEL,LEVEL,... for a discrete factor), got {text!r}")
-    name = name.strip()
+    else:
+        try:
+            settings = {"low": float(low), "high": float(high)}
+        except ValueError:
+            raise ConfigError(f"--factor {name}: LOW and HIGH must be numbers, got {bounds!r}") from None
     try:
-        lo, hi = float(low), float(high)
-    except ValueError:
-        raise ConfigError(f"--factor {name}: LOW and HIGH must be numbers, got {bounds!r}") from None
-    try:
-        return Factor(name, lo, hi)
+        return Factor(name, **settings)
     except FieldError as exc:
         raise ConfigError(f"--factor {name}: {exc.detail}") from None
 

@@ -135,7 +135,6 @@ def _source_digest(module, function, field: str = "simulator.model") -> str:
     points' keys when any of them is edited.  A model of one file keeps the digest of that
     file alone."""
     import hashlib
-    import inspect
 
     path = getattr(module, "__file__", None)
     try:

@@ -200,8 +200,7 @@ def _meets(problem, result) -> bool:
 
     if result is None or not result.success:
         return False
-    v = problem.violations(np.asarray(result.x_coded, dtype=float)[None, :])
-    return not v.size or bool(np.max(v / problem.constraint_scales()) <= FEAS_TOL)
+    return bool(problem.relative_violation(np.asarray(result.x_coded, dtype=float)[None, :])[0] <= FEAS_TOL)
 
 
 def _bound_key(constraint) -> tuple:
