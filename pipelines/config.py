@@ -215,6 +215,11 @@ def _cross_check(study: Study, simulator) -> None:
     metrics = set(simulator.metric_names)
 
     def check_metric(name: str, path: str) -> None:
+        # A python: or FMU model names its metrics only when it runs; a factor is known now
+        # (and the point tables cannot hold a metric of a factor's name beside it).
+        if name in study.space.names:
+            raise ConfigError(f"{path}: {name!r} is a factor, not a response of the model; an objective, "
+                              f"constraint or surrogate is on a metric the model returns")
         if metrics and name not in metrics:
             raise ConfigError(f"{path}: unknown response {name!r}; valid: {', '.join(simulator.metric_names)}")
 

@@ -768,6 +768,9 @@ BAD_INPUTS = [
     # A function of the factors themselves would fail every point at run time.
     (BRANIN_STUDY.replace("toy_models:branin", "toy_models:spread_arguments"),
      "simulator.model: spread_arguments(x1, x2) cannot be called with one dict of parameter values"),
+    # A python: model's metrics are known only when it runs, its factors now.
+    (BRANIN_STUDY.replace('{ response = "distance", upper = 9.0 }', '{ response = "x2", upper = 9.0 }'),
+     "objectives.branin.constraints[0].response: 'x2' is a factor, not a response of the model"),
 ]
 
 
