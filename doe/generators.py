@@ -7,7 +7,7 @@ Like SciPy's ``QMCEngine``, a generator knows nothing about natural units; the
   (``L27(3^13)``) and, where unambiguous, by short name (``L27``, ``L9``, ``L18``, ...),
   with model-aware column assignment;
 * ``lhs``: Latin hypercube through pyDOE3 (criteria ``maximin``, ``centermaximin``,
-  ``correlation``, ``lhsmu``, ``center``, ``random``), seeded;
+  ``correlation``, ``center``, ``random``) and doeflow's own ``lhsmu``, seeded;
 * ``full-factorial``, ``ccd`` (face-centred; inscribed rotatable, every point within the
   bounds; circumscribed rotatable, axial points beyond them) and ``box-behnken`` through
   pyDOE3.
@@ -28,6 +28,7 @@ import numpy as np
 
 from doeflow.doe.arrays import OrthogonalArray, orthogonal_arrays
 from doeflow.doe.assign import ColumnAssignment, assign_columns, score_columns
+from doeflow.doe.lhsmu import lhsmu
 from doeflow.doe.models import PolynomialModel
 from doeflow.errors import ConfigError, DesignError
 from doeflow.registry import Registry
@@ -52,6 +53,17 @@ LHS_CRITERIA = ("maximin", "centermaximin", "correlation", "lhsmu", "center", "r
 CCD_VARIANTS = ("face", "inscribed", "circumscribed")
 #: Options every generator takes: added centre runs and replicates of the whole design.
 COMMON_OPTIONS = ("center", "replicates")
+
+#: Most runs a design may have (after centre runs and replicates).
+MAX_RUNS = 1_000_000
+
+#: LHS criteria that compare every pair of points, and the most points each may take:
+#: maximin's distances peak at ~0.9 GB at 10,000 points, lhsmu's (of 5 n candidates) at
+#: ~1 GB at 2,000 (7 s); both grow as n^2.
+PAIRWISE_LIMITS = {"maximin": 10_000, "centermaximin": 10_000, "lhsmu": 2_000}
+
+#: LHS criteria that choose among ``iterations`` random candidates.
+ITERATED_CRITERIA = ("maximin", "centermaximin", "correlation")
 
 
 class Generator:
@@ -88,6 +100,8 @@ class Generator:
             raise ConfigError(f"{self.path('n')}: {self.name} needs the number of points")
         if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2):
             raise ConfigError(f"{self.path('n')}: must be an integer >= 2, got {n!r}")
+        if n is not None and n > MAX_RUNS:
+            raise ConfigError(f"{self.path('n')}: at most {MAX_RUNS:,} points, got {n:,}")
         if seed is not None and not self.seeded:
             raise ConfigError(f"{self.path('seed')}: does not apply to {self.name} (it is deterministic)")
         for key in options:
@@ -136,7 +150,11 @@ class Generator:
             center = self._count("center", 0, 0)
             if center:
                 D = np.vstack([D, np.zeros((center, self.n_factors))])
-        return np.tile(D, (self._count("replicates", 1, 1), 1))
+        replicates = self._count("replicates", 1, 1)
+        if len(D) * replicates > MAX_RUNS:
+            raise ConfigError(f"{self.path('replicates')}: {len(D):,} runs x {replicates:,} is "
+                              f"{len(D) * replicates:,} runs, more than {MAX_RUNS:,}")
+        return np.tile(D, (replicates, 1))
 
     def describe(self) -> dict[str, Any]:
         """What was generated and how (for results and tracking)."""
@@ -229,8 +247,12 @@ class LatinHypercube(Generator):
     -------
     criterion : {"maximin", "centermaximin", "correlation", "lhsmu", "center", "random"}
         Default ``maximin``.  ``random`` and ``center`` cost nothing extra and suit very
-        large designs; the others iterate (``iterations``, default 5).
+        large designs; ``maximin``, ``centermaximin`` and ``correlation`` keep the best of
+        ``iterations`` random hypercubes; ``lhsmu`` keeps the most evenly spread of 5 n
+        uniform points (:mod:`doeflow.doe.lhsmu`).  The criteria that compare every pair of
+        points take at most :data:`PAIRWISE_LIMITS` points.
     iterations : int
+        Default 5 (the iterated criteria only).
     """
 
     sampling = True
@@ -251,13 +273,24 @@ class LatinHypercube(Generator):
                 f"(got {self.n_factors} factors, {self.n} points)"
             )
         iterations = self.settings.get("iterations")
-        if iterations is not None and (not isinstance(iterations, int) or iterations < 1):
+        if iterations is not None and (isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1):
             raise ConfigError(f"{self.path('iterations')}: must be an integer >= 1, got {iterations!r}")
+        if iterations is not None and criterion not in ITERATED_CRITERIA:
+            raise ConfigError(f"{self.path('iterations')}: does not apply to criterion {criterion!r}; "
+                              f"it applies to {', '.join(ITERATED_CRITERIA)}")
+        limit = PAIRWISE_LIMITS.get(criterion)
+        if limit is not None and self.n > limit:
+            raise ConfigError(
+                f"{self.path('criterion')}: {criterion} compares every pair of points, and its memory "
+                f"grows as n^2: at most {limit:,} points, got {self.n:,}; for more use "
+                f"criterion = \"correlation\" or \"random\"")
 
     def generate(self) -> np.ndarray:
         import pyDOE3
 
         criterion = self.settings["criterion"]
+        if criterion == "lhsmu":  # pyDOE3's misplaces its points and costs (5 n)^3 (doe/lhsmu.py)
+            return _unit_to_coded(lhsmu(self.n_factors, self.n, np.random.default_rng(self.seed)))
         H = pyDOE3.lhs(
             self.n_factors,
             samples=self.n,
@@ -296,8 +329,8 @@ class FullFactorial(Generator):
         if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 2 for v in levels):
             raise ConfigError(f"{self.path('levels')}: every count must be an integer >= 2")
         total = int(np.prod(levels))
-        if total > 1_000_000:
-            raise ConfigError(f"{self.path('levels')}: {total} runs is too many (at most 1,000,000)")
+        if total > MAX_RUNS:
+            raise ConfigError(f"{self.path('levels')}: {total:,} runs is too many (at most {MAX_RUNS:,})")
         return [int(v) for v in levels]
 
     def generate(self) -> np.ndarray:

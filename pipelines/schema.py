@@ -133,7 +133,7 @@ class GeneratorConfig:
     n: int | None = setting(None, minimum=2, doc="number of points (LHS)")
     seed: int | None = setting(None, minimum=0, doc="seed (default: study.seed; hold-out study.seed + 1)")
     criterion: str | None = setting(None, choices=LHS_CRITERIA, check=False, doc="LHS criterion")
-    iterations: int | None = setting(None, minimum=1, check=False, doc="LHS optimisation iterations")
+    iterations: int | None = setting(None, minimum=1, check=False, doc="LHS candidates the criterion chooses from (maximin, centermaximin, correlation; default 5)")
     levels: int | tuple[int, ...] | None = setting(None, minimum=2, check=False,
                                                    doc="full-factorial levels: one count, or one per factor "
                                                        "(default 3, a discrete factor its number of levels)")

@@ -6,6 +6,7 @@ import itertools
 
 import numpy as np
 import pandas as pd
+import pyDOE3
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -166,6 +167,58 @@ def test_lhsmu_criterion_is_a_latin_hypercube():
     U = (design.coded + 1) / 2
     for j in range(4):
         assert sorted(np.floor(U[:, j] * 20).astype(int)) == list(range(20))
+
+
+@pytest.mark.parametrize("n_factors, n_samples, seed", [(1, 7, 0), (2, 20, 1), (3, 31, 2), (5, 40, 3)])
+def test_lhsmu_removes_the_candidates_pyDOE3_removes(n_factors, n_samples, seed):
+    """pyDOE3 (the oracle) draws the same candidates and removes the same ones: its design's
+    strata, floor(H n), are the argsort of the points it kept, and each stratum's values are
+    the same draws (given to the factors in another order)."""
+    from doeflow.doe.lhsmu import lhsmu, lhsmu_candidates
+
+    theirs = pyDOE3.lhs(n_factors, samples=n_samples, criterion="lhsmu", seed=np.random.default_rng(seed))
+    kept = lhsmu_candidates(n_factors, n_samples, np.random.default_rng(seed))
+    np.testing.assert_array_equal(np.floor(theirs * n_samples).astype(int), np.argsort(kept, axis=0))
+    ours = lhsmu(n_factors, n_samples, np.random.default_rng(seed))
+    by_stratum = lambda H: np.sort(np.sort(H, axis=0), axis=1)  # noqa: E731  # row s: stratum s's draws
+    np.testing.assert_array_equal(by_stratum(ours), by_stratum(theirs))
+
+
+def test_lhsmu_keeps_each_kept_point_in_its_own_cell_and_spreads_them():
+    """Deutsch and Deutsch (2012): point i takes, in every coordinate, the stratum of its rank
+    among the kept candidates, so the design keeps their spread; pyDOE3 pairs the strata with
+    other points (argsort for rank) and spreads no better than a random Latin hypercube."""
+    from scipy.spatial.distance import pdist
+
+    from doeflow.doe.lhsmu import lhsmu, lhsmu_candidates
+
+    n_samples, n_factors = 30, 3
+    unit = DesignSpace(tuple(Factor(f"x{i}", 0.0, 1.0) for i in range(n_factors)))
+    ranks = lambda X: np.argsort(np.argsort(X, axis=0), axis=0)  # noqa: E731
+    least = {"lhsmu": [], "random": []}
+    for seed in range(12):
+        ours = lhsmu(n_factors, n_samples, np.random.default_rng(seed))
+        kept = lhsmu_candidates(n_factors, n_samples, np.random.default_rng(seed))
+        np.testing.assert_array_equal(np.floor(ours * n_samples).astype(int), ranks(kept))
+        plain = pyDOE3.lhs(n_factors, samples=n_samples, seed=np.random.default_rng(seed))
+        studied = make_design(unit, "lhs", n=n_samples, seed=seed, criterion="lhsmu")  # what a study runs
+        least["lhsmu"].append(pdist((studied.coded + 1) / 2).min())
+        least["random"].append(pdist(plain).min())
+    assert np.median(least["lhsmu"]) > 1.5 * np.median(least["random"])
+
+
+@pytest.mark.parametrize("options, fragment", [
+    ({"n": 2_000_001}, "doe.n: at most 1,000,000 points, got 2,000,001"),
+    ({"n": 600_000, "criterion": "random", "replicates": 2}, "doe.replicates: 600,000 runs x 2 is 1,200,000 runs"),
+    ({"n": 10_001}, "doe.criterion: maximin compares every pair of points"),
+    ({"n": 2_001, "criterion": "lhsmu"}, "at most 2,000 points, got 2,001; for more use criterion = \"correlation\""),
+    ({"n": 20, "criterion": "lhsmu", "iterations": 9}, "doe.iterations: does not apply to criterion 'lhsmu'"),
+    ({"n": 20, "criterion": "random", "iterations": 9}, "it applies to maximin, centermaximin, correlation"),
+])
+def test_an_lhs_beyond_what_it_can_hold_fails_naming_the_option(options, fragment):
+    with pytest.raises(ConfigError) as info:
+        make_design(SPACE, "lhs", seed=1, **options)
+    assert fragment in str(info.value)
 
 
 GENERATOR_OPTIONS = {"lhs": {"n": 12}, "full-factorial": {"levels": 3}, "ccd": {}, "box-behnken": {}}
