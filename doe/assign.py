@@ -1,8 +1,15 @@
 """Model-aware assignment of factors to orthogonal-array columns.
 
 Given the model to fit, every assignment of factors to columns is scored by the rank and
-D-efficiency of the model matrix; the best full-rank one wins, ties broken by the
-lexicographically smallest column tuple (in factor order, 1-based as in Taguchi's tables).
+D-efficiency of the model matrix; the best full-rank one wins.  Ties go to the assignment
+whose fit is least biased by the two-factor interactions the model leaves out (the sum of
+squares of their alias-matrix entries: by effect hierarchy the likeliest terms a model
+misses), then to the one whose left-out interactions are least correlated with each other,
+then to the lexicographically smallest column tuple (in factor order, 1-based as in
+Taguchi's tables).  So three factors on L8 get columns 1, 2 and 4, the full factorial, not
+1, 2 and 3, where column 3 is the interaction of 1 and 2; four get 1, 2, 4 and 7, a
+resolution IV fraction, whose main effects no two-factor interaction biases; five on L16
+get the resolution V half fraction.
 
 Only assignments that differ for the model are enumerated: factors with the same role in
 the model (all of them for the linear and quadratic forms; the interacting and the
@@ -150,6 +157,37 @@ def _score_many(oa: OrthogonalArray, candidates: list[tuple[int, ...]], model: P
     return rank_and_d_efficiency(np.moveaxis(X, 1, 0))
 
 
+def _two_factor_aliasing(oa: OrthogonalArray, candidates: list[tuple[int, ...]], model: PolynomialModel) -> np.ndarray:
+    """Per assignment, how much the two-factor interactions ``Z`` that ``model`` leaves out
+    confound: ``(bias, overlap)``, shape ``(n_candidates, 2)``.
+
+    ``bias`` is the sum of squares of their alias matrix ``(X'X)^+ X' Z`` (how they move
+    the model's coefficients); ``overlap`` that of the correlations between two of them
+    (how far the runs could tell them apart in a later fit), the criterion that prefers 5
+    factors in 16 runs at resolution V to resolution IV.  Zero where none is left out.
+    """
+    d = model.n_features
+    have = {tuple(row) for row in model.powers}
+    pairs = [powers for i, j in itertools.combinations(range(d), 2)
+             if tuple(powers := np.bincount([i, j], minlength=d)) not in have]
+    if not pairs or len(candidates) < 2:
+        return np.zeros((len(candidates), 2))
+    coded = oa.coded(tuple(range(1, oa.n_columns + 1)))
+    out = np.empty((len(candidates), 2))
+    for lo in range(0, len(candidates), 4096):
+        U = np.moveaxis(coded[:, np.asarray(candidates[lo:lo + 4096]) - 1], 1, 0)  # (C, N, d)
+        X, Z = monomials(U, model.powers), monomials(U, np.array(pairs))
+        Xt = np.swapaxes(X, 1, 2)
+        alias = np.linalg.solve(Xt @ X, Xt @ Z)  # every tied assignment has full rank
+        out[lo:lo + 4096, 0] = np.sum(alias**2, axis=(1, 2))
+        centred = Z - Z.mean(axis=1, keepdims=True)
+        norms = np.linalg.norm(centred, axis=1, keepdims=True)
+        unit = np.divide(centred, norms, out=np.zeros_like(centred), where=norms > 1e-12)
+        gram = np.swapaxes(unit, 1, 2) @ unit
+        out[lo:lo + 4096, 1] = (np.sum(gram**2, axis=(1, 2)) - np.sum(np.diagonal(gram, axis1=1, axis2=2)**2, axis=1)) / 2
+    return out
+
+
 def assign_columns(oa: OrthogonalArray, model: PolynomialModel) -> ColumnAssignment:
     """The best column assignment of ``model``'s factors on ``oa``.
 
@@ -184,8 +222,8 @@ def assign_columns(oa: OrthogonalArray, model: PolynomialModel) -> ColumnAssignm
             f"the best column assignment has rank {int(ranks.max())} < {model.n_terms} terms"
         )
     best_value = d_eff[full].max()
-    # Ties (equal D-efficiency to rounding) go to the lexicographically smallest tuple.
-    tied = [candidates[i] for i in full if d_eff[i] >= best_value * (1 - 1e-9)]
-    columns = min(tied)
+    tied = [candidates[i] for i in full if d_eff[i] >= best_value * (1 - 1e-9)]  # equal to rounding
+    aliasing = np.round(_two_factor_aliasing(oa, tied, model), 9)
+    columns = min(zip(map(tuple, aliasing.tolist()), tied))[1]
     i = candidates.index(columns)
     return ColumnAssignment(columns, int(ranks[i]), model.n_terms, float(d_eff[i]), len(candidates), search)

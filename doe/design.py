@@ -49,7 +49,7 @@ class Design:
         return tuple(cols) if cols is not None else None
 
     def diagnostics(self, model: PolynomialModel | None = None) -> DesignDiagnostics:
-        return diagnose_design(self.coded, model)
+        return diagnose_design(self.coded, model, self.space.names)
 
 
 def make_design(

@@ -1,16 +1,23 @@
-"""Design diagnostics: correlation, D-efficiency, spacing, rank."""
+"""Design diagnostics: correlation, D-efficiency, spacing, rank, aliases."""
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial.distance import pdist
 
 from doeflow.doe.models import PolynomialModel
-from doeflow.doe.polynomial import qr_fit, replicate_groups
+from doeflow.doe.polynomial import monomials, qr_fit, replicate_groups
 
-__all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency", "prediction_leverage"]
+__all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency", "prediction_leverage",
+           "alias_matrix", "ALIAS_THRESHOLD"]
+
+#: Aliases reported: an omitted term that moves a fitted coefficient by at least this
+#: fraction of its own coefficient (coded units).
+ALIAS_THRESHOLD = 0.1
 
 
 def rank_and_d_efficiency(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -54,6 +61,10 @@ class DesignDiagnostics:
     #: (left out together): its fit passes through them (their mean) whatever their values,
     #: and leave-one-out (PRESS, Q^2) is undefined.
     leverage_one_runs: tuple[int, ...] | None = None
+    #: ``{omitted term: {model term: a}}``: a term the model leaves out, of coefficient
+    #: ``beta``, moves the fitted coefficient of each model term by ``a beta`` (the alias
+    #: matrix; only ``|a| >= ALIAS_THRESHOLD``, omitted terms that move none are left out).
+    aliases: dict[str, dict[str, float]] | None = None
 
     @property
     def estimable(self) -> bool | None:
@@ -63,8 +74,62 @@ class DesignDiagnostics:
         return asdict(self)
 
 
-def diagnose_design(U: np.ndarray, model: PolynomialModel | None = None) -> DesignDiagnostics:
-    """Diagnostics of coded points ``U``; with a model, its rank and D-efficiency."""
+def _term_name(powers, names: Sequence[str]) -> str:
+    parts = [name if power == 1 else f"{name}^{power}" for name, power in zip(names, powers) if power]
+    return "*".join(parts) or "1"
+
+
+def alias_matrix(U: np.ndarray, model: PolynomialModel) -> tuple[np.ndarray, np.ndarray]:
+    """The omitted terms a fit of ``model`` on coded points ``U`` can misread, and how.
+
+    The candidates are every monomial of degree 2 up to one above the model's highest
+    (at most 3) that the model leaves out: the interactions and curvature of a linear
+    model, the third-order terms of a quadratic one, the missing pairs and triples of the
+    interaction form.  A factor run at ``m`` levels enters with powers below ``m`` only (on
+    ``m`` levels ``x^m`` is a lower polynomial in ``x`` for every design alike).  If the
+    response holds such a term ``beta z``, least squares returns ``b + A beta`` instead of
+    the model's coefficients ``b``, with ``A = (X'X)^+ X' Z`` (Montgomery, *Design and
+    Analysis of Experiments*, the alias matrix).
+
+    Returns
+    -------
+    powers : ndarray, shape (n_candidates, n_factors)
+    A : ndarray, shape (n_terms, n_candidates)
+    """
+    U = np.asarray(U, dtype=float)
+    n_factors = U.shape[1]
+    have = {tuple(row) for row in model.powers}
+    top = min(3, int(model.powers.sum(axis=1).max()) + 1)
+    levels = [len(np.unique(U[:, j])) for j in range(n_factors)]
+    candidates = []
+    for degree in range(2, top + 1):
+        for combo in itertools.combinations_with_replacement(range(n_factors), degree):
+            powers = np.bincount(combo, minlength=n_factors)
+            if tuple(powers) not in have and all(powers[j] < levels[j] for j in range(n_factors)):
+                candidates.append(powers)
+    if not candidates:
+        return np.zeros((0, n_factors), dtype=int), np.zeros((model.n_terms, 0))
+    powers = np.array(candidates, dtype=int)
+    A = np.linalg.pinv(model.matrix(U)) @ monomials(U, powers)
+    return powers, A
+
+
+def _aliases(U: np.ndarray, model: PolynomialModel, names: Sequence[str]) -> dict[str, dict[str, float]]:
+    powers, A = alias_matrix(U, model)
+    terms = model.term_names(names)
+    out = {}
+    for j, omitted in enumerate(powers):
+        moved = {terms[i]: round(float(A[i, j]), 4) for i in np.argsort(-np.abs(A[:, j]), kind="stable")
+                 if abs(A[i, j]) >= ALIAS_THRESHOLD}
+        if moved:
+            out[_term_name(omitted, names)] = moved
+    return out
+
+
+def diagnose_design(U: np.ndarray, model: PolynomialModel | None = None,
+                    names: Sequence[str] | None = None) -> DesignDiagnostics:
+    """Diagnostics of coded points ``U``; with a model, its rank, D-efficiency and aliases
+    (terms named after ``names``, the factors' names; default ``x0, x1, ...``)."""
     U = np.asarray(U, dtype=float)
     n, d = U.shape
     if d > 1 and n > 1:
@@ -80,7 +145,10 @@ def diagnose_design(U: np.ndarray, model: PolynomialModel | None = None) -> Desi
     X = model.matrix(U)
     rank, d_eff = rank_and_d_efficiency(X)
     leverage_one = qr_fit(X).unleavable_runs(replicate_groups(X)) if n > rank else None  # saturated: every run
-    return DesignDiagnostics(n, d, max_corr, min_dist, model.form, model.n_terms, int(rank), float(d_eff), leverage_one)
+    names = list(names) if names is not None else [f"x{i}" for i in range(d)]
+    aliases = _aliases(U, model, names) if rank >= model.n_terms else None  # a deficient model is refused anyway
+    return DesignDiagnostics(n, d, max_corr, min_dist, model.form, model.n_terms, int(rank), float(d_eff), leverage_one,
+                             aliases)
 
 
 def prediction_leverage(U_design: np.ndarray, U_points: np.ndarray, model: PolynomialModel) -> tuple[np.ndarray, float]:

@@ -315,6 +315,24 @@ def _study_design(args: argparse.Namespace) -> int:
     return _write_design(design, model, args.coded, args.out)
 
 
+#: Omitted terms, and model terms per omitted term, that ``doeflow doe`` lists.
+_ALIAS_LINES, _ALIAS_TERMS = 15, 4
+
+
+def alias_lines(aliases: dict[str, dict[str, float]] | None) -> list[str]:
+    """``# alias: k*kt -> c*b^2 -0.75, ...``: the omitted terms that bias the model most first."""
+    if not aliases:
+        return []
+    ranked = sorted(aliases.items(), key=lambda item: -max(abs(v) for v in item[1].values()))
+    lines = [f"# alias: {term} -> " + ", ".join(f"{name} {value:+.3g}" for name, value in list(moved.items())[:_ALIAS_TERMS])
+             + (f", {len(moved) - _ALIAS_TERMS} more" if len(moved) > _ALIAS_TERMS else "")
+             for term, moved in ranked[:_ALIAS_LINES]]
+    if len(ranked) > _ALIAS_LINES:
+        more = len(ranked) - _ALIAS_LINES
+        lines.append(f"# alias: {more} more omitted term{'s' if more > 1 else ''} (results.json doe.diagnostics.aliases)")
+    return lines
+
+
 def _write_design(design, model, coded: bool, out: str | None) -> int:
     """The design as CSV on stdout or in ``out`` (never half-written), its diagnostics on stderr."""
     space = design.space
@@ -329,6 +347,7 @@ def _write_design(design, model, coded: bool, out: str | None) -> int:
             info += (f", run(s) {', '.join(str(i + 1) for i in summary.leverage_one_runs)} of leverage 1 "
                      "(no leave-one-out Q^2)")
     info += f", max |correlation| {summary.max_abs_correlation:.3g}, min distance {summary.min_distance:.3g} (coded)"
+    info += "".join("\n" + line for line in alias_lines(summary.aliases))
     if out:
         from pathlib import Path
 

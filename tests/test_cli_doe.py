@@ -27,6 +27,18 @@ def test_l27_for_the_interaction_form(tmp_path, capsys):
     assert sorted(table["b"].unique()) == [5.0, 20.0, 35.0]
 
 
+def test_the_aliases_of_a_fraction_are_listed_and_a_full_factorial_has_none(capsys):
+    # Three two-level factors in L4 are the half fraction I = +-ABC: each main effect carries
+    # the other two's interaction, +-1; in L8 they are the full 2^3, which aliases nothing.
+    three = ["--factor", "x=0:1", "--factor", "y=0:1", "--factor", "z=0:1", "--model", "linear"]
+    assert main(["doe", "L4", *three]) == 0
+    aliases = [line for line in capsys.readouterr().err.splitlines() if line.startswith("# alias:")]
+    assert sorted(line.split(" -> ")[0] for line in aliases) == ["# alias: x*y", "# alias: x*z", "# alias: y*z"]
+    assert all(line.split(" -> ")[1] in {f"{main} {sign}1" for main in "xyz" for sign in "+-"} for line in aliases)
+    assert main(["doe", "L8", *three]) == 0
+    assert "# alias:" not in capsys.readouterr().err
+
+
 def test_an_out_file_that_cannot_be_written_is_an_input_error_and_leaves_nothing(tmp_path, capsys):
     (tmp_path / "a-file").write_text("")
     out = tmp_path / "a-file" / "design.csv"  # inside a file: the folder cannot exist

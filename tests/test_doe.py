@@ -87,6 +87,48 @@ def test_l27_columns_1_2_5_9_estimate_both_forms(model):
     assert diagnose_design(design.coded, model).rank == model.n_terms
 
 
+def _unit_space(n_factors: int) -> DesignSpace:
+    return DesignSpace(tuple(Factor(f"x{i}", -1.0, 1.0) for i in range(n_factors)))
+
+
+def test_three_factors_on_l8_for_a_linear_model_are_the_full_factorial():
+    """Columns 1, 2 and 3 of L8 would be the half fraction x3 = x1 x2; 1, 2 and 4 are 2^3."""
+    design = make_design(_unit_space(3), "L8", model=PolynomialModel("linear", 3))
+    corners = {tuple(p) for p in itertools.product((-1.0, 1.0), repeat=3)}
+    assert {tuple(row) for row in design.coded} == corners
+
+
+@pytest.mark.parametrize("label, n_factors, resolution", [("L8", 4, 4), ("L16(2^15)", 5, 5), ("L16(2^15)", 8, 4)])
+def test_two_level_arrays_keep_main_effects_clear_of_two_factor_interactions(label, n_factors, resolution):
+    """The textbook fractions (Montgomery, Design and Analysis of Experiments, ch. 8): every
+    two-factor interaction column is orthogonal to every main-effect column (resolution IV
+    or more), and 5 factors in 16 runs are the resolution V half fraction I = +-ABCDE."""
+    design = make_design(_unit_space(n_factors), label, model=PolynomialModel("linear", n_factors))
+    U = design.coded
+    for i, j in itertools.combinations(range(n_factors), 2):
+        np.testing.assert_allclose(U.T @ (U[:, i] * U[:, j]), 0.0, atol=1e-12)
+    if resolution == 5:
+        assert len(set(np.prod(U, axis=1))) == 1  # the defining word ABCDE
+
+
+def test_the_alias_matrix_of_textbook_designs():
+    """2^(3-1) with I = +-ABC: each main effect carries the other two's interaction with
+    coefficient +-1.  On the 3^2 grid a linear fit reads each x_i^2 as 2/3 of the intercept
+    (its mean on -1, 0, 1), and a quadratic fit reads x_1^2 x_2 as 2/3 of x_2
+    (sum x1^2 x2^2 / sum x2^2 = 4/6), the face-centred CCD's known alias."""
+    half = make_design(_unit_space(3), "L4", model=PolynomialModel("linear", 3))
+    aliases = diagnose_design(half.coded, PolynomialModel("linear", 3)).aliases
+    assert set(aliases) == {"x0*x1", "x0*x2", "x1*x2"}
+    for pair, main in (("x0*x1", "x2"), ("x0*x2", "x1"), ("x1*x2", "x0")):
+        assert list(aliases[pair]) == [main] and abs(aliases[pair][main]) == 1.0
+    grid = make_design(_unit_space(2), "full-factorial", levels=3)
+    linear = diagnose_design(grid.coded, PolynomialModel("linear", 2)).aliases
+    assert linear == {"x0^2": {"1": pytest.approx(2 / 3, abs=1e-4)}, "x1^2": {"1": pytest.approx(2 / 3, abs=1e-4)}}
+    quadratic = diagnose_design(grid.coded, PolynomialModel("quadratic", 2)).aliases
+    assert quadratic == {"x0^2*x1": {"x1": pytest.approx(2 / 3, abs=1e-4)},
+                         "x0*x1^2": {"x0": pytest.approx(2 / 3, abs=1e-4)}}
+
+
 @pytest.mark.parametrize("label, model", [
     ("L27(3^13)", PolynomialModel("quadratic", 4)), ("L27(3^13)", PolynomialModel("interaction", 4, (0, 1, 2))),
     ("L81(3^40)", PolynomialModel("quadratic", 3)), ("L64(4^21)", PolynomialModel("quadratic", 4)),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import math
 import os
@@ -73,6 +74,17 @@ def test_flagship_study_end_to_end_into_sqlite(workdir, capsys):
     design = pd.read_csv(folder / "design.csv")
     assert len(design) == 27 and {"k", "c", "b", "kt", "rms_zs", "rms_tire_deflection"} <= set(design.columns)
     assert sorted(design["b"].unique()) == [5.0, 20.0, 35.0]
+    # The alias matrix of the left-out k*kt, from NumPy's least squares on the runs (coded).
+    coded = 2 * (design[["k", "c", "b", "kt"]] - [18000, 600, 5, 50000]) / [12000, 1200, 30, 40000] - 1
+    k, c, b, kt = coded.to_numpy().T
+    terms = {"1": 1 + 0 * k, "k": k, "c": c, "b": b, "kt": kt, "k^2": k**2, "c^2": c**2, "b^2": b**2, "kt^2": kt**2}
+    for (x, xn), (y, yn) in itertools.combinations(((k, "k"), (c, "c"), (b, "b")), 2):
+        terms |= {f"{xn}*{yn}": x * y, f"{xn}*{yn}^2": x * y**2, f"{xn}^2*{yn}": x**2 * y, f"{xn}^2*{yn}^2": x**2 * y**2}
+    alias = np.linalg.lstsq(np.column_stack(list(terms.values())), k * kt, rcond=None)[0]
+    expected = {name: a for name, a in zip(terms, alias) if abs(a) >= 0.1}
+    reported = results["doe"]["diagnostics"]["aliases"]["k*kt"]
+    assert set(reported) == set(expected) and all(abs(reported[n] - expected[n]) < 1e-4 for n in expected)
+    assert "c*b^2" in reported and 'id="alias-table"' in (folder / "report.html").read_text()
 
     # Surrogates for every response and kind, with the pinned diagnostics keys.
     for response in ("rms_zs", "rms_tire_deflection", "rms_suspension_deflection"):
