@@ -21,6 +21,7 @@ ANOVA's pure error and lack-of-fit test.
 
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from typing import Any, ClassVar
 
@@ -379,9 +380,24 @@ class CentralComposite(Generator):
         return np.asarray(D, dtype=float)
 
 
+#: Box and Behnken's (1960) designs for 6 and 7 factors: each block (1-based factors) runs
+#: its factors over the 2^3 corners with the others at their centre.  6 factors: 48 runs
+#: (pyDOE3's every-pair construction, right for 3 to 5 factors, makes 60); 7 factors, the
+#: blocks of the Fano plane's balanced incomplete block design: 56 runs (pyDOE3: 84).
+BOX_BEHNKEN_BLOCKS = {
+    6: ((1, 2, 4), (2, 3, 5), (3, 4, 6), (1, 4, 5), (2, 5, 6), (1, 3, 6)),
+    7: ((4, 5, 6), (1, 6, 7), (2, 5, 7), (1, 2, 4), (3, 4, 7), (1, 3, 5), (2, 3, 6)),
+}
+
+
 @GENERATORS.register("box-behnken")
 class BoxBehnken(Generator):
-    """Box-Behnken design (``pyDOE3.bbdesign``): edge midpoints plus centre points.
+    """Box-Behnken design: edge midpoints plus centre points.
+
+    3 to 5 factors and 8 or more through ``pyDOE3.bbdesign`` (a 2^2 factorial on every
+    pair of factors, the others at their centre, which is Box and Behnken's design up to 5
+    factors); 6 and 7 factors from Box and Behnken's tables (:data:`BOX_BEHNKEN_BLOCKS`),
+    as R's ``rsm::bbd`` and MATLAB's ``bbdesign`` give them.
 
     Options
     -------
@@ -400,7 +416,16 @@ class BoxBehnken(Generator):
         center = self.settings.get("center", 1)
         if isinstance(center, bool) or not isinstance(center, int) or center < 1:
             raise ConfigError(f"{self.path('center')}: must be an integer >= 1, got {center!r}")
-        return np.asarray(pyDOE3.bbdesign(self.n_factors, center=center), dtype=float)
+        blocks = BOX_BEHNKEN_BLOCKS.get(self.n_factors)
+        if blocks is None:
+            return np.asarray(pyDOE3.bbdesign(self.n_factors, center=center), dtype=float)
+        corners = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+        runs = []
+        for block in blocks:
+            part = np.zeros((len(corners), self.n_factors))
+            part[:, np.asarray(block) - 1] = corners
+            runs.append(part)
+        return np.vstack(runs + [np.zeros((center, self.n_factors))])
 
 
 #: ``bbd``, the usual abbreviation, is the same generator.

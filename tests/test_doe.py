@@ -320,6 +320,23 @@ def test_composite_designs():
     assert make_design(SPACE, "full-factorial", levels=[2, 3, 2, 2]).n_runs == 24
 
 
+@pytest.mark.parametrize("n_factors, n_runs, moved", [(3, 12, 2), (4, 24, 2), (5, 40, 2), (6, 48, 3), (7, 56, 3)])
+def test_box_behnken_designs_have_the_published_runs(n_factors, n_runs, moved):
+    """Box and Behnken (1960), as tabled by Montgomery (Design and Analysis of Experiments,
+    ch. 11) and R's rsm::bbd: 12, 24, 40, 48 and 56 runs besides the centre; each moves 2
+    factors (3 for 6 and 7 factors) to +-1 with the rest at the centre; every factor is at
+    each of -1, 0 and +1 equally often and the full quadratic is estimable."""
+    U = make_design(_unit_space(n_factors), "box-behnken", center=2).coded
+    edges = U[np.any(U != 0, axis=1)]
+    assert len(edges) == n_runs and len(U) == n_runs + 2
+    assert set(np.sum(edges != 0, axis=1)) == {moved}
+    assert len({tuple(row) for row in edges}) == n_runs  # no run twice
+    for column in edges.T:
+        assert np.sum(column == 1) == np.sum(column == -1) == n_runs * moved // (2 * n_factors)
+    quadratic = PolynomialModel("quadratic", n_factors)
+    assert diagnose_design(U, quadratic).rank == quadratic.n_terms
+
+
 @pytest.mark.parametrize("center", [1, 3])
 def test_prediction_leverage_is_the_prediction_variance_and_flags_the_box_behnken_corners(center):
     # The oracle: NumPy's inverse of X'X for the full quadratic written out by hand.
