@@ -9,15 +9,18 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial.distance import pdist
 
-from doeflow.doe.models import PolynomialModel
+from doeflow.doe.models import PolynomialModel, term_name
 from doeflow.doe.polynomial import monomials, qr_fit, replicate_groups
 
 __all__ = ["DesignDiagnostics", "diagnose_design", "d_efficiency", "rank_and_d_efficiency", "prediction_leverage",
            "alias_matrix", "ALIAS_THRESHOLD"]
 
 #: Aliases reported: an omitted term that moves a fitted coefficient by at least this
-#: fraction of its own coefficient (coded units).
+#: fraction of its own coefficient (coded units); at most ALIAS_MAX_TERMS omitted terms
+#: (those that move a coefficient most) and ALIAS_MAX_MOVED coefficients each, so that a
+#: Latin hypercube in many factors, which aliases a little of everything, stays readable.
 ALIAS_THRESHOLD = 0.1
+ALIAS_MAX_TERMS, ALIAS_MAX_MOVED = 100, 10
 
 
 def rank_and_d_efficiency(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,7 +66,8 @@ class DesignDiagnostics:
     leverage_one_runs: tuple[int, ...] | None = None
     #: ``{omitted term: {model term: a}}``: a term the model leaves out, of coefficient
     #: ``beta``, moves the fitted coefficient of each model term by ``a beta`` (the alias
-    #: matrix; only ``|a| >= ALIAS_THRESHOLD``, omitted terms that move none are left out).
+    #: matrix; only ``|a| >= ALIAS_THRESHOLD``, omitted terms that move none are left out;
+    #: the terms that move a coefficient most first).
     aliases: dict[str, dict[str, float]] | None = None
 
     @property
@@ -72,11 +76,6 @@ class DesignDiagnostics:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def _term_name(powers, names: Sequence[str]) -> str:
-    parts = [name if power == 1 else f"{name}^{power}" for name, power in zip(names, powers) if power]
-    return "*".join(parts) or "1"
 
 
 def alias_matrix(U: np.ndarray, model: PolynomialModel) -> tuple[np.ndarray, np.ndarray]:
@@ -118,11 +117,12 @@ def _aliases(U: np.ndarray, model: PolynomialModel, names: Sequence[str]) -> dic
     powers, A = alias_matrix(U, model)
     terms = model.term_names(names)
     out = {}
-    for j, omitted in enumerate(powers):
-        moved = {terms[i]: round(float(A[i, j]), 4) for i in np.argsort(-np.abs(A[:, j]), kind="stable")
-                 if abs(A[i, j]) >= ALIAS_THRESHOLD}
+    strongest = np.max(np.abs(A), axis=0) if A.size else np.zeros(0)
+    for j in np.argsort(-strongest, kind="stable")[:ALIAS_MAX_TERMS]:
+        order = np.argsort(-np.abs(A[:, j]), kind="stable")[:ALIAS_MAX_MOVED]
+        moved = {terms[i]: round(float(A[i, j]), 4) for i in order if abs(A[i, j]) >= ALIAS_THRESHOLD}
         if moved:
-            out[_term_name(omitted, names)] = moved
+            out[term_name(powers[j], names)] = moved
     return out
 
 

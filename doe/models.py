@@ -29,9 +29,15 @@ from doeflow.errors import ConfigError
 
 from doeflow.doe.polynomial import monomials  # noqa: E402  (the one monomial evaluation)
 
-__all__ = ["FORMS", "PolynomialModel"]
+__all__ = ["FORMS", "PolynomialModel", "term_name"]
 
 FORMS = ("linear", "quadratic", "interaction")
+
+
+def term_name(powers: Sequence[int], names: Sequence[str]) -> str:
+    """``k*c^2`` for the exponents ``(1, 2)`` of ``(k, c)``; ``1`` for the constant."""
+    parts = [name if power == 1 else f"{name}^{power}" for name, power in zip(names, powers) if power]
+    return "*".join(parts) or "1"
 
 
 @dataclass(frozen=True)
@@ -98,16 +104,7 @@ class PolynomialModel:
     def term_names(self, feature_names: Sequence[str] | None = None) -> list[str]:
         """``["1", "k", "k^2", "k*c", "k*c^2", ...]``."""
         names = list(feature_names) if feature_names is not None else [f"x{i}" for i in range(self.n_features)]
-        out = []
-        for row in self.powers:
-            parts = []
-            for name, power in zip(names, row):
-                if power == 1:
-                    parts.append(name)
-                elif power > 1:
-                    parts.append(f"{name}^{power}")
-            out.append("*".join(parts) or "1")
-        return out
+        return [term_name(row, names) for row in self.powers]
 
     def matrix(self, U: np.ndarray) -> np.ndarray:
         """Model matrix ``(n_samples, n_terms)`` at coded points ``U``."""

@@ -320,10 +320,11 @@ _ALIAS_LINES, _ALIAS_TERMS = 15, 4
 
 
 def alias_lines(aliases: dict[str, dict[str, float]] | None) -> list[str]:
-    """``# alias: k*kt -> c*b^2 -0.75, ...``: the omitted terms that bias the model most first."""
+    """``# alias: k*kt -> c*b^2 -0.75, ...``: the omitted terms that bias the model most first
+    (the order of :attr:`~doeflow.doe.DesignDiagnostics.aliases`)."""
     if not aliases:
         return []
-    ranked = sorted(aliases.items(), key=lambda item: -max(abs(v) for v in item[1].values()))
+    ranked = list(aliases.items())
     lines = [f"# alias: {term} -> " + ", ".join(f"{name} {value:+.3g}" for name, value in list(moved.items())[:_ALIAS_TERMS])
              + (f", {len(moved) - _ALIAS_TERMS} more" if len(moved) > _ALIAS_TERMS else "")
              for term, moved in ranked[:_ALIAS_LINES]]
