@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import ast
 import importlib
+import importlib.util
 import inspect
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -156,8 +158,35 @@ def _source_digest(module, function, field: str = "simulator.model") -> str:
     return digest.hexdigest()[:16]
 
 
+#: The source digest (:func:`_source_digest`) of each python: model's module as this process
+#: imported it.
+_IMPORTED: dict[str, str] = {}
+
+
+def _import_afresh(module) -> None:
+    """Forget ``module`` and the modules it imports from its own folder, so that the next
+    import reads their files again (and not a bytecode cache written in the same second as
+    an edit of the same size, which Python's mtime check would take for current)."""
+    files = {str(path) for path in [Path(module.__file__).resolve(), *_local_modules(module)]} \
+        if getattr(module, "__file__", None) else set()
+    for name, loaded in list(sys.modules.items()):
+        path = getattr(loaded, "__file__", None)
+        if loaded is module or (path and str(Path(path).resolve()) in files):
+            del sys.modules[name]
+    for path in files:
+        try:
+            Path(importlib.util.cache_from_source(path)).unlink(missing_ok=True)
+        except (OSError, ValueError, NotImplementedError):
+            pass
+    importlib.invalidate_caches()
+
+
 class PythonSimulator:
     """Wrap ``function(params: dict) -> dict`` as a :class:`~simulators.base.Simulator`.
+
+    A process that builds the model again after its files changed (a worker of an external
+    Dask cluster that outlives an edit, a second study in one interpreter) imports them
+    afresh, so the code it runs is the code the points' digest names.
 
     Parameters
     ----------
@@ -178,9 +207,18 @@ class PythonSimulator:
     def __init__(self, address: str, field: str = "simulator.model") -> None:
         self.address = address
         self.model = f"python:{address}"
+        module_name = address.partition(":")[0]
         self.function = load_function(address, field)
-        module = importlib.import_module(address.partition(":")[0])
+        module = importlib.import_module(module_name)
         self.source_sha256 = _source_digest(module, self.function, field)
+        if _IMPORTED.setdefault(module_name, self.source_sha256) != self.source_sha256:
+            # This process imported the model before its files changed (an external Dask
+            # cluster's worker, a second study in one interpreter): its code in memory is
+            # not the files' the digest says, so it is imported afresh.
+            _import_afresh(module)
+            self.function = load_function(address, field)
+            module = importlib.import_module(module_name)
+            self.source_sha256 = _IMPORTED[module_name] = _source_digest(module, self.function, field)
         declared = getattr(self.function, "PARAMETERS", None) or getattr(module, "PARAMETERS", None)
         self._parameters = (
             {name: ParameterSpec(name, float(default)) for name, default in dict(declared).items()}

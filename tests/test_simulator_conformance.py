@@ -108,3 +108,27 @@ def test_python_backend_refuses_what_is_not_a_dict_of_numbers(kind, fragment):
     assert sim.simulate({"kind": 0.0, "x": 0.5}).metrics == {"f": 0.5}
     with pytest.raises(SimulationError, match=re.escape(fragment)):
         sim.simulate({"kind": float(kind), "x": 0.5})
+
+
+def test_a_python_model_edited_after_this_process_imported_it_runs_its_new_code(tmp_path, monkeypatch):
+    # A long-lived process (an external Dask cluster's worker, a second study in one
+    # interpreter) that builds the model again after an edit must run the edited code, not the
+    # module it imported before: the edit keeps the file's size, and is made within the second
+    # (Python's bytecode cache, checked by mtime and size, would pass for current).
+    (tmp_path / "edited_model.py").write_text("from helper_of_edited import scale\n"
+                                              "def model(params):\n    return {'y': scale * params['x']}\n")
+    (tmp_path / "helper_of_edited.py").write_text("scale = 1.0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name in ("edited_model", "helper_of_edited"):
+        monkeypatch.delitem(__import__("sys").modules, name, raising=False)
+    first = make_simulator("python:edited_model:model")
+    assert first.simulate({"x": 3.0}).metrics == {"y": 3.0}
+    (tmp_path / "helper_of_edited.py").write_text("scale = 2.0\n")  # a helper the model imports
+    second = make_simulator("python:edited_model:model")
+    assert second.settings()["source_sha256"] != first.settings()["source_sha256"]
+    assert second.simulate({"x": 3.0}).metrics == {"y": 6.0}
+    (tmp_path / "edited_model.py").write_text("from helper_of_edited import scale\n"
+                                              "def model(params):\n    return {'y': scale - params['x']}\n")
+    assert make_simulator("python:edited_model:model").simulate({"x": 3.0}).metrics == {"y": -1.0}
+    for name in ("edited_model", "helper_of_edited"):
+        __import__("sys").modules.pop(name, None)
