@@ -52,6 +52,32 @@ LHS_CRITERIA = ("maximin", "centermaximin", "correlation", "lhsmu", "center", "r
 #: bounds); circumscribed (rotatable, the factorial points on the bounds and the axial
 #: points beyond them).
 CCD_VARIANTS = ("face", "inscribed", "circumscribed")
+
+#: A CCD's factorial part: every corner, or the smallest fraction of resolution V (main
+#: effects and two-factor interactions clear of each other), which the quadratic needs.
+CCD_FRACTIONS = ("full", "resolution-v")
+
+#: Generators of the smallest resolution V fractions 2^(k-p) (Montgomery, Design and Analysis
+#: of Experiments, Table 8.14): the added factors as products of the first k - p (0-based).
+#: Below 5 factors no fraction has resolution V.
+RESOLUTION_V_GENERATORS = {
+    5: ((0, 1, 2, 3),),                                # E = ABCD (16 runs)
+    6: ((0, 1, 2, 3, 4),),                             # F = ABCDE (32, resolution VI)
+    7: ((0, 1, 2, 3, 4, 5),),                          # G = ABCDEF (64, resolution VII)
+    8: ((0, 1, 2, 3), (0, 1, 4, 5)),                   # G = ABCD, H = ABEF (64)
+    9: ((0, 2, 3, 5, 6), (1, 2, 4, 5, 6)),             # H = ACDFG, J = BCEFG (128, resolution VI)
+    10: ((0, 1, 2, 6), (1, 2, 3, 4), (0, 2, 3, 5)),    # H = ABCG, J = BCDE, K = ACDF (128)
+}
+
+
+def two_level_fraction(n_factors: int, generators: tuple[tuple[int, ...], ...] = ()) -> np.ndarray:
+    """The 2^(k-p) fraction: a full two-level factorial in the first ``k - p`` factors (the
+    first factor alternating slowest, as pyDOE3 lists it) and each added factor the product
+    of the columns its generator names."""
+    base = n_factors - len(generators)
+    cube = np.array(list(itertools.product((-1.0, 1.0), repeat=base)))
+    added = [np.prod(cube[:, list(word)], axis=1) for word in generators]
+    return np.column_stack([cube, *added]) if added else cube
 #: Options every generator takes: added centre runs and replicates of the whole design.
 COMMON_OPTIONS = ("center", "replicates")
 
@@ -357,9 +383,15 @@ class CentralComposite(Generator):
         those values; the optimisers still search within the bounds).
     center : int
         Centre points (default 1).
+    fraction : {"full", "resolution-v"}
+        The factorial part: ``full`` (default) every one of the ``2^k`` corners;
+        ``resolution-v`` the smallest fraction of resolution V from 5 factors on
+        (:data:`RESOLUTION_V_GENERATORS`: 16 corners instead of 32 for 5 factors, 64
+        instead of 256 for 8), which still estimates the full quadratic.  The rotatable
+        ``alpha`` is the fourth root of the factorial part's runs.
     """
 
-    options = ("variant", "center")
+    options = ("variant", "center", "fraction")
     own_center = True
 
     def generate(self) -> np.ndarray:
@@ -373,6 +405,21 @@ class CentralComposite(Generator):
         center = self.settings.get("center", 1)
         if isinstance(center, bool) or not isinstance(center, int) or center < 0:
             raise ConfigError(f"{self.path('center')}: must be an integer >= 0, got {center!r}")
+        fraction = self.settings.get("fraction", "full")
+        if fraction not in CCD_FRACTIONS:
+            raise ConfigError(f"{self.path('fraction')}: unknown value {fraction!r}; valid: {', '.join(CCD_FRACTIONS)}")
+        # Below 5 factors only the full factorial has resolution V: pyDOE3's design, as "full".
+        generators = RESOLUTION_V_GENERATORS.get(self.n_factors) if fraction == "resolution-v" else None
+        if fraction == "resolution-v" and self.n_factors > max(RESOLUTION_V_GENERATORS):
+            raise ConfigError(f"{self.path('fraction')}: resolution-v is tabled for 5 to "
+                              f"{max(RESOLUTION_V_GENERATORS)} factors, got {self.n_factors}")
+        if generators is not None:
+            cube = two_level_fraction(self.n_factors, generators)
+            alpha = 1.0 if variant == "face" else len(cube) ** 0.25
+            axial = np.vstack([sign * alpha * np.eye(self.n_factors)[i]
+                               for i in range(self.n_factors) for sign in (-1.0, 1.0)])
+            D = np.vstack([cube, np.zeros((center, self.n_factors)), axial])  # pyDOE3's order
+            return D / alpha if variant == "inscribed" else D
         if variant == "face":
             D = pyDOE3.ccdesign(self.n_factors, center=(center, 0), alpha="orthogonal", face="faced")
         else:

@@ -188,6 +188,7 @@ def doe_parser(sub) -> None:
     p.add_argument("--iterations", type=int, help="lhs criterion iterations")
     p.add_argument("--levels", help="full-factorial levels: one count or one per factor (3 or 3,2,4)")
     p.add_argument("--variant", help="ccd variant: face (default), inscribed or circumscribed")
+    p.add_argument("--fraction", help="ccd factorial part: full (default) or resolution-v (5 to 10 factors)")
     p.add_argument("--center", type=int, help="centre runs (ccd, box-behnken: default 1; other kinds: added)")
     p.add_argument("--replicates", type=int, help="repeat the whole design (separate runs)")
     p.add_argument("--model", choices=None, help="orthogonal arrays: the model the columns must estimate "
@@ -258,7 +259,7 @@ def cmd_doe(args: argparse.Namespace) -> int:
     is_array = issubclass(cls, OrthogonalArrayGenerator)
     options: dict[str, Any] = {}
     for flag, key in (("--criterion", "criterion"), ("--variant", "variant"), ("--iterations", "iterations"),
-                      ("--center", "center"), ("--replicates", "replicates")):
+                      ("--fraction", "fraction"), ("--center", "center"), ("--replicates", "replicates")):
         value = getattr(args, key)
         if value is not None:
             options[key] = value
@@ -290,8 +291,8 @@ def cmd_doe(args: argparse.Namespace) -> int:
 
 
 #: The generator flags of ``doeflow doe``, which a study file's design takes from the file.
-_GENERATOR_FLAGS = ("factor", "n", "seed", "criterion", "iterations", "levels", "variant", "center", "replicates",
-                    "model", "interaction_features", "columns")
+_GENERATOR_FLAGS = ("factor", "n", "seed", "criterion", "iterations", "levels", "variant", "fraction", "center",
+                    "replicates", "model", "interaction_features", "columns")
 
 
 def _study_design(args: argparse.Namespace) -> int:

@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
-from doeflow.doe.generators import CCD_VARIANTS, GENERATORS, LHS_CRITERIA
+from doeflow.doe.generators import CCD_FRACTIONS, CCD_VARIANTS, GENERATORS, LHS_CRITERIA
 from doeflow.doe.space import Factor
 from doeflow.validation import FieldError, setting
 
@@ -122,7 +122,7 @@ class SimulatorConfig:
 
 
 #: Generator options, documented here and checked by the generator itself (which names the field).
-_OPTIONS = ("criterion", "iterations", "levels", "variant", "center", "replicates", "columns")
+_OPTIONS = ("criterion", "iterations", "levels", "variant", "fraction", "center", "replicates", "columns")
 
 
 @dataclass(frozen=True)
@@ -138,6 +138,9 @@ class GeneratorConfig:
                                                    doc="full-factorial levels: one count, or one per factor "
                                                        "(default 3, a discrete factor its number of levels)")
     variant: str | None = setting(None, choices=CCD_VARIANTS, check=False, doc="CCD variant")
+    fraction: str | None = setting(None, choices=CCD_FRACTIONS, check=False,
+                                   doc="CCD factorial part: full (default) or resolution-v, the smallest fraction "
+                                       "that still estimates the quadratic (5 to 10 factors)")
     center: int | None = setting(None, minimum=0, check=False,
                                  doc="centre runs (CCD, Box-Behnken: default 1; other kinds: added, default 0)")
     replicates: int | None = setting(None, minimum=1, check=False,

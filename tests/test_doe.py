@@ -337,6 +337,40 @@ def test_box_behnken_designs_have_the_published_runs(n_factors, n_runs, moved):
     assert diagnose_design(U, quadratic).rank == quadratic.n_terms
 
 
+@pytest.mark.parametrize("n_factors, corners", [(5, 16), (6, 32), (7, 64), (8, 64), (9, 128), (10, 128)])
+def test_a_ccd_on_a_resolution_v_fraction(n_factors, corners):
+    """Montgomery (Design and Analysis of Experiments, Table 8.14): the smallest resolution V
+    fractions have these runs; in them no main effect or two-factor interaction column is
+    correlated with another, so the full quadratic stays estimable with 2k axial runs; the
+    rotatable alpha is the fourth root of the corners."""
+    space = _unit_space(n_factors)
+    U = make_design(space, "ccd", variant="circumscribed", fraction="resolution-v", center=2).coded
+    alpha = corners ** 0.25
+    cube = U[np.all(np.abs(U) == 1, axis=1)]
+    axial = U[np.sum(U != 0, axis=1) == 1]
+    assert len(cube) == corners and len(axial) == 2 * n_factors and len(U) == corners + 2 * n_factors + 2
+    np.testing.assert_allclose(np.abs(axial[axial != 0]), alpha)
+    effects = [cube[:, i] for i in range(n_factors)] + [cube[:, i] * cube[:, j]
+                                                         for i, j in itertools.combinations(range(n_factors), 2)]
+    gram = np.array(effects) @ np.array(effects).T
+    np.testing.assert_allclose(gram, corners * np.eye(len(effects)), atol=1e-9)
+    quadratic = PolynomialModel("quadratic", n_factors)
+    assert diagnose_design(U, quadratic).rank == quadratic.n_terms
+    full = make_design(space, "ccd", fraction="full")
+    assert full.n_runs == 2 ** n_factors + 2 * n_factors + 1
+
+
+def test_a_resolution_v_ccd_below_five_factors_is_the_full_one_and_beyond_ten_is_refused():
+    for n_factors in (2, 3, 4):
+        space = _unit_space(n_factors)
+        np.testing.assert_array_equal(make_design(space, "ccd", fraction="resolution-v").coded,
+                                      make_design(space, "ccd").coded)
+    with pytest.raises(ConfigError, match="doe.fraction: resolution-v is tabled for 5 to 10 factors, got 11"):
+        make_design(_unit_space(11), "ccd", fraction="resolution-v")
+    with pytest.raises(ConfigError, match="doe.fraction: unknown value 'half'; valid: full, resolution-v"):
+        make_design(_unit_space(5), "ccd", fraction="half")
+
+
 @pytest.mark.parametrize("center", [1, 3])
 def test_prediction_leverage_is_the_prediction_variance_and_flags_the_box_behnken_corners(center):
     # The oracle: NumPy's inverse of X'X for the full quadratic written out by hand.
