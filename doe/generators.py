@@ -9,8 +9,9 @@ Like SciPy's ``QMCEngine``, a generator knows nothing about natural units; the
 * ``lhs``: Latin hypercube through pyDOE3 (criteria ``maximin``, ``centermaximin``,
   ``correlation``, ``center``, ``random``) and doeflow's own ``lhsmu``, seeded;
 * ``full-factorial``, ``ccd`` (face-centred; inscribed rotatable, every point within the
-  bounds; circumscribed rotatable, axial points beyond them) and ``box-behnken`` through
-  pyDOE3.
+  bounds; circumscribed rotatable, axial points beyond them; on every corner through
+  pyDOE3, or on a resolution V fraction) and ``box-behnken`` (through pyDOE3, and Box and
+  Behnken's tables for 6 and 7 factors).
 
 Every generator also takes ``center`` (centre runs; the composite designs place their own)
 and ``replicates`` (the whole design repeated).  A deterministic simulator gives identical
@@ -78,6 +79,8 @@ def two_level_fraction(n_factors: int, generators: tuple[tuple[int, ...], ...] =
     cube = np.array(list(itertools.product((-1.0, 1.0), repeat=base)))
     added = [np.prod(cube[:, list(word)], axis=1) for word in generators]
     return np.column_stack([cube, *added]) if added else cube
+
+
 #: Options every generator takes: added centre runs and replicates of the whole design.
 COMMON_OPTIONS = ("center", "replicates")
 
