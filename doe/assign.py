@@ -166,17 +166,14 @@ def _two_factor_aliasing(oa: OrthogonalArray, candidates: list[tuple[int, ...]],
     (how far the runs could tell them apart in a later fit), the criterion that prefers 5
     factors in 16 runs at resolution V to resolution IV.  Zero where none is left out.
     """
-    d = model.n_features
-    have = {tuple(row) for row in model.powers}
-    pairs = [powers for i, j in itertools.combinations(range(d), 2)
-             if tuple(powers := np.bincount([i, j], minlength=d)) not in have]
-    if not pairs or len(candidates) < 2:
+    pairs = model.left_out((2,), [1] * model.n_features)  # x_i x_j, i != j
+    if not len(pairs) or len(candidates) < 2:
         return np.zeros((len(candidates), 2))
     coded = oa.coded(tuple(range(1, oa.n_columns + 1)))
     out = np.empty((len(candidates), 2))
     for lo in range(0, len(candidates), 4096):
         U = np.moveaxis(coded[:, np.asarray(candidates[lo:lo + 4096]) - 1], 1, 0)  # (C, N, d)
-        X, Z = monomials(U, model.powers), monomials(U, np.array(pairs))
+        X, Z = monomials(U, model.powers), monomials(U, pairs)
         Xt = np.swapaxes(X, 1, 2)
         alias = np.linalg.solve(Xt @ X, Xt @ Z)  # every tied assignment has full rank
         out[lo:lo + 4096, 0] = np.sum(alias**2, axis=(1, 2))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import asdict, dataclass
 from typing import Sequence
 
@@ -96,21 +95,11 @@ def alias_matrix(U: np.ndarray, model: PolynomialModel) -> tuple[np.ndarray, np.
     A : ndarray, shape (n_terms, n_candidates)
     """
     U = np.asarray(U, dtype=float)
-    n_factors = U.shape[1]
-    have = {tuple(row) for row in model.powers}
     top = min(3, int(model.powers.sum(axis=1).max()) + 1)
-    levels = [len(np.unique(U[:, j])) for j in range(n_factors)]
-    candidates = []
-    for degree in range(2, top + 1):
-        for combo in itertools.combinations_with_replacement(range(n_factors), degree):
-            powers = np.bincount(combo, minlength=n_factors)
-            if tuple(powers) not in have and all(powers[j] < levels[j] for j in range(n_factors)):
-                candidates.append(powers)
-    if not candidates:
-        return np.zeros((0, n_factors), dtype=int), np.zeros((model.n_terms, 0))
-    powers = np.array(candidates, dtype=int)
-    A = np.linalg.pinv(model.matrix(U)) @ monomials(U, powers)
-    return powers, A
+    powers = model.left_out(range(2, top + 1), [len(np.unique(column)) - 1 for column in U.T])
+    if not len(powers):
+        return powers, np.zeros((model.n_terms, 0))
+    return powers, np.linalg.pinv(model.matrix(U)) @ monomials(U, powers)
 
 
 def _aliases(U: np.ndarray, model: PolynomialModel, names: Sequence[str]) -> dict[str, dict[str, float]]:

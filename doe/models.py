@@ -97,6 +97,19 @@ class PolynomialModel:
                 rows.append(term(**{f"i{i}": pi, f"i{j}": pj}))
         return np.array(rows)
 
+    def left_out(self, degrees: Sequence[int], max_powers: Sequence[int]) -> np.ndarray:
+        """Exponent rows, shape ``(n, n_features)``, of the products of total degree in
+        ``degrees`` that the model does not have, factor ``j`` to at most ``max_powers[j]``
+        (the candidates of an alias matrix)."""
+        have = {tuple(row) for row in self.powers}
+        rows = []
+        for degree in degrees:
+            for combo in itertools.combinations_with_replacement(range(self.n_features), degree):
+                powers = np.bincount(combo, minlength=self.n_features)
+                if tuple(powers) not in have and np.all(powers <= np.asarray(max_powers)):
+                    rows.append(powers)
+        return np.array(rows, dtype=int).reshape(len(rows), self.n_features)
+
     @property
     def n_terms(self) -> int:
         return int(self.powers.shape[0])
