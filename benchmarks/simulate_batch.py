@@ -2,6 +2,9 @@
 
 Both paths compute every quarter-car metric (time RMS and peaks, H2 indices) for the same
 designs, timed in the same run so the ratio is meaningful on a noisy machine.
+``weighted_cost_ratio`` is the time for every metric plus the ISO 2631-1 weighted ones
+(``weighted_metrics``, computed only on request) over the time for every metric, on the
+same designs.
 
 ``--designs N`` also times the pipeline's simulation service (point store, chunks, the
 executor; what the ``simulate`` stage runs) against the bare kernel on the same N designs,
@@ -135,6 +138,18 @@ def main() -> None:
         h2_runs.append(time.perf_counter() - start)
     h2_rate = args.h2_designs / min(h2_runs)
 
+    # The ISO 2631-1 weighted accelerations, computed only on request: what asking for them
+    # costs on top of every other metric (each adds the filter's eight states to the model).
+    weighted = list(car.weighted_metrics)
+    plain_runs, weighted_runs = [], []
+    for _ in range(3):
+        start = time.perf_counter()
+        car.simulate_many(table)
+        plain_runs.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        car.simulate_many(table, metrics=list(car.metric_names) + weighted)
+        weighted_runs.append(time.perf_counter() - start)
+
     result = {
         "designs": n,
         "lsim_s": round(lsim_s, 4),
@@ -142,6 +157,8 @@ def main() -> None:
         "speedup_vs_lsim": round(lsim_s / batched_s, 1),
         "max_rel_error": max_rel_error,
         "h2_designs_per_s": round(h2_rate),
+        "weighted_metrics": weighted,
+        "weighted_cost_ratio": round(min(weighted_runs) / min(plain_runs), 2),
     }
     if args.designs:
         kernel = _child("kernel", args.designs, args.seed)

@@ -105,6 +105,13 @@ def _scaled_functions(problem: Problem, f_scale: float):
     return fun, jac, cons, cons_jac, equality
 
 
+def _on_bounds(u: np.ndarray) -> np.ndarray:
+    """``u`` in the coded box, a coordinate within 1e-12 of a bound put on it: a method stops
+    there up to rounding, and ``b = -0.9999999999999978`` would read as 3.9e-14 kg for ``b >= 0``."""
+    u = np.clip(u, -1.0, 1.0)
+    return np.where(np.abs(u) > 1.0 - 1e-12, np.sign(u), u)
+
+
 @METHODS.register("slsqp")
 class SLSQP(Method):
     """SciPy SLSQP; SciPy wants ``c(u) >= 0``, so it gets ``-g``."""
@@ -122,7 +129,7 @@ class SLSQP(Method):
                 fun, u0, jac=jac, method="SLSQP", bounds=[(-1.0, 1.0)] * problem.dim,
                 constraints=constraints, options={"maxiter": self.maxiter, "ftol": self.tol},
             )
-        u = np.clip(res.x, -1.0, 1.0)
+        u = _on_bounds(res.x)
         status = 0 if res.success else (1 if res.status == 9 else 3)
         return LocalRun(u, float("nan"), float("nan"), bool(res.success), int(res.nfev), int(res.nit), status, str(res.message))
 
@@ -144,7 +151,7 @@ class TrustConstr(Method):
                 bounds=optimize.Bounds(-np.ones(problem.dim), np.ones(problem.dim)), constraints=constraints,
                 options={"maxiter": max(self.maxiter, 1000), "gtol": 1e-10, "xtol": 1e-12},
             )
-        u = np.clip(res.x, -1.0, 1.0)
+        u = _on_bounds(res.x)
         converged = res.status in (1, 2)
         status = 0 if converged else (1 if res.status == 0 else 3)
         noted = tuple(dict.fromkeys(f"trust-constr: {w.category.__name__}: {w.message}" for w in caught))

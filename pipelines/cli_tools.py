@@ -32,11 +32,36 @@ def simulate_parser(sub) -> None:
     p.add_argument("--road-set", dest="road_sets", action="append", default=[], metavar="NAME=VALUE", help="road setting")
     p.add_argument("--t-end", type=float, help="simulated time, s")
     p.add_argument("--dt", type=float, help="time step, s")
+    p.add_argument("--metric", dest="metrics", action="append", default=[], metavar="NAME",
+                   help="also a metric computed only on request (rms_zs_acc_wk, h2_zs_acc_wk: ISO 2631-1 "
+                        "weighted body acceleration)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def _cli_simulator(args: argparse.Namespace):
     """The simulator, fixed parameters and notes described by ``simulate``'s flags."""
+    simulator, fixed, notes = _flag_simulator(args)
+    if not args.metrics:
+        return simulator, fixed, notes
+    on_request = getattr(simulator, "weighted_metrics", {})
+    for name in args.metrics:
+        if name not in on_request:
+            raise ConfigError(f"--metric: {name!r} is not a metric {simulator.model} computes on request; "
+                              f"valid: {', '.join(on_request) or 'none (its metrics are always computed)'}")
+    extra = tuple(getattr(simulator, "extra_metrics", ())) + tuple(args.metrics)
+    if args.study:
+        from doeflow.pipelines.config import load_study
+
+        road_sets = assignments(args.road_sets, "--road-set")
+        return load_study(args.study).simulator.build(**_flag_settings(args, road_sets), extra_metrics=extra), fixed, notes
+    from doeflow.simulators import make_simulator
+
+    names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt", "extra_metrics": "--metric"}
+    return make_simulator(args.model, field="MODEL", names=names, extra_metrics=extra,
+                          **_flag_settings(args, assignments(args.road_sets, "--road-set"))), fixed, notes
+
+
+def _flag_simulator(args: argparse.Namespace):
     from doeflow.simulators import make_simulator, model_forms
 
     road_sets = assignments(args.road_sets, "--road-set")

@@ -9,6 +9,7 @@ and objectives against each other.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -171,6 +172,11 @@ def parse_study(text: str, path: str | None = None) -> Study:
     from doeflow.simulators import RESERVED_NAMES, reserved_reason
 
     simulator = file.simulator.build()
+    requested = _metrics_on_request(file, simulator)
+    if requested:  # computed only on request (each costs the model more states): the study asks for them
+        extra = tuple(file.simulator.extra_metrics or ()) + requested
+        file = dataclasses.replace(file, simulator=dataclasses.replace(file.simulator, extra_metrics=extra))
+        simulator = file.simulator.build()
     specs = simulator.parameters
     for name in file.factors:
         if name in RESERVED_NAMES:
@@ -211,6 +217,15 @@ def parse_study(text: str, path: str | None = None) -> Study:
     return result
 
 
+def _metrics_on_request(file: StudyFile, simulator) -> tuple[str, ...]:
+    """The metrics the study names that its model computes only on request, not yet requested."""
+    on_request = getattr(simulator, "weighted_metrics", {})
+    named = list(file.surrogates.responses) + [r.metric for r in file.reference if not r.verified]
+    for name, objective in file.objectives.items():
+        named += [objective.response or name] + [c.response for c in objective.constraints]
+    return tuple(m for m in dict.fromkeys(named) if m in on_request and m not in simulator.metric_names)
+
+
 def _cross_check(study: Study, simulator) -> None:
     metrics = set(simulator.metric_names)
 
@@ -221,7 +236,9 @@ def _cross_check(study: Study, simulator) -> None:
             raise ConfigError(f"{path}: {name!r} is a factor, not a response of the model; an objective, "
                               f"constraint or surrogate is on a metric the model returns")
         if metrics and name not in metrics:
-            raise ConfigError(f"{path}: unknown response {name!r}; valid: {', '.join(simulator.metric_names)}")
+            on_request = ", ".join(getattr(simulator, "weighted_metrics", {}))
+            raise ConfigError(f"{path}: unknown response {name!r}; valid: {', '.join(simulator.metric_names)}"
+                              + (f" (on request: {on_request})" if on_request else ""))
 
     for i, r in enumerate(study.surrogates.responses):
         check_metric(r, f"surrogates.responses[{i}]")

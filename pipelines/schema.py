@@ -40,7 +40,7 @@ __all__ = [
 DOE_RANGE = "doe-range"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 #: ``[simulator]`` keys passed to the model as settings.
-SIMULATOR_SETTINGS = ("t_end", "dt", "h2_kappa", "h2_speed", "rtol")
+SIMULATOR_SETTINGS = ("t_end", "dt", "h2_kappa", "h2_speed", "rtol", "extra_metrics")
 
 
 def _generators() -> list[str]:
@@ -90,6 +90,10 @@ class SimulatorConfig:
     h2_kappa: float | None = setting(None, doc="road roughness coefficient of the H2 (random road) indices")
     h2_speed: float | None = setting(None, doc="vehicle speed of the H2 indices [m/s]")
     rtol: float | None = setting(None, doc="relative tolerance of the implicit integrator (quarter-car-mechanism)")
+    extra_metrics: tuple[str, ...] | None = setting(
+        None, doc="metrics computed only on request (quarter-car, half-car): the ISO 2631-1 Wk-weighted body "
+                  "accelerations rms_zs_acc_wk, h2_zs_acc_wk (half-car rms_z2_acc_wk, h2_z2_acc_wk); a study "
+                  "adds those its responses, objectives, constraints and references name")
     params: dict[str, float] = setting(default_factory=dict, doc="fixed values of parameters that are not factors")
     road: dict[str, Any] | None = setting(None, doc="the road: kind and its settings")
     road_left: dict[str, Any] | None = setting(None, doc="left-wheel road (half-car)")

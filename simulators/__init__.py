@@ -19,7 +19,8 @@ from doeflow.simulators.python_backend import PythonSimulator
 from doeflow.simulators.roads import ROADS, Road, iso8608_kappa, make_road
 from doeflow.simulators.fmu_backend import FmuSimulator
 from doeflow.simulators.mechanism import QuarterCarMechanism
-from doeflow.simulators.vehicles import HalfCar, LinearVehicle, QuarterCar
+from doeflow.simulators.vehicles import LinearVehicle, QuarterCar
+from doeflow.simulators.half_car import HalfCar
 
 MODELS = Registry("simulator model")
 MODELS["quarter-car"] = QuarterCar

@@ -429,7 +429,7 @@ def _lyapunov_norms(A: np.ndarray, Bw: np.ndarray, C: np.ndarray) -> tuple[np.nd
     return np.sqrt(np.maximum(squared, 0.0)), solved
 
 
-def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.ndarray:
+def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, augment=None) -> np.ndarray:
     """H2 norms of the transfer functions from road *velocity* to each output.
 
     With the states written relative to the static equilibrium for the current road
@@ -438,12 +438,26 @@ def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.n
     it is infinite for outputs with a non-zero static gain ``G(0)`` (e.g. a displacement,
     which follows the road).  Multiple inputs are taken as independent unit white noises.
 
+    ``augment(A, Bw, C) -> (A, Bw, C)``, if given, extends the model in these coordinates
+    before the norms are taken (a weighting filter on each output ``C z~``,
+    :func:`doeflow.simulators.weighting.weighted_system`): augmenting ``A`` itself would
+    leave ``G(0)`` to cancel in a worse-conditioned ``A^-1 B``.
+
     Returns
     -------
     ndarray, shape (N, p)
     """
     Bw = np.linalg.solve(A, B)
     static_gain = D - C @ Bw
+    # Compare G(0) with the size of the terms it sums, so cancellation reads as zero.
+    scale = np.abs(D).max(axis=2) + (np.abs(C) @ np.abs(Bw)).max(axis=2)
+    unbounded = np.abs(static_gain).max(axis=2) > 1e-9 * np.maximum(scale, 1e-300)  # follows the road
+    if augment is not None:
+        # The filters' states make the Lyapunov equation of an undamped model look solved more
+        # often: its modes are the model's, so they are looked at for every design.
+        rates = np.linalg.eigvals(A).real.max(axis=1)
+        unbounded |= (rates >= -1e-9 * np.maximum(np.abs(A).reshape(len(A), -1).max(axis=1), 1e-300))[:, None]
+        A, Bw, C = augment(A, Bw, C)
     try:
         norms, solved = _lyapunov_norms(A, Bw, C)
     except np.linalg.LinAlgError:
@@ -460,10 +474,7 @@ def h2_norms(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray) -> np.n
         if retry.size:
             again, ok = _lyapunov_norms(A[retry], Bw[retry], C[retry])
             norms[retry] = np.where(ok[:, None], again, np.nan)
-    # Compare G(0) with the size of the terms it sums, so cancellation reads as zero.
-    scale = np.abs(D).max(axis=2) + (np.abs(C) @ np.abs(Bw)).max(axis=2)
-    follows_road = np.abs(static_gain).max(axis=2) > 1e-9 * np.maximum(scale, 1e-300)
-    return np.where(follows_road, np.inf, norms)
+    return np.where(unbounded, np.inf, norms)
 
 
 def frequency_response(A, B, C, D, frequencies_hz: np.ndarray) -> np.ndarray:

@@ -134,10 +134,13 @@ class QuarterCarMechanism:
     def __init__(self, road=None, t_end: float = 5.0, dt: float = 0.001, rtol: float | None = None,
                  h2_kappa: float | None = None, h2_speed: float | None = None,
                  layout: str | None = None, road_left=None, road_right=None,
-                 names: Mapping[str, str] | None = None) -> None:
+                 names: Mapping[str, str] | None = None, extra_metrics=None) -> None:
         from doeflow.simulators.vehicles import QuarterCar
 
         self.names = {"rtol": "rtol", "layout": "layout"} | dict(names or {})
+        if extra_metrics:  # the weighting filters join the linear models' states
+            raise ConfigError(f"{self.names.get('extra_metrics', 'extra_metrics')}: applies to quarter-car and "
+                              "half-car only (the mechanism model has no metrics on request)")
         if layout not in (None, "parallel"):
             raise ConfigError(f"{self.names['layout']}: the mechanism model has the inerter in parallel with the "
                               f"spring and damper; got {layout!r} (use quarter-car for other layouts)")

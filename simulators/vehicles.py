@@ -1,34 +1,32 @@
-"""Quarter-car and half-car roll models with any passive strut network.
+"""The linear vehicle models' shared machinery and the quarter-car, with any passive strut network.
 
-Both assemble their mass, damping and stiffness matrices from the strut network through one
-realisation, then share the batched kernel for time metrics and H2 indices.
+Every model assembles its mass, damping and stiffness matrices from the strut network
+through one realisation, then shares the batched kernel for time metrics and H2 indices.
+The half-car roll model is in :mod:`doeflow.simulators.half_car`.
 
 Quarter-car (docs/models.md): ``ms zs'' = F_strut,  mu zu'' = -F_strut + kt (zr - zu)``.
-Half-car roll (the body equations missing from the source):
-``ms z2'' = F_L + F_R,  i_roll phi'' = a (F_R - F_L)``,
-
-with each strut between a wheel and the body point ``z2 -/+ a phi`` (Eq. 4-4 to 4-13).
 """
 
 from __future__ import annotations
 
 import math
 from functools import cached_property
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
 from doeflow.errors import ConfigError
-from doeflow.validation import as_choice, as_float, join_path
+from doeflow.validation import as_float, join_path
 from doeflow.simulators.base import ParameterSpec, Pole, SimResult, doeflow_version, pole_notes, validate_parameter_table
 from doeflow.simulators.kernel import TimeGrid, frequency_response, h2_norms, poles, simulate_batch
 from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTerm, Term, difference, reduce_to_state_space
 from doeflow.simulators.networks import (Network, layout_name, require_static_path, require_static_stiffness,
                                          resolve_layout)
-from doeflow.simulators.roads import HalfSine, Iso8608, Road, Step, make_road, refuse_level
+from doeflow.simulators.roads import HalfSine, Iso8608, Road, make_road, refuse_level
+from doeflow.simulators.weighting import weighted_metrics
 
-__all__ = ["LinearVehicle", "QuarterCar", "HalfCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
+__all__ = ["LinearVehicle", "QuarterCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
 
 
 def output_unit(output: str) -> str:
@@ -44,7 +42,8 @@ def output_unit(output: str) -> str:
 DEFAULT_KAPPA = 5e-7
 DEFAULT_SPEED = 25.0
 
-_SETTING_NAMES = ("layout", "road", "road_left", "road_right", "t_end", "dt", "h2_kappa", "h2_speed", "rtol")
+_SETTING_NAMES = ("layout", "road", "road_left", "road_right", "t_end", "dt", "h2_kappa", "h2_speed", "rtol",
+                  "extra_metrics")
 
 #: Designs simulated per kernel call; bounds memory, not a tuning knob.
 _BATCH = 2048
@@ -78,10 +77,13 @@ class LinearVehicle:
         Simulated window ``[0, t_end]`` sampled every ``dt`` (``t_end`` a multiple of ``dt``).
     h2_kappa, h2_speed : float, optional
         Random-road roughness and speed for the H2 indices.
+    extra_metrics : sequence of str, optional
+        Metrics computed only on request (:attr:`weighted_metrics`, the ISO 2631-1 weighted
+        accelerations): each adds the weighting filter's eight states to the model.
     names : mapping, optional
         How to name each setting in error messages: ``{"layout": "--layout"}`` on the CLI,
         ``{"layout": "simulator.layout"}`` for a study file.  Keys: ``layout``, ``road``,
-        ``road_left``, ``road_right``, ``t_end``, ``dt``, ``h2_kappa``, ``h2_speed``.
+        ``road_left``, ``road_right``, ``t_end``, ``dt``, ``h2_kappa``, ``h2_speed``, ``extra_metrics``.
     """
 
     model: ClassVar[str] = ""
@@ -90,6 +92,8 @@ class LinearVehicle:
     rms_metrics: ClassVar[dict[str, str]] = {}
     peak_metrics: ClassVar[dict[str, str]] = {}
     h2_metrics: ClassVar[dict[str, str]] = {}
+    #: On request only: metric -> (``rms`` or ``h2``, output, weighting) (doeflow.simulators.weighting).
+    weighted_metrics: ClassVar[dict[str, tuple[str, str, str]]] = {}
 
     def __init__(
         self,
@@ -103,6 +107,7 @@ class LinearVehicle:
         h2_speed: float | None = None,
         names: Mapping[str, str] | None = None,
         rtol: float | None = None,
+        extra_metrics: Sequence[str] | None = None,
     ) -> None:
         self.names = {key: key for key in _SETTING_NAMES} | dict(names or {})
         name = self.names
@@ -132,6 +137,12 @@ class LinearVehicle:
         self._parameters = self._parameter_specs()
         require_static_path(self.network, name["layout"])
         self.mechanical_model = self._build(self.network)
+        extra = [] if extra_metrics is None else extra_metrics
+        if isinstance(extra, str) or not all(m in self.weighted_metrics for m in extra):
+            bad = extra if isinstance(extra, str) else next(m for m in extra if m not in self.weighted_metrics)
+            raise ConfigError(f"{name['extra_metrics']}: {bad!r} is not a metric computed on request; "
+                              f"valid: {', '.join(self.weighted_metrics)} (a list)")
+        self.extra_metrics = tuple(m for m in self.weighted_metrics if m in extra)
 
     # ------------------------------------------------------------------ description
 
@@ -153,7 +164,12 @@ class LinearVehicle:
 
     @property
     def metric_names(self) -> tuple[str, ...]:
-        return tuple(self.rms_metrics) + tuple(self.peak_metrics) + tuple(self.h2_metrics)
+        return tuple(self.rms_metrics) + tuple(self.peak_metrics) + tuple(self.h2_metrics) + self.extra_metrics
+
+    @property
+    def _known_metrics(self) -> tuple[str, ...]:
+        """Every metric :meth:`simulate_many` computes when asked, requested or not."""
+        return self.metric_names + tuple(m for m in self.weighted_metrics if m not in self.extra_metrics)
 
     @property
     def output_names(self) -> tuple[str, ...]:
@@ -162,7 +178,8 @@ class LinearVehicle:
     @property
     def metric_units(self) -> dict[str, str]:
         """The unit of every metric (``rms_``, ``peak_`` and ``h2_`` carry their output's)."""
-        return {m: output_unit(m.split("_", 1)[1]) for m in self.metric_names}
+        channel = {m: spec[1] for m, spec in self.weighted_metrics.items()}
+        return {m: output_unit(channel.get(m, m.split("_", 1)[1])) for m in self.metric_names}
 
     def _parameter_specs(self) -> dict[str, ParameterSpec]:
         specs = {p.name: p for p in self.base_parameters}
@@ -178,6 +195,8 @@ class LinearVehicle:
         data: dict[str, Any] = {"model": self.model, "layout": self.layout, "doeflow": doeflow_version()}
         data.update(self._road_settings())
         data.update(t_end=self.t_end, dt=self.dt, h2_kappa=self.kappa, h2_speed=self.speed)
+        if self.extra_metrics:  # only then, so that the models of earlier studies keep their digests
+            data["extra_metrics"] = list(self.extra_metrics)
         files = [road.file_sha256 for road in self.roads if road is not None and road.file_sha256]
         return {**data, "road_sha256": ",".join(files)} if files else data
 
@@ -250,13 +269,16 @@ class LinearVehicle:
                 metrics[metric] = rms[:, channels.index(channel)]
             for metric, channel in peak_metrics.items():
                 metrics[metric] = response.peaks[:, channels.index(channel)]
+        scale = 2 * math.pi * math.sqrt(self.kappa * self.speed)
         if h2_metrics:
             Ch, Dh = ss.select(list(h2_metrics.values()))
-            scale = 2 * math.pi * math.sqrt(self.kappa * self.speed)
             norms = h2_norms(ss.A, ss.B, Ch, Dh) * scale
             for i, metric in enumerate(h2_metrics):
                 metrics[metric] = norms[:, i]
-        return {m: metrics[m] for m in self.metric_names if m in metrics}, (response, channels)
+        weighted = {m: spec for m, spec in self.weighted_metrics.items() if m in wanted}
+        if weighted:
+            metrics.update(weighted_metrics(ss, weighted, *self._road_samples, self.dt, scale))
+        return {m: metrics[m] for m in self._known_metrics if m in metrics}, (response, channels)
 
     def _state_space_groups(self, params: dict[str, np.ndarray]):
         n = len(next(iter(params.values())))
@@ -282,10 +304,10 @@ class LinearVehicle:
         frame = table if isinstance(table, pd.DataFrame) else pd.DataFrame(table)
         wanted = list(self.metric_names if metrics is None else metrics)
         for name in wanted:
-            if name not in self.metric_names:
-                raise ConfigError(f"metrics: unknown metric {name!r}; valid: {', '.join(self.metric_names)}")
+            if name not in self._known_metrics:
+                raise ConfigError(f"metrics: unknown metric {name!r}; valid: {', '.join(self._known_metrics)}")
         n = len(frame)
-        out = {m: np.empty(n) for m in self.metric_names if m in wanted}
+        out = {m: np.empty(n) for m in self._known_metrics if m in wanted}
         for lo in range(0, n, _BATCH):
             part = frame.iloc[lo:lo + _BATCH]
             columns = {c: part[c].to_numpy(dtype=float) for c in part.columns}
@@ -359,6 +381,7 @@ class QuarterCar(LinearVehicle):
         "h2_tire_load": "tire_load",
         "h2_suspension_deflection": "suspension_deflection",
     }
+    weighted_metrics = {"rms_zs_acc_wk": ("rms", "zs_acc", "wk"), "h2_zs_acc_wk": ("h2", "zs_acc", "wk")}
 
     def _build(self, network):
         b = ModelBuilder()
@@ -398,100 +421,3 @@ class QuarterCar(LinearVehicle):
 
     def _road_settings(self):
         return {"road": self.roads[0].settings()}
-
-
-class HalfCar(LinearVehicle):
-    """Half-car roll model: body heave and roll, two wheels, one strut per side."""
-
-    model = "half-car"
-    base_parameters = (
-        _mass("ms", 126.0, "body mass"),
-        ParameterSpec("i_roll", 15.1, "kg m^2", "roll moment of inertia", exclusive_minimum=0.0),
-        _mass("mu", 12.0, "wheel mass (each side)"),
-        ParameterSpec("a", 0.6, "m", "half track", exclusive_minimum=0.0),
-        _element("k", 24000.0, "N/m", "suspension stiffness"),
-        _element("c", 1200.0, "N s/m", "suspension damping"),
-        _element("b", 20.0, "kg", "inertance"),
-        ParameterSpec("kt", 70000.0, "N/m", "tyre stiffness", exclusive_minimum=0.0),
-        _element("k1", 48000.0, "N/m", "series-layout stiffness beside the damper"),
-        _element("k2", 48000.0, "N/m", "series-layout stiffness beside the inerter"),
-    )
-    rms_metrics = {
-        "rms_roll": "roll",
-        "rms_z2": "z2",
-        "rms_tire_deflection_left": "tire_deflection_left",
-        "rms_tire_deflection_right": "tire_deflection_right",
-        "rms_suspension_deflection_left": "suspension_deflection_left",
-        "rms_suspension_deflection_right": "suspension_deflection_right",
-    }
-    peak_metrics = {"peak_roll": "roll", "peak_z2": "z2"}
-    # Random road under both wheels: two independent tracks of the same roughness.
-    h2_metrics = {
-        "h2_z2_acc": "z2_acc",
-        "h2_roll_acc": "roll_acc",
-        "h2_suspension_deflection_left": "suspension_deflection_left",
-        "h2_suspension_deflection_right": "suspension_deflection_right",
-        "h2_tire_load_left": "tire_load_left",
-        "h2_tire_load_right": "tire_load_right",
-    }
-
-    def _build(self, network):
-        b = ModelBuilder()
-        z2 = b.add_coordinate("z2", "ms")
-        roll = b.add_coordinate("roll", "i_roll")
-        wheels = {"left": b.add_coordinate("z1_left", "mu"), "right": b.add_coordinate("z1_right", "mu")}
-        sign = {"left": -1.0, "right": 1.0}
-        b.add_output("z2", OutputTerm("x", z2), unit="m")
-        b.add_output("roll", OutputTerm("x", roll), unit="rad")
-        b.add_output("z2_acc", OutputTerm("a", z2), unit="m/s^2")
-        b.add_output("roll_acc", OutputTerm("a", roll), unit="rad/s^2")
-        for side in ("left", "right"):
-            body = (Term(z2[0].coordinate), Term(roll[0].coordinate, sign[side], "a"))
-            first_element = len(b.elements)
-            forces = network.realise(b, body, wheels[side], prefix=f"{side}_node")
-            road = b.add_input(side)
-            b.add_tyre(wheels[side], "kt", road)
-            wheel = wheels[side]
-            b.add_output(f"z1_{side}", OutputTerm("x", wheel), unit="m")
-            b.add_output(
-                f"tire_deflection_{side}", OutputTerm("x", wheel), OutputTerm("u", input=road, scale=-1.0), unit="m"
-            )
-            b.add_output(f"suspension_deflection_{side}", OutputTerm("x", difference(body, wheel)), unit="m")
-            inerters = [i for i in range(first_element, len(b.elements)) if b.elements[i].kind == "inerter"]
-            b.add_output(f"inerter_force_{side}", *b.element_force_terms(inerters[:1]), unit="N")
-            b.add_output(f"strut_force_{side}", *b.element_force_terms(forces), unit="N")
-            b.add_output(f"tire_load_{side}", OutputTerm("u", input=road, param="kt"),
-                         OutputTerm("x", wheel, scale=-1.0, param="kt"), unit="N")
-        return b.build()
-
-    def _resolve_roads(self, road, road_left, road_right):
-        name = self.names
-        if road_left is not None or road_right is not None:
-            if road is not None:
-                raise ConfigError(
-                    f"{name['road']}: give either {name['road']} (with side) or "
-                    f"{name['road_left']}/{name['road_right']}, not both"
-                )
-            sides = []
-            for key, value in (("road_left", road_left), ("road_right", road_right)):
-                if value is None:
-                    sides.append(None)
-                    continue
-                if isinstance(value, Mapping) and "side" in value:
-                    raise ConfigError(f"{join_path(name[key], 'side')}: not used with {name[key]}")
-                sides.append(make_road(value, name[key], Step()))
-            return tuple(sides)
-        if road is None:
-            return (None, Step())  # docs/models.md: right-side step, left flat
-        side = "right"
-        if isinstance(road, Mapping):
-            data = dict(road)
-            side = as_choice(data.pop("side", "right"), join_path(name["road"], "side"), ("left", "right", "both"))
-            road = make_road(data, name["road"], Step())
-        else:
-            road = make_road(road, name["road"], Step())
-        return (road if side in ("left", "both") else None, road if side in ("right", "both") else None)
-
-    def _road_settings(self):
-        left, right = (road.settings() if road is not None else {"kind": "flat"} for road in self.roads)
-        return {"road_left": left, "road_right": right}

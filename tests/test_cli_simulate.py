@@ -64,6 +64,16 @@ def test_the_half_cars_long_metric_names_keep_one_value_column(capsys):
     assert all(len(line.split()) == 2 for line in lines)
 
 
+def test_a_metric_on_request_joins_the_others(capsys):
+    assert main(["simulate", "half-car", "--metric", "h2_z2_acc_wk", "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)["metrics"]
+    assert "rms_z2_acc_wk" not in metrics
+    # The weighting's gain is about 0.5 below 2 Hz (the body's heave), at most 1.05 anywhere.
+    assert 0.5 * metrics["h2_z2_acc"] < metrics["h2_z2_acc_wk"] < metrics["h2_z2_acc"]
+    assert main(["simulate", "--study", str(ROOT / "studies" / "quarter_car_inerter.toml"), "--metric", "rms_zs_acc_wk", "--json"]) == 0
+    assert "rms_zs_acc_wk" in json.loads(capsys.readouterr().out)["metrics"]
+
+
 def test_user_network_on_the_command_line(capsys):
     expression = "parallel(spring(k), damper(c2), inerter(b))"
     assert main(["simulate", "quarter-car", "--layout", expression, "--set", "c2=1200", "--json"]) == 0
@@ -92,6 +102,9 @@ def test_user_network_on_the_command_line(capsys):
         (["simulate", "quarter-car", "--dt", "abc"], "--dt"),
         (["simulate", "half-car", "--road-set", "side=up"], "--road-set side: unknown value 'up'"),
         (["simulate"], "give MODEL"),
+        (["simulate", "quarter-car", "--metric", "rms_zs_wk"],
+         "--metric: 'rms_zs_wk' is not a metric quarter-car computes on request; valid: rms_zs_acc_wk, h2_zs_acc_wk"),
+        (["simulate", "quarter-car-mechanism", "--metric", "rms_zs_acc_wk"], "valid: none"),
     ],
 )
 def test_input_errors_exit_2_with_one_line(args, fragment):

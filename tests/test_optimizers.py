@@ -112,6 +112,27 @@ def test_a_start_at_an_optimum_of_value_zero_on_a_bound_converges(method):
     assert result.fun <= 1e-6
 
 
+def test_an_optimum_on_a_bound_is_on_it_exactly():
+    # SLSQP stops on an active bound up to rounding (u = -0.9999999999999978): with a lower
+    # bound of 0 that read as b = 3.9e-14 kg in a report. Random convex-plus-sine problems put
+    # some coordinates on bounds; each of those must be the bound itself.
+    rng = np.random.default_rng(7)
+    space = DesignSpace.from_bounds({"k": (18000.0, 30000.0), "c": (600.0, 1800.0), "b": (0.0, 35.0)})
+    on_bounds = 0
+    for _ in range(10):
+        a, M = rng.normal(size=3), rng.normal(size=(3, 3))
+        Q = M @ M.T + np.eye(3)
+        f = FunctionResponse("f", lambda U, Q=Q, a=a: 0.5 * np.einsum("ni,ij,nj->n", U, Q, U) + U @ (3 * a)
+                             + np.sin(U).sum(axis=1))
+        result = minimize(Problem(space, f), "slsqp", n_starts=2, seed=1)
+        for factor in space.factors:
+            value = result.x[factor.name]
+            if min(value - factor.low, factor.high - value) < 1e-6 * (factor.high - factor.low):
+                assert value in (factor.low, factor.high), (factor.name, value)
+                on_bounds += 1
+    assert on_bounds >= 5
+
+
 def test_an_equality_on_a_gp_that_slsqps_own_test_cannot_pass_is_judged_by_its_kkt_conditions():
     # On this 8-run LHS, every SLSQP start ends at its iteration limit on one point: the GP's
     # equality holds to ~1e-12 only, short of SLSQP's ftol.  The point is still the optimum.
