@@ -2,6 +2,9 @@
 
 Both paths compute every quarter-car metric (time RMS and peaks, H2 indices) for the same
 designs, timed in the same run so the ratio is meaningful on a noisy machine.
+``random_road_peak_rss_mb`` and ``random_road_designs_per_s``: 2,048 designs (one batch of
+``simulate_many``) on a 20 s ISO 8608 road sampled at 500 Hz, which moves over the whole
+window, in a fresh process.
 ``weighted_cost_ratio`` is the time for every metric plus the ISO 2631-1 weighted ones
 (``weighted_metrics``, computed only on request) over the time for every metric, on the
 same designs.
@@ -60,9 +63,12 @@ rng = np.random.default_rng(seed)
 table = pd.DataFrame({"k": rng.uniform(18000, 30000, n), "c": rng.uniform(600, 1800, n),
                       "b": rng.uniform(5, 35, n), "kt": rng.uniform(50000, 90000, n)})
 car = QuarterCar(layout="parallel", t_end=5.0, dt=0.001)
+if mode == "random-road":  # a road that moves over the whole window: 20 s of ISO 8608 class C at 500 Hz
+    car = QuarterCar(layout="parallel", t_end=20.0, dt=0.002,
+                     road={"kind": "iso8608", "class": "C", "speed": 25.0, "seed": 3})
 car.simulate_many(table.iloc[:8])
 start = time.perf_counter()
-if mode == "kernel":
+if mode in ("kernel", "random-road"):
     for i in range(0, n, 65536):
         car.simulate_many(table.iloc[i:i + 65536])
 else:
@@ -171,6 +177,10 @@ def main() -> None:
             "kernel_peak_rss_mb": round(kernel["peak_rss_mb"]),
             "service_peak_rss_mb": round(service["peak_rss_mb"]),
         })
+    # One kernel batch of 2,048 designs on a road that moves over all 10,001 samples.
+    road = _child("random-road", 2048, args.seed)
+    result.update({"random_road_designs_per_s": round(2048 / road["seconds"]),
+                   "random_road_peak_rss_mb": round(road["peak_rss_mb"])})
     if args.json:
         print(json.dumps(result))
     else:

@@ -33,8 +33,8 @@ def simulate_parser(sub) -> None:
     p.add_argument("--t-end", type=float, help="simulated time, s")
     p.add_argument("--dt", type=float, help="time step, s")
     p.add_argument("--metric", dest="metrics", action="append", default=[], metavar="NAME",
-                   help="also a metric computed only on request (rms_zs_acc_wk, h2_zs_acc_wk: ISO 2631-1 "
-                        "weighted body acceleration)")
+                   help="also a metric computed only on request (rms_zs_acc_wk, vdv_zs_acc_wk, h2_zs_acc_wk: "
+                        "ISO 2631-1 weighted body acceleration)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 

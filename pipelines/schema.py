@@ -92,8 +92,8 @@ class SimulatorConfig:
     rtol: float | None = setting(None, doc="relative tolerance of the implicit integrator (quarter-car-mechanism)")
     extra_metrics: tuple[str, ...] | None = setting(
         None, doc="metrics computed only on request (quarter-car, half-car): the ISO 2631-1 Wk-weighted body "
-                  "accelerations rms_zs_acc_wk, h2_zs_acc_wk (half-car rms_z2_acc_wk, h2_z2_acc_wk); a study "
-                  "adds those its responses, objectives, constraints and references name")
+                  "acceleration's rms_zs_acc_wk, vdv_zs_acc_wk (dose), h2_zs_acc_wk (random road; half-car z2); "
+                  "a study adds those its responses, objectives, constraints and references name")
     params: dict[str, float] = setting(default_factory=dict, doc="fixed values of parameters that are not factors")
     road: dict[str, Any] | None = setting(None, doc="the road: kind and its settings")
     road_left: dict[str, Any] | None = setting(None, doc="left-wheel road (half-car)")

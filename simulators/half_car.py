@@ -52,7 +52,8 @@ class HalfCar(LinearVehicle):
         "h2_tire_load_left": "tire_load_left",
         "h2_tire_load_right": "tire_load_right",
     }
-    weighted_metrics = {"rms_z2_acc_wk": ("rms", "z2_acc", "wk"), "h2_z2_acc_wk": ("h2", "z2_acc", "wk")}
+    weighted_metrics = {"rms_z2_acc_wk": ("rms", "z2_acc", "wk"), "vdv_z2_acc_wk": ("vdv", "z2_acc", "wk"),
+                        "h2_z2_acc_wk": ("h2", "z2_acc", "wk")}
 
     def _build(self, network):
         b = ModelBuilder()

@@ -31,19 +31,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-__all__ = [
-    "TimeGrid",
-    "expm_batch",
-    "discretize_foh",
-    "simulate_batch",
-    "BatchResponse",
-    "h2_norms",
-    "frequency_response",
-    "poles",
-]
+__all__ = ["TimeGrid", "expm_batch", "discretize_foh", "simulate_batch", "BatchResponse", "h2_norms",
+           "frequency_response", "poles"]
 
 #: Samples per chunk in the free-decay peak search and series expansion.
 _CHUNK = 32
+#: Bytes the forced window of one call may hold (states, forcing, outputs): a random road
+#: moves over the whole window, 10,000 samples x 2,048 designs took 2.4 GB in one piece.
+_WINDOW_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True)
@@ -213,9 +208,17 @@ def simulate_batch(
     K = u_plus.shape[0] - 1
     peak_channels = np.zeros(p, dtype=bool) if peak_channels is None else np.asarray(peak_channels, bool)
 
+    first, last = _active_segments(u_plus, u_minus)
+    per_design = 8 * (last - first + 2) * (3 * n + 2 * p)  # the window's states (twice), forcing, outputs
+    if N > 1 and N * per_design > _WINDOW_BYTES:  # in groups of designs, to bound the memory
+        step = max(1, _WINDOW_BYTES // per_design)
+        parts = [simulate_batch(A[i:i + step], B[i:i + step], C[i:i + step], D[i:i + step], u_plus, u_minus, dt,
+                                peak_channels, return_series) for i in range(0, N, step)]
+        series = np.concatenate([r.series for r in parts]) if return_series else None
+        return BatchResponse(np.concatenate([r.sum_squares for r in parts]), np.concatenate([r.peaks for r in parts]),
+                             parts[0].n_samples, series)
     Phi, G0, G1 = discretize_foh(A, B, dt)
     Zeq = -np.linalg.solve(A, B)  # (N, n, m): static equilibrium per unit road height
-    first, last = _active_segments(u_plus, u_minus)
     u0, u_end = u_plus[0], u_plus[-1]
 
     # Pre-window: equilibrium for the initial road height.
@@ -369,16 +372,18 @@ def _matrix_powers(Phi: np.ndarray, count: int) -> np.ndarray:
 def _free_response(Phi, C, d, length):
     """``C Phi^j d`` for ``j = 1..length``: shape ``(N, length, p)``."""
     N, n, _ = Phi.shape
+    p = C.shape[1]
     chunk = min(_CHUNK, length)
-    powers = _matrix_powers(Phi, chunk)
-    out = np.empty((N, length, C.shape[1]))
+    stack = _matrix_powers(Phi, chunk)  # Phi^s for s = 1..chunk
+    # C Phi^s, one matmul per chunk: p outputs per step rather than all n states.
+    outputs = (C[:, None] @ stack).reshape(N, chunk * p, n)
+    last = stack[:, -1]
+    out = np.empty((N, length, p))
     z = d.copy()
-    Ct = np.swapaxes(C, 1, 2)
     for start in range(0, length, chunk):
         steps = min(chunk, length - start)
-        states = (powers[:, :steps] @ z[:, None, :, None])[..., 0]  # (N, steps, n)
-        out[:, start:start + steps] = states @ Ct
-        z = states[:, -1]
+        out[:, start:start + steps] = (outputs[:, :steps * p] @ z[:, :, None]).reshape(N, steps, p)
+        z = (last @ z[:, :, None])[:, :, 0]
     return out
 
 

@@ -92,7 +92,7 @@ class LinearVehicle:
     rms_metrics: ClassVar[dict[str, str]] = {}
     peak_metrics: ClassVar[dict[str, str]] = {}
     h2_metrics: ClassVar[dict[str, str]] = {}
-    #: On request only: metric -> (``rms`` or ``h2``, output, weighting) (doeflow.simulators.weighting).
+    #: On request only: metric -> (``rms``, ``vdv`` or ``h2``, output, weighting) (doeflow.simulators.weighting).
     weighted_metrics: ClassVar[dict[str, tuple[str, str, str]]] = {}
 
     def __init__(
@@ -178,8 +178,9 @@ class LinearVehicle:
     @property
     def metric_units(self) -> dict[str, str]:
         """The unit of every metric (``rms_``, ``peak_`` and ``h2_`` carry their output's)."""
-        channel = {m: spec[1] for m, spec in self.weighted_metrics.items()}
-        return {m: output_unit(channel.get(m, m.split("_", 1)[1])) for m in self.metric_names}
+        weighted = {m: "m/s^1.75" if kind == "vdv" else output_unit(output)  # a dose: (m/s^2)^4 s, to the 1/4
+                    for m, (kind, output, _) in self.weighted_metrics.items()}
+        return {m: weighted.get(m) or output_unit(m.split("_", 1)[1]) for m in self.metric_names}
 
     def _parameter_specs(self) -> dict[str, ParameterSpec]:
         specs = {p.name: p for p in self.base_parameters}
@@ -381,7 +382,8 @@ class QuarterCar(LinearVehicle):
         "h2_tire_load": "tire_load",
         "h2_suspension_deflection": "suspension_deflection",
     }
-    weighted_metrics = {"rms_zs_acc_wk": ("rms", "zs_acc", "wk"), "h2_zs_acc_wk": ("h2", "zs_acc", "wk")}
+    weighted_metrics = {"rms_zs_acc_wk": ("rms", "zs_acc", "wk"), "vdv_zs_acc_wk": ("vdv", "zs_acc", "wk"),
+                        "h2_zs_acc_wk": ("h2", "zs_acc", "wk")}
 
     def _build(self, network):
         b = ModelBuilder()

@@ -1,7 +1,8 @@
 """ISO 2631-1 frequency weighting of whole-body vibration, for ride-comfort metrics.
 
-ISO 2631-1:1997 (Annex A) rates vertical whole-body vibration by the RMS of the
-acceleration filtered with the weighting ``Wk``: the product of a band limit (a
+ISO 2631-1:1997 rates vertical whole-body vibration by the RMS of the acceleration
+filtered with the weighting ``Wk`` (or, where shocks dominate, by its vibration dose value
+``(int a_w^4 dt)^(1/4)``).  ``Wk`` (Annex A) is the product of a band limit (a
 second-order Butterworth high-pass at ``f1`` and low-pass at ``f2``), an
 acceleration-velocity transition and an upward step,
 
@@ -15,8 +16,8 @@ second-order sections (eight states, strictly proper), each in controllable form
 0.4 Hz and 100 Hz corners do not meet in one badly scaled polynomial.
 
 A weighted metric is the vehicle's output passed through the filter: the filter's states
-join the model's (:func:`weighted_system`), and the same exact kernel gives the time RMS
-and the H2 (random-road) index of the filtered signal.
+join the model's (:func:`weighted_system`), and the same exact kernel gives the time RMS,
+the dose and the H2 (random-road) index of the filtered signal.
 """
 
 from __future__ import annotations
@@ -124,32 +125,51 @@ def weighted_system(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
     return A_out, B_out, C_out, Df[0, 0] * D
 
 
+#: Samples x designs held at once for a vibration dose value (its fourth powers need the series).
+_SERIES_BUDGET = 20_000_000
+
+
 def weighted_metrics(ss, specs, u_plus: np.ndarray, u_minus: np.ndarray, dt: float,
                      h2_scale: float) -> dict[str, np.ndarray]:
     """Weighted metrics of a batch of one structure (a ``StateSpaceBatch``).
 
     ``specs`` maps each metric to ``(kind, output, weighting)``: ``rms`` is the time RMS of
     the weighted output under the road samples ``u_plus, u_minus`` (as the unweighted
-    ``rms_`` metrics), ``h2`` its random-road index (the H2 norm times ``h2_scale``, as the
-    ``h2_`` metrics).  One augmented model per kind and weighting.
+    ``rms_`` metrics), ``vdv`` its vibration dose value ``(dt sum a_w^4)^(1/4)`` over the same
+    samples, ``h2`` its random-road index (the H2 norm times ``h2_scale``, as the ``h2_``
+    metrics).  One augmented model per weighting for the time metrics, one for the H2 ones.
     """
     from doeflow.simulators.kernel import h2_norms, simulate_batch
 
     out: dict[str, np.ndarray] = {}
-    for kind in ("rms", "h2"):
-        for name, weighting in WEIGHTINGS.items():
-            chosen = {metric: output for metric, (k, output, w) in specs.items() if k == kind and w == name}
-            if not chosen:
-                continue
-            C, D = ss.select(list(chosen.values()))
-            if kind == "rms":
-                values = simulate_batch(*weighted_system(ss.A, ss.B, C, D, weighting), u_plus, u_minus, dt).rms
-            else:
-                # The filter on y = C z~ (zero static gain: an acceleration), after the kernel's
-                # change to equilibrium coordinates, where the road velocity is the input.
-                def augment(A, Bw, C, weighting=weighting):
-                    return weighted_system(A, Bw, C, np.zeros(C.shape[:2] + Bw.shape[2:]), weighting)[:3]
+    for name, weighting in WEIGHTINGS.items():
+        mine = {metric: (kind, output) for metric, (kind, output, w) in specs.items() if w == name}
+        timed = {metric: spec for metric, spec in mine.items() if spec[0] in ("rms", "vdv")}
+        if timed:
+            outputs = list(dict.fromkeys(output for _, output in timed.values()))
+            C, D = ss.select(outputs)
+            A, B, C, D = weighted_system(ss.A, ss.B, C, D, weighting)
+            doses = any(kind == "vdv" for kind, _ in timed.values())
+            # A dose needs every sample: designs in groups whose series fit the budget.
+            step = max(1, _SERIES_BUDGET // (len(u_plus) * len(outputs))) if doses else len(A)
+            rms, vdv = np.empty((len(A), len(outputs))), np.empty((len(A), len(outputs)))
+            for lo in range(0, len(A), step):
+                part = slice(lo, lo + step)
+                response = simulate_batch(A[part], B[part], C[part], D[part], u_plus, u_minus, dt, return_series=doses)
+                rms[part] = response.rms
+                if doses:
+                    vdv[part] = (dt * np.sum(response.series**4, axis=1)) ** 0.25
+            for metric, (kind, output) in timed.items():
+                out[metric] = (rms if kind == "rms" else vdv)[:, outputs.index(output)]
+        h2 = {metric: output for metric, (kind, output) in mine.items() if kind == "h2"}
+        if h2:
+            C, D = ss.select(list(h2.values()))
 
-                values = h2_norms(ss.A, ss.B, C, D, augment=augment) * h2_scale
-            out.update({metric: values[:, i] for i, metric in enumerate(chosen)})
+            # The filter on y = C z~ (zero static gain: an acceleration), after the kernel's
+            # change to equilibrium coordinates, where the road velocity is the input.
+            def augment(A, Bw, C, weighting=weighting):
+                return weighted_system(A, Bw, C, np.zeros(C.shape[:2] + Bw.shape[2:]), weighting)[:3]
+
+            values = h2_norms(ss.A, ss.B, C, D, augment=augment) * h2_scale
+            out.update({metric: values[:, i] for i, metric in enumerate(h2)})
     return out

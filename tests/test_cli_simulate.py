@@ -103,7 +103,7 @@ def test_user_network_on_the_command_line(capsys):
         (["simulate", "half-car", "--road-set", "side=up"], "--road-set side: unknown value 'up'"),
         (["simulate"], "give MODEL"),
         (["simulate", "quarter-car", "--metric", "rms_zs_wk"],
-         "--metric: 'rms_zs_wk' is not a metric quarter-car computes on request; valid: rms_zs_acc_wk, h2_zs_acc_wk"),
+         "--metric: 'rms_zs_wk' is not a metric quarter-car computes on request; valid: rms_zs_acc_wk, vdv_zs_acc_wk, h2_zs_acc_wk"),
         (["simulate", "quarter-car-mechanism", "--metric", "rms_zs_acc_wk"], "valid: none"),
     ],
 )

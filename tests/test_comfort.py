@@ -113,6 +113,44 @@ def test_weighted_rms_is_the_filtered_acceleration(model, metric, output, road):
     assert errors[1] < errors[0] / 10
 
 
+@pytest.mark.parametrize("model, metric, output", [(QuarterCar, "vdv_zs_acc_wk", "zs_acc"),
+                                                   (HalfCar, "vdv_z2_acc_wk", "z2_acc")])
+def test_vibration_dose_value_is_the_fourth_power_integral_of_the_filtered_acceleration(model, metric, output):
+    # VDV = (int a_w^4 dt)^(1/4), summed over the samples as the RMS is; the oracle filters the
+    # simulated acceleration with SciPy, as above (its hold's error O(dt^2) on a smooth road).
+    road = {"kind": "cosine", **({"side": "right"} if model is HalfCar else {})}
+    errors = []
+    for dt in (1e-3, 2.5e-4):
+        car = model(road=road, t_end=3.0, dt=dt, extra_metrics=[metric])
+        result = car.simulate({})
+        _, filtered, _ = signal.lsim(iso_wk_lti(), result.outputs[output], car.grid.times)
+        errors.append(abs(result.metrics[metric] / (dt * np.sum(filtered**4)) ** 0.25 - 1))
+    assert errors[0] < 5e-4
+    assert errors[1] < errors[0] / 10
+
+
+def test_a_dose_does_not_depend_on_the_window_once_the_car_is_at_rest_and_the_rms_does(monkeypatch):
+    # ISO 2631-1 asks for the VDV where a shock dominates (crest factor above 9): a bump's RMS
+    # is diluted by the rest of the window, its dose is not.
+    from doeflow.simulators import weighting
+
+    designs = pd.DataFrame({"k": [18000.0, 24000.0, 30000.0], "c": [600.0, 1200.0, 1800.0]})
+    metrics = ["rms_zs_acc_wk", "vdv_zs_acc_wk"]
+    short = QuarterCar(t_end=3.0).simulate_many(designs, metrics=metrics)
+    long = QuarterCar(t_end=8.0).simulate_many(designs, metrics=metrics)
+    np.testing.assert_allclose(long["vdv_zs_acc_wk"], short["vdv_zs_acc_wk"], rtol=1e-9)
+    # The same sum of squares (up to what the lightest-damped design still moves after 3 s,
+    # squared) over 8001 samples instead of 3001.
+    np.testing.assert_allclose(long["rms_zs_acc_wk"], short["rms_zs_acc_wk"] * math.sqrt(3001 / 8001), rtol=1e-5)
+    car = QuarterCar()
+    _, weighted, _ = signal.lsim(iso_wk_lti(), car.simulate({}).outputs["zs_acc"], car.grid.times)
+    assert np.abs(weighted).max() / math.sqrt(np.mean(weighted**2)) > 9  # the default bump's crest factor
+    # A dose needs every sample: designs go in groups that fit a budget, with the same values.
+    monkeypatch.setattr(weighting, "_SERIES_BUDGET", 2 * 3001)
+    np.testing.assert_array_equal(QuarterCar(t_end=3.0).simulate_many(designs, metrics=metrics).to_numpy(),
+                                  short.to_numpy())
+
+
 def test_weighted_metrics_are_computed_only_on_request():
     plain, asked = QuarterCar(), QuarterCar(extra_metrics=["h2_zs_acc_wk"])
     assert "rms_zs_acc_wk" not in plain.metric_names and "h2_zs_acc_wk" not in plain.simulate({}).metrics
@@ -128,9 +166,9 @@ def test_weighted_metrics_are_computed_only_on_request():
 
 @pytest.mark.parametrize("build, fragment", [
     (lambda: QuarterCar(extra_metrics=["rms_zs_wk"]), "extra_metrics: 'rms_zs_wk' is not a metric computed on request; "
-                                                      "valid: rms_zs_acc_wk, h2_zs_acc_wk"),
+                                                      "valid: rms_zs_acc_wk, vdv_zs_acc_wk, h2_zs_acc_wk"),
     (lambda: QuarterCar(extra_metrics="rms_zs_acc_wk"), "(a list)"),
-    (lambda: HalfCar(extra_metrics=["rms_zs_acc_wk"]), "valid: rms_z2_acc_wk, h2_z2_acc_wk"),
+    (lambda: HalfCar(extra_metrics=["rms_zs_acc_wk"]), "valid: rms_z2_acc_wk, vdv_z2_acc_wk, h2_z2_acc_wk"),
     (lambda: QuarterCarMechanism(extra_metrics=["rms_zs_acc_wk"]), "applies to quarter-car and half-car only"),
 ])
 def test_a_metric_not_on_request_is_refused(build, fragment):
@@ -156,6 +194,7 @@ def test_a_study_that_names_a_weighted_metric_computes_it_and_only_it(workdir):
     assert design["rms_zs_acc_wk"].to_numpy() == pytest.approx(expected.to_numpy(), rel=1e-12)
     results = json.loads((out / "results.json").read_text())
     assert results["simulator"]["extra_metrics"] == ["rms_zs_acc_wk"]
+    assert "zs_acc" in pd.read_csv(out / "timeseries.csv")  # the report plots the signal the metric weights
     optimum = results["designs"]["optimal-comfort"]
     assert optimum["metrics"]["rms_zs_acc_wk"] <= results["designs"]["parallel"]["metrics"]["rms_zs_acc_wk"]
 

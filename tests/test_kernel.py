@@ -112,3 +112,27 @@ def test_batched_lyapunov_matches_scipy_per_system(n_states):
     for i in range(7):
         expected = linalg.solve_continuous_lyapunov(A[i], -Q[i])
         np.testing.assert_allclose(P[i], expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())
+
+
+def test_a_long_moving_road_is_simulated_in_groups_of_designs_with_the_same_results(monkeypatch):
+    # A random road moves over the whole window: its states for 10,000 samples x 2,048 designs
+    # took 2.4 GB at once. Designs go in groups whose window fits the budget, each group
+    # simulated as the whole batch would be.
+    rng = np.random.default_rng(11)
+    A = random_stable(7, 4, rng)
+    B, C, D = rng.normal(size=(7, 4, 1)), rng.normal(size=(7, 2, 4)), rng.normal(size=(7, 2, 1))
+    t = np.arange(401) * 0.01
+    u = (0.01 * np.sin(2 * np.pi * 1.3 * t) + 0.004 * np.sin(2 * np.pi * 7.1 * t))[:, None]
+    peaks = np.array([True, False])
+    whole = kernel.simulate_batch(A, B, C, D, u, u, 0.01, peaks, return_series=True)
+    windows = []
+    real = kernel._forced_window
+    monkeypatch.setattr(kernel, "_forced_window", lambda *a: windows.append(a[0].shape[0]) or real(*a))
+    per_design = 8 * 402 * (3 * 4 + 2 * 2)
+    monkeypatch.setattr(kernel, "_WINDOW_BYTES", 3 * per_design)
+    grouped = kernel.simulate_batch(A, B, C, D, u, u, 0.01, peaks, return_series=True)
+    assert windows == [3, 3, 1]
+    np.testing.assert_allclose(grouped.sum_squares, whole.sum_squares, rtol=1e-13)
+    np.testing.assert_allclose(grouped.series, whole.series, rtol=1e-13, atol=1e-16)
+    np.testing.assert_array_equal(np.isnan(grouped.peaks), np.isnan(whole.peaks))
+    np.testing.assert_allclose(grouped.peaks[:, 0], whole.peaks[:, 0], rtol=1e-13)

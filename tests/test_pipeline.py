@@ -785,7 +785,7 @@ BAD_INPUTS = [
      "objectives.branin.constraints[0].response: 'x2' is a factor, not a response of the model"),
     # Metrics computed on request (ISO 2631-1 weighted accelerations): of the linear cars only.
     (SMALL_STUDY.replace("dt = 0.002", 'dt = 0.002\nextra_metrics = ["rms_zs_acc_w"]'),
-     "simulator.extra_metrics: 'rms_zs_acc_w' is not a metric computed on request; valid: rms_zs_acc_wk, h2_zs_acc_wk"),
+     "simulator.extra_metrics: 'rms_zs_acc_w' is not a metric computed on request; valid: rms_zs_acc_wk, vdv_zs_acc_wk, h2_zs_acc_wk"),
     (BRANIN_STUDY.replace("[simulator]", '[simulator]\nextra_metrics = ["rms_zs_acc_wk"]'),
      "simulator.extra_metrics: does not apply to a python: model"),
     (SMALL_STUDY.replace('responses = ["rms_zs",', 'responses = ["rms_z2_acc_wk",'),
