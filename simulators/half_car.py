@@ -12,7 +12,7 @@ from doeflow.errors import ConfigError
 from doeflow.simulators.base import ParameterSpec
 from doeflow.simulators.mechanics import ModelBuilder, OutputTerm, Term, difference
 from doeflow.simulators.roads import Step, make_road
-from doeflow.simulators.vehicles import LinearVehicle, _element, _mass
+from doeflow.simulators.vehicles import STRUT_AND_TYRE, LinearVehicle, _mass
 from doeflow.validation import as_choice, join_path
 
 __all__ = ["HalfCar"]
@@ -27,13 +27,7 @@ class HalfCar(LinearVehicle):
         ParameterSpec("i_roll", 15.1, "kg m^2", "roll moment of inertia", exclusive_minimum=0.0),
         _mass("mu", 12.0, "wheel mass (each side)"),
         ParameterSpec("a", 0.6, "m", "half track", exclusive_minimum=0.0),
-        _element("k", 24000.0, "N/m", "suspension stiffness"),
-        _element("c", 1200.0, "N s/m", "suspension damping"),
-        _element("b", 20.0, "kg", "inertance"),
-        ParameterSpec("kt", 70000.0, "N/m", "tyre stiffness", exclusive_minimum=0.0),
-        _element("k1", 48000.0, "N/m", "series-layout stiffness beside the damper"),
-        _element("k2", 48000.0, "N/m", "series-layout stiffness beside the inerter"),
-    )
+    ) + STRUT_AND_TYRE
     rms_metrics = {
         "rms_roll": "roll",
         "rms_z2": "z2",

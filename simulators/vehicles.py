@@ -63,6 +63,17 @@ def _element(name, default, unit, description):
     return ParameterSpec(name, default, unit, description, minimum=0.0)
 
 
+#: The struts' elements and the tyre, with the defaults both cars share (per corner).
+STRUT_AND_TYRE = (
+    _element("k", 24000.0, "N/m", "suspension stiffness"),
+    _element("c", 1200.0, "N s/m", "suspension damping"),
+    _element("b", 20.0, "kg", "inertance"),
+    ParameterSpec("kt", 70000.0, "N/m", "tyre stiffness", exclusive_minimum=0.0),
+    _element("k1", 48000.0, "N/m", "series-layout stiffness beside the damper"),
+    _element("k2", 48000.0, "N/m", "series-layout stiffness beside the inerter"),
+)
+
+
 class LinearVehicle:
     """Shared machinery of the LTI vehicle models.
 
@@ -359,16 +370,7 @@ class QuarterCar(LinearVehicle):
     """Quarter-car with a strut network between sprung and unsprung mass."""
 
     model = "quarter-car"
-    base_parameters = (
-        _mass("ms", 63.0, "sprung mass"),
-        _mass("mu", 12.0, "unsprung mass"),
-        _element("k", 24000.0, "N/m", "suspension stiffness"),
-        _element("c", 1200.0, "N s/m", "suspension damping"),
-        _element("b", 20.0, "kg", "inertance"),
-        ParameterSpec("kt", 70000.0, "N/m", "tyre stiffness", exclusive_minimum=0.0),
-        _element("k1", 48000.0, "N/m", "series-layout stiffness beside the damper"),
-        _element("k2", 48000.0, "N/m", "series-layout stiffness beside the inerter"),
-    )
+    base_parameters = (_mass("ms", 63.0, "sprung mass"), _mass("mu", 12.0, "unsprung mass")) + STRUT_AND_TYRE
     rms_metrics = {
         "rms_zs": "zs",
         "rms_zs_acc": "zs_acc",

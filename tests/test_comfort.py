@@ -151,6 +151,19 @@ def test_a_dose_does_not_depend_on_the_window_once_the_car_is_at_rest_and_the_rm
                                   short.to_numpy())
 
 
+@pytest.mark.slow
+def test_the_weighted_rms_on_a_long_random_road_is_the_weighted_h2_index():
+    # Two computations that share nothing but the model: the time recursion over 50 s of an
+    # ISO 8608 road (class B, 25 m/s; its harmonics repeat every 2 s) and the Lyapunov
+    # equation of the road's spectrum. The window's first seconds, before the response is
+    # stationary, are part of the RMS: 1 % covers them.
+    road = {"kind": "iso8608", "class": "B", "speed": 25.0, "seed": 3, "n_min": 0.02, "n_max": 8.02, "n_waves": 400}
+    car = QuarterCar(road=road, t_end=50.0, dt=0.0005)
+    values = car.simulate_many(pd.DataFrame({"k": [18000.0, 30000.0], "c": [1800.0, 600.0]}),
+                               metrics=["rms_zs_acc_wk", "h2_zs_acc_wk"])
+    np.testing.assert_allclose(values["rms_zs_acc_wk"], values["h2_zs_acc_wk"], rtol=0.01)
+
+
 def test_weighted_metrics_are_computed_only_on_request():
     plain, asked = QuarterCar(), QuarterCar(extra_metrics=["h2_zs_acc_wk"])
     assert "rms_zs_acc_wk" not in plain.metric_names and "h2_zs_acc_wk" not in plain.simulate({}).metrics
