@@ -21,6 +21,8 @@ _DASHES = ("-", "--", "-.", ":")
 _LABELS = {
     "zs": "sprung displacement zs [m]",
     "zs_acc": "sprung acceleration [m/s^2]",
+    "zs_acc_wk": "Wk-weighted sprung acc. [m/s^2]",
+    "z2_acc_wk": "Wk-weighted body acc. [m/s^2]",
     "tire_deflection": "tyre deflection zu - zr [m]",
     "suspension_deflection": "suspension deflection zs - zu [m]",
     "z2": "body displacement z2 [m]",

@@ -24,13 +24,15 @@ from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTe
 from doeflow.simulators.networks import (Network, layout_name, require_static_path, require_static_stiffness,
                                          resolve_layout)
 from doeflow.simulators.roads import HalfSine, Iso8608, Road, make_road, refuse_level
-from doeflow.simulators.weighting import weighted_metrics
+from doeflow.simulators.weighting import WEIGHTINGS, weighted_metrics, weighted_series
 
 __all__ = ["LinearVehicle", "QuarterCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
 
 
 def output_unit(output: str) -> str:
     """SI unit of a vehicle output by its name (``zs_acc`` m/s^2, ``roll`` rad, ``tire_load`` N, ...)."""
+    for weighting in WEIGHTINGS:  # a weighted signal (zs_acc_wk) keeps its signal's unit
+        output = output.removesuffix(f"_{weighting}")
     if output.startswith(("roll", "phi")):
         return "rad/s^2" if output.endswith("_acc") else "rad"
     if "force" in output or "load" in output:
@@ -184,7 +186,13 @@ class LinearVehicle:
 
     @property
     def output_names(self) -> tuple[str, ...]:
-        return self.mechanical_model.output_names
+        return self.mechanical_model.output_names + tuple(self._weighted_outputs)
+
+    @property
+    def _weighted_outputs(self) -> dict[str, tuple[str, str]]:
+        """The weighted signals the requested time metrics rate (``zs_acc_wk``: ``zs_acc``, ``wk``)."""
+        return {f"{output}_{w}": (output, w) for m, (kind, output, w) in self.weighted_metrics.items()
+                if m in self.extra_metrics and kind in ("rms", "vdv")}
 
     @property
     def metric_units(self) -> dict[str, str]:
@@ -337,6 +345,8 @@ class LinearVehicle:
         ((_, ss),) = self._state_space_groups(full)
         metrics, (response, channels) = self._metrics_for_group(ss, return_series=True)
         outputs = {name: response.series[0, :, i] for i, name in enumerate(channels)}
+        for name, (output, weighting) in self._weighted_outputs.items():
+            outputs[name] = weighted_series(ss, [output], WEIGHTINGS[weighting], *self._road_samples, self.dt)[0, :, 0]
         pole_values = poles(ss.A)[0]
         pole_list = tuple(Pole(float(p.real), float(p.imag)) for p in pole_values)
         return SimResult(
@@ -360,10 +370,17 @@ class LinearVehicle:
         """Complex response from each road input to the outputs: ``{output: (F, m)}``."""
         full = self.validate_params(dict(params or {}))
         ((_, ss),) = self._state_space_groups(full)
-        names = outputs or list(ss.output_names)
-        C, D = ss.select(names)
+        names = outputs or list(self.output_names)
+        weighted = self._weighted_outputs
+        signals = list(dict.fromkeys(weighted[n][0] if n in weighted else n for n in names))
+        C, D = ss.select(signals)
         H = frequency_response(ss.A, ss.B, C, D, frequencies_hz)[0]
-        return {name: H[:, i, :] for i, name in enumerate(names)}
+        out = {}
+        for name in names:
+            signal, weighting = weighted.get(name, (name, None))
+            gain = 1.0 if weighting is None else WEIGHTINGS[weighting].response(frequencies_hz)[:, None]
+            out[name] = H[:, signals.index(signal), :] * gain
+        return out
 
 
 class QuarterCar(LinearVehicle):

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Weighting", "WEIGHTINGS", "WK", "weighted_system", "weighted_metrics"]
+__all__ = ["Weighting", "WEIGHTINGS", "WK", "weighted_system", "weighted_metrics", "weighted_series"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,10 @@ class Weighting:
 
     def gain(self, frequencies_hz) -> np.ndarray:
         """``|W(j 2 pi f)|`` from the standard's formulas (not from the realisation)."""
+        return np.abs(self.response(frequencies_hz))
+
+    def response(self, frequencies_hz) -> np.ndarray:
+        """``W(j 2 pi f)``, complex, from the standard's formulas."""
         s = 2j * np.pi * np.asarray(frequencies_hz, dtype=float)
         w1, w2, w3, w4, w5, w6 = (2 * np.pi * f for f in (self.f1, self.f2, self.f3, self.f4, self.f5, self.f6))
         q = 1 / math.sqrt(2)
@@ -54,7 +58,7 @@ class Weighting:
         low = w2**2 / (s**2 + w2 * s / q + w2**2)
         transition = (1 + s / w3) / (1 + s / (self.q4 * w4) + (s / w4) ** 2)
         step = (w5 / w6) ** 2 * (1 + s / (self.q5 * w5) + (s / w5) ** 2) / (1 + s / (self.q6 * w6) + (s / w6) ** 2)
-        return np.abs(high * low * transition * step)
+        return high * low * transition * step
 
     def sections(self) -> list[tuple[float, float, float, float, float]]:
         """Second-order sections ``(b2, b1, b0, a1, a0)`` of ``(b2 s^2 + b1 s + b0) / (s^2 + a1 s + a0)``."""
@@ -123,6 +127,15 @@ def weighted_system(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
         C_out[:, i, :n] = Df[0, 0] * C[:, i]  # Df is 0 for every ISO weighting
         C_out[:, i, rows] = Cf[0]
     return A_out, B_out, C_out, Df[0, 0] * D
+
+
+def weighted_series(ss, outputs, weighting: Weighting, u_plus: np.ndarray, u_minus: np.ndarray,
+                    dt: float) -> np.ndarray:
+    """Every sample of the ``outputs`` passed through ``weighting``: ``(N, n_samples, p)``."""
+    from doeflow.simulators.kernel import simulate_batch
+
+    C, D = ss.select(list(outputs))
+    return simulate_batch(*weighted_system(ss.A, ss.B, C, D, weighting), u_plus, u_minus, dt, return_series=True).series
 
 
 #: Samples x designs held at once for a vibration dose value (its fourth powers need the series).

@@ -164,6 +164,23 @@ def test_the_weighted_rms_on_a_long_random_road_is_the_weighted_h2_index():
     np.testing.assert_allclose(values["rms_zs_acc_wk"], values["h2_zs_acc_wk"], rtol=0.01)
 
 
+def test_the_weighted_signal_is_an_output_when_a_time_metric_of_it_is_requested():
+    plain, car = QuarterCar(), QuarterCar(road={"kind": "cosine"}, extra_metrics=["rms_zs_acc_wk", "vdv_zs_acc_wk"])
+    assert "zs_acc_wk" not in plain.output_names and car.output_names == plain.output_names + ("zs_acc_wk",)
+    assert car.metric_units["vdv_zs_acc_wk"] == "m/s^1.75"
+    result = car.simulate({})
+    weighted = result.outputs["zs_acc_wk"]
+    # The metrics are the signal's, to rounding; the signal is the oracle's filtered acceleration.
+    assert result.metrics["rms_zs_acc_wk"] == pytest.approx(math.sqrt(np.mean(weighted**2)), rel=1e-12)
+    assert result.metrics["vdv_zs_acc_wk"] == pytest.approx((car.dt * np.sum(weighted**4)) ** 0.25, rel=1e-12)
+    _, filtered, _ = signal.lsim(iso_wk_lti(), result.outputs["zs_acc"], car.grid.times)
+    assert np.abs(weighted - filtered).max() < 1e-3 * np.abs(filtered).max()
+    # Its frequency response is the acceleration's times the standard's Wk.
+    f = np.array([0.5, 2.0, 6.3, 20.0])
+    H = car.frequency_response({}, f, ["zs_acc", "zs_acc_wk"])
+    np.testing.assert_allclose(H["zs_acc_wk"][:, 0], H["zs_acc"][:, 0] * iso_wk(2j * math.pi * f), rtol=1e-12)
+
+
 def test_weighted_metrics_are_computed_only_on_request():
     plain, asked = QuarterCar(), QuarterCar(extra_metrics=["h2_zs_acc_wk"])
     assert "rms_zs_acc_wk" not in plain.metric_names and "h2_zs_acc_wk" not in plain.simulate({}).metrics
@@ -207,7 +224,11 @@ def test_a_study_that_names_a_weighted_metric_computes_it_and_only_it(workdir):
     assert design["rms_zs_acc_wk"].to_numpy() == pytest.approx(expected.to_numpy(), rel=1e-12)
     results = json.loads((out / "results.json").read_text())
     assert results["simulator"]["extra_metrics"] == ["rms_zs_acc_wk"]
-    assert "zs_acc" in pd.read_csv(out / "timeseries.csv")  # the report plots the signal the metric weights
+    traces = pd.read_csv(out / "timeseries.csv")  # the report plots the weighted signal the metric rates
+    assert "zs_acc_wk" in traces
+    base = traces[traces["design"] == "base"]
+    assert math.sqrt(np.mean(base["zs_acc_wk"] ** 2)) == pytest.approx(results["designs"]["base"]["metrics"]["rms_zs_acc_wk"],
+                                                                      rel=0.02)  # the trace is thinned to 2000 samples
     optimum = results["designs"]["optimal-comfort"]
     assert optimum["metrics"]["rms_zs_acc_wk"] <= results["designs"]["parallel"]["metrics"]["rms_zs_acc_wk"]
 

@@ -56,11 +56,13 @@ def _trace_outputs(ctx: StageContext, simulator) -> list[str]:
     """Time outputs behind the modelled responses (rms_zs -> zs; an FMU's rms_body_zs ->
     body.zs), for the report."""
     by_stem = {metric_base(name): name for name in getattr(simulator, "output_names", ())}
-    weighted = getattr(simulator, "weighted_metrics", {})  # rms_zs_acc_wk -> zs_acc, the signal it weights
+    weighted = getattr(simulator, "weighted_metrics", {})  # rms_zs_acc_wk -> zs_acc_wk, else zs_acc
     wanted = []
     for response in ctx.study.responses:
         stem = response.split("_", 1)[1] if response.startswith(("rms_", "peak_", "final_")) else response
-        stem = weighted[response][1] if response in weighted else stem
+        if response in weighted:
+            _, signal, weighting = weighted[response]
+            stem = f"{signal}_{weighting}" if f"{signal}_{weighting}" in by_stem else signal
         output = by_stem.get(stem)
         if output is not None and output not in wanted:
             wanted.append(output)
