@@ -22,20 +22,25 @@ done here.  The target is that value plus 0.5 % of the objective's range over th
 Methods (several seeds each): doeflow's adaptive infill (its default acquisition, EI x
 probability of feasibility, from a (d+1)-point LHS, the fewest that fix a linear trend, on
 GPs with an ARD Matern 5/2 kernel (a study's loop's default, ``[optimizer.adaptive]
-kernel``), a constant trend and one restart, warm-started each round); and
+kernel``), a constant trend and one restart, warm-started each round, their hyperparameters
+the mode of the likelihood times Optuna's GP prior (``[optimizer.adaptive] prior = 1``);
+``doeflow-adaptive-ml`` fits them by maximum likelihood alone); and
 its other acquisitions as
 ``doeflow-adaptive-exploit`` (the exploitation step every second round),
 ``doeflow-adaptive-sego``, ``doeflow-adaptive-trust-region`` and ``doeflow-adaptive-hybrid``;
 ``doeflow-adaptive-trend`` is the default on GPs with ``trend="auto"`` (a quadratic trend
 where it predicts its points better left out);
 ``doeflow-adaptive-lhs-2d1`` is the default from a 2d+1-point LHS, ``doeflow-adaptive-lhs-3``
-from a 3-point one (in 2-D the default's);
+from a 3-point one (in 2-D the default's), ``doeflow-adaptive-lhs-10`` from 10 points (the
+start of Optuna's GP sampler);
 ``doeflow-adaptive-rbf`` is the default on an RBF kernel, ``doeflow-adaptive-kernel-auto``
 on the kernel of the lowest leave-one-out error each round (the fit stage's default);
 ``doeflow-adaptive-uncapped`` is the default without the collapse check); doeflow's DOE +
 quadratic response surface + trust-region
 refinement (a face-centred CCD); SciPy SLSQP from random starts with finite differences on
-the function; Optuna's TPE and GP samplers with their constraint handling.  Every call of
+the function; Optuna's TPE and GP samplers with their constraint handling, the GP sampler
+also from d + 1 random trials instead of its default 10 (``optuna-gp-startup-d1``: a peer
+that starts as doeflow's loop does).  Every call of
 the function is one simulation.
 
 ``--json`` prints ``{"problems": {NAME: {METHOD: {"median_sims_to_target", "best_feasible",
@@ -189,7 +194,7 @@ def _frame_function(problem, counter):
 
 def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: bool = False,
                      acquisition: str = "ei", n_initial: int | None = None, trend: str = "constant",
-                     uncapped: bool = False, kernel: str = "matern") -> None:
+                     uncapped: bool = False, kernel: str = "matern", prior: float = 1.0) -> None:
     from doeflow.doe import make_design
     from doeflow.optimizers import adaptive_infill
     from doeflow.surrogates import GaussianProcessSurrogate
@@ -207,7 +212,8 @@ def doeflow_adaptive(problem: Problem, seed: int, counter: Counter, exploit: boo
     def fit(X, Y):  # refitted every round, from the previous round's hyperparameters
         for r in Y.columns:
             model = models.get(r) or GaussianProcessSurrogate(n_restarts_optimizer=1, input_bounds=bounds, trend=trend,
-                                                              kernel=kernel, random_state=seed, warm_start=True)
+                                                              kernel=kernel, random_state=seed, warm_start=True,
+                                                              prior=prior)
             models[r] = model.fit(X, Y[r])
         return dict(models)
 
@@ -271,7 +277,9 @@ def scipy_slsqp(problem: Problem, seed: int, counter: Counter) -> None:
             pass
 
 
-def _optuna(problem: Problem, seed: int, counter: Counter, sampler_name: str) -> None:
+def _optuna(problem: Problem, seed: int, counter: Counter, sampler_name: str, n_startup: int | None = None) -> None:
+    """Optuna's sampler ``sampler_name``; ``n_startup`` random trials before the GP's first
+    (None: Optuna's default, 10)."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -287,7 +295,9 @@ def _optuna(problem: Problem, seed: int, counter: Counter, sampler_name: str) ->
     if sampler_name == "tpe":
         sampler = optuna.samplers.TPESampler(seed=seed, constraints_func=constraints)
     else:
-        sampler = optuna.samplers.GPSampler(seed=seed, constraints_func=constraints, deterministic_objective=True)
+        startup = {} if n_startup is None else {"n_startup_trials": n_startup}
+        sampler = optuna.samplers.GPSampler(seed=seed, constraints_func=constraints, deterministic_objective=True,
+                                            **startup)
     study = optuna.create_study(sampler=sampler)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -304,10 +314,14 @@ METHODS = {
     "doeflow-adaptive-trend": lambda p, s, c: doeflow_adaptive(p, s, c, trend="auto"),
     # The default without the collapse check (no second look on capped length scales).
     "doeflow-adaptive-uncapped": lambda p, s, c: doeflow_adaptive(p, s, c, uncapped=True),
+    # The default on GPs fitted by maximum likelihood alone (no prior: the default before 2026-12).
+    "doeflow-adaptive-ml": lambda p, s, c: doeflow_adaptive(p, s, c, prior=0.0),
     # The default on an RBF kernel instead of Matern 5/2.
     "doeflow-adaptive-rbf": lambda p, s, c: doeflow_adaptive(p, s, c, kernel="rbf"),
     # The default on the fit stage's default kernel choice (Matern 3/2, 5/2 or RBF by leave-one-out, each round).
     "doeflow-adaptive-kernel-auto": lambda p, s, c: doeflow_adaptive(p, s, c, kernel="auto"),
+    # The default acquisition from 10 points, Optuna's GP sampler's default start.
+    "doeflow-adaptive-lhs-10": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=10),
     # The default acquisition from the 2d + 1 points of earlier versions of this benchmark.
     "doeflow-adaptive-lhs-2d1": lambda p, s, c: doeflow_adaptive(p, s, c, n_initial=2 * p.dim + 1),
     # Fewer initial points than d + 1 in 4-D: a GP with a constant trend does not need a linear one fixed.
@@ -316,6 +330,9 @@ METHODS = {
     "scipy-slsqp": scipy_slsqp,
     "optuna-tpe": lambda p, s, c: _optuna(p, s, c, "tpe"),
     "optuna-gp": lambda p, s, c: _optuna(p, s, c, "gp"),
+    # Optuna's GP sampler from doeflow's initial design size (d + 1 random trials, not 10): the
+    # two loops compared from starts of the same size.
+    "optuna-gp-startup-d1": lambda p, s, c: _optuna(p, s, c, "gp", n_startup=p.dim + 1),
 }
 
 
@@ -392,7 +409,7 @@ def main() -> int:
         chosen = {k: v for k, v in chosen.items() if k in args.problems.split(",")}
     methods = {k: v for k, v in METHODS.items() if not args.methods or k in args.methods.split(",")}
     # Optuna (and PyTorch, for its GP sampler) are this benchmark's own dependencies.
-    needs = {"optuna-tpe": ("optuna",), "optuna-gp": ("optuna", "torch")}
+    needs = {"optuna-tpe": ("optuna",), "optuna-gp": ("optuna", "torch"), "optuna-gp-startup-d1": ("optuna", "torch")}
     missing = sorted({module for m in methods for module in needs.get(m, ())
                       if importlib.util.find_spec(module) is None})
     if missing:

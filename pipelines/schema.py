@@ -297,6 +297,11 @@ class AdaptiveConfig:
         doc="when the best expected improvement falls below max(tolerance, 0.01) of the objective's range, refit "
             "the objective's GP with every length scale at most this (in units of each factor's range) and take the "
             "round's points from it if it expects more; 100 (the GP's bound) turns the check off")
+    prior: float = setting(
+        1.0, minimum=0.0,
+        doc="weight of the loop's GP prior on length scales (near the box's size) and signal variance, Optuna's GP "
+            "sampler's ([surrogates.gp] prior): on the few points of a loop's first rounds it needed fewer "
+            "simulations than maximum likelihood; 0: maximum likelihood")
     sego_sd_floor: float = setting(
         1e-2, minimum=0.0,
         doc="sego: the least standard deviation of each constraint's GP, in units of that constraint's range, "

@@ -10,7 +10,6 @@ from typing import Any, Literal
 
 import numpy as np
 from scipy.linalg import cho_solve, solve_triangular
-from scipy.optimize import minimize as scipy_minimize
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -21,68 +20,13 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from doeflow.doe.polynomial import replicate_groups
 from doeflow.surrogates.base import Surrogate
 from doeflow.surrogates.diagnostics import SurrogateDiagnostics, fit_statistics
+from doeflow.surrogates.likelihood import LikelihoodSearch, prior_layout
 from doeflow.validation import FieldError, as_choice, setting
 
 __all__ = ["GaussianProcessSurrogate", "GPOptions", "LikelihoodSearch"]
 
 Trend = Literal["constant", "linear", "quadratic", "auto"]
 TRENDS: tuple[str, ...] = typing.get_args(Trend)
-
-
-class LikelihoodSearch:
-    """scikit-learn's search of the log marginal likelihood (its own L-BFGS-B call, one per
-    start), remembering how each start ended.
-
-    scikit-learn warns about every start that stops early, also where another start's
-    hyperparameters are the ones kept; a start that stopped early matters only when it is
-    the one kept, and no other start reached the same likelihood, so
-    :meth:`kept_start_warning` says only that.
-
-    Attributes
-    ----------
-    starts : list of (float, int, str, int)
-        Per start, in scikit-learn's order (the kernel's own hyperparameters, then the
-        random restarts): the negative log marginal likelihood reached, L-BFGS-B's status
-        (0: converged), its message and its iterations.
-    """
-
-    def __init__(self) -> None:
-        self.starts: list[tuple[float, int, str, int]] = []
-
-    def __call__(self, obj_func, initial_theta, bounds):
-        # Exactly GaussianProcessRegressor._constrained_optimization's "fmin_l_bfgs_b" branch.
-        result = scipy_minimize(obj_func, initial_theta, method="L-BFGS-B", jac=True, bounds=bounds)
-        message = result.message.decode("latin1") if isinstance(result.message, bytes) else str(result.message)
-        self.starts.append((float(result.fun), int(result.status), message, int(result.nit)))
-        return result.x, result.fun
-
-    #: Two starts whose log marginal likelihoods differ by less than this (nats: a likelihood
-    #: ratio of 1.01) found the same maximum, whether or not their line searches converged.
-    AGREEING_NATS = 0.01
-
-    def kept_start_warning(self) -> str | None:
-        """That the start whose hyperparameters scikit-learn kept (the lowest value, the first
-        of equals) did not converge, in plain words; None when it did.
-
-        Also None where another start, from other hyperparameters, ended within
-        :attr:`AGREEING_NATS` of it: on a likelihood whose numerical noise ends every line
-        search (noise-free data, a flat top), starts that agree have found its maximum.
-        """
-        if not self.starts:
-            return None
-        values = np.array([start[0] for start in self.starts])
-        kept = int(np.argmin(values))
-        _, status, message, _ = self.starts[kept]
-        if status == 0:
-            return None
-        others = np.delete(values, kept)
-        if others.size and float(np.min(others - values[kept])) < self.AGREEING_NATS:
-            return None
-        text = message.strip().rstrip(":.").strip()  # SciPy's "ABNORMAL: "
-        reason = f"status {status}" + (f", {text}" if text else "")
-        return (f"the hyperparameter search (L-BFGS-B) ended without converging ({reason}) at the hyperparameters "
-                "the fit keeps, which may fall short of the likelihood's maximum (more starts: "
-                "[surrogates.gp] n_restarts_optimizer)")
 
 
 @dataclass(frozen=True)
@@ -102,6 +46,8 @@ class GPOptions:
     alpha: float = setting(1e-10, exclusive_minimum=0.0, doc="jitter added to the kernel diagonal")
     max_points: int = setting(1000, minimum=2, doc="fit on a random subset (drawn from study.seed) of at most this "
                                                      "many points (cost ~ n^3); the other points are an extra hold-out")
+    prior: float = setting(0.0, minimum=0.0, doc="weight of a prior on the length scales (near the box's size) and "
+                                                 "the signal variance, Optuna's GP sampler's; 0: maximum likelihood")
 
     def __post_init__(self) -> None:
         as_choice(self.trend, "trend", TRENDS)
@@ -178,6 +124,11 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         call to ``fit`` (of each ``auto`` candidate), as in scikit-learn's other
         ``warm_start`` estimators; the random restarts still run.  For refits on growing
         data (adaptive infill), where the optimum moves little.
+    prior : float, default=0.0
+        The weight of a prior on the length scales and the signal variance (Optuna's GP
+        sampler's, :mod:`doeflow.surrogates.likelihood`): the fit maximises the log marginal
+        likelihood plus ``prior`` times the log prior, which keeps length scales near the
+        box's size on a handful of points.  0 is maximum likelihood.
     max_points : int, default=None
         Fit on a random subset of at most this many of the points given (a GP's fit costs
         ~ n^3).  With an integer ``random_state`` the subset depends only on it and on the
@@ -224,6 +175,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         random_state=None,
         warm_start: bool = False,
         max_points: int | None = None,
+        prior: float = 0.0,
     ):
         self.kernel = kernel
         self.nu = nu
@@ -239,6 +191,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.random_state = random_state
         self.warm_start = warm_start
         self.max_points = max_points
+        self.prior = prior
 
     #: The candidates of ``kernel = "auto"``: (label, kernel, nu).
     AUTO_CANDIDATES = (("matern-1.5", "matern", 1.5), ("matern-2.5", "matern", 2.5), ("rbf", "rbf", math.inf))
@@ -289,6 +242,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         self.X_train_scaled_ = S
 
         as_choice(self.trend, "trend", TRENDS)  # a ConfigError: a ValueError, as scikit-learn expects
+        if not (isinstance(self.prior, (int, float, np.number)) and 0.0 <= float(self.prior) < math.inf):
+            raise FieldError("prior", f"must be a finite number >= 0 (0: maximum likelihood), got {self.prior!r}")
         if self.kernel == "auto":
             kernels = self.AUTO_CANDIDATES
         else:
@@ -304,6 +259,9 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
                 first = previous.get(label)
                 self.gpr_ = self._regressor(first if first is not None else self._kernel(X.shape[1], kernel, nu, trend))
                 self.gpr_.fit(S, target)
+                if self.prior > 0:  # scikit-learn keeps the search's value: the log posterior's
+                    self.gpr_.log_marginal_likelihood_value_ = float(
+                        self.gpr_.log_marginal_likelihood(self.gpr_.kernel_.theta))
                 score = float(np.sqrt(np.mean(self.loo_residuals() ** 2))) if several else 0.0
                 fits[label] = (score, self.gpr_, kernel_label, trend)
         self.kernel_scores_ = {label: fit[0] for label, fit in fits.items()} if several else {}
@@ -328,7 +286,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         return np.sort(np.random.default_rng(seed).choice(n, int(self.max_points), replace=False))
 
     def _regressor(self, kernel) -> GaussianProcessRegressor:
-        return GaussianProcessRegressor(kernel=kernel, alpha=self.alpha, normalize_y=False, optimizer=LikelihoodSearch(),
+        search = LikelihoodSearch(self.prior, prior_layout(kernel))
+        return GaussianProcessRegressor(kernel=kernel, alpha=self.alpha, normalize_y=False, optimizer=search,
                                         n_restarts_optimizer=self.n_restarts_optimizer, random_state=self.random_state)
 
     def predict_array(self, X: np.ndarray, return_std: bool = False):
@@ -467,7 +426,8 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
         return cls(kernel=options.kernel, nu=2.5 if options.nu is None else options.nu, trend=options.trend,
                    noise=options.noise,
                    n_restarts_optimizer=options.n_restarts_optimizer, alpha=options.alpha,
-                   input_bounds=input_bounds, random_state=random_state, max_points=options.max_points)
+                   input_bounds=input_bounds, random_state=random_state, max_points=options.max_points,
+                   prior=options.prior)
 
     def diagnose(self, X, y, X_holdout=None, y_holdout=None) -> SurrogateDiagnostics:
         stats = fit_statistics(self, X, y, X_holdout, y_holdout)

@@ -452,13 +452,40 @@ def test_the_loop_fits_its_gps_with_its_own_kernel(workdir, monkeypatch, setting
     kernel = setting.split('"')[1] if setting else "matern"
     models = fitted[0]
     assert models and all(m.kernel == kernel for m in models.values())
+    assert all(m.prior == 1.0 for m in models.values())  # [optimizer.adaptive] prior's default
     assert {m.kernel_choice_ for m in models.values()} <= labels
     if len(labels) > 1:
         assert all(len(m.kernel_scores_) == 3 for m in models.values())  # every candidate scored
     results = json.loads((workdir / "doeflow-out" / "branin" / "results.json").read_text())
     assert results["adaptive"]["objectives"]["branin"]["kernel"] == kernel
+    assert results["adaptive"]["objectives"]["branin"]["prior"] == 1.0
     # The fit stage's own GP keeps the study's kernel ("auto": every candidate scored).
     assert len(results["surrogates"]["branin"]["gp"]["kernel_scores_loo_rmse"]) == 3
+
+
+def test_the_loop_fits_its_gps_with_its_own_prior_and_the_fit_stage_by_maximum_likelihood(workdir, monkeypatch):
+    import doeflow.pipelines.stages.adaptive as stage
+    import doeflow.pipelines.stages.fit as fit_stage
+
+    loop, fit_stage_priors = [], []
+    real = fit_stage.fit_surrogate
+
+    def spy_fit(*args, **kwargs):
+        model = real(*args, **kwargs)
+        fit_stage_priors.append(getattr(model, "prior", None))
+        return model
+
+    def spy(space, X, Y, objective, constraints, fit, simulate, **kwargs):
+        loop.append(fit(X, Y))
+        return adaptive_infill(space, X, Y, objective, constraints, fit, simulate, **{**kwargs, "budget": 1})
+
+    monkeypatch.setattr(stage, "adaptive_infill", spy)
+    monkeypatch.setattr(fit_stage, "fit_surrogate", spy_fit)
+    text = ADAPTIVE_STUDY.replace("tolerance = 1e-9\n", "tolerance = 1e-9\nprior = 0.25\n")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 0
+    assert loop and all(m.prior == 0.25 for m in loop[0].values())
+    # The fit stage's GPs (before the loop) keep [surrogates.gp] prior's default: none.
+    assert 0.0 in fit_stage_priors
 
 
 def test_an_unknown_loop_kernel_is_refused_naming_the_field(workdir, capsys):
@@ -466,6 +493,15 @@ def test_an_unknown_loop_kernel_is_refused_naming_the_field(workdir, capsys):
     assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "optimizer.adaptive.kernel" in err and "matern" in err and "Traceback" not in err
+    assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
+
+
+@pytest.mark.parametrize("setting", ["prior = -1.0", "prior = nan", 'prior = "optuna"'])
+def test_a_bad_loop_prior_is_refused_naming_the_field(workdir, capsys, setting):
+    text = ADAPTIVE_STUDY.replace("tolerance = 1e-9\n", f"tolerance = 1e-9\n{setting}\n")
+    assert main(["run", str(write_study(workdir, text)), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "optimizer.adaptive.prior" in err and "Traceback" not in err
     assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
 
 

@@ -163,13 +163,64 @@ def test_gp_noise_term_smooths():
     [QuadraticSurrogate(), QuadraticSurrogate(form="interaction"), GaussianProcessSurrogate(n_restarts_optimizer=0),
      GaussianProcessSurrogate(trend="auto", n_restarts_optimizer=0),
      GaussianProcessSurrogate(n_restarts_optimizer=0, max_points=20, random_state=0),
+     GaussianProcessSurrogate(n_restarts_optimizer=0, prior=1.0),
      TransformedSurrogate(QuadraticSurrogate()), TransformedSurrogate(GaussianProcessSurrogate(n_restarts_optimizer=0))],
-    ids=["quadratic", "interaction", "gp", "gp-auto-trend", "gp-max-points", "log-quadratic", "log-gp"],
+    ids=["quadratic", "interaction", "gp", "gp-auto-trend", "gp-max-points", "gp-prior", "log-quadratic", "log-gp"],
 )
 def test_scikit_learn_estimator_contract(estimator):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RankDeficientWarning)
         check_estimator(estimator)
+
+
+def _optuna_log_prior(theta: np.ndarray) -> float:
+    """Optuna's GP prior (optuna/_gp/prior.py), written out here: on each inverse squared length
+    scale lam, -(0.1 / lam + 0.1 lam); on the kernel scale s, Gamma(2, 1): log s - s."""
+    s, lam = np.exp(theta[0]), np.exp(-2.0 * theta[1:])
+    return float(-np.sum(0.1 / lam + 0.1 * lam) + np.log(s) - s)
+
+
+@pytest.mark.parametrize("trend", ["constant", "quadratic"])
+def test_gp_prior_fits_the_mode_of_likelihood_times_prior(trend):
+    # Six points in four factors, a response of two of them: the likelihood alone takes the
+    # other two as flat (length scales at the bound); the prior keeps them near the box's size.
+    X = make_design(SPACE, "lhs", n=6, seed=2).points
+    y = X["k"] / 3e4 + np.sin(X["c"] / 300.0)
+    ml = GaussianProcessSurrogate(n_restarts_optimizer=2, random_state=0, trend=trend).fit(X, y)
+    mode = GaussianProcessSurrogate(n_restarts_optimizer=2, random_state=0, trend=trend, prior=1.0).fit(X, y)
+    gpr = mode.gpr_
+    # theta: the signal variance, the four length scales (then the trend's, without a prior).
+    names = [h.name for h in gpr.kernel_.hyperparameters]
+    assert names[0].endswith("constant_value") and names[1].endswith("length_scale")
+
+    def posterior(theta):
+        return float(gpr.log_marginal_likelihood(theta)) + _optuna_log_prior(theta[:5])
+
+    theta = gpr.kernel_.theta
+    bounds = gpr.kernel_.bounds
+    best = posterior(theta)
+    for i in range(len(theta)):  # no step along any hyperparameter raises the posterior
+        for step in (-1e-3, 1e-3):
+            moved = theta.copy()
+            moved[i] = np.clip(moved[i] + step, *bounds[i])
+            assert posterior(moved) <= best + 1e-6
+    # The fit's likelihood is the likelihood (scikit-learn would keep the search's value).
+    assert gpr.log_marginal_likelihood_value_ == pytest.approx(float(gpr.log_marginal_likelihood(theta)), abs=1e-9)
+    # Each is the better of the two at what it maximises.
+    ml_theta = ml.gpr_.kernel_.theta
+    assert best >= posterior(ml_theta) - 1e-9
+    assert ml.gpr_.log_marginal_likelihood_value_ >= gpr.log_marginal_likelihood_value_ - 1e-9
+    assert np.max(ml.length_scales_) > 50.0  # the likelihood: a factor taken as flat
+    assert np.all((mode.length_scales_ > 0.1) & (mode.length_scales_ < 10.0))
+    # Both interpolate the points.
+    np.testing.assert_allclose(mode.predict(X), y, atol=1e-5 * np.ptp(y))
+
+
+@pytest.mark.parametrize("prior", [-1.0, math.nan, math.inf, "optuna"])
+def test_gp_prior_must_be_a_finite_number_not_below_zero(prior):
+    X = make_design(SPACE, "lhs", n=6, seed=2).points
+    with pytest.raises(ValueError, match="prior"):
+        GaussianProcessSurrogate(prior=prior).fit(X, X["k"])
 
 
 def test_gp_max_points_fits_a_seeded_subset_that_a_clone_repeats():

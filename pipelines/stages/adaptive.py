@@ -4,7 +4,9 @@
 The loop starts from the DOE and hold-out runs (everything already simulated) and refits a
 GP per response it needs every round: the study's ``[surrogates.gp]`` options with the
 loop's own ``kernel`` (default Matern 5/2: ``benchmarks/sample_efficiency.py`` measured
-the ``auto`` choice, re-made each round on a handful of points, a worse guide).  Its points
+the ``auto`` choice, re-made each round on a handful of points, a worse guide) and ``prior``
+(default 1: Optuna's GP prior on the hyperparameters, which needed fewer simulations there
+than maximum likelihood).  Its points
 go through the point store, and the loop is deterministic given the points, so a study
 killed mid-loop replays the finished rounds from the store on ``--resume`` and goes on.
 """
@@ -98,7 +100,8 @@ class AdaptiveStage(Stage):
         band = ctx.study.optimizer.refine.tolerance
         study_gp = ctx.study.surrogates.options("gp")
         # The study's nu is set only for its own Matern kernel; it carries over to the loop's.
-        gp_options = replace(study_gp, kernel=options.kernel, nu=study_gp.nu if options.kernel == "matern" else None)
+        gp_options = replace(study_gp, kernel=options.kernel, nu=study_gp.nu if options.kernel == "matern" else None,
+                             prior=options.prior)
         notes: list[str] = []
         designs: dict[str, DesignResult] = {}
         history: dict[str, list] = {}
@@ -130,7 +133,8 @@ class AdaptiveStage(Stage):
             )
             name = f"adaptive-{objective.name}"
             record = {**result.to_dict(), "response": objective.response, "sense": objective.sense,
-                      "acquisition": options.acquisition, "kernel": options.kernel, "batch": options.batch,
+                      "acquisition": options.acquisition, "kernel": options.kernel, "prior": options.prior,
+                      "batch": options.batch,
                       "budget": options.budget, "success": result.x is not None,
                       "message": result.stopped if result.x is not None else f"no feasible point: {result.stopped}",
                       "n_simulations": result.n_infill}
