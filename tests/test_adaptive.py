@@ -252,8 +252,8 @@ def test_the_study_options_document_the_loop_defaults():
     from doeflow.pipelines.schema import AdaptiveConfig
 
     keywords = inspect.signature(adaptive_infill).parameters
-    # enabled and kernel are the stage's (it runs the loop, and fits its GPs).
-    fields = {f.name: f for f in dataclasses.fields(AdaptiveConfig) if f.name not in ("enabled", "kernel")}
+    # enabled, kernel and prior are the stage's (it runs the loop, and fits its GPs).
+    fields = {f.name: f for f in dataclasses.fields(AdaptiveConfig) if f.name not in ("enabled", "kernel", "prior")}
     assert fields and set(fields) <= set(keywords)
     for name, f in fields.items():
         assert f.default == keywords[name].default, name
