@@ -38,6 +38,10 @@ def simulate_parser(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+#: The flag that sets each simulator setting, for the simulator's messages.
+_FLAG_NAMES = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt", "extra_metrics": "--metric"}
+
+
 def _cli_simulator(args: argparse.Namespace):
     """The simulator, fixed parameters and notes described by ``simulate``'s flags."""
     simulator, fixed, notes = _flag_simulator(args)
@@ -56,8 +60,7 @@ def _cli_simulator(args: argparse.Namespace):
         return load_study(args.study).simulator.build(**_flag_settings(args, road_sets), extra_metrics=extra), fixed, notes
     from doeflow.simulators import make_simulator
 
-    names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt", "extra_metrics": "--metric"}
-    return make_simulator(args.model, field="MODEL", names=names, extra_metrics=extra,
+    return make_simulator(args.model, field="MODEL", names=_FLAG_NAMES, extra_metrics=extra,
                           **_flag_settings(args, assignments(args.road_sets, "--road-set"))), fixed, notes
 
 
@@ -104,8 +107,7 @@ def _flag_simulator(args: argparse.Namespace):
         if os.getcwd() not in sys.path:
             sys.path.append(os.getcwd())
         return make_simulator(args.model, field="MODEL"), {}, []
-    names = {"layout": "--layout", "road": "--road-set", "t_end": "--t-end", "dt": "--dt"}
-    return make_simulator(args.model, field="MODEL", names=names, **_flag_settings(args, road_sets)), {}, []
+    return make_simulator(args.model, field="MODEL", names=_FLAG_NAMES, **_flag_settings(args, road_sets)), {}, []
 
 
 def _flag_settings(args: argparse.Namespace, road_sets: dict[str, Any]) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from doeflow.doe.polynomial import replicate_groups
 from doeflow.surrogates.base import Surrogate
 from doeflow.surrogates.diagnostics import SurrogateDiagnostics, fit_statistics
-from doeflow.surrogates.likelihood import LikelihoodSearch, prior_layout
+from doeflow.surrogates.likelihood import LikelihoodSearch, is_signal_variance, prior_layout
 from doeflow.validation import FieldError, as_choice, setting
 
 __all__ = ["GaussianProcessSurrogate", "GPOptions", "LikelihoodSearch"]
@@ -340,7 +340,7 @@ class GaussianProcessSurrogate(Surrogate, RegressorMixin, BaseEstimator):
             factor = str(features[dimension]) if known else f"input {dimension}"
             return f"the length scale of {factor} (in units of its range)"
         if parts[-1] == "constant_value":
-            kind = "signal variance" if all(p == "k1" for p in parts[:-1]) else "trend amplitude"
+            kind = "signal variance" if is_signal_variance(name) else "trend amplitude"
             return f"the {kind} (in units of the response's variance)"
         return {"noise_level": "the noise level (in units of the response's variance)",
                 "sigma_0": "the trend's offset"}.get(parts[-1], f"the kernel parameter {name}")

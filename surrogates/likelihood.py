@@ -23,25 +23,31 @@ from typing import Sequence
 import numpy as np
 from scipy.optimize import minimize as scipy_minimize
 
-__all__ = ["LikelihoodSearch", "log_prior", "prior_layout"]
+__all__ = ["LikelihoodSearch", "is_signal_variance", "log_prior", "prior_layout"]
+
+
+def is_signal_variance(name: str) -> bool:
+    """Whether the kernel hyperparameter ``name`` (scikit-learn's path, ``k1__constant_value``)
+    is the stationary part's signal variance.
+
+    doeflow's kernels put the stationary part first in every sum (``k1`` all the way), so its
+    variance is the ``constant_value`` whose path is all ``k1``; a trend's amplitude is not.
+    """
+    parts = name.split("__")
+    return parts[-1] == "constant_value" and all(p == "k1" for p in parts[:-1])
 
 
 def prior_layout(kernel) -> tuple[int | None, tuple[int, ...]]:
     """Where the prior applies in ``kernel.theta``: (the signal variance's index or None,
-    the length scales' indices).
-
-    The stationary part is the first operand of every sum (``k1`` all the way), so its
-    variance is the ``constant_value`` whose path is all ``k1``; a trend's amplitude is not.
-    """
+    the length scales' indices)."""
     signal, lengths, index = None, [], 0
     for hyperparameter in kernel.hyperparameters:
         if hyperparameter.fixed:
             continue  # not in theta
-        parts = hyperparameter.name.split("__")
         size = hyperparameter.n_elements
-        if parts[-1] == "length_scale":
+        if hyperparameter.name.split("__")[-1] == "length_scale":
             lengths.extend(range(index, index + size))
-        elif parts[-1] == "constant_value" and all(p == "k1" for p in parts[:-1]):
+        elif is_signal_variance(hyperparameter.name):
             signal = index
         index += size
     return signal, tuple(lengths)
