@@ -13,6 +13,7 @@ from doeflow.simulators.base import ParameterSpec
 from doeflow.simulators.mechanics import ModelBuilder, OutputTerm, Term, difference
 from doeflow.simulators.roads import Step, make_road
 from doeflow.simulators.vehicles import STRUT_AND_TYRE, LinearVehicle, _mass
+from doeflow.simulators.weighting import metrics_on_request
 from doeflow.validation import as_choice, join_path
 
 __all__ = ["HalfCar"]
@@ -46,8 +47,7 @@ class HalfCar(LinearVehicle):
         "h2_tire_load_left": "tire_load_left",
         "h2_tire_load_right": "tire_load_right",
     }
-    weighted_metrics = {"rms_z2_acc_wk": ("rms", "z2_acc", "wk"), "vdv_z2_acc_wk": ("vdv", "z2_acc", "wk"),
-                        "h2_z2_acc_wk": ("h2", "z2_acc", "wk")}
+    weighted_metrics = metrics_on_request("z2_acc")
 
     def _build(self, network):
         b = ModelBuilder()

@@ -24,7 +24,7 @@ from doeflow.simulators.mechanics import MechanicalModel, ModelBuilder, OutputTe
 from doeflow.simulators.networks import (Network, layout_name, require_static_path, require_static_stiffness,
                                          resolve_layout)
 from doeflow.simulators.roads import HalfSine, Iso8608, Road, make_road, refuse_level
-from doeflow.simulators.weighting import WEIGHTINGS, weighted_metrics, weighted_series
+from doeflow.simulators.weighting import WEIGHTINGS, metrics_on_request, weighted_metrics, weighted_series
 
 __all__ = ["LinearVehicle", "QuarterCar", "DEFAULT_KAPPA", "DEFAULT_SPEED"]
 
@@ -401,8 +401,7 @@ class QuarterCar(LinearVehicle):
         "h2_tire_load": "tire_load",
         "h2_suspension_deflection": "suspension_deflection",
     }
-    weighted_metrics = {"rms_zs_acc_wk": ("rms", "zs_acc", "wk"), "vdv_zs_acc_wk": ("vdv", "zs_acc", "wk"),
-                        "h2_zs_acc_wk": ("h2", "zs_acc", "wk")}
+    weighted_metrics = metrics_on_request("zs_acc")
 
     def _build(self, network):
         b = ModelBuilder()

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Weighting", "WEIGHTINGS", "WK", "weighted_system", "weighted_metrics", "weighted_series"]
+__all__ = ["Weighting", "WEIGHTINGS", "WK", "metrics_on_request", "weighted_system", "weighted_metrics",
+           "weighted_series"]
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,12 @@ WK = Weighting("wk", f1=0.4, f2=100.0, f3=12.5, f4=12.5, q4=0.63, f5=2.37, q5=0.
 
 #: Weightings by the suffix their metrics carry (``rms_zs_acc_wk``).
 WEIGHTINGS = {"wk": WK}
+
+
+def metrics_on_request(signal: str, weighting: str = "wk") -> dict[str, tuple[str, str, str]]:
+    """A model's weighted metrics of ``signal``: ``{rms|vdv|h2}_<signal>_<weighting>`` -> (kind,
+    signal, weighting), the table a vehicle model keeps as ``weighted_metrics``."""
+    return {f"{kind}_{signal}_{weighting}": (kind, signal, weighting) for kind in ("rms", "vdv", "h2")}
 
 
 def weighted_system(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
