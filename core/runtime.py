@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from typing import Iterator
 
 __all__ = ["YOUNG_THRESHOLD", "tune_collector", "leave_interrupts_to_the_study", "signals_held",
-           "release_held_signals", "note_interrupt", "clear_interrupt", "raise_if_interrupted"]
+           "release_held_signals", "note_interrupt", "clear_interrupt", "raise_if_interrupted", "interrupted"]
 
 #: The signals a study handles and its helper processes leave to it: Ctrl-C and SIGTERM.
 STUDY_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -130,6 +130,16 @@ def clear_interrupt() -> None:
     """Forget an earlier interrupt (a command starting in the same process)."""
     global _interrupted
     _interrupted = False
+
+
+def interrupted() -> bool:
+    """Whether the command was interrupted: then any error it ends with is the interrupt's.
+
+    Compiled code the signal handler's KeyboardInterrupt is raised in can put its own error
+    in its place (NumPy's structured-array comparison gives a TypeError, "Cannot compare
+    structured arrays ..."), which would end the study as a failure, not as interrupted.
+    """
+    return _interrupted
 
 
 def raise_if_interrupted() -> None:

@@ -345,17 +345,22 @@ def _main(argv: Sequence[str] | None) -> int:
             parser.print_help()
             return 2
         return COMMANDS[args.command](args)
-    except DoeflowError as exc:
-        print(f"doeflow: error: {exc}", file=sys.stderr)
-        if os.environ.get("DOEFLOW_DEBUG"):
-            raise
-        return exc.exit_code
     except KeyboardInterrupt:
         print("doeflow: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        return 1
-    except Exception as exc:  # noqa: BLE001 - a bug or an unexpected failure: one line, exit 1
+    except Exception as exc:  # noqa: BLE001 - one line; the caller's error, exit 2, or a failure, exit 1
+        from doeflow.runtime import interrupted
+
+        if interrupted():  # the interrupt, come out of compiled code as another error
+            print("doeflow: interrupted", file=sys.stderr)
+            return 130
+        if isinstance(exc, BrokenPipeError):
+            return 1
+        if isinstance(exc, DoeflowError):
+            print(f"doeflow: error: {exc}", file=sys.stderr)
+            if os.environ.get("DOEFLOW_DEBUG"):
+                raise
+            return exc.exit_code
         if os.environ.get("DOEFLOW_DEBUG"):
             raise
         message = " ".join(str(exc).split()) or "(no message)"

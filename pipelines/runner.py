@@ -33,7 +33,7 @@ from doeflow.pipelines.stages.results import write_results
 from doeflow.pipelines.stages.track import MODEL_IDENTITY
 from doeflow.pipelines.store import FolderLock, PointStore, RunState, atomic_write
 from doeflow.pipelines.summary import summarize
-from doeflow.runtime import raise_if_interrupted
+from doeflow.runtime import interrupted, raise_if_interrupted
 from doeflow.pipelines.tracking import RunInfo, flatten, start_study_run
 from doeflow.pipelines.tracking_process import default_tracker
 from doeflow.results import StudyResults
@@ -377,6 +377,9 @@ class StudyRunner:
             status, error = "KILLED", "interrupted (Ctrl-C or SIGTERM)"
             raise
         except BaseException as exc:
+            if interrupted():  # the interrupt came inside compiled code, which raised its own error instead
+                status, error = "KILLED", "interrupted (Ctrl-C or SIGTERM)"
+                raise KeyboardInterrupt from exc
             error = f"{type(exc).__name__}: {exc}"
             raise
         finally:

@@ -313,6 +313,33 @@ def test_an_interrupt_that_a_library_swallows_still_ends_the_study_at_the_next_s
     assert len((state / "points.jsonl").read_text().splitlines()) == 50
 
 
+def test_an_interrupt_that_compiled_code_turns_into_its_own_error_still_ends_the_study_as_interrupted(workdir, capsys):
+    # A KeyboardInterrupt raised while compiled code runs can come out as that code's own
+    # error: NumPy's structured-array comparison gives "TypeError: Cannot compare structured
+    # arrays ...", which once ended a SIGTERM-ed study as an internal error (exit 1, FAILED).
+    (workdir / "replacing.py").write_text(
+        "import json, os, signal, time\nfrom tests.toy_models import branin\n\n"
+        "def solve(params):\n"
+        "    if not os.path.exists('signalled'):\n"
+        "        open('signalled', 'w').write(json.dumps(params))\n"
+        "        try:\n"
+        "            os.kill(os.getpid(), signal.SIGTERM)\n"
+        "            time.sleep(1)  # the handler raises KeyboardInterrupt here\n"
+        "        except KeyboardInterrupt:\n"
+        "            pass\n"
+        "    if json.loads(open('signalled').read()) == params:  # this point fails every time it is tried\n"
+        "        raise TypeError('Cannot compare structured arrays unless they have a common dtype')\n"
+        "    return branin(params)\n")
+    text = BRANIN_STUDY.replace("python:tests.toy_models:branin", "python:replacing:solve")
+    assert main(["run", str(write_study(workdir, text)), "--quiet", "--no-report"]) == 130
+    assert capsys.readouterr().err.strip() == "doeflow: interrupted"
+    state = workdir / "doeflow-out" / "branin" / ".doeflow"
+    assert json.loads((state / "state.json").read_text())["status"] == "KILLED"
+    assert not (workdir / "doeflow-out" / "branin" / "results.json").exists()
+    # The next command in the same process is not taken for interrupted.
+    assert main(["validate", str(workdir / "study.toml")]) == 0
+
+
 def test_an_interrupt_that_python_cannot_raise_is_not_printed_and_ends_the_study(workdir):
     # A signal while a finaliser runs: Python reports the KeyboardInterrupt as "Exception
     # ignored in ..." and goes on (an import lock's weakref callback did so in CI).
