@@ -7,9 +7,15 @@ uses.  The cluster is started before the clock runs (its start-up, paid once per
 printed as ``dask_startup_s``); the results of both must agree to 1e-12.
 
 ``--json`` prints ``{"points", "workers", "serial_s", "dask_s", "speedup", "dask_startup_s",
-"max_rel_difference", "seconds_per_point", "process_s", "process_speedup"}`` (a local
-process pool of the same size, for what the machine itself allows).  Target: ``speedup``
->= 1.7 on 2 cores; 27 points on 2 workers cannot exceed 27/14 = 1.93.
+"max_rel_difference", "seconds_per_point", "process_s", "process_speedup", "confirm_designs",
+"confirm_serial_s", "confirm_process_s", "confirm_speedup"}`` (a local process pool of the
+same size, for what the machine itself allows).  Target: ``speedup`` >= 1.7 on 2 cores; 27
+points on 2 workers cannot exceed 27/14 = 1.93.
+
+``confirm_*`` time a whole study's ``confirm`` stage on the same model (a 3 x 3 factorial over
+k and c, three compared designs and the optimum: each simulated, then traced for the
+report), serial and on the process pool: the compared designs go in one request and the
+traces to the workers, so the stage scales with the workers too.
 
 Usage: ``python benchmarks/executors.py --json [--t-end 5.0]``.
 """
@@ -22,6 +28,71 @@ import os
 import time
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
+
+STUDY = """
+[study]
+name = "confirm"
+seed = 1
+
+[simulator]
+model = "quarter-car-mechanism"
+t_end = {t_end}
+
+[factors]
+k = {{ low = 18000, high = 30000 }}
+c = {{ low = 600, high = 1800 }}
+
+[doe]
+kind = "full-factorial"
+levels = 3
+
+[surrogates]
+kinds = ["quadratic"]
+
+[objectives.rms_zs]
+
+[designs.stiff]
+params = {{ k = 30000, c = 1800 }}
+
+[designs.soft]
+params = {{ k = 18000, c = 600 }}
+
+[designs.mid]
+params = {{ k = 24000, c = 1200 }}
+
+[optimizer.refine]
+enabled = false
+
+[optimizer.direct]
+enabled = false
+"""
+
+
+def confirm_stage(t_end: float, executor: str, workers: int) -> tuple[float, int]:
+    """(the ``confirm`` stage's seconds, its designs) of :data:`STUDY` run on ``executor``."""
+    import contextlib
+    import io
+    import tempfile
+    from pathlib import Path
+
+    from doeflow.pipelines.cli import main as doeflow
+
+    with tempfile.TemporaryDirectory() as folder:
+        study = Path(folder) / "study.toml"
+        study.write_text(STUDY.format(t_end=t_end))
+        here = os.getcwd()
+        os.chdir(folder)
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                code = doeflow(["run", str(study), "--quiet", "--no-report", "--executor", executor,
+                                *(["--workers", str(workers)] if executor != "serial" else [])])
+            if code != 0:
+                raise SystemExit(f"the {executor} study failed (exit {code})")
+            results = json.loads((Path(folder) / "doeflow-out" / "confirm" / "results.json").read_text())
+        finally:
+            os.chdir(here)
+    return results["timings"]["confirm"], len(results["designs"])
 
 
 def main() -> int:
@@ -80,6 +151,10 @@ def main() -> int:
            "speedup": round(serial_s / dask_s, 3), "dask_startup_s": round(startup, 3),
            "max_rel_difference": worst, "seconds_per_point": round(serial_s / len(tasks), 3),
            "process_s": round(process_s, 3), "process_speedup": round(serial_s / process_s, 3)}
+    confirm_serial, n_designs = confirm_stage(args.t_end, "serial", 1)
+    confirm_process, _ = confirm_stage(args.t_end, "process", args.workers)
+    out.update(confirm_designs=n_designs, confirm_serial_s=round(confirm_serial, 3),
+               confirm_process_s=round(confirm_process, 3), confirm_speedup=round(confirm_serial / confirm_process, 3))
     if worst > 1e-12:
         raise SystemExit(f"dask and serial differ by {worst:.3g} (relative): {json.dumps(out)}")
     print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))

@@ -26,7 +26,7 @@ from doeflow.errors import ConfigError, DoeflowError, SimulationError, StudyErro
 from doeflow.registry import Registry
 
 __all__ = ["EXECUTORS", "FILE_DIGESTS", "ChunkResult", "file_digests", "simulator_spec", "simulate_chunk",
-           "make_executor", "run_with_timeout"]
+           "trace_point", "make_executor", "run_with_timeout"]
 
 EXECUTORS = Registry("executor")
 
@@ -228,6 +228,24 @@ def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
     values = np.array([[(point or {}).get(name, np.nan) for name in names] for point in points],
                       dtype=float).reshape(n, len(names))
     return ChunkResult(names, values, tuple(errors), np.array(seconds, dtype=float), note)
+
+
+def trace_point(spec: str, params: Mapping[str, float], outputs: Sequence[str], timeout: float | None = None,
+                max_samples: int = 2000) -> tuple[np.ndarray, dict[str, np.ndarray]] | str:
+    """One design's time histories of ``outputs`` for the report, simulated on a worker: the
+    time and each output, decimated to at most about ``max_samples`` samples, or the error
+    as text (a figure's input: its failure is a note, never the study's)."""
+    try:
+        simulator = _simulator(spec)
+        result = run_with_timeout(lambda: simulator.simulate(dict(params)), timeout)
+        missing = [out for out in outputs if out not in result.outputs]
+        if result.time is None or missing:
+            return f"the model gave no time series{f' of {missing[0]}' if missing else ''}"
+        step = max(1, len(result.time) // max_samples)
+        return (np.asarray(result.time[::step], dtype=float),
+                {out: np.asarray(result.outputs[out][::step], dtype=float) for out in outputs})
+    except Exception as exc:  # noqa: BLE001 - the user's simulator: reported, not raised
+        return f"{type(exc).__name__}: {exc}"
 
 
 # ---------------------------------------------------------------------------- executors

@@ -33,7 +33,7 @@ compliance); say so wherever they are used.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import pandas as pd
@@ -311,29 +311,44 @@ class QuarterCarMechanism:
 
     def convergence(self, params: Mapping[str, float] | None = None,
                     tolerances: tuple[float, ...] = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7),
-                    reference_rtol: float = 1e-10) -> dict[str, Any]:
+                    reference_rtol: float = 1e-10, map_levels: Callable | None = None) -> dict[str, Any]:
         """Calculation verification: the RMS metrics at each tolerance against a reference
         solution, and the observed order ``d log(error) / d log(rtol)`` (1 means the error
         follows the tolerance, as an error-controlled integrator should).
 
         Errors are relative to each metric's reference value's size plus 1e-12 (RMS values
         are positive and far from zero for any excited car).
+
+        ``map_levels(fn, tasks)`` runs the integrations, which are independent of one another
+        (``fn(*task)`` for each task, yielding ``(index, result)`` as an executor's ``map``
+        does: a study's workers run them side by side); default one after another, here.
         """
         full = {k: float(v[0]) for k, v in self.validate_params(dict(params or {})).items()}
-        names = ("rms_zs", "rms_tire_deflection", "rms_suspension_deflection", "rms_inerter_force")
-
-        def run(rtol):
-            outputs, extra = self._integrate(full, rtol=rtol)
-            return {n: v for n, v in self._metrics(outputs, extra, full).items() if n in names}, extra["n_rhs"]
-
-        reference, _ = run(reference_rtol)
+        tasks = [(self, full, rtol) for rtol in (reference_rtol, *tolerances)]
+        runs: dict[int, tuple[dict[str, float], int]] = dict(
+            map_levels(_convergence_level, tasks) if map_levels is not None
+            else ((i, _convergence_level(*task)) for i, task in enumerate(tasks)))
+        reference = runs[0][0]
         rows = []
-        for rtol in tolerances:
-            values, n_rhs = run(rtol)
-            errors = {n: abs(values[n] - reference[n]) / (abs(reference[n]) + 1e-12) for n in names}
+        for i, rtol in enumerate(tolerances, start=1):
+            values, n_rhs = runs[i]
+            errors = {n: abs(values[n] - reference[n]) / (abs(reference[n]) + 1e-12) for n in _CONVERGENCE_METRICS}
             rows.append({"rtol": rtol, "n_rhs": n_rhs, "errors": errors, "max_error": max(errors.values())})
         x = np.log10([r["rtol"] for r in rows])
         y = np.log10([max(r["max_error"], 1e-16) for r in rows])
         order = float(np.polyfit(x, y, 1)[0]) if len(rows) >= 2 else None
         return {"reference_rtol": reference_rtol, "reference": reference, "levels": rows, "observed_order": order,
                 "solver": "Radau IIA (order 5)"}
+
+
+#: The metrics :meth:`QuarterCarMechanism.convergence` follows.
+_CONVERGENCE_METRICS = ("rms_zs", "rms_tire_deflection", "rms_suspension_deflection", "rms_inerter_force")
+
+
+def _convergence_level(simulator: QuarterCarMechanism, full: Mapping[str, float],
+                       rtol: float) -> tuple[dict[str, float], int]:
+    """One level of :meth:`QuarterCarMechanism.convergence`: the metrics it follows at
+    ``rtol`` and the right-hand sides evaluated (a module function, so workers can run it)."""
+    outputs, extra = simulator._integrate(full, rtol=rtol)  # noqa: SLF001 - the model's own integrator
+    return ({n: v for n, v in simulator._metrics(outputs, extra, full).items() if n in _CONVERGENCE_METRICS},  # noqa: SLF001
+            extra["n_rhs"])

@@ -78,6 +78,19 @@ def test_calculation_verification_shows_the_error_following_the_tolerance():
     assert [level["n_rhs"] for level in study["levels"]] == sorted(level["n_rhs"] for level in study["levels"])
 
 
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_the_convergence_levels_run_by_an_executor_give_the_same_study(executor):
+    from doeflow.pipelines.executors import make_executor
+
+    car = QuarterCarMechanism(t_end=1.5, dt=0.001)
+    levels = {"tolerances": (1e-3, 1e-4, 1e-5), "reference_rtol": 1e-8}
+    here = car.convergence(**levels)
+    with make_executor(executor, workers=2 if executor != "serial" else None) as pool:
+        there = car.convergence(**levels, map_levels=pool.map)  # the levels in whatever order they finish
+    assert there == here
+    assert [level["rtol"] for level in there["levels"]] == [1e-3, 1e-4, 1e-5]
+
+
 def test_bad_mechanism_input_exits_2_naming_the_parameter(workdir, capsys):
     assert main(["simulate", "quarter-car-mechanism", "--set", "efficiency=1.5", "--json"]) == 2
     assert "efficiency" in capsys.readouterr().err

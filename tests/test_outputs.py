@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pandas as pd
@@ -473,6 +474,30 @@ def test_a_design_whose_trace_fails_is_left_out_of_the_time_histories_not_the_st
     assert set(pd.read_csv(folder / "frequency.csv")["design"]) == {"soft", "optimal-rms_zs"}
     assert any(w.startswith("time histories: design stiff could not be simulated again for its traces "
                             "(SimulationError: the solver gave up)") for w in results["warnings"])
+
+
+def test_the_traces_are_simulated_by_the_studys_workers_not_the_driver(workdir, monkeypatch):
+    study = write_study(workdir, quarter_car_study("workers") + "\n[designs.stiff]\nparams = { k = 30000, c = 1800 }\n")
+    driver, original = os.getpid(), QuarterCar.simulate
+
+    def simulate(self, params=None, path="params"):  # the traces' call: a worker's process, never the driver's
+        if os.getpid() == driver:
+            raise SimulationError("traced in the driver")
+        return original(self, params, path)
+
+    monkeypatch.setattr(QuarterCar, "simulate", simulate)
+    assert main(["run", str(study), "--quiet", "--no-report", "--executor", "process", "--workers", "2"]) == 0
+    folder = workdir / "doeflow-out" / "workers"
+    results = json.loads((folder / "results.json").read_text())
+    traces = pd.read_csv(folder / "timeseries.csv")
+    assert set(traces["design"]) == {"stiff", "optimal-rms_zs"} == set(results["designs"])
+    assert not [w for w in results["warnings"] if w.startswith("time histories")]
+    # The worker's histories are the model's: the stiff design's body motion against the kernel's own.
+    params = {k: v for k, v in results["designs"]["stiff"]["params"].items() if k in QuarterCar().parameters}
+    own = original(QuarterCar(t_end=1.5), params)  # the study's model (quarter_car_study: t_end = 1.5)
+    stiff = traces[traces["design"] == "stiff"]
+    step = max(1, len(own.time) // 2000)
+    np.testing.assert_allclose(stiff["zs"], own.outputs["zs"][::step], rtol=0, atol=1e-12 * np.ptp(own.outputs["zs"]))
 
 
 @pytest.mark.parametrize("bounded", [False, True])

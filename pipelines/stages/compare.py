@@ -11,7 +11,7 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-from doeflow.pipelines.executors import run_with_timeout
+from doeflow.pipelines.executors import SerialExecutor, trace_point
 from doeflow.pipelines.stages.base import Stage, StageContext, improvement, variant_of
 from doeflow.results import DesignResult, ReferenceRow
 from doeflow.simulators.fmu_backend import metric_base
@@ -29,19 +29,29 @@ class CompareOutput:
     warnings: tuple[str, ...] = ()
 
 
-def _compare(ctx: StageContext, compared, models: Mapping[str, Any]) -> DesignResult:
-    override = {"layout": compared.layout} if compared.layout else {}
-    simulator = ctx.study.simulator.build(**override)
-    variant = variant_of(simulator, ctx.study.simulator.kwargs(**override), ctx.study.responses)
-    params = ctx.full_params(compared.params, simulator)
-    record = ctx.service.run(variant, [params], f"design {compared.name}")[0]
-    predicted = None
-    same_model = getattr(simulator, "layout", None) == ctx.layout
-    point = pd.DataFrame([{n: params[n] for n in ctx.space.names}])
-    if same_model and ctx.space.contains(point).all():
-        predicted = {r: float(models[r].predict(point)[0]) for r in ctx.study.responses}
-    return DesignResult(getattr(simulator, "layout", None), params, record.metrics if record.ok else None,
-                        predicted, error=record.error or None, unused=_unused(simulator, params))
+def _compare(ctx: StageContext, compared, models: Mapping[str, Any]) -> dict[str, DesignResult]:
+    """The compared designs simulated: those of one model (layout) in one request, so an
+    expensive model's designs run side by side on the executor's workers."""
+    groups: dict[str | None, list] = {}
+    for design in compared:
+        groups.setdefault(design.layout or None, []).append(design)
+    out: dict[str, DesignResult] = {}
+    for layout, group in groups.items():
+        override = {"layout": layout} if layout else {}
+        simulator = ctx.study.simulator.build(**override)
+        variant = variant_of(simulator, ctx.study.simulator.kwargs(**override), ctx.study.responses)
+        rows = [ctx.full_params(design.params, simulator) for design in group]
+        records = ctx.service.run(variant, rows, "design " + ", ".join(design.name for design in group))
+        same_model = getattr(simulator, "layout", None) == ctx.layout
+        for design, params, record in zip(group, rows, records):
+            predicted = None
+            point = pd.DataFrame([{n: params[n] for n in ctx.space.names}])
+            if same_model and ctx.space.contains(point).all():
+                predicted = {r: float(models[r].predict(point)[0]) for r in ctx.study.responses}
+            out[design.name] = DesignResult(getattr(simulator, "layout", None), params,
+                                            record.metrics if record.ok else None, predicted,
+                                            error=record.error or None, unused=_unused(simulator, params))
+    return {design.name: out[design.name] for design in compared}
 
 
 def _unused(simulator, params: Mapping[str, float] | None) -> tuple[str, ...] | None:
@@ -74,37 +84,47 @@ def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple[dic
     built-in ones, an FMU) and their frequency responses (LTI models), with the notes on
     designs left out.
 
-    Simulated here, in the pipeline, so the report only reads them; a design whose
-    simulation fails here is left out of the figures, never the study (``[study] timeout``
-    holds as for any point).
+    Simulated here, in the pipeline, so the report only reads them; by the study's executor,
+    as every simulation of the study is (an expensive model's traces run side by side on its
+    workers, not one after another in the driver). A design whose simulation fails here is
+    left out of the figures, never the study (``[study] timeout`` holds as for any point).
     """
     if not getattr(ctx.simulator, "output_names", ()):
         return None, []
-    time_frames, freq_frames, notes = [], [], []
-    freqs = np.linspace(0.1, 30.0, 300)
-    timeout = ctx.service.timeout if ctx.service is not None else None
+    wanted = []  # (name, simulator, params, outputs, spec) in the designs' order
     for name, entry in designs.items():
         if not entry.params or not entry.metrics:  # a design whose confirmation failed has no trace
             continue
-        layout = entry.layout
-        simulator = ctx.study.simulator.build(**({"layout": layout} if layout and layout != ctx.layout else {}))
+        override = {"layout": entry.layout} if entry.layout and entry.layout != ctx.layout else {}
+        simulator = ctx.study.simulator.build(**override)
         outputs = _trace_outputs(ctx, simulator)
-        if not outputs:
+        if outputs:
+            params = {k: v for k, v in entry.params.items() if k in simulator.parameters}
+            spec = variant_of(simulator, ctx.study.simulator.kwargs(**override)).spec
+            wanted.append((name, simulator, params, tuple(outputs), spec))
+    timeout = ctx.service.timeout if ctx.service is not None else None
+    executor = ctx.service.executor if ctx.service is not None else SerialExecutor()
+    histories: dict[int, Any] = {}
+    notes = []
+    try:
+        for index, history in executor.map(trace_point, [(spec, params, outputs, timeout)
+                                                         for _, _, params, outputs, spec in wanted]):
+            histories[index] = history
+    except Exception as exc:  # noqa: BLE001 - a figure's input, never the study's (a lost worker, ...)
+        notes.append(f"time histories: the executor failed ({type(exc).__name__}: {exc}); "
+                     f"the figures leave out {len(wanted) - len(histories)} design(s)")
+    time_frames, freq_frames = [], []
+    freqs = np.linspace(0.1, 30.0, 300)
+    for index, (name, simulator, params, outputs, _) in enumerate(wanted):
+        history = histories.get(index)
+        if history is None:
             continue
-        params = {k: v for k, v in entry.params.items() if k in simulator.parameters}
-        try:
-            result = run_with_timeout(lambda: simulator.simulate(params), timeout)  # noqa: B023 - called at once
-        except Exception as exc:  # noqa: BLE001 - a figure's input, never the study's
+        if isinstance(history, str):
             notes.append(f"time histories: design {name} could not be simulated again for its traces "
-                         f"({type(exc).__name__}: {exc}); the figures leave it out")
+                         f"({history}); the figures leave it out")
             continue
-        if result.time is None or not all(out in result.outputs for out in outputs):
-            continue
-        step = max(1, len(result.time) // 2000)
-        frame = pd.DataFrame({"design": name, "time": result.time[::step]})
-        for out in outputs:
-            frame[out] = result.outputs[out][::step]
-        time_frames.append(frame)
+        times, values = history
+        time_frames.append(pd.DataFrame({"design": name, "time": times, **values}))
         if not hasattr(simulator, "frequency_response"):
             continue
         roads = [i for i, r in enumerate(simulator.roads) if r is not None]
@@ -157,7 +177,7 @@ class CompareStage(Stage):
         # the surrogate optima, the adaptive optima, the direct optima.
         baseline = ctx.study.baseline
         compared = sorted(ctx.study.designs, key=lambda d: d.name != baseline)
-        designs: dict[str, DesignResult] = {d.name: _compare(ctx, d, models) for d in compared}
+        designs: dict[str, DesignResult] = _compare(ctx, compared, models)
         found = {f"optimal-{name}": optimum.design for name, optimum in inputs["optimise"].optima.items()}
         if inputs.get("adaptive") is not None:
             found.update(inputs["adaptive"].designs)

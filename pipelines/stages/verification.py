@@ -81,20 +81,20 @@ class VerificationStage(Stage):
         defaults = mech_sim.defaults()
         out: dict[str, dict[str, Any]] = {}
         mech_inputs: dict[str, dict[str, float]] = {}
+        ideal_inputs: dict[str | None, dict[str, dict[str, float]]] = {}  # layout -> design -> parameters
         for name, entry in designs.items():
             if not entry.params or name.startswith(("direct-", "adaptive-")):
                 continue
             params = dict(entry.params)
-            record: dict[str, Any] = {}
+            out[name] = {}
             is_mechanism = "J" in params and "b" not in params
             layout = entry.layout if not is_mechanism else "parallel"
             if "ideal" in v.models:
-                ideal_sim, kwargs = _simulator(ctx, "quarter-car", layout)
+                ideal_sim, _ = _simulator(ctx, "quarter-car", layout)
                 ideal = {n: params[n] for n in ideal_sim.parameters if n in params}
                 if is_mechanism:
                     ideal = {**{n: params[n] for n in _CAR}, "b": train_inertance(params)}
-                result = ctx.service.run(variant_of(ideal_sim, kwargs), [ideal], f"verification {name} ideal")[0]
-                record["ideal"] = dict(result.metrics) if result.ok else None
+                ideal_inputs.setdefault(layout, {})[name] = ideal
             if "mechanism" in v.models and layout == "parallel":
                 if is_mechanism:
                     mech = {**params, **v.params}
@@ -103,15 +103,24 @@ class VerificationStage(Stage):
                     if note:
                         notes.append(f"verification {name}: {note}")
                 mech_inputs[name] = mech
-                result = ctx.service.run(mech_variant, [mech], f"verification {name} mechanism")[0]
-                record["mechanism"] = dict(result.metrics) if result.ok else None
-                record["mechanism_J"] = mech["J"]
-                record["mechanism_inertance"] = train_inertance(mech)
+        # Each model's designs in one request: an expensive model's run side by side on the workers.
+        for layout, rows in ideal_inputs.items():
+            ideal_sim, kwargs = _simulator(ctx, "quarter-car", layout)
+            records = ctx.service.run(variant_of(ideal_sim, kwargs), list(rows.values()),
+                                      f"verification ideal ({', '.join(rows)})")
+            for name, result in zip(rows, records):
+                out[name]["ideal"] = dict(result.metrics) if result.ok else None
+        if mech_inputs:
+            records = ctx.service.run(mech_variant, list(mech_inputs.values()),
+                                      f"verification mechanism ({', '.join(mech_inputs)})")
+            for (name, mech), result in zip(mech_inputs.items(), records):
+                out[name].update(mechanism=dict(result.metrics) if result.ok else None, mechanism_J=mech["J"],
+                                 mechanism_inertance=train_inertance(mech))
+        for record in out.values():
             if record.get("ideal") and record.get("mechanism"):
                 record["difference_pct"] = {
                     m: 100.0 * (record["mechanism"][m] - record["ideal"][m]) / abs(record["ideal"][m])
                     for m in SIDE_BY_SIDE if record["ideal"].get(m)}
-            out[name] = record
         summary: dict[str, Any] = {"models": list(v.models), "inertance": v.inertance,
                                    "mechanism_params": dict(v.params), "metrics": list(SIDE_BY_SIDE),
                                    "mechanism_settings": mech_sim.settings()}
@@ -121,7 +130,8 @@ class VerificationStage(Stage):
             summary["calibration"] = self._calibrate(ctx, mech_sim, mech_inputs[target], designs[target], target,
                                                      out[target].get("difference_pct") or {})
         if v.convergence and target is not None:
-            study = mech_sim.convergence(mech_inputs[target], tuple(v.tolerances), v.reference_rtol)
+            study = mech_sim.convergence(mech_inputs[target], tuple(v.tolerances), v.reference_rtol,
+                                         map_levels=ctx.service.executor.map)
             study["design"] = target
             summary["convergence"] = study
         return VerificationOutput(out, summary, self._references(ctx, out, designs), tuple(notes))
