@@ -36,7 +36,9 @@ def _pyplot():
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update({"figure.dpi": 110, "font.size": 9, "axes.grid": True, "grid.alpha": 0.3})
+    # Values below 0.01 (metres, seconds) get a x1e-3 multiplier, not long tick labels that run into each other.
+    plt.rcParams.update({"figure.dpi": 110, "font.size": 9, "axes.grid": True, "grid.alpha": 0.3,
+                         "axes.formatter.limits": (-2, 5)})
     return plt
 
 
@@ -458,6 +460,8 @@ def adaptive_history(results: Mapping[str, Any], units: Mapping[str, str] | None
     """Best feasible value against simulations: the adaptive loop beside the other routes
     (the DOE + surrogate optimum + refinement, and the direct optimisation), each at the
     simulations it cost (:func:`route_costs`)."""
+    from matplotlib.ticker import FuncFormatter
+
     routes = route_costs(results)
     if not routes:
         return None
@@ -474,10 +478,15 @@ def adaptive_history(results: Mapping[str, Any], units: Mapping[str, str] | None
                     label="DOE + surrogate + refinement")
         if route["direct"]:
             ax.plot(*route["direct"], "P", ms=9, color="#009E73", mec="black", label="direct on the simulator")
+        costs = [x for x, _ in pairs] + [point[0] for point in (route["surrogate"], route["direct"]) if point]
+        if costs and max(costs) > 20 * max(min(costs), 1):  # a loop of tens beside a direct route of hundreds
+            ax.set_xscale("log")
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
         ax.set_xlabel("simulations (from the study's first run)")
         ax.set_ylabel(f"best feasible {metric}" + (f" [{units[metric]}]" if units.get(metric) else ""))
         ax.set_title(objective if metric == objective else f"{objective} ({metric})", fontsize=9)
         ax.legend(fontsize=7)
     return _render(fig, "adaptive_history", "Best feasible value against the number of simulations: adaptive "
                    "infill beside the surrogate optimum and the direct optimisation, each counting the DOE, "
-                   "the hold-out and every simulation it built on")
+                   "the hold-out and every simulation it built on (on a log scale where their costs differ "
+                   "by more than 20 times)")
