@@ -155,10 +155,12 @@ def test_a_study_through_an_fmu(fmu_file, workdir, capsys):
     np.testing.assert_allclose(pd.read_csv(folder / "design.csv")["rms_body_zs"], design["rms_body_zs"], rtol=1e-12)
 
 
-def test_an_fmu_studys_report_plots_the_designs_time_histories(fmu_file, workdir):
+@pytest.mark.parametrize("executor", [(), ("--executor", "process", "--workers", "2")], ids=["serial", "process"])
+def test_an_fmu_studys_report_plots_the_designs_time_histories(fmu_file, workdir, executor):
+    # With a process pool the traces are simulated in its workers, each loading the FMU itself.
     (workdir / "QuarterCarFmu.fmu").write_bytes(fmu_file.read_bytes())
     study = write_study(workdir, FMU_STUDY + "\n[designs.soft]\nparams = { k = 18000, c = 700 }\n")
-    assert main(["run", str(study), "--quiet"]) == 0
+    assert main(["run", str(study), "--quiet", *executor]) == 0
     folder = workdir / "doeflow-out" / "fmu_car"
     traces = pd.read_csv(folder / "timeseries.csv")
     assert set(traces["design"]) == {"soft", "optimal-rms_body_zs"}
