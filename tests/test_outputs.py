@@ -500,6 +500,25 @@ def test_the_traces_are_simulated_by_the_studys_workers_not_the_driver(workdir, 
     np.testing.assert_allclose(stiff["zs"], own.outputs["zs"][::step], rtol=0, atol=1e-12 * np.ptp(own.outputs["zs"]))
 
 
+def test_a_worker_lost_while_tracing_costs_the_figures_not_the_study(workdir, monkeypatch):
+    study = write_study(workdir, quarter_car_study("lost") + "\n[designs.stiff]\nparams = { k = 30000, c = 1800 }\n")
+    driver = os.getpid()
+
+    def simulate(self, params=None, path="params"):  # the traces' call, in a worker: it dies there
+        if os.getpid() != driver:
+            os._exit(3)
+        raise SimulationError("traced in the driver")
+
+    monkeypatch.setattr(QuarterCar, "simulate", simulate)
+    assert main(["run", str(study), "--quiet", "--no-report", "--executor", "process", "--workers", "2"]) == 0
+    folder = workdir / "doeflow-out" / "lost"
+    results = json.loads((folder / "results.json").read_text())
+    assert results["designs"]["stiff"]["metrics"]["rms_zs"] > 0  # confirmed before the traces
+    assert not (folder / "timeseries.csv").exists()
+    assert any(w.startswith("time histories: the executor failed (BrokenProcessPool") for w in results["warnings"]), \
+        results["warnings"]
+
+
 @pytest.mark.parametrize("bounded", [False, True])
 def test_the_contour_caption_explains_hatching_only_where_a_constraint_is_drawn(bounded):
     from doeflow.reports import figures
