@@ -91,17 +91,21 @@ def _traces(ctx: StageContext, designs: Mapping[str, DesignResult]) -> tuple[dic
     """
     if not getattr(ctx.simulator, "output_names", ()):
         return None, []
+    models: dict[str | None, tuple[Any, tuple[str, ...], str]] = {}  # layout -> (simulator, outputs, spec)
     wanted = []  # (name, simulator, params, outputs, spec) in the designs' order
     for name, entry in designs.items():
         if not entry.params or not entry.metrics:  # a design whose confirmation failed has no trace
             continue
-        override = {"layout": entry.layout} if entry.layout and entry.layout != ctx.layout else {}
-        simulator = ctx.study.simulator.build(**override)
-        outputs = _trace_outputs(ctx, simulator)
+        layout = entry.layout if entry.layout and entry.layout != ctx.layout else None
+        if layout not in models:  # built once per model, not once per design
+            override = {"layout": layout} if layout else {}
+            simulator = ctx.study.simulator.build(**override)
+            models[layout] = (simulator, tuple(_trace_outputs(ctx, simulator)),
+                              variant_of(simulator, ctx.study.simulator.kwargs(**override)).spec)
+        simulator, outputs, spec = models[layout]
         if outputs:
             params = {k: v for k, v in entry.params.items() if k in simulator.parameters}
-            spec = variant_of(simulator, ctx.study.simulator.kwargs(**override)).spec
-            wanted.append((name, simulator, params, tuple(outputs), spec))
+            wanted.append((name, simulator, params, outputs, spec))
     timeout = ctx.service.timeout if ctx.service is not None else None
     executor = ctx.service.executor if ctx.service is not None else SerialExecutor()
     histories: dict[int, Any] = {}

@@ -82,6 +82,7 @@ class VerificationStage(Stage):
         out: dict[str, dict[str, Any]] = {}
         mech_inputs: dict[str, dict[str, float]] = {}
         ideal_inputs: dict[str | None, dict[str, dict[str, float]]] = {}  # layout -> design -> parameters
+        ideal_models: dict[str | None, tuple[Any, dict[str, Any]]] = {}  # layout -> (simulator, its settings)
         for name, entry in designs.items():
             if not entry.params or name.startswith(("direct-", "adaptive-")):
                 continue
@@ -90,7 +91,9 @@ class VerificationStage(Stage):
             is_mechanism = "J" in params and "b" not in params
             layout = entry.layout if not is_mechanism else "parallel"
             if "ideal" in v.models:
-                ideal_sim, _ = _simulator(ctx, "quarter-car", layout)
+                if layout not in ideal_models:
+                    ideal_models[layout] = _simulator(ctx, "quarter-car", layout)
+                ideal_sim = ideal_models[layout][0]
                 ideal = {n: params[n] for n in ideal_sim.parameters if n in params}
                 if is_mechanism:
                     ideal = {**{n: params[n] for n in _CAR}, "b": train_inertance(params)}
@@ -105,8 +108,7 @@ class VerificationStage(Stage):
                 mech_inputs[name] = mech
         # Each model's designs in one request: an expensive model's run side by side on the workers.
         for layout, rows in ideal_inputs.items():
-            ideal_sim, kwargs = _simulator(ctx, "quarter-car", layout)
-            records = ctx.service.run(variant_of(ideal_sim, kwargs), list(rows.values()),
+            records = ctx.service.run(variant_of(*ideal_models[layout]), list(rows.values()),
                                       f"verification ideal ({', '.join(rows)})")
             for name, result in zip(rows, records):
                 out[name]["ideal"] = dict(result.metrics) if result.ok else None
