@@ -232,9 +232,8 @@ def simulate_chunk(spec: str, rows: pd.DataFrame | Sequence[dict[str, float]],
 
 def trace_point(spec: str, params: Mapping[str, float], outputs: Sequence[str], timeout: float | None = None,
                 max_samples: int = 2000) -> tuple[np.ndarray, dict[str, np.ndarray]] | str:
-    """One design's time histories of ``outputs`` for the report, simulated on a worker: the
-    time and each output, decimated to at most about ``max_samples`` samples, or the error
-    as text (a figure's input: its failure is a note, never the study's)."""
+    """One design's time and ``outputs`` for the report, simulated on a worker and decimated to about
+    ``max_samples`` samples, or its error as text (a figure's input: its failure is only a note)."""
     try:
         simulator = _simulator(spec)
         result = run_with_timeout(lambda: simulator.simulate(dict(params)), timeout)
@@ -309,6 +308,22 @@ class SerialExecutor(Executor):
             yield i, fn(*args)
 
 
+@contextmanager
+def _quiet_cancelled_futures() -> Iterator[None]:
+    """Unprinted in the block: CPython's race gh-107219 (fixed in 3.12), a pool's manager thread
+    raising InvalidStateError as it marks broken a future that was cancelled; other errors print."""
+    import threading
+    from concurrent.futures import InvalidStateError, process
+
+    previous = threading.excepthook
+    threading.excepthook = lambda a: None if isinstance(a.thread, process._ExecutorManagerThread) and isinstance(  # noqa: SLF001
+        a.exc_value, InvalidStateError) else previous(a)
+    try:
+        yield
+    finally:
+        threading.excepthook = previous
+
+
 @EXECUTORS.register("process")
 class ProcessExecutor(Executor):
     def __init__(self, workers=None, address=None):
@@ -330,8 +345,10 @@ class ProcessExecutor(Executor):
     def __exit__(self, exc_type, *exc):
         if exc_type is not None and issubclass(exc_type, KeyboardInterrupt) and self._pool is not None:
             # An interrupted study does not wait for the simulations still running.
-            for process in list(self._pool._processes.values()):  # noqa: SLF001 - no public way before 3.14
-                process.terminate()
+            with _quiet_cancelled_futures():  # close() joins the pool's manager thread inside the block
+                for process in list(self._pool._processes.values()):  # noqa: SLF001 - no public way before 3.14
+                    process.terminate()
+                return self.close()
         self.close()
 
     def map(self, fn, tasks):

@@ -307,3 +307,28 @@ def test_a_tracking_process_that_dies_fails_the_study_in_one_line_and_keeps_its_
     assert json.loads(state.read_text())["status"] == "FAILED"
     kept = (state.parent / "points.jsonl").read_text().splitlines()
     assert kept and all(json.loads(line)["error"] is None for line in kept)
+
+
+def test_an_interrupted_process_pool_does_not_print_cpythons_cancelled_future_race(monkeypatch):
+    # gh-107219 (fixed in CPython 3.12): terminating a pool's workers makes its manager thread
+    # mark its futures broken, and a future the interrupted study had cancelled raises
+    # InvalidStateError there; CI saw its traceback before "doeflow: interrupted".
+    import threading
+    from concurrent.futures import InvalidStateError, process
+    from types import SimpleNamespace
+
+    from doeflow.pipelines.executors import _quiet_cancelled_futures
+
+    printed = []
+    monkeypatch.setattr(threading, "excepthook", printed.append)
+    manager = object.__new__(process._ExecutorManagerThread)  # noqa: SLF001 - the thread of that race
+    race = SimpleNamespace(thread=manager, exc_value=InvalidStateError("CANCELLED: <Future state=cancelled>"))
+    other_thread = SimpleNamespace(thread=threading.main_thread(), exc_value=InvalidStateError("elsewhere"))
+    other_error = SimpleNamespace(thread=manager, exc_value=RuntimeError("a real failure"))
+    with _quiet_cancelled_futures():
+        for args in (race, other_thread, other_error):
+            threading.excepthook(args)
+    assert printed == [other_thread, other_error]
+    assert threading.excepthook == printed.append  # the hook there was, back after the block
+    threading.excepthook(race)
+    assert printed[-1] is race  # outside the block nothing is filtered
