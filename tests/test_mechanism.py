@@ -165,3 +165,42 @@ def test_verification_stage_puts_both_models_side_by_side(workdir):
         100 * (base - parallel["mechanism"]["rms_zs"]) / base)
     html = (workdir / "doeflow-out" / "small" / "report.html").read_text()
     assert 'id="verification-table"' in html and "Calibration" in html
+
+
+def test_the_calibration_and_the_convergence_levels_run_on_the_studys_workers(workdir, monkeypatch):
+    # Both are the verification's longest work: a 1-D search (about ten integrations) and the
+    # tolerance levels, each integration the mechanism's own. Refused in the driver here.
+    import os
+
+    text = SMALL_STUDY.replace("[optimizer.direct]\nmaxiter = 15", "[optimizer.direct]\nenabled = false\nmaxiter = 15")
+    text = text.replace("t_end = 3.0", "t_end = 1.0") + VERIFY.replace("convergence = false", "convergence = true\n"
+                                                                      "tolerances = [1e-3, 1e-4]\nreference_rtol = 1e-7")
+    serial, pooled = workdir / "serial", workdir / "pooled"  # each its own store and points
+    for folder in (serial, pooled):
+        folder.mkdir()
+    monkeypatch.chdir(serial)
+    assert main(["run", str(write_study(serial, text)), "--quiet", "--no-report"]) == 0
+    driver, original = os.getpid(), QuarterCarMechanism._integrate
+
+    def integrate(self, *args, **kwargs):
+        if os.getpid() == driver:
+            raise RuntimeError("integrated in the driver")
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(QuarterCarMechanism, "_integrate", integrate)
+    monkeypatch.chdir(pooled)
+    assert main(["run", str(write_study(pooled, text)), "--quiet", "--no-report",
+                 "--executor", "process", "--workers", "2"]) == 0
+    here, there = (json.loads((folder / "doeflow-out" / "small" / "results.json").read_text())
+                   for folder in (serial, pooled))
+    summary = there["verification_summary"]
+    calibration = summary["calibration"]
+    # The ideal inerter's mechanism: the fitted J stays at the one that matches b.
+    start = there["verification"][calibration["design"]]["mechanism_J"]
+    assert calibration["J_start"] == start and calibration["J_fitted"] == pytest.approx(start, rel=0.02)
+    assert calibration["n_simulations"] >= 3 and calibration["rms_misfit"] < 0.05
+    assert [level["rtol"] for level in summary["convergence"]["levels"]] == [1e-3, 1e-4]
+    assert summary["convergence"]["design"] == calibration["design"]
+    # The same search and the same levels as in the driver, one after another.
+    assert summary["calibration"] == here["verification_summary"]["calibration"]
+    assert summary["convergence"] == here["verification_summary"]["convergence"]

@@ -12,14 +12,14 @@ point store, so a resumed study does not repeat them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from doeflow.pipelines.stages.base import Stage, StageContext, improvement, variant_of
 from doeflow.results import ReferenceRow
 
-__all__ = ["VerificationOutput", "VerificationStage", "mechanism_params"]
+__all__ = ["VerificationOutput", "VerificationStage", "fit_flywheel", "mechanism_params"]
 
 #: Metrics shown side by side (the source's Tables 5-4, 5-5, 6-8 to 6-10).
 SIDE_BY_SIDE = ("rms_inerter_force", "rms_zs", "rms_tire_deflection")
@@ -60,6 +60,46 @@ def mechanism_params(design: Mapping[str, float], overrides: Mapping[str, float]
             return p, (f"b = {design['b']:.4g} kg is below the gear train's own {train_inertance({**p, 'J': 0.0}):.4g} kg"
                        "; the mechanism runs with J = 0")
     return p, None
+
+
+def _call(fn: Callable[..., Any], args: tuple) -> Any:
+    """``fn(*args)``: one task of a request that mixes functions (run on a worker)."""
+    return fn(*args)
+
+
+def fit_flywheel(ideal_sim, ideal_params: Mapping[str, float], mech_sim, mech: Mapping[str, float]) -> dict[str, Any]:
+    """The flywheel inertia ``J`` that makes the mechanism model ``mech_sim`` at ``mech``
+    follow the ideal model at ``ideal_params``: least squares on the sprung-mass displacement
+    and tyre deflection histories, each scaled by its RMS (a bounded 1-D search on [0, 4 J]).
+
+    Returns ``J_fitted``, ``rms_misfit`` (the remaining misfit, a fraction of each history's
+    RMS), ``n_simulations`` and ``difference_pct`` (the side-by-side metrics at ``J_fitted``
+    against the ideal model's, in %).  A module function, so a worker can run it.
+    """
+    from scipy.optimize import minimize_scalar
+
+    ideal = ideal_sim.simulate(dict(ideal_params))
+    channels = ("zs", "tire_deflection")
+    scales = {c: float(np.sqrt(np.mean(ideal.outputs[c] ** 2))) for c in channels}
+    runs: dict[float, Any] = {}  # J -> simulation, so the fitted J is not simulated again
+
+    def simulate(J: float):
+        if J not in runs:
+            runs[J] = mech_sim.simulate({**mech, "J": J})
+        return runs[J]
+
+    def misfit(J: float) -> float:
+        result = simulate(float(J))
+        return float(sum(np.mean(((result.outputs[c] - ideal.outputs[c]) / scales[c]) ** 2) for c in channels))
+
+    start = max(mech["J"], 1e-6)
+    fitted = minimize_scalar(misfit, bounds=(0.0, 4.0 * start), method="bounded",
+                             options={"xatol": 1e-3 * start, "maxiter": 30})
+    final = simulate(float(fitted.x))
+    return {"J_fitted": float(fitted.x), "rms_misfit": float(np.sqrt(fitted.fun / len(channels))),
+            "n_simulations": len(runs),
+            "difference_pct": {m: 100.0 * (final.metrics[m] - ideal.metrics[m]) / abs(ideal.metrics[m])
+                               for m in SIDE_BY_SIDE}}
 
 
 class VerificationStage(Stage):
@@ -128,54 +168,38 @@ class VerificationStage(Stage):
                                    "mechanism_settings": mech_sim.settings()}
         target = next((n for n in out if n.startswith("optimal-") and n in mech_inputs), None) \
             or next(iter(mech_inputs), None)
+        fit = None  # the calibration's (fit_flywheel, args), run beside the convergence levels
         if v.calibrate and target is not None and "ideal" in v.models:
-            summary["calibration"] = self._calibrate(ctx, mech_sim, mech_inputs[target], designs[target], target,
-                                                     out[target].get("difference_pct") or {})
+            entry = designs[target]
+            ideal_sim, _ = _simulator(ctx, "quarter-car", entry.layout or "parallel")
+            fit = (fit_flywheel, (ideal_sim, {n: entry.params[n] for n in ideal_sim.parameters if n in entry.params},
+                                  mech_sim, mech_inputs[target]))
+        # The calibration (a 1-D search, each step after the last) and the convergence levels
+        # (independent) are one request to the executor: its workers run them side by side.
+        executor, fitted = ctx.service.executor, {}
+
+        def beside_the_fit(fn, tasks):
+            jobs = ([fit] if fit else []) + [(fn, task) for task in tasks]
+            for index, value in executor.map(_call, jobs):
+                if fit and index == 0:
+                    fitted["record"] = value
+                else:
+                    yield index - bool(fit), value
+
         if v.convergence and target is not None:
             study = mech_sim.convergence(mech_inputs[target], tuple(v.tolerances), v.reference_rtol,
-                                         map_levels=ctx.service.executor.map)
+                                         map_levels=beside_the_fit)
             study["design"] = target
             summary["convergence"] = study
+        elif fit:
+            fitted["record"] = dict(executor.map(_call, [fit]))[0]
+        if fit:
+            mech = mech_inputs[target]
+            summary["calibration"] = {
+                "design": target, "J_start": float(mech["J"]), "J_fitted": fitted["record"]["J_fitted"],
+                "inertance_fitted": train_inertance({**mech, "J": fitted["record"]["J_fitted"]}),
+                **fitted["record"], "difference_pct_before": dict(out[target].get("difference_pct") or {})}
         return VerificationOutput(out, summary, self._references(ctx, out, designs), tuple(notes))
-
-    @staticmethod
-    def _calibrate(ctx: StageContext, mech_sim, mech: Mapping[str, float], entry, name: str,
-                   before: Mapping[str, float]) -> dict[str, Any]:
-        """``J`` by least squares on the sprung-mass displacement and tyre deflection histories;
-        ``before`` is the design's mechanism-against-ideal difference at the starting ``J``."""
-        from scipy.optimize import minimize_scalar
-
-        from doeflow.simulators.mechanism import train_inertance
-
-        ideal_sim, _ = _simulator(ctx, "quarter-car", entry.layout or "parallel")
-        ideal = ideal_sim.simulate({n: entry.params[n] for n in ideal_sim.parameters if n in entry.params})
-        channels = ("zs", "tire_deflection")
-        scales = {c: float(np.sqrt(np.mean(ideal.outputs[c] ** 2))) for c in channels}
-
-        runs: dict[float, Any] = {}  # J -> simulation, so the fitted J is not simulated again
-
-        def simulate(J: float):
-            if J not in runs:
-                runs[J] = mech_sim.simulate({**mech, "J": J})
-            return runs[J]
-
-        def misfit(J: float) -> float:
-            result = simulate(float(J))
-            return float(sum(np.mean(((result.outputs[c] - ideal.outputs[c]) / scales[c]) ** 2) for c in channels))
-
-        start = max(mech["J"], 1e-6)
-        fitted = minimize_scalar(misfit, bounds=(0.0, 4.0 * start), method="bounded",
-                                 options={"xatol": 1e-3 * start, "maxiter": 30})
-        best = {**mech, "J": float(fitted.x)}
-        final = simulate(float(fitted.x))
-        return {
-            "design": name, "J_start": float(mech["J"]), "J_fitted": float(fitted.x),
-            "inertance_fitted": train_inertance(best),
-            "rms_misfit": float(np.sqrt(fitted.fun / len(channels))), "n_simulations": len(runs),
-            "difference_pct": {m: 100.0 * (final.metrics[m] - ideal.metrics[m]) / abs(ideal.metrics[m])
-                               for m in SIDE_BY_SIDE},
-            "difference_pct_before": dict(before),
-        }
 
     @staticmethod
     def _references(ctx: StageContext, out, designs) -> tuple[ReferenceRow, ...]:
