@@ -18,7 +18,8 @@ from contextlib import contextmanager
 from typing import Iterator
 
 __all__ = ["YOUNG_THRESHOLD", "tune_collector", "leave_interrupts_to_the_study", "signals_held",
-           "release_held_signals", "note_interrupt", "clear_interrupt", "raise_if_interrupted", "interrupted"]
+           "release_held_signals", "note_interrupt", "clear_interrupt", "raise_if_interrupted", "interrupted",
+           "quiet_cancelled_futures"]
 
 #: The signals a study handles and its helper processes leave to it: Ctrl-C and SIGTERM.
 STUDY_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -146,3 +147,19 @@ def raise_if_interrupted() -> None:
     """KeyboardInterrupt if the command was interrupted and the exception did not get through."""
     if _interrupted:
         raise KeyboardInterrupt
+
+
+@contextmanager
+def quiet_cancelled_futures() -> Iterator[None]:
+    """Unprinted in the block: CPython's race gh-107219 (fixed in 3.12), a process pool's
+    manager thread raising InvalidStateError as it marks broken a future that was cancelled
+    (a pool whose workers are ended while it shuts down); other errors print."""
+    from concurrent.futures import InvalidStateError, process
+
+    previous = threading.excepthook
+    threading.excepthook = lambda a: None if isinstance(a.thread, process._ExecutorManagerThread) and isinstance(  # noqa: SLF001
+        a.exc_value, InvalidStateError) else previous(a)
+    try:
+        yield
+    finally:
+        threading.excepthook = previous

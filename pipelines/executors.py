@@ -308,22 +308,6 @@ class SerialExecutor(Executor):
             yield i, fn(*args)
 
 
-@contextmanager
-def _quiet_cancelled_futures() -> Iterator[None]:
-    """Unprinted in the block: CPython's race gh-107219 (fixed in 3.12), a pool's manager thread
-    raising InvalidStateError as it marks broken a future that was cancelled; other errors print."""
-    import threading
-    from concurrent.futures import InvalidStateError, process
-
-    previous = threading.excepthook
-    threading.excepthook = lambda a: None if isinstance(a.thread, process._ExecutorManagerThread) and isinstance(  # noqa: SLF001
-        a.exc_value, InvalidStateError) else previous(a)
-    try:
-        yield
-    finally:
-        threading.excepthook = previous
-
-
 @EXECUTORS.register("process")
 class ProcessExecutor(Executor):
     def __init__(self, workers=None, address=None):
@@ -345,7 +329,9 @@ class ProcessExecutor(Executor):
     def __exit__(self, exc_type, *exc):
         if exc_type is not None and issubclass(exc_type, KeyboardInterrupt) and self._pool is not None:
             # An interrupted study does not wait for the simulations still running.
-            with _quiet_cancelled_futures():  # close() joins the pool's manager thread inside the block
+            from doeflow.runtime import quiet_cancelled_futures
+
+            with quiet_cancelled_futures():  # close() joins the pool's manager thread inside the block
                 for process in list(self._pool._processes.values()):  # noqa: SLF001 - no public way before 3.14
                     process.terminate()
                 return self.close()

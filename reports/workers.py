@@ -21,11 +21,13 @@ import multiprocessing
 import multiprocessing.util
 import os
 import signal
+import sys
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any, Mapping
 
 from doeflow.reports.parallel import TABLE_NAMES, _draw_registered, default_workers, heaviest_first
-from doeflow.runtime import leave_interrupts_to_the_study, signals_held, tune_collector
+from doeflow.runtime import (interrupted, leave_interrupts_to_the_study, quiet_cancelled_futures, signals_held,
+                             tune_collector)
 
 __all__ = ["FigureWorkers"]
 
@@ -119,11 +121,20 @@ def _same_tables(drawn_from: Mapping[str, Any], tables: Mapping[str, Any]) -> bo
 
 def _abandon(server: ProcessPoolExecutor | None) -> None:
     """End a figure server that never became a :class:`FigureWorkers` (its workers die with it)."""
-    if server is None:
-        return
-    for process in list((getattr(server, "_processes", None) or {}).values()):  # noqa: SLF001
-        process.kill()
-    server.shutdown(wait=False, cancel_futures=True)
+    if server is not None:
+        _end(server)
+
+
+def _end(server: ProcessPoolExecutor) -> None:
+    """Kill the figure server (its workers die with it: ``PR_SET_PDEATHSIG``) and close its pool.
+
+    Joined, not left to the interpreter's exit, and inside :func:`quiet_cancelled_futures`:
+    the pool's manager thread marks the cancelled futures broken as it notices the death.
+    """
+    with quiet_cancelled_futures():
+        for process in list((getattr(server, "_processes", None) or {}).values()):  # noqa: SLF001
+            process.kill()
+        server.shutdown(wait=True, cancel_futures=True)
 
 
 class FigureWorkers:
@@ -213,9 +224,17 @@ class FigureWorkers:
         return drawn
 
     def close(self) -> None:
+        """Stop the server and its workers: each finishes the figure it draws, then exits.
+
+        An interrupted study's are killed at once instead (on Linux, where the workers die
+        with the server): nothing they draw would be used, and the server may still be
+        warming up or drawing ahead, which on a loaded machine takes longer than a scheduler
+        waits after its SIGTERM.
+        """
+        if interrupted() and sys.platform.startswith("linux"):
+            return _end(self._server)
         try:
             self._server.submit(_stop_server).result(timeout=30)
         except Exception:  # noqa: BLE001 - broken or stuck: ended here; its workers die with it (PR_SET_PDEATHSIG)
-            for process in list((getattr(self._server, "_processes", None) or {}).values()):
-                process.kill()
+            return _end(self._server)
         self._server.shutdown(wait=True, cancel_futures=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import sys
 
 import pandas as pd
 import pytest
@@ -163,6 +164,36 @@ def test_report_nice_lowers_the_figure_workers_priority_on_request(monkeypatch):
     finally:
         workers.close()
     assert not living(pids)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="killed at once where PR_SET_PDEATHSIG ends the workers")
+def test_an_interrupted_studys_figure_workers_are_killed_not_waited_for():
+    import time
+
+    from doeflow.reports.workers import FigureWorkers
+    from doeflow.runtime import clear_interrupt, note_interrupt
+
+    from .conftest import living
+
+    workers = FigureWorkers.start(2)
+    assert workers is not None
+    pids = workers.pids()
+    # The server busy, as while it warms up or draws ahead on a loaded machine: a polite stop
+    # queues behind it and waits its 30 s before it kills.
+    busy = workers._server.submit(time.sleep, 120)  # noqa: SLF001
+    note_interrupt()
+    try:
+        start = time.monotonic()
+        workers.close()
+        waited = time.monotonic() - start
+    finally:
+        clear_interrupt()
+    assert waited < 30, waited
+    deadline = time.time() + 10
+    while living(pids) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not living(pids)  # the server and its workers
+    assert busy.done() and not busy.cancelled()  # failed with the server, not left pending
 
 
 def test_workers_take_the_heaviest_figures_first():

@@ -317,7 +317,7 @@ def test_an_interrupted_process_pool_does_not_print_cpythons_cancelled_future_ra
     from concurrent.futures import InvalidStateError, process
     from types import SimpleNamespace
 
-    from doeflow.pipelines.executors import _quiet_cancelled_futures
+    from doeflow.runtime import quiet_cancelled_futures
 
     printed = []
     monkeypatch.setattr(threading, "excepthook", printed.append)
@@ -325,7 +325,7 @@ def test_an_interrupted_process_pool_does_not_print_cpythons_cancelled_future_ra
     race = SimpleNamespace(thread=manager, exc_value=InvalidStateError("CANCELLED: <Future state=cancelled>"))
     other_thread = SimpleNamespace(thread=threading.main_thread(), exc_value=InvalidStateError("elsewhere"))
     other_error = SimpleNamespace(thread=manager, exc_value=RuntimeError("a real failure"))
-    with _quiet_cancelled_futures():
+    with quiet_cancelled_futures():
         for args in (race, other_thread, other_error):
             threading.excepthook(args)
     assert printed == [other_thread, other_error]
