@@ -106,9 +106,9 @@ def train_inertance(params: Mapping[str, float]) -> float:
     return (params["J_pinion"] + params["J_gear"] + params["J"] * (params["r2"] / params["r3"]) ** 2) / params["r1"] ** 2
 
 
-def _ramp(x: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+def _ramp(x: float, width: float) -> tuple[float, float]:
     """A smooth ``max(x, 0)`` and its slope (exact ``ramp(x) - ramp(-x) = x`` for any width)."""
-    root = np.sqrt(x * x + width * width)
+    root = math.sqrt(x * x + width * width)
     return 0.5 * (x + root), 0.5 * (1.0 + x / root)
 
 
@@ -216,9 +216,14 @@ class QuarterCarMechanism:
         if m_train <= 0:
             raise SimulationError("quarter-car-mechanism: the rotating train has no inertia (J, J_pinion, J_gear all 0)")
 
-        def forces(y, time):
-            zs, vs, zu, vu, q, w = y
-            zr = np.interp(time, road_t, road_z)
+        # Plain floats, one instant at a time: the integrator asks for the right-hand side some
+        # 20 000 times in a 5 s run, and NumPy's overhead per call on six-element arrays was
+        # three quarters of the run's time. exp and tanh stay NumPy's: the same round-off as its array
+        # loops, so the solution is the one the vectorised right-hand side gave, bit for bit.
+        exp, tanh, sqrt = np.exp, np.tanh, math.sqrt
+
+        def forces(zs, vs, zu, vu, q, w, time):
+            zr = float(np.interp(time, road_t, road_z))
             delta = (zu - zs) - q
             rate = (vu - vs) - w
             if gap > 0:
@@ -229,17 +234,18 @@ class QuarterCarMechanism:
                 engaged, contact = delta, 1.0
             mesh = k_mesh * engaged + c_mesh * contact * rate
             v = vu - vs
-            mu_v = mu_c + (mu_s - mu_c) * np.exp(-((v / v_s) ** 2))
-            friction = mu_v * np.sqrt(mesh * mesh + 1e-6) * np.tanh(v / v_reg) + c_v * v
-            drive = mesh * np.exp(log_eta * np.tanh(mesh * w / 1e-3)) if eta < 1.0 else mesh
+            ratio = v / v_s
+            mu_v = mu_c + (mu_s - mu_c) * float(exp(-(ratio * ratio)))
+            friction = mu_v * sqrt(mesh * mesh + 1e-6) * float(tanh(v / v_reg)) + c_v * v
+            drive = mesh * float(exp(log_eta * float(tanh(mesh * w / 1e-3)))) if eta < 1.0 else mesh
             strut = k * (zs - zu) + c * (vs - vu)
-            return zs, vs, zu, vu, w, zr, delta, mesh, friction, drive, strut
+            return zr, delta, mesh, friction, drive, strut
 
         def rhs(time, y):
-            zs, vs, zu, vu, w, zr, _, mesh, friction, drive, strut = forces(y, time)
+            zs, vs, zu, vu, q, w = y.tolist()
+            zr, _, mesh, friction, drive, strut = forces(zs, vs, zu, vu, q, w, time)
             terminal = mesh + friction  # on the sprung mass; its reaction on the unsprung mass
-            return np.array([vs, (-strut + terminal) / ms, vu, (strut - terminal - kt * (zu - zr)) / mu,
-                             w, drive / m_train])
+            return [vs, (-strut + terminal) / ms, vu, (strut - terminal - kt * (zu - zr)) / mu, w, drive / m_train]
 
         scale = 0.05  # m, the bump's order of magnitude: absolute tolerances per state
         atol = rtol * np.array([scale, scale * 10, scale, scale * 10, scale, scale * 10]) * 1e-2
@@ -250,11 +256,12 @@ class QuarterCarMechanism:
 
         with threadpool_limits(limits=1, user_api="blas"):
             solution = solve_ivp(rhs, (0.0, float(t[-1])), np.zeros(6), method="Radau", t_eval=t, rtol=rtol,
-                                 atol=atol, max_step=max(10 * self.grid.dt, 1e-4), vectorized=True)
+                                 atol=atol, max_step=max(10 * self.grid.dt, 1e-4))
         if not solution.success:
             raise SimulationError(f"quarter-car-mechanism: the integrator failed ({solution.message})")
-        y = solution.y
-        zs, vs, zu, vu, w, zr, delta, mesh, friction, drive, strut = forces(y, t)
+        zs, vs, zu, vu, _, w = y = solution.y
+        zr, delta, mesh, friction, drive, strut = np.array(
+            [forces(*state, time) for state, time in zip(y.T.tolist(), t.tolist())]).T
         terminal = mesh + friction
         acc = (-strut + terminal) / ms
         outputs = {"zs": zs, "zs_acc": acc, "zu": zu, "tire_deflection": zu - zr,
