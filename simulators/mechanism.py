@@ -218,8 +218,9 @@ class QuarterCarMechanism:
 
         # Plain floats, one instant at a time: the integrator asks for the right-hand side some
         # 20 000 times in a 5 s run, and NumPy's overhead per call on six-element arrays was
-        # three quarters of the run's time. exp and tanh stay NumPy's: the same round-off as its array
-        # loops, so the solution is the one the vectorised right-hand side gave, bit for bit.
+        # three quarters of the run's time. exp and tanh stay NumPy's, on floats: math's differ
+        # from them by an ulp here and there, which moves the adaptive steps, and the solution
+        # by up to the tolerance; with NumPy's it is the one NumPy's array loops give, bit for bit.
         exp, tanh, sqrt = np.exp, np.tanh, math.sqrt
 
         def forces(zs, vs, zu, vu, q, w, time):
