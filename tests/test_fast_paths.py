@@ -166,9 +166,19 @@ def test_report_nice_lowers_the_figure_workers_priority_on_request(monkeypatch):
     assert not living(pids)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="killed at once where PR_SET_PDEATHSIG ends the workers")
-def test_an_interrupted_studys_figure_workers_are_killed_not_waited_for():
+def _touch_then_sleep(path: str, seconds: float) -> None:
+    """A task for the figure server that says when it has started, then keeps it busy."""
+    import pathlib
     import time
+
+    pathlib.Path(path).touch()
+    time.sleep(seconds)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="killed at once where PR_SET_PDEATHSIG ends the workers")
+def test_an_interrupted_studys_figure_workers_are_killed_not_waited_for(tmp_path):
+    import time
+    from concurrent.futures.process import BrokenProcessPool
 
     from doeflow.reports.workers import FigureWorkers
     from doeflow.runtime import clear_interrupt, note_interrupt
@@ -180,7 +190,12 @@ def test_an_interrupted_studys_figure_workers_are_killed_not_waited_for():
     pids = workers.pids()
     # The server busy, as while it warms up or draws ahead on a loaded machine: a polite stop
     # queues behind it and waits its 30 s before it kills.
-    busy = workers._server.submit(time.sleep, 120)  # noqa: SLF001
+    started = tmp_path / "started"
+    busy = workers._server.submit(_touch_then_sleep, str(started), 120)  # noqa: SLF001
+    deadline = time.time() + 30
+    while not started.exists() and time.time() < deadline:
+        time.sleep(0.01)
+    assert started.exists()
     note_interrupt()
     try:
         start = time.monotonic()
@@ -193,7 +208,7 @@ def test_an_interrupted_studys_figure_workers_are_killed_not_waited_for():
     while living(pids) and time.time() < deadline:
         time.sleep(0.1)
     assert not living(pids)  # the server and its workers
-    assert busy.done() and not busy.cancelled()  # failed with the server, not left pending
+    assert isinstance(busy.exception(timeout=0), BrokenProcessPool)  # failed with the server, not left pending
 
 
 def test_workers_take_the_heaviest_figures_first():
