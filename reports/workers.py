@@ -119,18 +119,14 @@ def _same_tables(drawn_from: Mapping[str, Any], tables: Mapping[str, Any]) -> bo
     return all(tables.get(name) is not None and tables[name].equals(table) for name, table in drawn_from.items())
 
 
-def _abandon(server: ProcessPoolExecutor | None) -> None:
-    """End a figure server that never became a :class:`FigureWorkers` (its workers die with it)."""
-    if server is not None:
-        _end(server)
-
-
-def _end(server: ProcessPoolExecutor) -> None:
-    """Kill the figure server (its workers die with it: ``PR_SET_PDEATHSIG``) and close its pool.
+def _end(server: ProcessPoolExecutor | None) -> None:
+    """Kill the figure server, if any (its workers die with it: ``PR_SET_PDEATHSIG``), and close its pool.
 
     Joined, not left to the interpreter's exit, and inside :func:`quiet_cancelled_futures`:
     the pool's manager thread marks the cancelled futures broken as it notices the death.
     """
+    if server is None:
+        return
     with quiet_cancelled_futures():
         for process in list((getattr(server, "_processes", None) or {}).values()):  # noqa: SLF001
             process.kill()
@@ -168,10 +164,10 @@ class FigureWorkers:
                                              initializer=_serve, initargs=(workers, os.getpid()))
                 server.submit(int)  # starts the server (which warms up, then forks its workers)
         except (OSError, AssertionError, RuntimeError):  # AssertionError: a daemonic process may not fork
-            _abandon(server)
+            _end(server)
             return None
         except BaseException:
-            _abandon(server)
+            _end(server)
             raise
         return cls(server)
 

@@ -171,7 +171,7 @@ class VerificationStage(Stage):
         fit = None  # the calibration's (fit_flywheel, args), run beside the convergence levels
         if v.calibrate and target is not None and "ideal" in v.models:
             entry = designs[target]
-            ideal_sim, _ = _simulator(ctx, "quarter-car", entry.layout or "parallel")
+            ideal_sim = ideal_models["parallel"][0]  # built above: the mechanism's designs are parallel ones
             fit = (fit_flywheel, (ideal_sim, {n: entry.params[n] for n in ideal_sim.parameters if n in entry.params},
                                   mech_sim, mech_inputs[target]))
         # The calibration (a 1-D search, each step after the last) and the convergence levels
